@@ -1,0 +1,54 @@
+"""``colde-sim OUT --seed S --frames N [...]``: write one phantom sequence folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from colde_core.phantom.preview import write_preview
+from colde_core.phantom.simulate import PhantomConfig, simulate
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = PhantomConfig()
+    p = argparse.ArgumentParser(prog="colde-sim", description="Render a synthetic colonoscopy clip with ground truth (colde-seq folder).")
+    p.add_argument("out", help="folder to create (must be new or empty)")
+    p.add_argument("--seed", type=int, default=d.seed, help="colon, path and noise seed (default %(default)s)")
+    p.add_argument("--frames", type=int, default=d.frames, help="frames to render (default %(default)s)")
+    p.add_argument("--width", type=int, default=d.width, help="image width (default %(default)s)")
+    p.add_argument("--height", type=int, default=d.height, help="image height (default %(default)s)")
+    p.add_argument("--fov", type=float, default=d.hfov_deg, help="horizontal field of view, degrees (default %(default)s)")
+    p.add_argument("--fps", type=float, default=d.fps, help="frame rate (default %(default)s)")
+    p.add_argument("--speed", type=float, default=d.path.speed_mm_s, help="mean withdrawal speed, mm/s (default %(default)s)")
+    p.add_argument("--motion-blur", type=int, default=d.appearance.motion_blur, help="sub-frames averaged per frame; 1 = off (default %(default)s)")
+    p.add_argument("--flicker", type=float, default=d.appearance.flicker, help="per-frame light gain jitter, std (default %(default)s)")
+    p.add_argument("--survey-max-depth", type=float, default=d.survey_max_depth_mm, help="wall closer than this counts as surveyed, mm (default %(default)s)")
+    p.add_argument("--preview", action="store_true", help="also write preview.png: frames, depth and normals side by side")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height, hfov_deg=args.fov, fps=args.fps, survey_max_depth_mm=args.survey_max_depth)
+    cfg.path.speed_mm_s = args.speed
+    cfg.appearance.motion_blur = args.motion_blur
+    cfg.appearance.flicker = args.flicker
+    try:
+        summary = simulate(cfg, args.out, progress=not args.quiet)
+    except (ValueError, FileExistsError) as e:
+        print(f"colde-sim: error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {args.out}: {summary['frames']} frames at {summary['render_fps']:.1f} fps, "
+        f"colon {summary['colon_length_mm']:.0f} mm long, {summary['mean_diameter_mm']:.0f} mm wide, "
+        f"{100 * summary['surveyed_fraction']:.1f}% of its wall surveyed"
+    )
+    if args.preview:
+        path = write_preview(args.out)
+        print(f"preview: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

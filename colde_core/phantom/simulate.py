@@ -1,0 +1,135 @@
+"""Write a phantom clip: one ``colde-seq`` folder with every ground-truth file."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from tqdm import tqdm
+
+from colde_core.phantom.camera_path import PathConfig, build_path, travel_mm
+from colde_core.phantom.colon import ColonConfig, build_colon
+from colde_core.phantom.render import AppearanceConfig, Renderer
+from colde_core.phantom.texture import TextureConfig, build_texture
+from colde_core.seqio import SequenceWriter
+from colde_core.types import Frame, Intrinsics
+
+
+@dataclass
+class PhantomConfig:
+    """One phantom clip; every part is deterministic for ``seed``."""
+
+    seed: int = 0
+    frames: int = 200
+    width: int = 288
+    height: int = 224
+    hfov_deg: float = 110.0
+    """Horizontal field of view of the pinhole camera (colonoscopes: about 100 to 120)."""
+    fps: float = 20.0
+    survey_max_depth_mm: float = 50.0
+    """Wall seen closer than this counts as surveyed (recorded in camera.json)."""
+    colon: ColonConfig = field(default_factory=ColonConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    path: PathConfig = field(default_factory=PathConfig)
+    appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
+
+    def validate(self) -> None:
+        if self.frames < 1:
+            raise ValueError(f"frames must be at least 1, got {self.frames}")
+        if self.width < 16 or self.height < 16:
+            raise ValueError(f"image size must be at least 16 x 16, got {self.width} x {self.height}")
+        if not 30.0 <= self.hfov_deg <= 160.0:
+            raise ValueError(f"hfov_deg must be within 30 and 160, got {self.hfov_deg}")
+        if self.fps <= 0:
+            raise ValueError(f"fps must be positive, got {self.fps}")
+        if self.appearance.motion_blur < 1:
+            raise ValueError(f"motion_blur must be at least 1 sub-frame, got {self.appearance.motion_blur}")
+
+
+@dataclass
+class Phantom:
+    """The built scene: colon, camera path and renderer for a config."""
+
+    config: PhantomConfig
+    intrinsics: Intrinsics
+    renderer: Renderer
+    path: object
+
+    def frame_time(self, index: int) -> float:
+        return index / self.config.fps
+
+    def render_frame(self, index: int) -> tuple[Frame, np.ndarray]:
+        """The frame with its ground truth, and the hit face ids (H, W) (-1 = missed)."""
+        cfg = self.config
+        t = self.frame_time(index) + cfg.appearance.exposure_time_s
+        T_world_cam = self.path.pose(t)
+        hits = self.renderer.cast(T_world_cam)
+        radiance = self.renderer.shade(hits)
+        k = cfg.appearance.motion_blur
+        if k > 1:  # integrate over the shutter time, ending at the frame's time
+            for j in range(1, k):
+                sub = self.renderer.cast(self.path.pose(t - cfg.appearance.exposure_time_s * j / (k - 1)))
+                radiance = radiance + self.renderer.shade(sub)
+            radiance = radiance / k
+        rgb = self.renderer.expose(radiance)
+        frame = Frame(index, rgb, hits.depth_mm, hits.normals_cam, T_world_cam, timestamp_s=self.frame_time(index))
+        return frame, hits.face_ids
+
+
+def build_phantom(cfg: PhantomConfig) -> Phantom:
+    cfg.validate()
+    duration = cfg.frames / cfg.fps + cfg.appearance.exposure_time_s
+    needed = travel_mm(cfg.path, duration) + cfg.path.ahead_mm + cfg.path.behind_mm
+    colon = build_colon(cfg.colon, cfg.seed, min_length_mm=needed)
+    texture = build_texture(cfg.texture, colon.length_mm, colon.mean_radius_mm, cfg.seed)
+    intrinsics = Intrinsics.from_fov(cfg.width, cfg.height, cfg.hfov_deg)
+    renderer = Renderer(colon, texture, intrinsics, cfg.appearance, cfg.seed)
+    path = build_path(cfg.path, colon, duration, cfg.seed)
+    return Phantom(cfg, intrinsics, renderer, path)
+
+
+def write_mesh(path: Path, vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray) -> None:
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
+    if not o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False):
+        raise OSError(f"could not write {path}")
+
+
+def simulate(cfg: PhantomConfig, out: str | Path, progress: bool = True) -> dict:
+    """Render the clip into ``out`` and return a summary (also written as ``phantom.json``)."""
+    out = Path(out)
+    if (out / "camera.json").exists() or (out.exists() and any(out.iterdir())):
+        raise FileExistsError(f"{out} is not empty: choose a new folder for the sequence")
+    t0 = time.perf_counter()
+    phantom = build_phantom(cfg)
+    t_build = time.perf_counter() - t0
+    colon = phantom.renderer.colon
+    surveyed = np.zeros(len(colon.triangles), dtype=bool)
+    t1 = time.perf_counter()
+    with SequenceWriter(out, phantom.intrinsics, cfg.fps, survey_max_depth_mm=cfg.survey_max_depth_mm) as writer:
+        for i in tqdm(range(cfg.frames), desc=f"colde-sim {out.name}", unit="frame", disable=not progress):
+            frame, faces = phantom.render_frame(i)
+            seen = faces[(faces >= 0) & (frame.depth_mm < cfg.survey_max_depth_mm)]
+            surveyed[seen] = True
+            writer.write(frame)
+    t_frames = time.perf_counter() - t1
+    write_mesh(out / "mesh.ply", colon.vertices, colon.triangles, colon.vertex_normals)
+    np.save(out / "surveyed.npy", surveyed)
+    summary = {
+        "seed": cfg.seed,
+        "frames": cfg.frames,
+        "colon_length_mm": colon.length_mm,
+        "mean_diameter_mm": 2 * colon.mean_radius_mm,
+        "triangles": int(len(colon.triangles)),
+        "surveyed_fraction": float(surveyed.mean()),
+        "build_s": t_build,
+        "render_fps": cfg.frames / t_frames,
+        "config": asdict(cfg),
+    }
+    with open(out / "phantom.json", "w") as f:
+        json.dump(summary, f, indent=2)
+    return summary

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Install ColDE into ./.venv.   scripts/install.sh [serve|dev]
+#   serve: the base install (numpy, OpenCV, ONNX Runtime, Open3D, FastAPI ...), no torch
+#   dev:   serve + training (torch, onnx) + the test tools
+# torch: COLDE_TORCH (default torch==2.13.0) is installed first so that pip never pulls a
+# multi-GB CUDA build; on a machine without that wheel at hand, point pip at a CPU index, e.g.
+#   COLDE_TORCH_INDEX=https://download.pytorch.org/whl/cpu scripts/install.sh dev
+set -euo pipefail
+cd "$(dirname "$0")/.."
+mode="${1:-serve}"
+case "$mode" in serve|dev) ;; *) echo "usage: scripts/install.sh [serve|dev]" >&2; exit 2 ;; esac
+
+# Open3D's wheel links against libusb-1.0.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  echo "== installing libusb-1.0-0 (needed by Open3D)"
+  sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
+  $sudo apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $sudo apt-get update -q >/dev/null && $sudo apt-get install -y -q libusb-1.0-0 >/dev/null; }
+fi
+
+PY="${PYTHON:-python3}"
+[ -x .venv/bin/python ] || { echo "== creating .venv"; "$PY" -m venv .venv; }
+pip=(.venv/bin/python -m pip install -q --disable-pip-version-check)
+if [ "$mode" = dev ]; then
+  echo "== installing ${COLDE_TORCH:-torch==2.13.0} (CPU build)"
+  if [ -n "${COLDE_TORCH_INDEX:-}" ]; then
+    "${pip[@]}" --index-url "$COLDE_TORCH_INDEX" "${COLDE_TORCH:-torch==2.13.0}"
+  else
+    "${pip[@]}" "${COLDE_TORCH:-torch==2.13.0}"
+  fi
+  echo "== installing colde[train,dev]"
+  "${pip[@]}" -e ".[train,dev]"
+else
+  echo "== installing colde"
+  "${pip[@]}" -e .
+fi
