@@ -18,6 +18,9 @@ FORBIDDEN = {
     "server": {"torch"},
 }
 TORCH_ALLOWED = ("colde_core/train/", "exporters/")
+# The colde-train entry point sits on top of the training stack: it trains, then writes the
+# model folder through the exporter. It is the one module of colde_core that may import exporters.
+EXPORTER_USERS = ("colde_core/train/cli.py",)
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -38,6 +41,8 @@ def violations(package: str) -> list[str]:
         forbidden = set(FORBIDDEN[package])
         if rel.startswith(TORCH_ALLOWED):
             forbidden.discard("torch")
+        if rel in EXPORTER_USERS:
+            forbidden.discard("exporters")
         for name in sorted(imported_modules(path) & forbidden):
             found.append(f"{rel} imports {name}")
     # nothing outside training imports the training subpackage
@@ -51,8 +56,7 @@ def violations(package: str) -> list[str]:
                 mod = node.module if isinstance(node, ast.ImportFrom) else None
                 names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
                 if (mod or "").startswith("colde_core.train") or any(n.startswith("colde_core.train") for n in names):
-                    if not rel.startswith("exporters/"):
-                        found.append(f"{rel} imports colde_core.train")
+                    found.append(f"{rel} imports colde_core.train")
     return found
 
 

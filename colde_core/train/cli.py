@@ -1,0 +1,72 @@
+"""``colde-train --data SEQ [SEQ ...] --out DIR``: parse, build, run, export."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+
+from colde_core.readers import DatasetError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="colde-train", description="Train the ColDE depth, normal and pose networks (the paper's three stages) and export the ONNX model folder.")
+    p.add_argument("--data", nargs="+", required=True, help="sequence folders (colde-seq, C3VD, SimCol3D), videos or image folders")
+    p.add_argument("--out", required=True, help="output folder: checkpoints/, train_log.jsonl, model/")
+    p.add_argument("--config", help="JSON config file (see colde_core/train/config.py)")
+    p.add_argument("--height", type=int, help="network input height (multiple of 32)")
+    p.add_argument("--width", type=int, help="network input width (multiple of 32)")
+    p.add_argument("--max-steps", type=int, help="cap on total steps, shared among the stages")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", help="auto, cpu, cuda, cuda:N")
+    p.add_argument("--encoder-weights", help="local torchvision resnet18 state dict (e.g. ImageNet) for both encoders")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key, e.g. loss.specular_mask=false (JSON values)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
+    return p
+
+
+def _overrides(args) -> dict:
+    out = {"height": args.height, "width": args.width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "model.encoder_weights": args.encoder_weights}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch  # noqa: F401  (fail here, clearly, if the [train] extra is missing)
+
+    from colde_core.train.config import load_config
+    from colde_core.train.trainer import Trainer
+    from exporters.onnx_model import export_model
+
+    command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        cfg = load_config(args.config, _overrides(args))
+        if cfg.model.encoder_weights and not os.path.isfile(cfg.model.encoder_weights):
+            raise ValueError(f"--encoder-weights {cfg.model.encoder_weights}: no such file")
+        trainer = Trainer(cfg, args.data, args.out, command=command, resume=args.resume)
+    except (ValueError, DatasetError, FileNotFoundError) as e:
+        print(f"colde-train: error: {e}", file=sys.stderr)
+        return 2
+    if trainer.rank == 0:
+        print(f"{len(trainer.dataset)} training samples; steps per stage {trainer.stage_steps}; device {trainer.device}; world size {trainer.world}")
+    if not trainer.run():
+        return 130
+    if trainer.rank == 0:
+        model = export_model(trainer.depth_net, trainer.pose_net, trainer.out / "model", cfg.height, cfg.width, trainer.metadata())
+        print(f"model folder: {model}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

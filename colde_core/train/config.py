@@ -1,0 +1,156 @@
+"""Typed training configuration: one dataclass per component, composed in TrainConfig.
+
+A config file is JSON with the same nesting (``{"loss": {"alpha": 0.85}, "stages": [...]}``);
+an unknown key is an error naming it. Defaults are the paper's (Implementation Details).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class ModelConfig:
+    min_depth: float = 0.1
+    """Depth of disparity 1 (network units; relative, scale-consistent)."""
+    max_depth: float = 100.0
+    """Depth of disparity 0."""
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    """Decoder output scales the losses are computed on (upsampled to the input size)."""
+    encoder_weights: str | None = None
+    """Optional local torchvision resnet18 state dict (ImageNet) for both encoders."""
+
+
+@dataclass
+class LossConfig:
+    alpha: float = 0.85
+    """SSIM weight of Eq. 2 and 3 (the paper's and monodepth2's)."""
+    use_feature: bool = True
+    """Feature-similarity objective (Eq. 3)."""
+    use_depth: bool = True
+    """Depth consistency (Eq. 4)."""
+    use_normal: bool = True
+    """Normal consistency (Eq. 5)."""
+    use_orthogonality: bool = True
+    """Depth-normal orthogonality (Eq. 6-7)."""
+    use_smoothness: bool = True
+    """Edge-aware smoothness on target and source depths."""
+    auto_mask: bool = True
+    """monodepth2's auto-mask."""
+    specular_mask: bool = True
+    """Mask out bright, unsaturated (specular) pixels."""
+    valid_mask: bool = True
+    """Mask out pixels that project outside the source view."""
+    specular_value_min: float = 0.9
+    """A pixel is specular when its HSV value is at least this ..."""
+    specular_saturation_max: float = 0.25
+    """... and its saturation at most this."""
+
+
+@dataclass
+class StageConfig:
+    name: str
+    epochs: float
+    lr: float
+    lambdas: tuple[float, float, float, float, float]
+    """(l1 feature, l2 depth, l3 normal, l4 orthogonality, l5 smoothness) of Eq. 9."""
+    train: tuple[str, ...]
+    """Modules trained: any of encoder, depth_decoder, normal_decoder, pose."""
+
+
+def paper_stages() -> list[StageConfig]:
+    return [
+        StageConfig("1-depth-pose", 20, 1e-4, (0.1, 0.1, 0.0, 0.0, 0.01), ("encoder", "depth_decoder", "pose")),
+        StageConfig("2-normal", 20, 1e-4, (0.1, 0.1, 0.1, 0.5, 0.01), ("normal_decoder",)),
+        StageConfig("3-finetune", 10, 1e-5, (0.1, 0.1, 0.005, 0.001, 0.01), ("encoder", "depth_decoder", "normal_decoder", "pose")),
+    ]
+
+
+@dataclass
+class TrainConfig:
+    height: int = 224
+    width: int = 288
+    batch_size: int = 8
+    frame_gap: int = 1
+    """Source frames are t - gap and t + gap."""
+    seed: int = 0
+    max_steps: int | None = None
+    """Cap on total steps, shared among stages in proportion to their epochs."""
+    checkpoint_every: int = 200
+    log_every: int = 1
+    num_workers: int = 0
+    device: str = "auto"
+    """auto (CUDA when present), cpu, cuda or cuda:N."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    stages: list[StageConfig] = field(default_factory=paper_stages)
+
+    def validate(self) -> None:
+        for name in ("height", "width"):
+            v = getattr(self, name)
+            if v < 32 or v % 32:
+                raise ValueError(f"{name} must be a positive multiple of 32 (the encoder downsamples 32x), got {v}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
+        if self.frame_gap < 1:
+            raise ValueError(f"frame_gap must be at least 1, got {self.frame_gap}")
+        if not self.stages:
+            raise ValueError("stages must not be empty")
+        modules = {"encoder", "depth_decoder", "normal_decoder", "pose"}
+        for s in self.stages:
+            bad = set(s.train) - modules
+            if bad:
+                raise ValueError(f"stage {s.name}: unknown modules {sorted(bad)}; choose from {sorted(modules)}")
+            if len(s.lambdas) != 5:
+                raise ValueError(f"stage {s.name}: lambdas must have 5 values (l1..l5), got {len(s.lambdas)}")
+
+
+def _build(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for key, value in data.items():
+        if key in ("model", "loss"):
+            kwargs[key] = _build(ModelConfig if key == "model" else LossConfig, value, f"{where}.{key}")
+        elif key == "stages":
+            kwargs[key] = [_build(StageConfig, s, f"{where}.stages[{i}]") for i, s in enumerate(value)]
+        elif isinstance(value, list):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
+    """Defaults, then the file, then command-line overrides (dotted keys allowed: ``loss.alpha``)."""
+    data: dict = {}
+    if path is not None:
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: cannot read config ({e})") from None
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        node = data
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    cfg = _build(TrainConfig, data, str(path) if path else "config")
+    cfg.validate()
+    return cfg
+
+
+def config_to_json(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,106 @@
+"""One training step's loss: the paper's Eq. 1-9 assembled over sources and scales."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from colde_core.train import losses as L
+from colde_core.train.config import LossConfig
+from colde_core.train.geometry import backproject, project, to_grid, warp
+
+
+@dataclass
+class Batch:
+    """target (B, 3, H, W); sources (B, S, 3, H, W); K, K_inv (B, 3, 3); RGB in [0, 1]."""
+
+    target: torch.Tensor
+    sources: torch.Tensor
+    K: torch.Tensor
+    K_inv: torch.Tensor
+
+    def to(self, device) -> Batch:
+        return Batch(*(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)))
+
+
+TERMS = ("photo", "feat", "depth", "norm", "orth", "smooth")
+
+
+def _up(x: torch.Tensor, size) -> torch.Tensor:
+    return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss (Eq. 9) and each term's value (averaged over scales) for logging."""
+    l1, l2, l3, l4, l5 = lambdas
+    tgt, src = batch.target, batch.sources
+    B, S, _, H, W = src.shape
+    use_feat, use_depth = cfg.use_feature and l1 > 0, cfg.use_depth and l2 > 0
+    use_norm, use_orth = cfg.use_normal and l3 > 0, cfg.use_orthogonality and l4 > 0
+    images = torch.cat([tgt, src.reshape(B * S, 3, H, W)], 0)
+    depths, normals, features = depth_net(images, with_normals=use_norm or use_orth)
+    tgt_rep = tgt.repeat_interleave(S, 0)
+    src_flat = src.reshape(B * S, 3, H, W)
+    T_s_t = pose_net(tgt_rep, src_flat)  # maps target-camera points into each source camera
+    K_rep, K_inv_rep = batch.K.repeat_interleave(S, 0), batch.K_inv.repeat_interleave(S, 0)
+    identity = L.photometric_loss(src_flat, tgt_rep, cfg.alpha).view(B, S, H, W)
+    spec_t = L.specular_mask(tgt, cfg.specular_value_min, cfg.specular_saturation_max) if cfg.specular_mask else None
+    if use_feat:
+        f0 = features[0][:, feature_channel : feature_channel + 1]
+        f0 = _up(f0, (H, W))
+        feat_t, feat_s = f0[:B].repeat_interleave(S, 0), f0[B:]
+
+    total = 0.0
+    logged = dict.fromkeys(TERMS, 0.0)
+    logged["mask"] = 0.0
+    for s in depths:
+        D = _up(depths[s], (H, W))
+        D_t, D_s = D[:B], D[B:]
+        pix, z = project(backproject(D_t, batch.K_inv).repeat_interleave(S, 0), K_rep, T_s_t)
+        grid = to_grid(pix, H, W)
+        warped = warp(src_flat, grid)
+        photo = L.photometric_loss(warped, tgt_rep, cfg.alpha)
+        valid = L.valid_mask(pix, z, H, W)
+        terms = {"photo": photo}
+        if use_feat:
+            terms["feat"] = L.feature_similarity_loss(warp(feat_s, grid), feat_t, cfg.alpha)
+        if use_depth:
+            terms["depth"] = L.depth_consistency_loss(warp(D_s, grid), z)
+        if use_norm:
+            N = _up(normals[s], (H, W))
+            N = N / N.norm(dim=1, keepdim=True).clamp_min(1e-6)
+            N_t, N_s = N[:B].repeat_interleave(S, 0), N[B:]
+            terms["norm"] = L.normal_consistency_loss(warp(N_s, grid), N_t, T_s_t[:, :3, :3])
+        # monodepth2's minimum over sources picks, per pixel, the source the other terms use too
+        photo_bs = photo.view(B, S, H, W)
+        choose = photo_bs + (1.0 - valid.view(B, S, H, W)) * 1e3 if cfg.valid_mask else photo_bs
+        idx = choose.argmin(1, keepdim=True)
+        pick = {k: v.view(B, S, H, W).gather(1, idx) for k, v in terms.items()}
+        auto = L.auto_mask(photo_bs, identity) if cfg.auto_mask else None
+        val = valid.view(B, S, H, W).gather(1, idx) if cfg.valid_mask else None
+        spec = None
+        if cfg.specular_mask:
+            warped_pick = warped.view(B, S, 3, H, W).gather(1, idx.unsqueeze(2).expand(B, 1, 3, H, W))[:, 0]
+            spec = spec_t * L.specular_mask(warped_pick, cfg.specular_value_min, cfg.specular_saturation_max)
+        masks = [m for m in (auto, spec, val) if m is not None]
+        mask = L.combined_mask(*masks) if masks else torch.ones_like(pick["photo"])
+        orth = None
+        if use_orth:
+            N_all = _up(normals[s], (H, W))
+            orth = L.orthogonality_loss(N_all / N_all.norm(dim=1, keepdim=True).clamp_min(1e-6), D, torch.cat([batch.K_inv, K_inv_rep], 0))
+        smooth = None
+        if cfg.use_smoothness and l5 > 0:
+            scaled = _up(images, depths[s].shape[-2:])
+            smooth = L.smoothness_loss(depths[s], scaled) / (2**s)
+        loss_s = L.total_loss(pick["photo"], pick.get("feat"), pick.get("depth"), pick.get("norm"), orth, smooth, mask, lambdas)
+        total = total + loss_s
+        for k, v in pick.items():
+            logged[k] += float(L.masked_mean(v, mask)) / len(depths)
+        logged["orth"] += float(orth) / len(depths) if orth is not None else 0.0
+        logged["smooth"] += float(smooth) / len(depths) if smooth is not None else 0.0
+        logged["mask"] += float(mask.mean()) / len(depths)
+    loss = total / len(depths)
+    logged["loss"] = float(loss)
+    return loss, logged

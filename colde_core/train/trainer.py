@@ -1,0 +1,210 @@
+"""The three-stage ColDE schedule: checkpointed, resumable, data-parallel under torchrun."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
+from colde_core.train.config import TrainConfig, config_to_json
+from colde_core.train.data import TripletDataset, collate
+from colde_core.train.networks import DepthNormalNet, PoseNet
+from colde_core.train.objective import colde_loss
+
+
+@dataclass
+class Position:
+    stage: int = 0
+    step: int = 0  # within the stage
+    global_step: int = 0
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but no CUDA device is available")
+    return torch.device(name)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False) -> None:
+        self.cfg, self.out, self.command = cfg, Path(out), command
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        if self.distributed and not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
+        self.rank = dist.get_rank() if self.distributed else 0
+        self.world = dist.get_world_size() if self.distributed else 1
+        self.device = resolve_device(cfg.device)
+        if self.device.type == "cuda" and self.distributed:
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        torch.manual_seed(cfg.seed)
+        self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap)  # errors before any training
+        self.data = data
+        self.depth_net = DepthNormalNet(cfg.model.min_depth, cfg.model.max_depth, tuple(cfg.model.scales)).to(self.device)
+        self.pose_net = PoseNet().to(self.device)
+        if cfg.model.encoder_weights:
+            self.depth_net.encoder.load_torchvision_weights(cfg.model.encoder_weights)
+            self.pose_net.encoder.load_torchvision_weights(cfg.model.encoder_weights)
+        self.stage_steps = self._stage_steps()
+        self.position = Position()
+        self.optimizer = None
+        self.ckpt_path = self.out / "checkpoints" / "last.pt"
+        self._optimizer_state = None
+        if resume:
+            self._load_checkpoint()
+        self._stop = False
+
+    # -- schedule ------------------------------------------------------------------------------
+    def _stage_steps(self) -> list[int]:
+        per_epoch = math.ceil(len(self.dataset) / (self.cfg.batch_size * self.world))
+        steps = [max(1, round(s.epochs * per_epoch)) for s in self.cfg.stages]
+        if self.cfg.max_steps is not None:
+            total_epochs = sum(s.epochs for s in self.cfg.stages)
+            capped = [max(1, round(self.cfg.max_steps * s.epochs / total_epochs)) for s in self.cfg.stages]
+            steps = [min(a, b) for a, b in zip(steps, capped)]
+        return steps
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {"encoder": self.depth_net.encoder, "depth_decoder": self.depth_net.depth_decoder, "normal_decoder": self.depth_net.normal_decoder, "pose": self.pose_net}
+
+    def _enter_stage(self, k: int):
+        stage = self.cfg.stages[k]
+        params = []
+        for name, module in self._modules().items():
+            trained = name in stage.train
+            module.train(trained)  # frozen modules keep their batch-norm statistics
+            for p in module.parameters():
+                p.requires_grad_(trained)
+            if trained:
+                params.extend(module.parameters())
+        self.optimizer = torch.optim.Adam(params, lr=stage.lr)
+        if self._optimizer_state is not None:
+            self.optimizer.load_state_dict(self._optimizer_state)
+            self._optimizer_state = None
+        depth_net, pose_net = self.depth_net, self.pose_net
+        if self.distributed:
+            wrap = lambda m: DDP(m, find_unused_parameters=True) if any(p.requires_grad for p in m.parameters()) else m  # noqa: E731
+            depth_net, pose_net = wrap(self.depth_net), wrap(self.pose_net)
+        return stage, depth_net, pose_net
+
+    def _batches(self, stage: int, start: int, count: int):
+        """Deterministic batches for steps start..count-1 of a stage; each rank its share."""
+        n, bs = len(self.dataset), self.cfg.batch_size
+        per_epoch = math.ceil(n / (bs * self.world))
+        step = start
+        while step < count:
+            epoch, offset = divmod(step, per_epoch)
+            g = torch.Generator().manual_seed(self.cfg.seed * 1000003 + stage * 1009 + epoch)
+            perm = torch.randperm(n, generator=g).tolist()
+            for b in range(offset, per_epoch):
+                if step >= count:
+                    return
+                chunk = perm[(b * self.world + self.rank) * bs : (b * self.world + self.rank + 1) * bs]
+                if len(chunk) < bs:  # wrap around so every rank steps the same number of times
+                    chunk = (chunk + perm)[:bs]
+                yield step, collate([self.dataset[i] for i in chunk])
+                step += 1
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> bool:
+        """Train every remaining stage; False when interrupted (a checkpoint was saved)."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        previous = signal.signal(signal.SIGINT, self._on_interrupt)
+        log = open(self.out / "train_log.jsonl", "a") if self.rank == 0 else None
+        try:
+            for k in range(self.position.stage, len(self.cfg.stages)):
+                if not self._run_stage(k, log):
+                    return False
+                self.position = Position(k + 1, 0, self.position.global_step)
+                self._save_checkpoint()
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            if log:
+                log.close()
+        return True
+
+    def _run_stage(self, k: int, log) -> bool:
+        stage, depth_net, pose_net = self._enter_stage(k)
+        count = self.stage_steps[k]
+        bar = tqdm(total=count, initial=self.position.step, desc=f"stage {stage.name}", unit="step", disable=self.rank != 0, dynamic_ncols=True)
+        t_last = time.perf_counter()
+        for step, batch in self._batches(k, self.position.step, count):
+            batch = batch.to(self.device)
+            g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
+            channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
+            loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, stage.lambdas, channel)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            self.position = Position(k, step + 1, self.position.global_step + 1)
+            now = time.perf_counter()
+            if log and step % self.cfg.log_every == 0:
+                log.write(json.dumps({"stage": stage.name, "step": step, "global_step": self.position.global_step, "s_per_step": now - t_last, **terms}) + "\n")
+                log.flush()
+            t_last = now
+            bar.set_postfix({key: f"{terms[key]:.4f}" for key in ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")}, refresh=False)
+            bar.update(1)
+            if self.position.global_step % self.cfg.checkpoint_every == 0:
+                self._save_checkpoint()
+            if self._stop:
+                self._save_checkpoint()
+                bar.close()
+                if self.rank == 0:
+                    print(f"interrupted: checkpoint saved to {self.ckpt_path}; continue with --resume")
+                return False
+        bar.close()
+        return True
+
+    def _on_interrupt(self, signum, frame) -> None:
+        if self._stop:  # a second Ctrl-C stops at once
+            raise KeyboardInterrupt
+        self._stop = True
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def _save_checkpoint(self) -> None:
+        if self.rank != 0:
+            return
+        self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+        state = {
+            "position": vars(self.position),
+            "depth_net": self.depth_net.state_dict(),
+            "pose_net": self.pose_net.state_dict(),
+            "optimizer": self.optimizer.state_dict() if self.optimizer else None,
+            "config": config_to_json(self.cfg),
+        }
+        tmp = self.ckpt_path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.ckpt_path)
+
+    def _load_checkpoint(self) -> None:
+        if not self.ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
+        state = torch.load(self.ckpt_path, map_location=self.device, weights_only=False)
+        self.depth_net.load_state_dict(state["depth_net"])
+        self.pose_net.load_state_dict(state["pose_net"])
+        self.position = Position(**state["position"])
+        if state.get("optimizer") and self.position.step > 0:
+            self._optimizer_state = state["optimizer"]
+
+    def metadata(self) -> dict:
+        return {
+            "training_data": [str(p) for p in self.data],
+            "frames": len(self.dataset),
+            "losses": {k: v for k, v in config_to_json(self.cfg)["loss"].items()},
+            "stages": [{"name": s.name, "epochs": s.epochs, "lr": s.lr, "lambdas": list(s.lambdas), "train": list(s.train), "steps": n} for s, n in zip(self.cfg.stages, self.stage_steps)],
+            "steps": self.position.global_step,
+            "batch_size": self.cfg.batch_size,
+            "world_size": self.world,
+            "seed": self.cfg.seed,
+            "command": self.command,
+        }
