@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,9 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> float:
 
 def _export(module, inputs, path: Path, input_names, output_names) -> None:
     dynamic = {name: {0: "N"} for name in (*input_names, *output_names)}
-    torch.onnx.export(module, inputs, str(path), input_names=list(input_names), output_names=list(output_names), dynamic_axes=dynamic, opset_version=17, dynamo=False)
+    with warnings.catch_warnings():  # the TorchScript exporter's notes on Slice folding are not actionable
+        warnings.filterwarnings("ignore", message="Constant folding")
+        torch.onnx.export(module, inputs, str(path), input_names=list(input_names), output_names=list(output_names), dynamic_axes=dynamic, opset_version=17, dynamo=False)
 
 
 def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, metadata: dict, seed: int = 0) -> Path:

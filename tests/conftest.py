@@ -10,3 +10,11 @@ def phantom_seq(tmp_path_factory):
     cfg = PhantomConfig(seed=3, frames=30, width=160, height=128)
     summary = simulate(cfg, out, progress=False)
     return out, cfg, summary
+
+
+@pytest.fixture(scope="session")
+def tiny_seq(tmp_path_factory):
+    """A very small phantom clip for training tests (96 x 64, 8 frames)."""
+    out = tmp_path_factory.mktemp("tiny") / "seq"
+    simulate(PhantomConfig(seed=7, frames=8, width=96, height=64), out, progress=False)
+    return out

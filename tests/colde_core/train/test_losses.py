@@ -1,0 +1,120 @@
+"""The paper's objectives and masks, each checked with numbers."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from colde_core import geometry as npgeo  # noqa: E402
+from colde_core.train import losses as L  # noqa: E402
+from colde_core.train.geometry import backproject, pose_from_axis_angle, project, to_grid, warp  # noqa: E402
+
+H, W = 24, 32
+K = torch.tensor([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
+K_inv = torch.linalg.inv(K)
+
+
+def plane_depth(n, d):
+    """z-depth of the plane n . X = d seen through K (B=1)."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    rays = K_inv @ torch.stack([u.flatten(), v.flatten(), torch.ones(H * W)])
+    return (d / (torch.tensor(n) @ rays)).view(1, 1, H, W)
+
+
+def test_identical_images_give_zero_appearance_loss():
+    img = torch.rand(2, 3, H, W)
+    assert L.photometric_loss(img, img, 0.85).abs().max() < 1e-6
+    other = (img + 0.2).clamp(0, 1)
+    assert L.photometric_loss(other, img, 0.85).mean() > 0.02
+    # alpha as the paper writes it: (1 - alpha) L1 + alpha / 2 (1 - SSIM); a constant shift keeps SSIM near 1
+    flat_a, flat_b = torch.full((1, 3, H, W), 0.5), torch.full((1, 3, H, W), 0.6)
+    assert torch.allclose(L.photometric_loss(flat_a, flat_b, 0.85), torch.full((1, 1, H, W), 0.15 * 0.1 + 0.425 * (1 - (2 * 0.3 + 1e-4) / (0.61 + 1e-4))), atol=2e-4)
+
+
+def test_known_rigid_motion_warps_exactly():
+    depth = plane_depth([0.1, -0.2, 1.0], 30.0)
+    T_s_t = pose_from_axis_angle(torch.tensor([[0.02, -0.03, 0.01]]), torch.tensor([[0.5, -0.3, 1.0]]))
+    pix, z = project(backproject(depth, K_inv), K, T_s_t)
+    # the same projection with the numpy geometry of colde_core
+    T = T_s_t[0].double().numpy()
+    pts = npgeo.transform_points(T, npgeo.backproject(depth[0, 0].double().numpy(), K.double().numpy()))
+    uv, zz = npgeo.project(pts, K.double().numpy())
+    assert np.allclose(pix[0].numpy(), uv, atol=1e-3) and np.allclose(z[0, 0].numpy(), zz, atol=1e-4)
+    # a source image linear in (u, v) is sampled exactly by bilinear interpolation
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    source = (0.01 * u + 0.02 * v + 0.1).expand(1, 3, H, W)
+    expected = 0.01 * pix[..., 0] + 0.02 * pix[..., 1] + 0.1
+    warped = warp(source, to_grid(pix, H, W))
+    inside = L.valid_mask(pix, z, H, W)[0, 0].bool()
+    assert inside.float().mean() > 0.7
+    assert (warped[0, 0] - expected[0])[inside].abs().max() < 1e-5
+
+
+def test_plane_normals_are_orthogonal_to_its_surface_vectors():
+    n = torch.tensor([0.2, -0.3, -1.0])
+    n = n / n.norm()
+    depth = plane_depth(n.tolist(), -25.0)
+    normals = n.view(1, 3, 1, 1).expand(1, 3, H, W)
+    assert L.orthogonality_loss(normals, depth, K_inv) < 1e-4
+    tilted = torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1).expand(1, 3, H, W)
+    assert L.orthogonality_loss(tilted, depth, K_inv) > 0.1
+
+
+def test_rotated_normal_field_gives_zero_normal_consistency():
+    N_t = torch.nn.functional.normalize(torch.randn(2, 3, H, W), dim=1)
+    R = pose_from_axis_angle(torch.tensor([[0.3, -0.2, 0.5], [0.0, 0.4, 0.0]]), torch.zeros(2, 3))[:, :3, :3]
+    N_s = (R @ N_t.view(2, 3, -1)).view(2, 3, H, W)
+    assert L.normal_consistency_loss(N_s, N_t, R).abs().max() < 1e-5
+    assert L.normal_consistency_loss(N_t, N_t, R).mean() > 0.1
+
+
+def test_depth_consistency_is_normalised_difference():
+    d = torch.full((1, 1, 4, 4), 5.0)
+    assert L.depth_consistency_loss(d, d).abs().max() == 0
+    assert torch.allclose(L.depth_consistency_loss(d, 2 * d), torch.full_like(d, 1 / 3))
+
+
+def test_feature_similarity_and_smoothness_vanish_on_agreement():
+    f = torch.rand(2, 1, H, W) * 7.0
+    assert L.feature_similarity_loss(f, f, 0.85).abs().max() < 1e-5
+    assert L.feature_similarity_loss(torch.rand(2, 1, H, W), f, 0.85).mean() > 0.05
+    img = torch.rand(1, 3, H, W)
+    assert L.smoothness_loss(torch.full((1, 1, H, W), 3.0), img) == 0
+    assert L.smoothness_loss(torch.rand(1, 1, H, W) + 1, img) > 0
+
+
+def test_specular_mask_excludes_exactly_bright_unsaturated_pixels():
+    img = torch.zeros(1, 3, 1, 5)
+    img[0, :, 0, 0] = torch.tensor([1.0, 1.0, 1.0])  # white highlight: specular
+    img[0, :, 0, 1] = torch.tensor([0.95, 0.8, 0.78])  # bright, saturation 0.18: specular
+    img[0, :, 0, 2] = torch.tensor([1.0, 0.3, 0.2])  # bright red mucosa: kept
+    img[0, :, 0, 3] = torch.tensor([0.5, 0.5, 0.5])  # grey but dim: kept
+    img[0, :, 0, 4] = torch.tensor([0.89, 0.89, 0.89])  # just below the value threshold: kept
+    assert L.specular_mask(img, 0.9, 0.25)[0, 0, 0].tolist() == [0, 0, 1, 1, 1]
+
+
+def test_valid_mask_excludes_exactly_projections_outside_the_view():
+    pix = torch.tensor([[[[0.0, 0.0], [-0.01, 5.0], [W - 1.0, H - 1.0], [W - 0.99, 3.0], [5.0, H - 0.5]]]])
+    z = torch.tensor([[[[1.0, 1.0, 1.0, 1.0, 1.0]]]])
+    assert L.valid_mask(pix, z, H, W)[0, 0, 0].tolist() == [1, 0, 1, 0, 0]
+    behind = torch.tensor([[[[-1.0, 1.0, 1.0, 1.0, 1.0]]]])
+    assert L.valid_mask(pix, behind, H, W)[0, 0, 0].tolist() == [0, 0, 1, 0, 0]
+
+
+def test_auto_mask_drops_pixels_a_static_camera_explains():
+    reproj = torch.tensor([[[[0.1, 0.5]], [[0.3, 0.4]]]])  # (B=1, S=2, 1, 2)
+    identity = torch.tensor([[[[0.2, 0.1]], [[0.9, 0.9]]]])
+    # pixel 0: warped 0.1 beats unwarped 0.2 -> kept; pixel 1: unwarped 0.1 beats warped 0.4 -> masked
+    assert L.auto_mask(reproj, identity)[0, 0].tolist() == [[1.0, 0.0]]
+
+
+def test_total_loss_combines_terms_with_mask_and_weights():
+    ones = torch.ones(1, 1, 2, 2)
+    mask = torch.tensor([[[[1.0, 1.0], [0.0, 0.0]]]])
+    photo = torch.tensor([[[[0.2, 0.4], [100.0, 100.0]]]])  # masked pixels must not count
+    loss = L.total_loss(photo, ones, 2 * ones, 3 * ones, torch.tensor(0.5), torch.tensor(0.25), mask, (0.1, 0.1, 0.1, 0.5, 0.01))
+    expected = 0.3 + 0.1 * 1 + 0.1 * 2 + 0.1 * 3 + 0.5 * 0.5 + 0.01 * 0.25
+    assert torch.isclose(loss, torch.tensor(expected))
+    switched_off = L.total_loss(photo, None, None, None, None, None, mask, (0.1, 0.1, 0.1, 0.5, 0.01))
+    assert torch.isclose(switched_off, torch.tensor(0.3))
+    assert torch.equal(L.combined_mask(mask, ones, None), mask)

@@ -1,0 +1,140 @@
+"""colde-train end to end on a tiny phantom, on CPU: all three stages, the exported model
+folder (CONTRACTS.md section 2) through ONNX Runtime, resume, bad input, torchrun."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+
+from colde_core.train.cli import main as train_main  # noqa: E402
+from colde_core.train.config import load_config  # noqa: E402
+from colde_core.train.trainer import Trainer  # noqa: E402
+
+TINY = ["--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "5", "--set", "checkpoint_every=2"]
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_seq, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    assert train_main(["--data", str(tiny_seq), "--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_three_stages_write_a_contract_model_folder(trained):
+    model = trained / "model"
+    info = json.loads((model / "model.json").read_text())
+    assert info["input"] == {"height": 64, "width": 96, "layout": "NCHW", "range": [0, 1], "color": "RGB"}
+    assert [s["name"] for s in info["stages"]] == ["1-depth-pose", "2-normal", "3-finetune"]
+    assert all(s["steps"] >= 1 for s in info["stages"]) and info["steps"] == sum(s["steps"] for s in info["stages"])
+    assert info["command"].startswith("colde-train --data")
+    assert max(info["onnx_parity_relative_error"].values()) <= 1e-4
+
+    sess = ort.InferenceSession(str(model / "depth_normal.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["image"]
+    assert [o.name for o in sess.get_outputs()] == ["depth", "normal"]
+    image = np.random.default_rng(0).random((3, 3, 64, 96), dtype=np.float32)
+    depth, normal = sess.run(None, {"image": image})
+    assert depth.shape == (3, 1, 64, 96) and depth.dtype == np.float32 and depth.min() > 0
+    assert normal.shape == (3, 3, 64, 96) and np.abs(np.linalg.norm(normal, axis=1) - 1).max() < 1e-3
+
+    pose = ort.InferenceSession(str(model / "pose.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in pose.get_inputs()] == ["image_a", "image_b"]
+    (T,) = pose.run(["T_b_a"], {"image_a": image, "image_b": image[::-1].copy()})
+    assert T.shape == (3, 4, 4) and np.allclose(T[:, 3], [0, 0, 0, 1])
+
+
+def test_log_has_every_term_per_step(trained):
+    rows = [json.loads(line) for line in (trained / "train_log.jsonl").read_text().splitlines()]
+    assert len(rows) == json.loads((trained / "model" / "model.json").read_text())["steps"]
+    for key in ("loss", "photo", "feat", "depth", "norm", "orth", "smooth", "mask", "s_per_step"):
+        assert all(key in r and np.isfinite(r[key]) for r in rows)
+    stage2 = [r for r in rows if r["stage"] == "2-normal"]
+    assert stage2 and all(r["norm"] > 0 and r["orth"] > 0 for r in stage2)
+    stage1 = [r for r in rows if r["stage"] == "1-depth-pose"]
+    assert all(r["norm"] == 0 and r["orth"] == 0 for r in stage1)  # lambda3 = lambda4 = 0 in stage 1
+
+
+def test_stage_two_trains_the_normal_decoder_alone(tiny_seq, tmp_path):
+    cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 5})
+    trainer = Trainer(cfg, [str(tiny_seq)], tmp_path)
+    before = {k: v.clone() for k, v in trainer.depth_net.state_dict().items()}
+    pose_before = {k: v.clone() for k, v in trainer.pose_net.state_dict().items()}
+    trainer.position.stage = 1
+    assert trainer._run_stage(1, None)
+    after = trainer.depth_net.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"normal_decoder"}
+    assert all(torch.equal(pose_before[k], v) for k, v in trainer.pose_net.state_dict().items())
+
+
+def test_interrupt_and_resume_gives_the_same_weights(tiny_seq, tmp_path):
+    cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 5, "checkpoint_every": 100})
+    straight = Trainer(cfg, [str(tiny_seq)], tmp_path / "a")
+    assert straight.run()
+    interrupted = Trainer(cfg, [str(tiny_seq)], tmp_path / "b")
+    import colde_core.train.trainer as trainer_module
+
+    real_loss, calls = trainer_module.colde_loss, []
+
+    def loss_then_interrupt(*args, **kwargs):  # Ctrl-C arrives during the second step
+        calls.append(1)
+        if len(calls) == 2:
+            interrupted._on_interrupt(None, None)
+        return real_loss(*args, **kwargs)
+
+    trainer_module.colde_loss = loss_then_interrupt
+    try:
+        assert interrupted.run() is False
+    finally:
+        trainer_module.colde_loss = real_loss
+    ckpt = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["position"]["global_step"] == 2
+    resumed = Trainer(cfg, [str(tiny_seq)], tmp_path / "b", resume=True)
+    assert resumed.run()
+    assert resumed.position.global_step == straight.position.global_step
+    for k, v in straight.depth_net.state_dict().items():
+        assert torch.allclose(v.float(), resumed.depth_net.state_dict()[k].float(), atol=1e-5), k
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--height", "100"], "height must be a positive multiple of 32"),
+        (["--set", "loss.nonsense=1"], "unknown key(s) ['nonsense']"),
+        (["--set", "frame_gap=10"], "too short for frame gap 10"),
+        (["--encoder-weights", "/nonexistent.pth"], "no such file"),
+    ],
+)
+def test_bad_input_fails_before_training(tiny_seq, tmp_path, capsys, extra, message):
+    args = ["--data", str(tiny_seq), "--out", str(tmp_path / "o"), *TINY]
+    for i in range(0, len(extra), 2):  # later flags win
+        args += extra[i : i + 2]
+    assert train_main(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o" / "checkpoints").exists()
+
+
+def test_no_frames_found(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert train_main(["--data", str(tmp_path / "empty"), "--out", str(tmp_path / "o"), *TINY]) == 2
+    assert "no images" in capsys.readouterr().err
+
+
+def test_torchrun_trains_data_parallel_on_two_cpu_processes(tiny_seq, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533", "-m", "colde_core.train.cli",
+           "--data", str(tiny_seq), "--out", str(out), "--device", "cpu", *TINY]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads((out / "model" / "model.json").read_text())
+    assert info["world_size"] == 2
+    rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert len(rows) == info["steps"]  # only rank 0 logs
