@@ -97,10 +97,10 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
         loss_s = L.total_loss(pick["photo"], pick.get("feat"), pick.get("depth"), pick.get("norm"), orth, smooth, mask, lambdas)
         total = total + loss_s
         for k, v in pick.items():
-            logged[k] += float(L.masked_mean(v, mask)) / len(depths)
-        logged["orth"] += float(orth) / len(depths) if orth is not None else 0.0
-        logged["smooth"] += float(smooth) / len(depths) if smooth is not None else 0.0
+            logged[k] += float(L.masked_mean(v.detach(), mask)) / len(depths)
+        logged["orth"] += float(orth.detach()) / len(depths) if orth is not None else 0.0
+        logged["smooth"] += float(smooth.detach()) / len(depths) if smooth is not None else 0.0
         logged["mask"] += float(mask.mean()) / len(depths)
     loss = total / len(depths)
-    logged["loss"] = float(loss)
+    logged["loss"] = float(loss.detach())
     return loss, logged
