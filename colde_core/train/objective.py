@@ -68,9 +68,10 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
             terms["feat"] = L.feature_similarity_loss(warp(feat_s, grid), feat_t, cfg.alpha)
         if use_depth:
             terms["depth"] = L.depth_consistency_loss(warp(D_s, grid), z)
-        if use_norm:
+        if normals is not None:  # upsampled and renormalised once, for Eq. 5 and Eq. 7
             N = _up(normals[s], (H, W))
             N = N / N.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        if use_norm:
             N_t, N_s = N[:B].repeat_interleave(S, 0), N[B:]
             terms["norm"] = L.normal_consistency_loss(warp(N_s, grid), N_t, T_s_t[:, :3, :3])
         # monodepth2's minimum over sources picks, per pixel, the source the other terms use too
@@ -88,8 +89,7 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
         mask = L.combined_mask(*masks) if masks else torch.ones_like(pick["photo"])
         orth = None
         if use_orth:
-            N_all = _up(normals[s], (H, W))
-            orth = L.orthogonality_loss(N_all / N_all.norm(dim=1, keepdim=True).clamp_min(1e-6), D, torch.cat([batch.K_inv, K_inv_rep], 0))
+            orth = L.orthogonality_loss(N, D, torch.cat([batch.K_inv, K_inv_rep], 0))
         smooth = None
         if cfg.use_smoothness and l5 > 0:
             scaled = _up(images, depths[s].shape[-2:])
