@@ -1,0 +1,59 @@
+"""Regenerate the fixed phantom dataset the shipped model is trained and tested on.
+
+    .venv/bin/python scripts/phantom_dataset.py data/phantom        # all splits
+    .venv/bin/python scripts/phantom_dataset.py data/phantom --split test
+
+Splits are by sequence (by colon): the test colons are never seen in training. Every clip is
+deterministic for its seed, so this rewrites the same pixels on any machine. Folders already
+complete (``phantom.json`` present) are kept, so an interrupted run can simply be re-run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from colde_core.phantom.simulate import PhantomConfig, simulate
+
+RECIPE = {
+    "version": 1,
+    "camera": {"width": 288, "height": 224, "hfov_deg": 110.0, "fps": 20.0},
+    "splits": {
+        "train": {"seeds": list(range(1000, 1008)), "frames": 300},
+        "val": {"seeds": [2000, 2001], "frames": 150},
+        "test": {"seeds": [3000, 3001, 3002], "frames": 200},
+    },
+}
+
+
+def sequences(root: Path, split: str) -> list[Path]:
+    return [root / split / f"seed-{s}" for s in RECIPE["splits"][split]["seeds"]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", help="output folder (e.g. data/phantom)")
+    p.add_argument("--split", choices=sorted(RECIPE["splits"]), action="append", help="only these splits (default: all)")
+    args = p.parse_args(argv)
+    root = Path(args.root)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "recipe.json").write_text(json.dumps(RECIPE, indent=2) + "\n")
+    cam = RECIPE["camera"]
+    for split in args.split or list(RECIPE["splits"]):
+        spec = RECIPE["splits"][split]
+        for seed, out in zip(spec["seeds"], sequences(root, split)):
+            if (out / "phantom.json").exists():
+                continue
+            if out.exists():
+                shutil.rmtree(out)  # an interrupted clip: render it again
+            cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"])
+            summary = simulate(cfg, out)
+            print(f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% of the wall surveyed")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
