@@ -20,7 +20,7 @@ FORBIDDEN = {
 TORCH_ALLOWED = ("colde_core/train/", "exporters/")
 # The colde-train entry point sits on top of the training stack: it trains, then writes the
 # model folder through the exporter. It is the one module of colde_core that may import exporters.
-EXPORTER_USERS = ("colde_core/train/cli.py",)
+EXPORTER_USERS = ("colde_core/train/cli.py", "fusion/cli.py")
 
 
 def imported_modules(path: Path) -> set[str]:

@@ -1,0 +1,136 @@
+"""Entry points on top of the reconstruction stack: ``colde-reconstruct`` and ``colde-eval``.
+
+Parse, build, run: the work lives in ``fusion.run``, ``fusion.evaluate`` and
+``colde_core.evaluate``. Like ``colde_core/train/cli.py``, this top-of-stack module writes its
+artifacts through ``exporters``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from colde_core.readers import DatasetError
+
+DEFAULT_MODEL = "models/colde-phantom"
+
+
+def _set(cfg_overrides: list[str]) -> dict:
+    out: dict = {}
+    for item in cfg_overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = parsed
+    return out
+
+
+def default_model_path() -> str:
+    """The shipped model: next to the package in a checkout, or ``COLDE_MODEL``."""
+    import os
+    from pathlib import Path
+
+    env = os.environ.get("COLDE_MODEL")
+    if env:
+        return env
+    return str(Path(__file__).resolve().parents[1] / DEFAULT_MODEL)
+
+
+def reconstruct_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="colde-reconstruct", description="Reconstruct a colon mesh and its unsurveyed regions (holes) from a sequence folder or video.")
+    p.add_argument("input", help="colde-seq / C3VD / SimCol3D folder, image folder or video file")
+    p.add_argument("--out", required=True, help="output folder: mesh.ply, holes.json, trajectory.txt, picture.png, summary.json")
+    p.add_argument("--model", help=f"model folder (default: the shipped {DEFAULT_MODEL})")
+    p.add_argument("--camera", help="camera.json for a video or image folder")
+    p.add_argument("--depth-source", choices=("model", "gt"), default="model", help="network depth or the sequence's ground truth")
+    p.add_argument("--pose-source", choices=("track", "gt"), default="track", help="PoseNet + frame-to-model tracking, or ground-truth poses")
+    p.add_argument("--tracker", choices=("icp", "odometry", "none"), help="pose refinement against the map (default icp)")
+    p.add_argument("--depth-window", type=int, help="RNNSLAM-style windowed depth averaging over N frames (paper's comparison: 7); default off")
+    p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
+    p.add_argument("--provider", action="append", help="ONNX Runtime execution provider(s), in order")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any fusion/config.py key, e.g. volume.voxel_rel=0.02")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def reconstruct_main(argv: list[str] | None = None) -> int:
+    args = reconstruct_parser().parse_args(argv)
+    from colde_core.inference import ModelFolder
+    from colde_core.readers import open_sequence
+    from exporters.mesh import mesh_bytes
+    from fusion.config import config_from_dict
+    from fusion.run import reconstruct_sequence
+
+    def write_mesh(path, v, t, c):
+        path.write_bytes(mesh_bytes(v, t, c, "ply"))
+
+    try:
+        values = _set(args.set)
+        values.update({"depth_source": args.depth_source, "pose_source": args.pose_source})
+        if args.depth_window:
+            values["depth_window"] = args.depth_window
+        if args.tracker:
+            values.setdefault("tracker", {})["method"] = args.tracker
+        cfg = config_from_dict(values)
+        seq = open_sequence(args.input, camera=args.camera)
+        model = None
+        if args.depth_source == "model" or args.pose_source == "track" and args.model is not None:
+            model = ModelFolder(args.model or default_model_path(), providers=args.provider, threads=args.threads)
+        summary = reconstruct_sequence(seq, args.out, cfg, model=model, progress=not args.quiet, write_mesh=write_mesh)
+    except (ValueError, DatasetError, FileNotFoundError) as e:
+        print(f"colde-reconstruct: error: {e}", file=sys.stderr)
+        return 2
+    c = summary["counts"]
+    print(
+        f"{args.out}: {summary['frames']} frames ({c['tracked']} tracked, {c['lost']} lost, {c['rejected']} rejected) at {summary['fps']:.1f} fps; "
+        f"coverage {100 * summary['coverage']['fraction']:.1f}%, {summary['holes']} holes; picture {args.out}/picture.png"
+    )
+    return 0
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    from colde_core.eval_cli import build_parser
+    from colde_core.eval_cli import main as depth_main
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    r = sub.add_parser("recon", help="score a colde-reconstruct output folder against a phantom sequence")
+    r.add_argument("output", help="colde-reconstruct --out folder")
+    r.add_argument("sequence", help="the phantom sequence it was made from (poses.txt, mesh.ply, surveyed.npy)")
+    r.add_argument("--tolerance", type=float, default=2.0, help="completeness distance, mm (default %(default)s)")
+    r.add_argument("--min-hole-area", type=float, default=20.0, help="smallest true hole that counts for recall, mm^2 (default %(default)s)")
+    r.add_argument("--json", help="also write the results here")
+    args = parser.parse_args(argv)
+    if args.what == "depth":
+        return depth_main(argv)
+    from fusion.evaluate import evaluate_reconstruction
+
+    try:
+        result = evaluate_reconstruction(args.output, args.sequence, args.tolerance, args.min_hole_area)
+    except (ValueError, DatasetError, FileNotFoundError) as e:
+        print(f"colde-eval: error: {e}", file=sys.stderr)
+        return 2
+    t, s, h = result["trajectory"], result["surface"], result["holes"]
+    print(f"trajectory: ATE {t['ate_rmse_mm']:.2f} mm = {100 * t['ate_fraction_of_path']:.2f}% of the {t['path_length_mm']:.0f} mm path (Sim(3) scale {result['sim3_scale']:.4g}); {result['frames_tracked']}/{result['frames_total']} frames tracked")
+    print(f"surface: accuracy median {s['accuracy_median_mm']:.3f} mm (p90 {s['accuracy_p90_mm']:.3f}); completeness {100 * s['completeness']:.1f}% within {s['tolerance_mm']} mm")
+    if "recall" in h:
+        print(f"holes (true >= {h['min_hole_area_mm2']} mm^2): recall {h['recall']:.2f} of {h['true_holes']}, precision {h['precision']:.2f} of {h['reported_in_range']} reported")
+    else:
+        print(f"holes: {h.get('note')}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(reconstruct_main())

@@ -1,0 +1,133 @@
+"""Typed reconstruction configuration: one dataclass per component, composed in ReconConfig.
+
+Every length is relative to the session's *depth scale* (the median depth of the first
+frame with valid depth), so one config serves metric ground truth (mm) and a network's
+relative, scale-consistent depth alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass
+class VolumeConfig:
+    voxel_rel: float = 0.025
+    """Voxel edge / depth scale (0.5 mm at a 20 mm median depth)."""
+    trunc_voxels: float = 2.5
+    """TSDF truncation, in voxels. Wider bands smear surface past occluding edges (fold
+    crests) and hide small holes; 2.5 was best on the phantom test colons (docs/reconstruction.md)."""
+    depth_min_rel: float = 0.05
+    """Depth nearer than this (x depth scale) is not integrated."""
+    depth_max_rel: float = 2.5
+    """Depth farther than this (x depth scale) is not integrated: far wall is noisy and dim."""
+    block_resolution: int = 8
+    """Voxels per block edge (Open3D VoxelBlockGrid)."""
+    max_blocks: int = 60000
+    """Memory budget: at most this many voxel blocks (about 10 KiB each with colour)."""
+    weight_threshold: float = 1.0
+    """Minimum fused weight for a voxel to produce surface."""
+
+
+@dataclass
+class TrackerConfig:
+    method: str = "icp"
+    """Frame-to-model refinement: icp (point-to-plane), odometry (Open3D RGB-D hybrid), none."""
+    render_scale: float = 0.5
+    """The model is rendered at this fraction of the frame size for alignment."""
+    max_correspondence_rel: float = 0.08
+    """ICP correspondence distance (x depth scale)."""
+    iterations: int = 15
+    """ICP iterations."""
+    min_overlap: float = 0.25
+    """Tracking is lost when fewer of the frame's points than this find the model."""
+    max_residual_rel: float = 0.04
+    """... or their RMS distance exceeds this (x depth scale) ..."""
+    max_jump_rel: float = 0.3
+    """... or the refinement moves the camera farther than this from the guess (x depth scale) ..."""
+    max_jump_deg: float = 15.0
+    """... or turns it more than this."""
+    min_model_pixels: float = 0.1
+    """Below this share of the view rendered from the model, the guess is taken unrefined."""
+    max_lost: int = 15
+    """After this many lost frames in a row a new segment starts at the guessed pose."""
+
+
+@dataclass
+class HoleConfig:
+    interval_s: float = 1.0
+    """Mesh and hole report refresh period (background thread)."""
+    cell_rel: float = 0.08
+    """Unrolled-wall cell length along the path (x depth scale)."""
+    angle_bins: int = 72
+    """Cells around the lumen (5 degrees each)."""
+    end_margin_rel: float = 0.8
+    """Wall this close (x depth scale, along the path) to either end of the travelled path is
+    not judged: the tube is open there."""
+    min_area_rel: float = 0.05
+    """Smallest reported hole, area / depth scale^2 (20 mm^2 at a 20 mm depth scale)."""
+    centreline_smooth_rel: float = 2.0
+    """Camera path smoothing window (x depth scale) before it serves as the centreline: the
+    scope wobbles, and a wobbly centreline leaves cells that no wall maps to."""
+    closing: int = 1
+    """Morphological closing radius, cells, before hole components are taken."""
+
+
+@dataclass
+class ReconConfig:
+    depth_source: str = "model"
+    """model (ONNX) or gt (the sequence's ground-truth depth and normals)."""
+    pose_source: str = "track"
+    """track (PoseNet guess refined against the map) or gt."""
+    depth_scale: float | None = None
+    """Fix the depth scale instead of taking the first frame's median depth."""
+    depth_window: int = 1
+    """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
+    volume: VolumeConfig = field(default_factory=VolumeConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    holes: HoleConfig = field(default_factory=HoleConfig)
+
+    def validate(self) -> None:
+        if self.depth_source not in ("model", "gt"):
+            raise ValueError(f"depth_source must be 'model' or 'gt', got {self.depth_source!r}")
+        if self.pose_source not in ("track", "gt"):
+            raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
+        if self.tracker.method not in ("icp", "odometry", "none"):
+            raise ValueError(f"tracker.method must be icp, odometry or none, got {self.tracker.method!r}")
+        if self.depth_window < 1:
+            raise ValueError(f"depth_window must be at least 1, got {self.depth_window}")
+        if self.depth_scale is not None and not self.depth_scale > 0:
+            raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
+        if self.volume.max_blocks < 100:
+            raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
+
+
+def config_from_dict(data: dict) -> ReconConfig:
+    """A ReconConfig from nested JSON-like values; an unknown key is an error naming it."""
+    parts = {"volume": VolumeConfig, "tracker": TrackerConfig, "holes": HoleConfig}
+
+    def build(cls, values, where):
+        if not isinstance(values, dict):
+            raise ValueError(f"{where}: expected an object")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
+        defaults = cls()
+        kwargs = {}
+        for k, v in values.items():
+            if k in parts and cls is ReconConfig:
+                kwargs[k] = build(parts[k], v, f"{where}.{k}")
+                continue
+            expected = type(getattr(defaults, k))
+            if expected is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)  # JSON "4" for a float field
+            elif getattr(defaults, k) is not None and not isinstance(v, expected):
+                raise ValueError(f"{where}.{k}: expected {expected.__name__}, got {v!r}")
+            kwargs[k] = v
+        return cls(**kwargs)
+
+    cfg = build(ReconConfig, data, "config")
+    cfg.validate()
+    return cfg

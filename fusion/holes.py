@@ -1,0 +1,307 @@
+"""Unsurveyed wall as holes in the unrolled colon, after ColonHoleDetect.
+
+The camera path is the centreline. Every point of the wall maps to (s, theta): s the distance
+along the path from the session's first frame, theta the angle around the lumen, measured
+from a reference that starts as the first camera's "up" and is carried along the path
+without twisting (a rotation-minimising frame). Reconstructed mesh vertices mark the cells
+of a (s, theta) grid as seen; a morphological closing fills gaps finer than the mesh; the
+unseen cells inside the travelled path (both open ends of the tube excluded) form
+connected components, wrapping around in theta: those are the holes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+import open3d.core as o3c
+
+from fusion.config import HoleConfig
+
+OUT_OF_RANGE, SEEN, UNSEEN = 0, 1, 2
+
+
+@dataclass
+class Hole:
+    id: int
+    center: list[float]
+    """World point on the wall at the hole's middle (mesh units)."""
+    area: float
+    """Mesh units^2."""
+    area_fraction: float
+    """Of the reconstructed wall's area."""
+    clock: int
+    """1..12 around the lumen as seen from the camera when it was there; 12 = camera up."""
+    distance: float
+    """Along the travelled path from the session's first frame (mesh units)."""
+    length: float
+    """Extent along the path."""
+    arc_deg: float
+    """Extent around the lumen, degrees."""
+    frame: int
+    """The frame whose camera was nearest the hole (to go back to)."""
+    first_seen_frame: int
+    """The frame at which the hole was first reported."""
+    points: list[list[float]] = field(default_factory=list)
+    """Up to 64 world points on the hole (for drawing and scoring)."""
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class HoleReport:
+    holes: list[Hole]
+    coverage: dict
+    frame: int
+    """Latest frame the report includes (-1 before any)."""
+    grid: np.ndarray | None = None
+    """(rows = s cells, cols = angle cells) uint8: OUT_OF_RANGE, SEEN, UNSEEN."""
+
+    def to_json(self) -> dict:
+        return {"holes": [h.to_json() for h in self.holes], "coverage": self.coverage, "frame": self.frame}
+
+    @classmethod
+    def empty(cls) -> HoleReport:
+        return cls([], {"fraction": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
+
+
+class Centreline:
+    """The smoothed camera path, resampled every ``step``, with a twist-free frame (t, u, v)."""
+
+    def __init__(self, positions: np.ndarray, ups: np.ndarray, step: float, smooth: float) -> None:
+        positions = np.asarray(positions, np.float64)
+        seg = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+        along = np.concatenate([[0.0], np.cumsum(seg)])
+        self.frame_s = along
+        """Path distance of every input pose (unsmoothed)."""
+        self.length = float(along[-1])
+        self.step = step
+        n = max(2, int(np.ceil(self.length / step)) + 1)
+        self.s = np.linspace(0.0, self.length, n)
+        pts = np.stack([np.interp(self.s, along, positions[:, k]) for k in range(3)], axis=1) if self.length > 0 else np.repeat(positions[:1], n, 0)
+        w = max(1, int(round(smooth / step)))
+        if w > 1 and n > 2:
+            kernel = np.ones(2 * w + 1) / (2 * w + 1)
+            padded = np.pad(pts, ((w, w), (0, 0)), mode="edge")
+            pts = np.stack([np.convolve(padded[:, k], kernel, mode="valid") for k in range(3)], axis=1)
+        self.points = pts
+        t = np.gradient(pts, axis=0)
+        norms = np.linalg.norm(t, axis=1, keepdims=True)
+        t = np.where(norms > 1e-12, t / np.maximum(norms, 1e-12), [0.0, 0.0, 1.0])
+        self.t = t
+        u = np.empty_like(t)
+        up = np.asarray(ups[0], np.float64)
+        for k in range(n):
+            up = up - np.dot(up, t[k]) * t[k]
+            nu = np.linalg.norm(up)
+            if nu < 1e-9:  # up along the path: any perpendicular will do
+                up = np.cross(t[k], [1.0, 0.0, 0.0] if abs(t[k][0]) < 0.9 else [0.0, 1.0, 0.0])
+                nu = np.linalg.norm(up)
+            up = up / nu
+            u[k] = up
+        self.u, self.v = u, np.cross(t, u)
+        self._nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points.astype(np.float32)))
+        self._nns.knn_index()
+
+    def unroll(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """World points (N, 3) -> s, theta (radians, [0, 2 pi)), radius, nearest sample index."""
+        if len(points) == 0:
+            return np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+        idx, _ = self._nns.knn_search(o3c.Tensor(np.ascontiguousarray(points, np.float32)), 1)
+        k = idx.numpy()[:, 0].astype(np.int64)
+        d = points - self.points[k]
+        along = np.einsum("ij,ij->i", d, self.t[k])
+        x, y = np.einsum("ij,ij->i", d, self.u[k]), np.einsum("ij,ij->i", d, self.v[k])
+        s = self.s[k] + along
+        theta = np.mod(np.arctan2(y, x), 2 * np.pi)
+        return s, theta, np.hypot(x, y), k
+
+    def wall_point(self, s: float, theta: float, radius: float) -> np.ndarray:
+        k = int(np.argmin(np.abs(self.s - s)))
+        return self.points[k] + radius * (np.cos(theta) * self.u[k] + np.sin(theta) * self.v[k])
+
+
+@dataclass
+class UnrolledGrid:
+    """The (s, theta) cell grid of one centreline."""
+
+    line: Centreline
+    cell: float
+    bins: int
+    margin: float
+
+    @property
+    def rows(self) -> int:
+        return len(self.line.s)
+
+    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row, column of each point (and a mask of points inside the path's s range).
+
+        A row is one centreline sample's slice of the wall (its nearest points): binning by the
+        continuous s instead would compress the inner side of a bend and leave rows that no
+        wall maps to."""
+        s, theta, _, rows = self.line.unroll(points)
+        half = 0.5 * self.line.step
+        inside = (s >= -half) & (s <= self.line.length + half)
+        cols = np.clip((theta / (2 * np.pi) * self.bins).astype(np.int64), 0, self.bins - 1)
+        return rows, cols, inside
+
+    def mark(self, points: np.ndarray) -> np.ndarray:
+        """Bool (rows, bins): cells holding at least one of ``points``."""
+        seen = np.zeros((self.rows, self.bins), bool)
+        r, c, inside = self.cells(points)
+        seen[r[inside], c[inside]] = True
+        return seen
+
+    def judged_rows(self) -> np.ndarray:
+        return (self.line.s >= self.margin) & (self.line.s <= self.line.length - self.margin)
+
+
+def close_wrapped(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Morphological closing, wrapping around the angle axis (columns)."""
+    if radius <= 0:
+        return mask
+    pad = radius * 2
+    m = np.concatenate([mask[:, -pad:], mask, mask[:, :pad]], axis=1).astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_REPLICATE)
+    return m[:, pad:-pad].astype(bool)
+
+
+def wrapped_components(mask: np.ndarray) -> np.ndarray:
+    """8-connected labels (0 = background) with the first and last column adjacent."""
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 2 or mask.shape[1] < 2:
+        return labels
+    parent = list(range(n))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    first, last = labels[:, 0], labels[:, -1]
+    for r in range(mask.shape[0]):
+        for dr in (-1, 0, 1):
+            rr = r + dr
+            if 0 <= rr < mask.shape[0] and first[r] and last[rr]:
+                a, b = find(first[r]), find(last[rr])
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    roots = np.array([find(i) for i in range(n)])
+    _, compact = np.unique(roots, return_inverse=True)
+    return compact[labels]
+
+
+def hole_grid(grid: UnrolledGrid, seen_points: np.ndarray, closing: int) -> np.ndarray:
+    """(rows, bins) uint8 of OUT_OF_RANGE / SEEN / UNSEEN for wall points marked as seen."""
+    seen = close_wrapped(grid.mark(seen_points), closing)
+    out = np.where(seen, SEEN, UNSEEN).astype(np.uint8)
+    out[~grid.judged_rows()] = OUT_OF_RANGE
+    return out
+
+
+class HoleFinder:
+    """Turns (mesh vertices, trajectory) into a HoleReport; keeps hole ids stable over updates."""
+
+    def __init__(self, cfg: HoleConfig, scale: float) -> None:
+        self.cfg, self.scale = cfg, scale
+        self._previous: list[tuple[Hole, set[int]]] = []
+        self._next_id = 1
+
+    def grid_for(self, positions: np.ndarray, ups: np.ndarray) -> UnrolledGrid | None:
+        cell = self.cfg.cell_rel * self.scale
+        line = Centreline(positions, ups, cell, smooth=self.cfg.centreline_smooth_rel * self.scale)
+        if line.length < 2 * self.cfg.end_margin_rel * self.scale + 2 * cell:
+            return None
+        return UnrolledGrid(line, cell, self.cfg.angle_bins, self.cfg.end_margin_rel * self.scale)
+
+    def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray) -> HoleReport:
+        """``poses`` (N, 4, 4) T_world_cam of tracked frames with their ``frames`` indices."""
+        last = int(frames[-1]) if len(frames) else -1
+        if len(poses) < 2:
+            return HoleReport([], HoleReport.empty().coverage, last)
+        positions, ups = poses[:, :3, 3], -poses[:, :3, 1]
+        grid = self.grid_for(positions, ups)
+        if grid is None:
+            report = HoleReport.empty()
+            report.frame = last
+            return report
+        cells = hole_grid(grid, vertices, self.cfg.closing)
+        labels = wrapped_components(cells == UNSEEN)
+        _, _, radius_v, rows_v = grid.line.unroll(vertices)
+        radius = self._radius_by_row(grid, rows_v, radius_v)
+        self._used: set[int] = set()
+        dtheta = 2 * np.pi / grid.bins
+        holes, kept = [], []
+        for label in range(1, int(labels.max()) + 1):
+            rr, cc = np.nonzero(labels == label)
+            area = float(np.sum(grid.cell * radius[rr] * dtheta))
+            if area < self.cfg.min_area_rel * self.scale**2:
+                continue
+            flat = set((rr * grid.bins + cc).tolist())
+            holes.append(self._hole(grid, rr, cc, radius, area, wall_area, poses, frames, flat, last))
+            kept.append(flat)
+        self._previous = list(zip(holes, kept))
+        judged = cells != OUT_OF_RANGE
+        hole_area = float(sum(h.area for h in holes))
+        coverage = {
+            "fraction": float((cells == SEEN).sum() / max(1, judged.sum())),
+            "holes": len(holes),
+            "hole_area": hole_area,
+            "wall_area": float(wall_area),
+            "path_length": grid.line.length,
+        }
+        holes.sort(key=lambda h: h.area, reverse=True)
+        return HoleReport(holes, coverage, last, cells)
+
+    def _radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray) -> np.ndarray:
+        default = float(np.median(r)) if len(r) else self.scale
+        sums = np.bincount(rows, weights=r, minlength=grid.rows)
+        counts = np.bincount(rows, minlength=grid.rows)
+        have = counts > 0
+        if not have.any():
+            return np.full(grid.rows, default)
+        means = np.where(have, sums / np.maximum(counts, 1), np.nan)
+        idx = np.arange(grid.rows)
+        return np.interp(idx, idx[have], means[have])
+
+    def _hole(self, grid, rr, cc, radius, area, wall_area, poses, frames, flat, last) -> Hole:
+        dtheta = 2 * np.pi / grid.bins
+        theta = (cc + 0.5) * dtheta
+        mean_theta = float(np.mod(np.arctan2(np.sin(theta).mean(), np.cos(theta).mean()), 2 * np.pi))
+        s_mid = float(grid.line.s[rr].mean())
+        r_mid = float(radius[rr].mean())
+        center = grid.line.wall_point(s_mid, mean_theta, r_mid)
+        k = int(np.argmin(np.abs(grid.line.frame_s - s_mid)))
+        T = poses[k]
+        d_cam = T[:3, :3].T @ (center - T[:3, 3])
+        phi = np.degrees(np.arctan2(d_cam[0], -d_cam[1])) % 360.0
+        clock = int(round(phi / 30.0)) % 12 or 12
+        pick = np.linspace(0, len(rr) - 1, min(64, len(rr))).astype(int)
+        points = [grid.line.wall_point(grid.line.s[rr[i]], (cc[i] + 0.5) * dtheta, radius[rr[i]]).tolist() for i in pick]
+        span = np.unique(cc)
+        hole_id, first = self._match(flat, last)
+        return Hole(
+            id=hole_id, center=center.tolist(), area=area, area_fraction=area / wall_area if wall_area > 0 else 0.0,
+            clock=clock, distance=s_mid, length=float((rr.max() - rr.min() + 1) * grid.cell),
+            arc_deg=float(len(span) * 360.0 / grid.bins), frame=int(frames[k]), first_seen_frame=first, points=points,
+        )
+
+    def _match(self, flat: set[int], last: int) -> tuple[int, int]:
+        best, overlap = None, 0
+        for hole, cells in self._previous:
+            if hole.id in self._used:
+                continue
+            n = len(flat & cells)
+            if n > overlap:
+                best, overlap = hole, n
+        if best is not None:
+            self._used.add(best.id)
+            return best.id, best.first_seen_frame
+        self._next_id += 1
+        self._used.add(self._next_id - 1)
+        return self._next_id - 1, last

@@ -1,0 +1,183 @@
+"""Mesh extraction and hole finding off the per-frame path, in a child process.
+
+Open3D's mesh extraction holds the GIL, so a thread would stall the frame loop; the mesher
+runs in its own (spawned) process instead. The parent hands over the voxel blocks touched
+since the last update with the tracked trajectory; the child folds them into its mirrors,
+extracts the mesh, finds the holes and sends back a ``MeshUpdate``. One update is in flight
+at a time, so the hand-over stays small and the newest state always wins.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fusion.config import ReconConfig
+from fusion.holes import HoleFinder, HoleReport
+from fusion.volume import BlockMirror
+
+
+@dataclass
+class MeshUpdate:
+    vertices: np.ndarray  # (n, 3) float32, world
+    triangles: np.ndarray  # (m, 3) int32
+    colors: np.ndarray  # (n, 3) float32 in [0, 1]
+    report: HoleReport
+    version: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls) -> MeshUpdate:
+        z = np.zeros((0, 3), np.float32)
+        return cls(z, np.zeros((0, 3), np.int32), z, HoleReport.empty(), 0)
+
+
+@dataclass
+class Handover:
+    """What the per-frame side sends: changed blocks per segment and the trajectory so far."""
+
+    blocks: list[tuple[int, np.ndarray, list[np.ndarray]]]
+    poses: np.ndarray  # (N, 4, 4) T_world_cam of tracked frames
+    frames: np.ndarray  # (N,) their indices
+    version: int
+
+
+def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    if len(triangles) == 0:
+        return 0.0
+    a, b, c = (vertices[triangles[:, k]].astype(np.float64) for k in range(3))
+    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+
+
+class MeshState:
+    """The mesher's side: one mirror per map segment and the hole finder."""
+
+    def __init__(self, cfg: ReconConfig, scale: float) -> None:
+        self.cfg, self.scale = cfg, scale
+        self.mirrors: dict[int, BlockMirror] = {}
+        self.finder = HoleFinder(cfg.holes, scale)
+
+    def update(self, h: Handover) -> MeshUpdate:
+        t0 = time.perf_counter()
+        for segment, keys, values in h.blocks:
+            self.mirrors.setdefault(segment, BlockMirror(self.cfg.volume, self.scale)).update(keys, values)
+        parts = [m.mesh() for _, m in sorted(self.mirrors.items())]
+        offset, tris = 0, []
+        for v, t, _ in parts:
+            tris.append(t + offset)
+            offset += len(v)
+        vertices = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3), np.float32)
+        colors = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 3), np.float32)
+        triangles = np.concatenate(tris) if tris else np.zeros((0, 3), np.int32)
+        t1 = time.perf_counter()
+        report = self.finder.find(vertices, triangle_area(vertices, triangles), h.poses, h.frames)
+        t2 = time.perf_counter()
+        return MeshUpdate(vertices, triangles, colors, report, h.version, {"mesh": 1000 * (t1 - t0), "holes": 1000 * (t2 - t1)})
+
+
+def _child(conn, cfg: ReconConfig, scale: float) -> None:
+    state = MeshState(cfg, scale)
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        try:
+            conn.send(state.update(msg))
+        except Exception as e:  # report, keep serving: one bad update must not end the session
+            conn.send(RuntimeError(f"mesher: {type(e).__name__}: {e}"))
+
+
+class Mesher:
+    """Parent-side handle. ``background=False`` runs updates inline (tests, tiny jobs).
+
+    The child is spawned (not forked: the parent runs ONNX Runtime and Open3D thread pools),
+    so, as with any ``multiprocessing`` user, a script must keep its top level under
+    ``if __name__ == "__main__":``.
+    """
+
+    def __init__(self, cfg: ReconConfig, scale: float, background: bool = True, on_update=None) -> None:
+        self.cfg, self.scale, self.on_update = cfg, scale, on_update
+        self.latest = MeshUpdate.empty()
+        self.error: str | None = None
+        self._idle = threading.Event()
+        self._idle.set()
+        self._closed = False
+        self.full_state = None
+        """Set by the owner: a callable giving a Handover with every block (used after a child failure)."""
+        if background:
+            ctx = mp.get_context("spawn")
+            self._conn, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_child, args=(child, cfg, scale), daemon=True, name="colde-mesher")
+            self._proc.start()
+            child.close()
+            self._reader = threading.Thread(target=self._read, daemon=True, name="colde-mesher-reader")
+            self._reader.start()
+            self._state = None
+        else:
+            self._proc = None
+            self._state = MeshState(cfg, scale)
+
+    @property
+    def busy(self) -> bool:
+        return not self._idle.is_set()
+
+    def submit(self, handover: Handover) -> None:
+        """Send an update; the caller checks ``busy`` first (one in flight)."""
+        self._idle.clear()
+        if self._proc is not None:
+            try:
+                self._conn.send(handover)
+                return
+            except (OSError, BrokenPipeError) as e:  # the child died: carry on inline, say so once
+                self.error = f"mesher process failed ({e}); meshing inline from now on"
+                self._proc = None
+                self._state = MeshState(self.cfg, self.scale)
+                handover = self._resend(handover)
+        self._deliver(self._state.update(handover))
+
+    def _resend(self, handover: Handover) -> Handover:
+        """After losing the child, the new inline state needs every block, not just the latest."""
+        return handover if self.full_state is None else self.full_state(handover)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._idle.wait(timeout)
+
+    def _deliver(self, result) -> None:
+        if isinstance(result, Exception):
+            self.error = str(result)
+        else:
+            self.latest = result
+            self.error = None
+            if self.on_update is not None:
+                self.on_update(result)
+        self._idle.set()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                result = self._conn.recv()
+            except (EOFError, OSError):
+                self._idle.set()
+                return
+            self._deliver(result)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._proc is not None:
+            try:
+                self._conn.send(None)
+            except (OSError, BrokenPipeError):
+                pass
+            self._proc.join(timeout=5)
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._conn.close()

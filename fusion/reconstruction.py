@@ -1,0 +1,272 @@
+"""The per-session reconstruction: one frame in, a typed result out.
+
+    result = recon.step(frame)     # undistort, depth and normals, pose guess, track, integrate
+    recon.latest.report            # the newest hole report (refreshed in the background)
+    recon.finish()                 # a last, up-to-date mesh and report
+
+Everything the per-frame path needs lives here; mesh extraction and hole finding run in
+``fusion.mesher`` so that they never hold a frame up.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from colde_core.geometry import backproject, invert_pose, project, transform_points
+from colde_core.types import Frame, Intrinsics
+from fusion.config import ReconConfig
+from fusion.mesher import Handover, Mesher, MeshUpdate
+from fusion.tracking import LOST, TRACKED, Tracker, TrackResult
+from fusion.volume import TSDFVolume
+
+REJECTED = "rejected"
+
+
+class FrameError(ValueError):
+    """A frame that cannot be used (reported for that frame; the session goes on)."""
+
+
+@dataclass
+class FrameResult:
+    index: int
+    status: str
+    """tracked, lost or rejected."""
+    T_world_cam: np.ndarray | None
+    """Camera-to-world pose (depth units), None unless tracked."""
+    error: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    segment: int = 0
+    """Map segment; a new one starts after tracking stayed lost too long."""
+    track: TrackResult | None = None
+    depth: np.ndarray | None = field(default=None, repr=False)
+    """The depth used (camera size), for viewers."""
+
+
+class StageTimer:
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] = self.ms.get(name, 0.0) + 1000 * (time.perf_counter() - t0)
+
+
+class Camera:
+    """The session's camera; frames with lens distortion are undistorted (K is kept)."""
+
+    def __init__(self, intrinsics: Intrinsics) -> None:
+        self.raw = intrinsics
+        self.intrinsics = Intrinsics(intrinsics.width, intrinsics.height, intrinsics.K)
+        self._maps = None
+        d = intrinsics.distortion
+        if d is not None:
+            size, K = (intrinsics.width, intrinsics.height), intrinsics.K
+            coeffs = np.array(d.coeffs, np.float64)
+            if d.model == "fisheye":
+                self._maps = cv2.fisheye.initUndistortRectifyMap(K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
+            else:
+                self._maps = cv2.initUndistortRectifyMap(K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
+
+    def prepare(self, rgb: np.ndarray) -> np.ndarray:
+        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            got = f"{rgb.dtype} {rgb.shape}" if isinstance(rgb, np.ndarray) else type(rgb).__name__
+            raise FrameError(f"frame must be an (H, W, 3) uint8 RGB image, got {got}")
+        h, w = rgb.shape[:2]
+        if (w, h) != (self.raw.width, self.raw.height):
+            raise FrameError(f"frame is {w}x{h}, the session's camera is {self.raw.width}x{self.raw.height}")
+        if int(rgb.max()) < 8:
+            raise FrameError("frame is blank (all pixels black): nothing to reconstruct")
+        if self._maps is None:
+            return rgb
+        return cv2.remap(rgb, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+
+
+class DepthWindow:
+    """RNNSLAM-style windowed depth averaging: the frame's depth averaged with the previous
+    frames' depths warped into it (same surface: within 10% of this frame's depth)."""
+
+    def __init__(self, size: int, K: np.ndarray) -> None:
+        self.size, self.K = size, K
+        self.history: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def __call__(self, depth: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+        if self.size <= 1:
+            return depth
+        h, w = depth.shape
+        total, count = depth.astype(np.float64).copy(), (depth > 0).astype(np.float64)
+        T_cam_world = invert_pose(T_world_cam)
+        for d_prev, T_prev in self.history:
+            ok = d_prev > 0
+            pts = transform_points(T_cam_world @ T_prev, backproject(d_prev, self.K)[ok])
+            uv, z = project(pts, self.K)
+            u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+            inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            u, v, z = u[inside], v[inside], z[inside]
+            here = depth[v, u]
+            same = (here > 0) & (np.abs(z - here) < 0.1 * here)
+            np.add.at(total, (v[same], u[same]), z[same])
+            np.add.at(count, (v[same], u[same]), 1.0)
+        self.history = (self.history + [(depth, T_world_cam)])[-(self.size - 1):]
+        return np.where(count > 0, total / np.maximum(count, 1), 0).astype(np.float32)
+
+
+class Reconstruction:
+    """One session: frames in order through ``step``; mesh and holes at any time from ``latest``."""
+
+    def __init__(self, intrinsics: Intrinsics, config: ReconConfig | None = None, model=None, background: bool = True, on_update=None) -> None:
+        self.cfg = config or ReconConfig()
+        self.cfg.validate()
+        if self.cfg.depth_source == "model" and model is None:
+            raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
+        self.camera = Camera(intrinsics)
+        self.model = model
+        self.background, self.on_update = background, on_update
+        self.scale: float | None = self.cfg.depth_scale
+        self.volumes: list[TSDFVolume] = []
+        self.tracker: Tracker | None = None
+        self.mesher: Mesher | None = None
+        self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
+        self.poses: list[np.ndarray] = []
+        self.frames: list[int] = []
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # rgb, T_world_cam, T before
+        self._lost_run = 0
+        self._last_update = 0.0
+        self._version = 0
+        self.counts = {"tracked": 0, "lost": 0, "rejected": 0}
+
+    # -- the per-frame step -------------------------------------------------------------------
+    def step(self, frame: Frame) -> FrameResult:
+        timer = StageTimer()
+        try:
+            with timer("undistort"):
+                rgb = self.camera.prepare(frame.rgb)
+            with timer("depth"):
+                depth = self._depth(frame, rgb)
+            with timer("pose"):
+                guess = self._guess(frame, rgb)
+            with timer("track"):
+                track = self._track(depth, guess)
+            if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
+                with timer("integrate"):
+                    depth = self.window(depth, track.T_world_cam)
+                    self._integrate(frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
+        except FrameError as e:
+            self.counts[REJECTED] += 1
+            return FrameResult(frame.index, REJECTED, None, str(e), timer.ms, max(0, len(self.volumes) - 1))
+        self._prev = (rgb, track.T_world_cam, self._prev[1] if self._prev else None)
+        self.counts[track.state] += 1
+        with timer("handover"):
+            self._maybe_update()
+        pose = track.T_world_cam if track.state == TRACKED else None
+        return FrameResult(frame.index, track.state, pose, track.reason, timer.ms, len(self.volumes) - 1, track, depth)
+
+    # -- stages --------------------------------------------------------------------------------
+    def _depth(self, frame: Frame, rgb: np.ndarray) -> np.ndarray:
+        if self.cfg.depth_source == "gt":
+            if frame.depth_mm is None:
+                raise FrameError("depth_source gt, but the frame has no ground-truth depth")
+            depth = np.asarray(frame.depth_mm, np.float32)
+            if self.camera.raw.distortion is not None:
+                depth = cv2.remap(depth, self.camera._maps[0], self.camera._maps[1], cv2.INTER_NEAREST)
+        else:
+            depth, _ = self.model.predict(rgb)
+        if not np.isfinite(depth).all():
+            raise FrameError("depth has NaN or infinite values")
+        if not (depth > 0).any():
+            raise FrameError("depth is empty (no positive value)")
+        if self.scale is None:
+            self.scale = float(np.median(depth[depth > 0]))
+        return depth
+
+    def _guess(self, frame: Frame, rgb: np.ndarray) -> np.ndarray:
+        if self.cfg.pose_source == "gt":
+            if frame.T_world_cam is None:
+                raise FrameError("pose_source gt, but the frame has no ground-truth pose")
+            return np.asarray(frame.T_world_cam, np.float64)
+        if self._prev is None:
+            return np.eye(4)
+        prev_rgb, T_world_prev, T_world_before = self._prev
+        if self.model is not None and self.model.pose_session is not None:
+            T_cur_prev = self.model.predict_pose(prev_rgb, rgb)
+            return T_world_prev @ invert_pose(T_cur_prev)
+        if T_world_before is None:
+            return T_world_prev
+        return T_world_prev @ (invert_pose(T_world_before) @ T_world_prev)  # constant velocity
+
+    def _track(self, depth: np.ndarray, guess: np.ndarray) -> TrackResult:
+        if not self.volumes:
+            return TrackResult(guess, TRACKED, False, 1.0, 0.0, "first frame")
+        if self.cfg.pose_source == "gt":
+            return TrackResult(guess, TRACKED, False, 1.0, 0.0)
+        result = self.tracker.track(depth, guess, self.volumes[-1])
+        self._lost_run = self._lost_run + 1 if result.state == LOST else 0
+        return result
+
+    def _integrate(self, index: int, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, new_segment: bool) -> None:
+        if not self.volumes or new_segment:
+            self.volumes.append(TSDFVolume(self.cfg.volume, self.scale))
+            self._lost_run = 0
+            if self.tracker is None:
+                self.tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
+                self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
+                self.mesher.full_state = self._full_handover
+        self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
+        self.poses.append(T_world_cam)
+        self.frames.append(index)
+
+    # -- mesh and holes ------------------------------------------------------------------------
+    def _handover(self) -> Handover:
+        blocks = []
+        for k, vol in enumerate(self.volumes):
+            keys, values = vol.take_touched()
+            if len(keys):
+                blocks.append((k, keys, values))
+        self._version += 1
+        poses = np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
+        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version)
+
+    def _full_handover(self, latest: Handover) -> Handover:
+        blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
+        return Handover(blocks, latest.poses, latest.frames, latest.version)
+
+    def _maybe_update(self) -> None:
+        now = time.monotonic()
+        if self.mesher is None or self.mesher.busy or now - self._last_update < self.cfg.holes.interval_s:
+            return
+        self._last_update = now
+        self.mesher.submit(self._handover())
+
+    @property
+    def latest(self) -> MeshUpdate:
+        return self.mesher.latest if self.mesher is not None else MeshUpdate.empty()
+
+    def finish(self, timeout: float = 120.0) -> MeshUpdate:
+        """Wait for the update in flight, then make one with everything integrated so far."""
+        if self.mesher is None:
+            return MeshUpdate.empty()
+        self.mesher.wait(timeout)
+        self.mesher.submit(self._handover())
+        if not self.mesher.wait(timeout):
+            raise TimeoutError(f"mesher did not answer within {timeout} s")
+        if self.mesher.error:
+            raise RuntimeError(self.mesher.error)
+        return self.mesher.latest
+
+    def close(self) -> None:
+        if self.mesher is not None:
+            self.mesher.close()
+
+    def __enter__(self) -> Reconstruction:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

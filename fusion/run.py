@@ -1,0 +1,69 @@
+"""Offline reconstruction of a whole sequence or video into an output folder."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from colde_core.geometry import write_tum
+from fusion.config import ReconConfig
+from fusion.picture import picture
+from fusion.reconstruction import REJECTED, Reconstruction
+
+
+def percentile_table(results) -> dict[str, dict[str, float]]:
+    stages = sorted(set().union(*[r.timings_ms for r in results])) if results else []
+    out = {}
+    for name in stages:
+        values = np.array([r.timings_ms[name] for r in results if name in r.timings_ms])
+        out[name] = {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95)), "max": float(values.max())}
+    return out
+
+
+def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, progress: bool = True, write_mesh=None) -> dict:
+    """Run every frame of ``seq`` through a Reconstruction; write the outputs; return the summary."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    t0 = time.perf_counter()
+    with Reconstruction(seq.intrinsics, cfg, model=model) as recon:
+        bar = tqdm(range(len(seq)), desc="colde-reconstruct", unit="frame", disable=not progress)
+        for i in bar:
+            r = recon.step(seq[i])
+            results.append(r)
+            if r.status == REJECTED:
+                tqdm.write(f"frame {r.index}: rejected: {r.error}")
+            cov = recon.latest.report.coverage
+            bar.set_postfix(state=r.status, coverage=f"{100 * cov['fraction']:.0f}%", holes=cov["holes"], refresh=False)
+        elapsed = time.perf_counter() - t0
+        update = recon.finish()
+        frames, poses = list(recon.frames), list(recon.poses)
+        scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
+    write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
+    (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
+
+
+    write_tum(out / "trajectory.txt", frames, poses)
+    img = picture(update.vertices, update.triangles, update.colors, np.array(poses) if poses else None, update.report, title=seq.name)
+    cv2.imwrite(str(out / "picture.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    summary = {
+        "frames": len(results),
+        "counts": counts,
+        "segments": segments,
+        "depth_scale": scale,
+        "fps": len(results) / elapsed if elapsed > 0 else 0.0,
+        "stage_ms": percentile_table(results),
+        "mesh": {"vertices": int(len(update.vertices)), "triangles": int(len(update.triangles)), **update.timings_ms},
+        "coverage": update.report.coverage,
+        "holes": len(update.report.holes),
+        "config": dataclasses.asdict(cfg),
+        "model": str(model.path) if model is not None else None,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,156 @@
+"""Coloured TSDF fusion on Open3D's tensor ``VoxelBlockGrid``, with a bounded block budget.
+
+The per-frame path (``integrate``, ``render``) touches only the blocks in the camera's
+frustum. Mesh extraction holds Python's GIL for hundreds of milliseconds on a large map, so
+it cannot share a process with the per-frame path: ``take_touched`` hands over just the
+blocks changed since the last call (a few MB a second), and a ``BlockMirror`` in the mesher
+process (``fusion/mesher.py``) folds them into its own copy of the grid and extracts there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from colde_core.geometry import invert_pose
+from fusion.config import VolumeConfig
+
+o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # range-map reallocation chatter
+
+ATTRS = ("tsdf", "weight", "color")
+DEVICE = o3c.Device("CPU:0")
+
+
+def _grid(voxel: float, resolution: int, capacity: int) -> o3d.t.geometry.VoxelBlockGrid:
+    return o3d.t.geometry.VoxelBlockGrid(ATTRS, (o3c.float32, o3c.float32, o3c.float32), ((1), (1), (3)), voxel, resolution, capacity, DEVICE)
+
+
+def _tensor(a: np.ndarray) -> o3c.Tensor:
+    return o3c.Tensor(np.ascontiguousarray(a))
+
+
+@dataclass
+class Rendered:
+    """The model seen from a camera: per-pixel depth (0 = nothing), world points and normals."""
+
+    depth: np.ndarray  # (h, w) float32
+    points_world: np.ndarray  # (h, w, 3) float32
+    normals_world: np.ndarray  # (h, w, 3) float32
+    K: np.ndarray  # (3, 3) of the rendered size
+
+
+class TSDFVolume:
+    """One map segment. Lengths in depth units; ``scale`` is the session's depth scale."""
+
+    def __init__(self, cfg: VolumeConfig, scale: float) -> None:
+        self.cfg, self.scale = cfg, float(scale)
+        self.voxel = cfg.voxel_rel * self.scale
+        self.depth_min = cfg.depth_min_rel * self.scale
+        self.depth_max = cfg.depth_max_rel * self.scale
+        self.grid = _grid(self.voxel, cfg.block_resolution, min(cfg.max_blocks, 4096))
+        self._touched: list[o3c.Tensor] = []
+        self.full = False
+        """True once the block budget is spent: new wall is no longer added (the map is kept)."""
+
+    # -- per-frame path -------------------------------------------------------------------------
+    def _images(self, depth: np.ndarray, rgb: np.ndarray | None):
+        d = o3d.t.geometry.Image(_tensor(depth.astype(np.float32, copy=False)))
+        c = None if rgb is None else o3d.t.geometry.Image(_tensor(rgb.astype(np.float32) * np.float32(1 / 255)))
+        return d, c
+
+    def frustum_blocks(self, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> o3c.Tensor:
+        d, _ = self._images(depth, None)
+        return self.grid.compute_unique_block_coordinates(d, _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam)), 1.0, self.depth_max, self.cfg.trunc_voxels)
+
+    def integrate(self, depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> int:
+        """Fuse one frame; returns how many blocks the map holds. Depth outside range is skipped."""
+        depth = np.where((depth >= self.depth_min) & (depth <= self.depth_max), depth, 0).astype(np.float32)
+        d, c = self._images(depth, rgb)
+        K64, T_cam_world = _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam))
+        blocks = self.grid.compute_unique_block_coordinates(d, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
+        size = self.grid.hashmap().size()
+        if size + blocks.shape[0] > self.cfg.max_blocks:
+            # Budget spent: integrate only into blocks that already exist.
+            self.full = True
+            _, found = self.grid.hashmap().find(blocks)
+            blocks = blocks[found]
+            if blocks.shape[0] == 0:
+                return size
+        self.grid.integrate(blocks, d, c, K64, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
+        self._touched.append(blocks)
+        return self.grid.hashmap().size()
+
+    def render(self, K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray, blocks: o3c.Tensor) -> Rendered:
+        """Ray-cast the model at a pose (the frustum ``blocks`` from ``frustum_blocks``)."""
+        out = self.grid.ray_cast(
+            block_coords=blocks, intrinsic=_tensor(K.astype(np.float64)), extrinsic=_tensor(invert_pose(T_world_cam)),
+            width=width, height=height, render_attributes=["depth", "vertex", "normal"], depth_scale=1.0,
+            depth_min=self.depth_min, depth_max=self.depth_max * 1.2, weight_threshold=self.cfg.weight_threshold,
+            trunc_voxel_multiplier=self.cfg.trunc_voxels, range_map_down_factor=8,
+        )
+        depth = out["depth"].numpy()[..., 0]
+        return Rendered(depth, out["vertex"].numpy(), out["normal"].numpy(), K)
+
+    @property
+    def blocks(self) -> int:
+        return self.grid.hashmap().size()
+
+    # -- hand-over to the mesher ---------------------------------------------------------------
+    def take_touched(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Keys (n, 3) int32 and values (tsdf, weight, color) of blocks integrated since the last call."""
+        if not self._touched:
+            return np.zeros((0, 3), np.int32), []
+        keys = self._touched[0] if len(self._touched) == 1 else o3c.concatenate(self._touched, 0)
+        self._touched = []
+        keys = _tensor(np.unique(keys.numpy(), axis=0))
+        hm = self.grid.hashmap()
+        index, found = hm.find(keys)
+        keys, index = keys[found], index[found].to(o3c.int64)
+        return keys.numpy(), [hm.value_tensor(i)[index].numpy() for i in range(len(ATTRS))]
+
+    def all_blocks(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Every block (keys, values), for a snapshot or a fresh mirror."""
+        hm = self.grid.hashmap()
+        index = hm.active_buf_indices().to(o3c.int64)
+        return hm.key_tensor()[index].numpy(), [hm.value_tensor(i)[index].numpy() for i in range(len(ATTRS))]
+
+    # -- persistence ----------------------------------------------------------------------------
+    def load_blocks(self, keys: np.ndarray, values: list[np.ndarray]) -> None:
+        if len(keys):
+            insert_blocks(self.grid, keys, values)
+
+
+def insert_blocks(grid: o3d.t.geometry.VoxelBlockGrid, keys: np.ndarray, values: list[np.ndarray]) -> None:
+    """Insert or overwrite blocks (grows the grid's hash map as needed)."""
+    k = _tensor(keys.astype(np.int32, copy=False))
+    grid.hashmap().erase(k)
+    grid.hashmap().insert(k, [_tensor(v.astype(np.float32, copy=False)) for v in values])
+
+
+class BlockMirror:
+    """A copy of one segment's grid, fed with ``take_touched`` hand-overs; extracts the mesh."""
+
+    def __init__(self, cfg: VolumeConfig, scale: float) -> None:
+        self.cfg = cfg
+        self.grid = _grid(cfg.voxel_rel * scale, cfg.block_resolution, 4096)
+
+    def update(self, keys: np.ndarray, values: list[np.ndarray]) -> None:
+        if len(keys):
+            insert_blocks(self.grid, keys, values)
+
+    @property
+    def blocks(self) -> int:
+        return self.grid.hashmap().size()
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vertices (n, 3) float32, triangles (m, 3) int32, vertex colours (n, 3) float32 in [0, 1]."""
+        if self.grid.hashmap().size() == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+        m = self.grid.extract_triangle_mesh(weight_threshold=self.cfg.weight_threshold)
+        if "positions" not in m.vertex or m.vertex.positions.shape[0] == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+        colors = m.vertex.colors.numpy() if "colors" in m.vertex else np.full((m.vertex.positions.shape[0], 3), 0.7, np.float32)
+        return m.vertex.positions.numpy(), m.triangle.indices.numpy().astype(np.int32), np.clip(colors, 0, 1)
