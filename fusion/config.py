@@ -30,12 +30,18 @@ class VolumeConfig:
     """Minimum fused weight for a voxel to produce surface."""
 
 
+TRACKERS = ("icp", "colored_icp", "odometry", "none")
+
+
 @dataclass
 class TrackerConfig:
-    method: str = "icp"
-    """Frame-to-model refinement: icp (point-to-plane), odometry (Open3D RGB-D hybrid), none."""
-    render_scale: float = 0.5
-    """The model is rendered at this fraction of the frame size for alignment."""
+    method: str = "odometry"
+    """Frame-to-model refinement: icp (point-to-plane), colored_icp (Park et al.), odometry
+    (Open3D RGB-D, hybrid depth + intensity), none."""
+    odometry_loss: str = "PointToPlane"
+    """For method odometry: Open3D's PointToPlane, Intensity or Hybrid."""
+    stride: int = 2
+    """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 15
@@ -93,8 +99,8 @@ class ReconConfig:
             raise ValueError(f"depth_source must be 'model' or 'gt', got {self.depth_source!r}")
         if self.pose_source not in ("track", "gt"):
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
-        if self.tracker.method not in ("icp", "odometry", "none"):
-            raise ValueError(f"tracker.method must be icp, odometry or none, got {self.tracker.method!r}")
+        if self.tracker.method not in TRACKERS:
+            raise ValueError(f"tracker.method must be one of {TRACKERS}, got {self.tracker.method!r}")
         if self.depth_window < 1:
             raise ValueError(f"depth_window must be at least 1, got {self.depth_window}")
         if self.depth_scale is not None and not self.depth_scale > 0:

@@ -139,6 +139,7 @@ class Reconstruction:
         self.frames: list[int] = []
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # rgb, T_world_cam, T before
         self._lost_run = 0
+        self._segment_frames = 0
         self._last_update = 0.0
         self._version = 0
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0}
@@ -154,7 +155,7 @@ class Reconstruction:
             with timer("pose"):
                 guess = self._guess(frame, rgb)
             with timer("track"):
-                track = self._track(depth, guess)
+                track = self._track(depth, rgb, guess)
             if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
                 with timer("integrate"):
                     depth = self.window(depth, track.T_world_cam)
@@ -162,7 +163,10 @@ class Reconstruction:
         except FrameError as e:
             self.counts[REJECTED] += 1
             return FrameResult(frame.index, REJECTED, None, str(e), timer.ms, max(0, len(self.volumes) - 1))
-        self._prev = (rgb, track.T_world_cam, self._prev[1] if self._prev else None)
+        if track.state == TRACKED or self._prev is None:
+            self._prev = (rgb, track.T_world_cam, self._prev[1] if self._prev else None)
+        else:  # lost: the next guess starts again from the last good pose, without velocity
+            self._prev = (rgb, self._prev[1], None)
         self.counts[track.state] += 1
         with timer("handover"):
             self._maybe_update()
@@ -202,12 +206,12 @@ class Reconstruction:
             return T_world_prev
         return T_world_prev @ (invert_pose(T_world_before) @ T_world_prev)  # constant velocity
 
-    def _track(self, depth: np.ndarray, guess: np.ndarray) -> TrackResult:
+    def _track(self, depth: np.ndarray, rgb: np.ndarray, guess: np.ndarray) -> TrackResult:
         if not self.volumes:
             return TrackResult(guess, TRACKED, False, 1.0, 0.0, "first frame")
         if self.cfg.pose_source == "gt":
             return TrackResult(guess, TRACKED, False, 1.0, 0.0)
-        result = self.tracker.track(depth, guess, self.volumes[-1])
+        result = self.tracker.track(depth, rgb, guess, self.volumes[-1], young=self._segment_frames < 3)
         self._lost_run = self._lost_run + 1 if result.state == LOST else 0
         return result
 
@@ -215,11 +219,13 @@ class Reconstruction:
         if not self.volumes or new_segment:
             self.volumes.append(TSDFVolume(self.cfg.volume, self.scale))
             self._lost_run = 0
+            self._segment_frames = 0
             if self.tracker is None:
                 self.tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
                 self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
                 self.mesher.full_state = self._full_handover
         self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
+        self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -38,6 +37,10 @@ class TrackResult:
     reason: str = ""
 
 
+def volume_voxel(scale: float) -> float:
+    return 0.025 * scale
+
+
 def rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
@@ -45,31 +48,45 @@ def rotation_deg(R: np.ndarray) -> float:
 class Tracker:
     def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
         self.cfg, self.scale = cfg, scale
-        w = max(16, int(round(intrinsics.width * cfg.render_scale)))
-        h = max(16, int(round(intrinsics.height * cfg.render_scale)))
-        self.small = intrinsics.scaled(w, h)
+        n = cfg.stride
+        # Every n-th pixel: pixel (u, v) of the decimated image is pixel (n u, n v) of the frame,
+        # so its K is K / n exactly (a resize would shift it by a fraction of a pixel, which
+        # biased the alignment by half a millimetre in our phantom tests).
+        K = intrinsics.K.copy()
+        K[:2] /= n
+        h, w = len(range(0, intrinsics.height, n)), len(range(0, intrinsics.width, n))
+        self.small = Intrinsics(w, h, K)
         self.K = intrinsics.K
 
-    def _small(self, depth: np.ndarray) -> np.ndarray:
-        return cv2.resize(depth, (self.small.width, self.small.height), interpolation=cv2.INTER_NEAREST)
+    def _small(self, image: np.ndarray) -> np.ndarray:
+        n = self.cfg.stride
+        return np.ascontiguousarray(image[::n, ::n])
 
-    def track(self, depth: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume) -> TrackResult:
-        """Refine ``T_guess`` (T_world_cam) for a frame with ``depth`` (H, W) against ``volume``."""
+    def track(self, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume, young: bool = False) -> TrackResult:
+        """Refine ``T_guess`` (T_world_cam) for a frame (depth (H, W), rgb (H, W, 3) uint8) against ``volume``.
+
+        ``young``: the segment has only just started, so a view the model does not cover yet
+        is expected and the guess is taken; later, it means the camera left the map (lost)."""
         if self.cfg.method == "none":
             return TrackResult(T_guess, TRACKED, False, 1.0, 0.0)
         small = self._small(depth)
+        small_rgb = self._small(rgb).astype(np.float32) / 255.0
         blocks = volume.frustum_blocks(small, self.small.K, T_guess)
         model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
         have = model.depth > 0
         if have.mean() < self.cfg.min_model_pixels:
-            return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
+            if young:
+                return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
+            return TrackResult(T_guess, LOST, False, float(have.mean()), 0.0, "the view is off the map")
         valid = (small > volume.depth_min) & (small < volume.depth_max)
         if valid.sum() < 50:
             return TrackResult(T_guess, LOST, False, 0.0, 0.0, "too few valid depth pixels")
-        if self.cfg.method == "icp":
-            T, overlap, residual = self._icp(small, valid, model, T_guess)
+        if self.cfg.method in ("icp", "colored_icp"):
+            T, overlap, residual = self._icp(small, small_rgb, valid, model, T_guess, colored=self.cfg.method == "colored_icp")
         else:
-            T, overlap, residual = self._odometry(small, model.depth, T_guess)
+            T, overlap, residual = self._odometry(small, small_rgb, model, T_guess)
+        if not np.isfinite(T).all():
+            return TrackResult(T_guess, LOST, True, overlap, residual, "alignment diverged (non-finite pose)")
         jump = invert_pose(T_guess) @ T
         moved, turned = float(np.linalg.norm(jump[:3, 3])), rotation_deg(jump[:3, :3])
         reason = ""
@@ -81,27 +98,32 @@ class Tracker:
             reason = f"implausible correction ({moved / self.scale:.2f} x scale, {turned:.1f} deg)"
         return TrackResult(T if not reason else T_guess, LOST if reason else TRACKED, True, overlap, residual, reason)
 
-    def _icp(self, small, valid, model, T_guess):
+    def _icp(self, small, small_rgb, valid, model, T_guess, colored: bool):
         points = backproject(small, self.small.K)[valid].astype(np.float32)
-        target_ok = model.depth > 0
+        target_ok = (model.depth > 0) & np.isfinite(model.normals_world).all(-1)
         source = o3d.t.geometry.PointCloud(o3c.Tensor(points))
         target = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(model.points_world[target_ok])))
         target.point.normals = o3c.Tensor(np.ascontiguousarray(model.normals_world[target_ok]))
         reg = o3d.t.pipelines.registration
+        if colored:
+            source.point.colors = o3c.Tensor(np.ascontiguousarray(small_rgb[valid]))
+            target.point.colors = o3c.Tensor(np.ascontiguousarray(model.color[target_ok].astype(np.float32)))
+            source.estimate_normals(max_nn=16, radius=3 * volume_voxel(self.scale))
+        estimation = reg.TransformationEstimationForColoredICP() if colored else reg.TransformationEstimationPointToPlane()
         result = reg.icp(
             source, target, self.cfg.max_correspondence_rel * self.scale, o3c.Tensor(T_guess),
-            reg.TransformationEstimationPointToPlane(),
+            estimation,
             reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations),
         )
         return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
 
-    def _odometry(self, small, model_depth, T_guess):
+    def _odometry(self, small, small_rgb, model, T_guess):
         odo = o3d.t.pipelines.odometry
-        src = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.zeros((*small.shape, 3), np.float32))), o3d.t.geometry.Image(o3c.Tensor(small.astype(np.float32))))
-        tgt = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.zeros((*small.shape, 3), np.float32))), o3d.t.geometry.Image(o3c.Tensor(model_depth.astype(np.float32))))
+        src = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(small_rgb))), o3d.t.geometry.Image(o3c.Tensor(small.astype(np.float32))))
+        tgt = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(model.color.astype(np.float32)))), o3d.t.geometry.Image(o3c.Tensor(model.depth.astype(np.float32))))
         result = odo.rgbd_odometry_multi_scale(
             src, tgt, o3c.Tensor(self.small.K), o3c.Tensor(np.eye(4)), 1.0, float(self.scale * 10),
-            [odo.OdometryConvergenceCriteria(10), odo.OdometryConvergenceCriteria(5)], odo.Method.PointToPlane,
+            [odo.OdometryConvergenceCriteria(20), odo.OdometryConvergenceCriteria(10)], getattr(odo.Method, self.cfg.odometry_loss),
             odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale),
         )
         T_guess_cam = result.transformation.numpy().astype(np.float64)  # source (this frame) -> target (guess view)

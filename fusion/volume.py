@@ -39,6 +39,7 @@ class Rendered:
     depth: np.ndarray  # (h, w) float32
     points_world: np.ndarray  # (h, w, 3) float32
     normals_world: np.ndarray  # (h, w, 3) float32
+    color: np.ndarray  # (h, w, 3) float32 in [0, 1], the fused colour
     K: np.ndarray  # (3, 3) of the rendered size
 
 
@@ -52,6 +53,7 @@ class TSDFVolume:
         self.depth_max = cfg.depth_max_rel * self.scale
         self.grid = _grid(self.voxel, cfg.block_resolution, min(cfg.max_blocks, 4096))
         self._touched: list[o3c.Tensor] = []
+        self._warm = False
         self.full = False
         """True once the block budget is spent: new wall is no longer added (the map is kept)."""
 
@@ -83,16 +85,38 @@ class TSDFVolume:
         self._touched.append(blocks)
         return self.grid.hashmap().size()
 
+    def _warm_up(self, K: np.ndarray, width: int, height: int) -> None:
+        """Open3D's ray caster sizes its range-map buffer on demand, and the call that finds it
+        too small renders only part of the view. Grow it once, with a dense slab of blocks in
+        front of the camera, before the first real render."""
+        r = np.arange(-12, 13)
+        z = np.arange(1, 16)
+        coords = np.stack(np.meshgrid(r, r, z, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
+        self.grid.ray_cast(
+            block_coords=_tensor(coords), intrinsic=_tensor(K.astype(np.float64)), extrinsic=_tensor(np.eye(4)),
+            width=width, height=height, render_attributes=["depth"], depth_scale=1.0, depth_min=self.depth_min,
+            depth_max=self.depth_max * 1.2, weight_threshold=self.cfg.weight_threshold, trunc_voxel_multiplier=self.cfg.trunc_voxels, range_map_down_factor=8,
+        )
+        self._warm = True
+
     def render(self, K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray, blocks: o3c.Tensor) -> Rendered:
-        """Ray-cast the model at a pose (the frustum ``blocks`` from ``frustum_blocks``)."""
+        """Ray-cast the model at a pose (the frustum ``blocks`` from ``frustum_blocks``).
+
+        Open3D returns the vertex and normal maps in the *camera* frame; they are moved to the
+        world frame here."""
+        if not self._warm:
+            self._warm_up(K, width, height)
         out = self.grid.ray_cast(
             block_coords=blocks, intrinsic=_tensor(K.astype(np.float64)), extrinsic=_tensor(invert_pose(T_world_cam)),
-            width=width, height=height, render_attributes=["depth", "vertex", "normal"], depth_scale=1.0,
+            width=width, height=height, render_attributes=["depth", "vertex", "normal", "color"], depth_scale=1.0,
             depth_min=self.depth_min, depth_max=self.depth_max * 1.2, weight_threshold=self.cfg.weight_threshold,
             trunc_voxel_multiplier=self.cfg.trunc_voxels, range_map_down_factor=8,
         )
         depth = out["depth"].numpy()[..., 0]
-        return Rendered(depth, out["vertex"].numpy(), out["normal"].numpy(), K)
+        R, t = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
+        points = out["vertex"].numpy() @ R.T + t
+        normals = out["normal"].numpy() @ R.T
+        return Rendered(depth, points, normals, out["color"].numpy(), K)
 
     @property
     def blocks(self) -> int:
