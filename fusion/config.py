@@ -30,22 +30,26 @@ class VolumeConfig:
     """Minimum fused weight for a voxel to produce surface."""
 
 
-TRACKERS = ("icp", "colored_icp", "odometry", "none")
+TRACKERS = ("keyframe", "model_icp", "model_odometry", "none")
 
 
 @dataclass
 class TrackerConfig:
-    method: str = "odometry"
-    """Frame-to-model refinement: icp (point-to-plane), colored_icp (Park et al.), odometry
-    (Open3D RGB-D, hybrid depth + intensity), none."""
-    odometry_loss: str = "PointToPlane"
-    """For method odometry: Open3D's PointToPlane, Intensity or Hybrid."""
-    stride: int = 2
+    method: str = "keyframe"
+    """keyframe (point-to-plane ICP against the last keyframe's depth), model_icp (against the
+    TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none."""
+    stride: int = 4
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 15
-    """ICP iterations."""
+    """ICP iterations per level."""
+    photometric: bool = True
+    """keyframe method: coloured ICP (geometry + texture) rather than geometry alone."""
+    geometric_weight: float = 0.968
+    """Coloured ICP's lambda: the weight of geometry against colour (Park et al.'s default)."""
+    coarse_factor: float = 3.0
+    """The coarse ICP level's correspondence distance, x max_correspondence_rel."""
     min_overlap: float = 0.25
     """Tracking is lost when fewer of the frame's points than this find the model."""
     max_residual_rel: float = 0.04
@@ -54,6 +58,10 @@ class TrackerConfig:
     """... or the refinement moves the camera farther than this from the guess (x depth scale) ..."""
     max_jump_deg: float = 15.0
     """... or turns it more than this."""
+    keyframe_overlap: float = 0.8
+    """A tracked frame whose overlap with the keyframe fell below this becomes the keyframe ..."""
+    keyframe_distance_rel: float = 0.15
+    """... as does one this far (x depth scale) from it."""
     min_model_pixels: float = 0.1
     """Below this share of the view rendered from the model, the guess is taken unrefined."""
     max_lost: int = 15

@@ -137,7 +137,7 @@ class Reconstruction:
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
-        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # rgb, T_world_cam, T before
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # last frame's rgb, last good T_world_cam
         self._lost_run = 0
         self._segment_frames = 0
         self._last_update = 0.0
@@ -160,13 +160,12 @@ class Reconstruction:
                 with timer("integrate"):
                     depth = self.window(depth, track.T_world_cam)
                     self._integrate(frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
+                    self.tracker.accept(depth, rgb, track.T_world_cam, track, self.volumes[-1])
         except FrameError as e:
             self.counts[REJECTED] += 1
             return FrameResult(frame.index, REJECTED, None, str(e), timer.ms, max(0, len(self.volumes) - 1))
-        if track.state == TRACKED or self._prev is None:
-            self._prev = (rgb, track.T_world_cam, self._prev[1] if self._prev else None)
-        else:  # lost: the next guess starts again from the last good pose, without velocity
-            self._prev = (rgb, self._prev[1], None)
+        # a lost frame's pose is a guess: the next guess starts again from the last good pose
+        self._prev = (rgb, track.T_world_cam if track.state == TRACKED or self._prev is None else self._prev[1])
         self.counts[track.state] += 1
         with timer("handover"):
             self._maybe_update()
@@ -198,13 +197,13 @@ class Reconstruction:
             return np.asarray(frame.T_world_cam, np.float64)
         if self._prev is None:
             return np.eye(4)
-        prev_rgb, T_world_prev, T_world_before = self._prev
+        prev_rgb, T_world_prev = self._prev
         if self.model is not None and self.model.pose_session is not None:
             T_cur_prev = self.model.predict_pose(prev_rgb, rgb)
             return T_world_prev @ invert_pose(T_cur_prev)
-        if T_world_before is None:
-            return T_world_prev
-        return T_world_prev @ (invert_pose(T_world_before) @ T_world_prev)  # constant velocity
+        # No PoseNet: guess no motion. A constant-velocity guess fed the tracker's slide along
+        # the lumen back into itself on the phantom (docs/reconstruction.md).
+        return T_world_prev
 
     def _track(self, depth: np.ndarray, rgb: np.ndarray, guess: np.ndarray) -> TrackResult:
         if not self.volumes:
@@ -224,6 +223,7 @@ class Reconstruction:
                 self.tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
                 self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
                 self.mesher.full_state = self._full_handover
+            self.tracker.reset()
         self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
         self._segment_frames += 1
         self.poses.append(T_world_cam)

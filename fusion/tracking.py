@@ -1,10 +1,19 @@
-"""Frame-to-model pose refinement and tracking-failure detection.
+"""Pose refinement and tracking-failure detection.
 
 The guess (PoseNet's relative motion chained onto the last pose, or constant velocity) is
-refined by aligning the frame's back-projected depth to the model ray-cast at the guessed
-pose, so drift is bounded by the map rather than accumulated frame to frame. Alignment is
-point-to-plane ICP (default) or Open3D's RGB-D odometry on depth; a result with too little
-overlap, too large a residual or an implausible correction is ``lost`` and leaves the map alone.
+refined by point-to-plane ICP of the frame's back-projected depth against a target:
+
+- ``keyframe`` (default): the last keyframe's own depth. A new keyframe is taken when the
+  overlap or the distance from it says the view has moved on, so error grows per keyframe,
+  not per frame.
+- ``model_icp`` / ``model_odometry``: the TSDF ray-cast at the guessed pose (ICP, or Open3D's
+  projective RGB-D odometry). On our phantom the ray-cast surface sits about a quarter voxel
+  off the true wall along the view rays, and aligning to it walked the camera away by about
+  half a millimetre a frame; see docs/reconstruction.md for the comparison.
+- ``none``: the guess as it is.
+
+A result with too little overlap, too large a residual or an implausible correction is
+``lost``: the caller leaves the map alone.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ from fusion.config import TrackerConfig
 from fusion.volume import TSDFVolume
 
 TRACKED, LOST = "tracked", "lost"
+REG = o3d.t.pipelines.registration
 
 
 @dataclass
@@ -29,20 +39,33 @@ class TrackResult:
     state: str
     """tracked or lost."""
     refined: bool
-    """False when the guess was taken as it is (no model to align to yet, or method none)."""
+    """False when the guess was taken as it is (nothing to align to yet, or method none)."""
     overlap: float
-    """Share of the frame's points that found the model."""
+    """Share of the frame's points that found the target."""
     residual: float
-    """RMS point-to-plane distance of those points (depth units)."""
+    """RMS distance of those points (depth units)."""
     reason: str = ""
 
 
-def volume_voxel(scale: float) -> float:
-    return 0.025 * scale
+@dataclass
+class Keyframe:
+    T_world_cam: np.ndarray
+    cloud: o3d.t.geometry.PointCloud  # camera frame, with normals
 
 
 def rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def depth_normals(points: np.ndarray) -> np.ndarray:
+    """Normals (h, w, 3) of an organised point map (h, w, 3) from neighbour cross products."""
+    dx = np.zeros_like(points)
+    dy = np.zeros_like(points)
+    dx[:, 1:-1] = points[:, 2:] - points[:, :-2]
+    dy[1:-1] = points[2:] - points[:-2]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), 0).astype(np.float32)
 
 
 class Tracker:
@@ -50,41 +73,57 @@ class Tracker:
         self.cfg, self.scale = cfg, scale
         n = cfg.stride
         # Every n-th pixel: pixel (u, v) of the decimated image is pixel (n u, n v) of the frame,
-        # so its K is K / n exactly (a resize would shift it by a fraction of a pixel, which
-        # biased the alignment by half a millimetre in our phantom tests).
+        # so its K is K / n exactly (a resize would shift it by a fraction of a pixel).
         K = intrinsics.K.copy()
         K[:2] /= n
         h, w = len(range(0, intrinsics.height, n)), len(range(0, intrinsics.width, n))
         self.small = Intrinsics(w, h, K)
-        self.K = intrinsics.K
+        self.keyframe: Keyframe | None = None
 
     def _small(self, image: np.ndarray) -> np.ndarray:
         n = self.cfg.stride
         return np.ascontiguousarray(image[::n, ::n])
 
+    def _points(self, depth: np.ndarray, volume: TSDFVolume) -> tuple[np.ndarray, np.ndarray]:
+        small = self._small(depth)
+        valid = (small > volume.depth_min) & (small < volume.depth_max)
+        return backproject(small, self.small.K).astype(np.float32), valid
+
+    # -- the entry point -------------------------------------------------------------------------
     def track(self, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume, young: bool = False) -> TrackResult:
-        """Refine ``T_guess`` (T_world_cam) for a frame (depth (H, W), rgb (H, W, 3) uint8) against ``volume``.
+        """Refine ``T_guess`` (T_world_cam) for a frame (depth (H, W), rgb (H, W, 3) uint8).
 
         ``young``: the segment has only just started, so a view the model does not cover yet
         is expected and the guess is taken; later, it means the camera left the map (lost)."""
         if self.cfg.method == "none":
             return TrackResult(T_guess, TRACKED, False, 1.0, 0.0)
-        small = self._small(depth)
-        small_rgb = self._small(rgb).astype(np.float32) / 255.0
-        blocks = volume.frustum_blocks(small, self.small.K, T_guess)
-        model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
-        have = model.depth > 0
-        if have.mean() < self.cfg.min_model_pixels:
-            if young:
-                return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
-            return TrackResult(T_guess, LOST, False, float(have.mean()), 0.0, "the view is off the map")
-        valid = (small > volume.depth_min) & (small < volume.depth_max)
+        points, valid = self._points(depth, volume)
         if valid.sum() < 50:
             return TrackResult(T_guess, LOST, False, 0.0, 0.0, "too few valid depth pixels")
-        if self.cfg.method in ("icp", "colored_icp"):
-            T, overlap, residual = self._icp(small, small_rgb, valid, model, T_guess, colored=self.cfg.method == "colored_icp")
+        if self.cfg.method == "keyframe":
+            if self.keyframe is None:
+                return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
+            colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+            T_key_cam, overlap, residual = self._icp(points[valid], self.keyframe.cloud, invert_pose(self.keyframe.T_world_cam) @ T_guess, colors)
+            T = self.keyframe.T_world_cam @ T_key_cam
         else:
-            T, overlap, residual = self._odometry(small, small_rgb, model, T_guess)
+            blocks = volume.frustum_blocks(self._small(depth), self.small.K, T_guess)
+            model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
+            have = model.depth > 0
+            if have.mean() < self.cfg.min_model_pixels:
+                if young:
+                    return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
+                return TrackResult(T_guess, LOST, False, float(have.mean()), 0.0, "the view is off the map")
+            if self.cfg.method == "model_icp":
+                ok = have & np.isfinite(model.normals_world).all(-1)
+                target = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(model.points_world[ok])))
+                target.point.normals = o3c.Tensor(np.ascontiguousarray(model.normals_world[ok]))
+                T, overlap, residual = self._icp(points[valid], target, T_guess)
+            else:
+                T, overlap, residual = self._odometry(self._small(depth), self._small(rgb), model, T_guess)
+        return self._judge(T, T_guess, overlap, residual)
+
+    def _judge(self, T, T_guess, overlap, residual) -> TrackResult:
         if not np.isfinite(T).all():
             return TrackResult(T_guess, LOST, True, overlap, residual, "alignment diverged (non-finite pose)")
         jump = invert_pose(T_guess) @ T
@@ -98,33 +137,56 @@ class Tracker:
             reason = f"implausible correction ({moved / self.scale:.2f} x scale, {turned:.1f} deg)"
         return TrackResult(T if not reason else T_guess, LOST if reason else TRACKED, True, overlap, residual, reason)
 
-    def _icp(self, small, small_rgb, valid, model, T_guess, colored: bool):
-        points = backproject(small, self.small.K)[valid].astype(np.float32)
-        target_ok = (model.depth > 0) & np.isfinite(model.normals_world).all(-1)
-        source = o3d.t.geometry.PointCloud(o3c.Tensor(points))
-        target = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(model.points_world[target_ok])))
-        target.point.normals = o3c.Tensor(np.ascontiguousarray(model.normals_world[target_ok]))
-        reg = o3d.t.pipelines.registration
-        if colored:
-            source.point.colors = o3c.Tensor(np.ascontiguousarray(small_rgb[valid]))
-            target.point.colors = o3c.Tensor(np.ascontiguousarray(model.color[target_ok].astype(np.float32)))
-            source.estimate_normals(max_nn=16, radius=3 * volume_voxel(self.scale))
-        estimation = reg.TransformationEstimationForColoredICP() if colored else reg.TransformationEstimationPointToPlane()
-        result = reg.icp(
-            source, target, self.cfg.max_correspondence_rel * self.scale, o3c.Tensor(T_guess),
-            estimation,
-            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations),
-        )
+    # -- keyframes --------------------------------------------------------------------------------
+    def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
+        """After a frame was tracked (and integrated): make it the keyframe when the view moved on."""
+        if self.cfg.method != "keyframe":
+            return
+        if self.keyframe is not None and result.refined:
+            moved = np.linalg.norm((invert_pose(self.keyframe.T_world_cam) @ T_world_cam)[:3, 3])
+            if result.overlap >= self.cfg.keyframe_overlap and moved < self.cfg.keyframe_distance_rel * self.scale:
+                return
+        points, valid = self._points(depth, volume)
+        normals = depth_normals(points)
+        ok = valid & (np.abs(normals).sum(-1) > 0)
+        cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
+        cloud.point.normals = o3c.Tensor(np.ascontiguousarray(normals[ok]))
+        if self.cfg.photometric:
+            cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self._small(rgb)[ok].astype(np.float32) / 255))
+            cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
+        self.keyframe = Keyframe(T_world_cam, cloud)
+
+    def reset(self) -> None:
+        self.keyframe = None
+
+    # -- aligners ---------------------------------------------------------------------------------
+    def _icp(self, points: np.ndarray, target: o3d.t.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None):
+        source = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points)))
+        estimation = REG.TransformationEstimationPointToPlane()
+        if colors is not None:
+            # texture pins the roll about the lumen and the slide along it, which a smooth tube's
+            # geometry leaves free (Park et al.'s coloured ICP)
+            source.point.colors = o3c.Tensor(np.ascontiguousarray(colors))
+            estimation = REG.TransformationEstimationForColoredICP(self.cfg.geometric_weight)
+        T = o3c.Tensor(init)
+        # coarse to fine: a wide correspondence radius first pulls in rotations of a few
+        # degrees a frame, the narrow one then settles on the surface
+        for radius in (self.cfg.coarse_factor * self.cfg.max_correspondence_rel * self.scale, self.cfg.max_correspondence_rel * self.scale):
+            result = REG.icp(
+                source, target, radius, T, estimation,
+                REG.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations),
+            )
+            T = result.transformation
         return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
 
-    def _odometry(self, small, small_rgb, model, T_guess):
+    def _odometry(self, small_depth, small_rgb, model, T_guess):
         odo = o3d.t.pipelines.odometry
-        src = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(small_rgb))), o3d.t.geometry.Image(o3c.Tensor(small.astype(np.float32))))
+        src = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(small_rgb.astype(np.float32) / 255)), o3d.t.geometry.Image(o3c.Tensor(small_depth.astype(np.float32))))
         tgt = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(model.color.astype(np.float32)))), o3d.t.geometry.Image(o3c.Tensor(model.depth.astype(np.float32))))
         result = odo.rgbd_odometry_multi_scale(
             src, tgt, o3c.Tensor(self.small.K), o3c.Tensor(np.eye(4)), 1.0, float(self.scale * 10),
-            [odo.OdometryConvergenceCriteria(20), odo.OdometryConvergenceCriteria(10)], getattr(odo.Method, self.cfg.odometry_loss),
+            [odo.OdometryConvergenceCriteria(20), odo.OdometryConvergenceCriteria(10)], odo.Method.PointToPlane,
             odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale),
         )
-        T_guess_cam = result.transformation.numpy().astype(np.float64)  # source (this frame) -> target (guess view)
+        T_guess_cam = result.transformation.numpy().astype(np.float64)  # this frame -> the view rendered at the guess
         return T_guess @ T_guess_cam, float(result.fitness), float(result.inlier_rmse)

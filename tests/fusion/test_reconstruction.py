@@ -1,0 +1,127 @@
+"""The per-frame Reconstruction on a phantom clip: ground-truth runs, bad frames, the mesher
+process, colde-reconstruct and colde-eval recon."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from colde_core.readers import open_sequence
+from fusion.config import ReconConfig
+from fusion.reconstruction import Reconstruction
+
+BIN = Path(sys.executable).parent
+
+
+def gt_config(**kw):
+    return ReconConfig(depth_source="gt", pose_source="gt", **kw)
+
+
+def test_ground_truth_run_builds_a_mesh_on_the_wall(phantom_seq):
+    import open3d as o3d
+    import open3d.core as o3c
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    with Reconstruction(seq.intrinsics, gt_config(), background=False) as recon:
+        results = [recon.step(seq[i]) for i in range(len(seq))]
+        update = recon.finish()
+    assert [r.status for r in results] == ["tracked"] * len(seq)
+    assert all(set(r.timings_ms) >= {"depth", "pose", "track", "integrate"} for r in results)
+    assert len(update.triangles) > 1000
+    gt = o3d.io.read_triangle_mesh(str(path / "mesh.ply"))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
+    dist = scene.compute_distance(o3c.Tensor(update.vertices)).numpy()
+    assert np.median(dist) < 0.5
+    assert update.report.frame == len(seq) - 1
+
+
+def test_bad_frames_are_rejected_and_the_session_goes_on(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    with Reconstruction(seq.intrinsics, gt_config(), background=False) as recon:
+        good = recon.step(seq[0])
+        wrong_size = recon.step(replace(seq[1], rgb=seq[1].rgb[:-2]))
+        black = recon.step(replace(seq[2], rgb=np.zeros_like(seq[2].rgb)))
+        nan_depth = seq[3]
+        nan_depth.depth_mm = nan_depth.depth_mm.copy()
+        nan_depth.depth_mm[5, 5] = np.nan
+        nan = recon.step(nan_depth)
+        after = recon.step(seq[4])
+    assert good.status == "tracked" and after.status == "tracked"
+    assert wrong_size.status == black.status == nan.status == "rejected"
+    assert "the session's camera is 160x128" in wrong_size.error
+    assert "blank" in black.error and "NaN" in nan.error
+    assert recon.counts == {"tracked": 2, "lost": 0, "rejected": 3}
+
+
+def test_model_depth_needs_a_model(phantom_seq):
+    seq = open_sequence(phantom_seq[0])
+    with pytest.raises(ValueError, match="needs a model"):
+        Reconstruction(seq.intrinsics, ReconConfig())
+
+
+def test_mesher_process_delivers_updates_off_the_frame_path(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = gt_config()
+    cfg.holes.interval_s = 0.0
+    seen = []
+    with Reconstruction(seq.intrinsics, cfg, background=True, on_update=lambda u: seen.append(u.version)) as recon:
+        for i in range(len(seq)):
+            recon.step(seq[i])
+        update = recon.finish()
+    assert recon.mesher._proc is not None  # a real child process did the work
+    assert len(seen) >= 2 and seen == sorted(seen)
+    assert update.version == seen[-1] and len(update.triangles) > 1000
+
+
+def test_cli_reconstructs_and_scores_a_phantom(phantom_seq, tmp_path):
+    path, _, _ = phantom_seq
+    out = tmp_path / "recon"
+    run = subprocess.run([BIN / "colde-reconstruct", str(path), "--out", str(out), "--depth-source", "gt", "--pose-source", "gt", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    for name in ("mesh.ply", "holes.json", "trajectory.txt", "picture.png", "summary.json"):
+        assert (out / name).stat().st_size > 0
+    import trimesh
+
+    mesh = trimesh.load(out / "mesh.ply")
+    assert len(mesh.faces) > 1000
+    lines = (out / "trajectory.txt").read_text().splitlines()
+    assert len(lines) == 30 and len(lines[0].split()) == 8
+    holes = json.loads((out / "holes.json").read_text())
+    assert {"holes", "coverage", "frame"} <= set(holes)
+    ev = subprocess.run([BIN / "colde-eval", "recon", str(out), str(path), "--json", str(tmp_path / "e.json")], capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr
+    result = json.loads((tmp_path / "e.json").read_text())
+    assert result["trajectory"]["ate_rmse_mm"] < 1e-3
+    assert result["surface"]["completeness"] > 0.95
+    assert result["surface"]["accuracy_median_mm"] < 0.5
+
+
+def test_cli_errors_are_clear(tmp_path):
+    run = subprocess.run([BIN / "colde-reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--depth-source", "gt", "--pose-source", "gt"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "colde-reconstruct: error:" in run.stderr
+    bad = subprocess.run([BIN / "colde-reconstruct", str(tmp_path), "--out", str(tmp_path / "o"), "--set", "volume.nope=1"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown key" in bad.stderr
+
+
+def test_keyframe_tracker_follows_ground_truth_depth(phantom_seq):
+    from colde_core.geometry import invert_pose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track")
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        results = [recon.step(seq[i]) for i in range(15)]
+    G0 = seq[0].T_world_cam
+    moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
+    errors = [np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results if r.status == "tracked"]
+    assert len(errors) == 15
+    assert moved > 3.0  # the camera really moved ...
+    assert max(errors) < 0.15 * moved  # ... and the tracker followed it

@@ -1,0 +1,70 @@
+"""TSDF fusion on synthetic depth: surface position, block budget, hand-over to a mirror."""
+
+import numpy as np
+import pytest
+
+from colde_core.types import Intrinsics
+from fusion.config import VolumeConfig
+from fusion.volume import BlockMirror, TSDFVolume
+
+CAM = Intrinsics.from_fov(96, 80, 90.0)
+
+
+def plane(z=20.0):
+    return np.full((CAM.height, CAM.width), z, np.float32)
+
+
+def rgb():
+    return np.full((CAM.height, CAM.width, 3), 128, np.uint8)
+
+
+def test_fused_plane_is_where_the_depth_says():
+    vol = TSDFVolume(VolumeConfig(), scale=20.0)
+    for _ in range(3):
+        vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
+    keys, values = vol.take_touched()
+    mirror = BlockMirror(vol.cfg, 20.0)
+    mirror.update(keys, values)
+    v, t, c = mirror.mesh()
+    assert len(t) > 100
+    assert np.median(np.abs(v[:, 2] - 20.0)) < 0.1 * vol.voxel + 0.05
+    assert c.shape == v.shape and np.allclose(np.median(c, 0), 128 / 255, atol=0.02)
+
+
+def test_render_sees_the_plane_in_world_coordinates():
+    vol = TSDFVolume(VolumeConfig(), scale=20.0)
+    T = np.eye(4)
+    T[:3, 3] = [5.0, -3.0, 100.0]
+    for _ in range(3):
+        vol.integrate(plane(), rgb(), CAM.K, T)
+    blocks = vol.frustum_blocks(plane(), CAM.K, T)
+    view = vol.render(CAM.K, CAM.width, CAM.height, T, blocks)
+    hit = view.depth > 0
+    assert hit.mean() > 0.8
+    assert np.median(view.depth[hit]) == pytest.approx(20.0, abs=0.3)
+    assert np.median(view.points_world[hit][:, 2]) == pytest.approx(120.0, abs=0.3)
+    assert np.median(np.abs(view.normals_world[hit][:, 2])) == pytest.approx(1.0, abs=0.02)
+
+
+def test_block_budget_stops_growth_but_keeps_the_map():
+    cfg = VolumeConfig(max_blocks=150)
+    vol = TSDFVolume(cfg, scale=20.0)
+    vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
+    first = vol.blocks
+    T = np.eye(4)
+    for x in np.linspace(10, 200, 8):
+        T[0, 3] = x
+        vol.integrate(plane(), rgb(), CAM.K, T)
+    assert vol.full
+    assert first <= vol.blocks <= 150
+
+
+def test_touched_blocks_are_handed_over_once():
+    vol = TSDFVolume(VolumeConfig(), scale=20.0)
+    vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
+    keys, values = vol.take_touched()
+    assert len(keys) == vol.blocks and len(values) == 3
+    again, _ = vol.take_touched()
+    assert len(again) == 0
+    all_keys, _ = vol.all_blocks()
+    assert len(all_keys) == vol.blocks
