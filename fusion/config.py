@@ -42,14 +42,15 @@ class TrackerConfig:
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
-    iterations: int = 15
+    iterations: int = 20
     """ICP iterations per level."""
     photometric: bool = True
     """keyframe method: coloured ICP (geometry + texture) rather than geometry alone."""
     geometric_weight: float = 0.968
     """Coloured ICP's lambda: the weight of geometry against colour (Park et al.'s default)."""
-    coarse_factor: float = 3.0
-    """The coarse ICP level's correspondence distance, x max_correspondence_rel."""
+    coarse_factor: float = 0.0
+    """Above 1: first an ICP level with this many times the correspondence distance (it did
+    not help on the phantom and doubles the cost, so it is off)."""
     min_overlap: float = 0.25
     """Tracking is lost when fewer of the frame's points than this find the model."""
     max_residual_rel: float = 0.04

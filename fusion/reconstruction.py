@@ -198,7 +198,7 @@ class Reconstruction:
         if self._prev is None:
             return np.eye(4)
         prev_rgb, T_world_prev = self._prev
-        if self.model is not None and self.model.pose_session is not None:
+        if prev_rgb is not None and self.model is not None and self.model.pose_session is not None:
             T_cur_prev = self.model.predict_pose(prev_rgb, rgb)
             return T_world_prev @ invert_pose(T_cur_prev)
         # No PoseNet: guess no motion. A constant-velocity guess fed the tracker's slide along
@@ -266,6 +266,46 @@ class Reconstruction:
         if self.mesher.error:
             raise RuntimeError(self.mesher.error)
         return self.mesher.latest
+
+    # -- persistence ---------------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray]:
+        """Everything needed to continue later: fused volumes, trajectory, counts (arrays only)."""
+        out = {
+            "scale": np.array(self.scale if self.scale is not None else np.nan),
+            "poses": np.array(self.poses).reshape(-1, 4, 4),
+            "frames": np.array(self.frames, np.int64),
+            "counts": np.array([self.counts["tracked"], self.counts["lost"], self.counts["rejected"]], np.int64),
+            "segments": np.array(len(self.volumes)),
+        }
+        for k, vol in enumerate(self.volumes):
+            keys, values = vol.all_blocks()
+            out[f"seg{k}_keys"] = keys
+            for name, v in zip(("tsdf", "weight", "color"), values):
+                out[f"seg{k}_{name}"] = v
+        return out
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Load a ``state()`` into this fresh Reconstruction (same camera and config)."""
+        if self.volumes or self.poses:
+            raise RuntimeError("restore() needs a fresh Reconstruction")
+        scale = float(state["scale"])
+        if not np.isfinite(scale):
+            return  # nothing had been integrated
+        self.scale = scale
+        self.poses = [p for p in np.asarray(state["poses"])]
+        self.frames = [int(i) for i in state["frames"]]
+        self.counts = dict(zip(("tracked", "lost", "rejected"), (int(c) for c in state["counts"])))
+        for k in range(int(state["segments"])):
+            vol = TSDFVolume(self.cfg.volume, scale)
+            vol.load_blocks(state[f"seg{k}_keys"], [state[f"seg{k}_{n}"] for n in ("tsdf", "weight", "color")])
+            self.volumes.append(vol)
+        self.tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
+        self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
+        self.mesher.full_state = self._full_handover
+        self._segment_frames = 3
+        if self.poses:
+            self._prev = (None, self.poses[-1])
+        self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:
         if self.mesher is not None:

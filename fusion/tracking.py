@@ -169,9 +169,9 @@ class Tracker:
             source.point.colors = o3c.Tensor(np.ascontiguousarray(colors))
             estimation = REG.TransformationEstimationForColoredICP(self.cfg.geometric_weight)
         T = o3c.Tensor(init)
-        # coarse to fine: a wide correspondence radius first pulls in rotations of a few
-        # degrees a frame, the narrow one then settles on the surface
-        for radius in (self.cfg.coarse_factor * self.cfg.max_correspondence_rel * self.scale, self.cfg.max_correspondence_rel * self.scale):
+        # optionally coarse to fine: a wide correspondence radius first, then the narrow one
+        fine = self.cfg.max_correspondence_rel * self.scale
+        for radius in ((self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,)):
             result = REG.icp(
                 source, target, radius, T, estimation,
                 REG.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations),

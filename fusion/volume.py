@@ -143,8 +143,10 @@ class TSDFVolume:
 
     # -- persistence ----------------------------------------------------------------------------
     def load_blocks(self, keys: np.ndarray, values: list[np.ndarray]) -> None:
+        """Restore blocks (from ``all_blocks``); they count as touched, so the mesher gets them."""
         if len(keys):
             insert_blocks(self.grid, keys, values)
+            self._touched.append(_tensor(keys.astype(np.int32)))
 
 
 def insert_blocks(grid: o3d.t.geometry.VoxelBlockGrid, keys: np.ndarray, values: list[np.ndarray]) -> None:

@@ -18,3 +18,14 @@ def tiny_seq(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny") / "seq"
     simulate(PhantomConfig(seed=7, frames=8, width=96, height=64), out, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """An untrained model folder at 64 x 96 (exported through the real exporter)."""
+    torch = pytest.importorskip("torch")
+    from colde_core.train.networks import DepthNormalNet, PoseNet
+    from exporters.onnx_model import export_model
+
+    torch.manual_seed(0)
+    return export_model(DepthNormalNet().eval(), PoseNet().eval(), tmp_path_factory.mktemp("model") / "tiny", 64, 96, {"note": "untrained, for tests"})

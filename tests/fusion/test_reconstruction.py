@@ -125,3 +125,19 @@ def test_keyframe_tracker_follows_ground_truth_depth(phantom_seq):
     assert len(errors) == 15
     assert moved > 3.0  # the camera really moved ...
     assert max(errors) < 0.15 * moved  # ... and the tracker followed it
+
+
+def test_state_round_trip_continues_the_same_map(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    with Reconstruction(seq.intrinsics, gt_config(), background=False) as a:
+        for i in range(20):
+            a.step(seq[i])
+        state = a.state()
+        mesh_a = a.finish()
+    with Reconstruction(seq.intrinsics, gt_config(), background=False) as b:
+        b.restore(state)
+        restored = b.finish()
+        assert len(restored.triangles) == pytest.approx(len(mesh_a.triangles), rel=0.01)
+        assert b.frames == list(range(20)) and b.counts["tracked"] == 20
+        assert b.step(seq[20]).status == "tracked"

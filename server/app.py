@@ -1,0 +1,216 @@
+"""The FastAPI app of CONTRACTS.md section 3. Routes are thin: they call the Registry/Session.
+
+The model is loaded once in the lifespan and shared by every session; sessions live in a
+Registry built there too. Nothing heavy happens at import time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import secrets
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from pydantic import BaseModel
+
+from colde_core.inference import ModelFolder
+from exporters.mesh import MESH_FORMATS, mesh_bytes, trajectory_text
+from fusion.config import ReconConfig, config_from_dict
+from server.metrics import Metrics
+from server.session import Registry, Session, SessionError, camera_from_json
+from server.settings import Settings
+
+log = logging.getLogger("colde.server")
+API_VERSION = 1
+
+
+class CreateSession(BaseModel):
+    camera: dict | None = None
+
+
+def authorized(settings: Settings, header: str | None, query: str | None = None) -> bool:
+    if not settings.token:
+        return True
+    presented = query
+    if header and header.lower().startswith("bearer "):
+        presented = header[7:].strip()
+    return presented is not None and secrets.compare_digest(presented, settings.token)
+
+
+def require_token(request: Request) -> None:
+    if not authorized(request.app.state.settings, request.headers.get("authorization")):
+        raise HTTPException(401, "missing or wrong API token (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})
+
+
+def get_registry(request: Request) -> Registry:
+    return request.app.state.registry
+
+
+Auth = Annotated[None, Depends(require_token)]
+Reg = Annotated[Registry, Depends(get_registry)]
+
+
+def create_app(settings: Settings) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        model = ModelFolder(settings.model, providers=list(settings.providers) or None, threads=settings.threads)
+        cfg = ReconConfig()
+        if settings.recon_config:
+            with open(settings.recon_config) as f:
+                cfg = config_from_dict(json.load(f))
+        registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
+        restored = registry.restore_all()
+        app.state.registry, app.state.model = registry, model
+        log.info(json.dumps({"event": "started", "model": str(model.path), "providers": model.providers, "restored_sessions": restored}))
+        janitor = asyncio.create_task(_janitor(registry, settings))
+        try:
+            yield
+        finally:
+            janitor.cancel()
+            await asyncio.to_thread(registry.snapshot_all)
+            await asyncio.to_thread(registry.close_all)
+
+    app = FastAPI(title="ColDE reconstruction service", version=str(API_VERSION), lifespan=lifespan)
+    app.state.settings = settings
+
+    @app.exception_handler(SessionError)
+    async def session_error(_: Request, e: SessionError):
+        return JSONResponse({"detail": str(e)}, status_code=e.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def bad_body(_: Request, e: RequestValidationError):
+        first = e.errors()[0] if e.errors() else {}
+        where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
+        return JSONResponse({"detail": f"{where or 'body'}: {first.get('msg', 'invalid')}"}, status_code=422)
+
+    # -- routes ------------------------------------------------------------------------------
+    @app.get("/healthz")
+    async def healthz(request: Request):
+        reg = request.app.state.registry
+        model = request.app.state.model
+        return {"status": "ok", "api_version": API_VERSION, "sessions": len(reg.sessions), "model": str(model.path), "providers": model.providers, "input": {"height": model.height, "width": model.width}}
+
+    @app.post("/v1/sessions", status_code=201)
+    async def create_session(_: Auth, reg: Reg, body: CreateSession | None = None):
+        camera = None
+        if body is not None and body.camera is not None:
+            try:
+                camera = camera_from_json(body.camera)
+            except ValueError as e:
+                raise HTTPException(422, str(e)) from None
+        s = await asyncio.to_thread(reg.create, camera)
+        return {"session_id": s.id, "stream": f"/v1/sessions/{s.id}/stream"}
+
+    @app.get("/v1/sessions/{sid}")
+    async def session_state(sid: str, _: Auth, reg: Reg):
+        return reg.get(sid).describe()
+
+    @app.get("/v1/sessions/{sid}/mesh")
+    async def session_mesh(sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
+        return _mesh(reg.get(sid), format)
+
+    @app.get("/v1/sessions/{sid}/holes")
+    async def session_holes(sid: str, _: Auth, reg: Reg):
+        return reg.get(sid).recon.latest.report.to_json()
+
+    @app.get("/v1/sessions/{sid}/trajectory")
+    async def session_trajectory(sid: str, _: Auth, reg: Reg):
+        frames, poses = reg.get(sid).trajectory()
+        return PlainTextResponse(trajectory_text(frames, poses))
+
+    @app.delete("/v1/sessions/{sid}", status_code=204)
+    async def delete_session(sid: str, _: Auth, reg: Reg):
+        reg.get(sid)
+        await asyncio.to_thread(reg.delete, sid)
+        return Response(status_code=204)
+
+    @app.get("/mesh")
+    async def mesh(_: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
+        return _mesh(reg.get(session) if session else reg.latest(), format)
+
+    @app.get("/metrics")
+    async def metrics(_: Auth, reg: Reg):
+        return PlainTextResponse(reg.metrics.render(), media_type="text/plain; version=0.0.4")
+
+    @app.websocket("/v1/sessions/{sid}/stream")
+    async def stream(ws: WebSocket, sid: str):
+        await ws.accept()
+        if not authorized(settings, ws.headers.get("authorization"), ws.query_params.get("token")):
+            await ws.close(code=1008, reason="missing or wrong API token")
+            return
+        reg: Registry = ws.app.state.registry
+        session = reg.sessions.get(sid)
+        if session is None:
+            await ws.send_text(json.dumps({"type": "error", "error": f"no session {sid!r}"}))
+            await ws.close(code=4404, reason="unknown session")
+            return
+        await _stream(ws, session)
+
+    return app
+
+
+def _mesh(session: Session, fmt: str) -> Response:
+    if fmt not in MESH_FORMATS:
+        raise HTTPException(422, f"format: must be one of {sorted(MESH_FORMATS)}, got {fmt!r}")
+    latest = session.recon.latest
+    data = mesh_bytes(latest.vertices, latest.triangles, latest.colors, fmt)
+    return Response(data, media_type=MESH_FORMATS[fmt], headers={"Content-Disposition": f'attachment; filename="colde-{session.id}.{fmt}"'})
+
+
+async def _stream(ws: WebSocket, session: Session) -> None:
+    """One client connection: frames in, the session's outbox out."""
+    session.connections += 1
+
+    async def send(message: dict) -> None:
+        await ws.send_text(json.dumps(message))
+
+    reply = session.outbox.other  # every message goes through the outbox: one writer per socket
+    sender = asyncio.create_task(session.outbox.send_all(send))
+    try:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                break
+            if msg.get("bytes") is not None:
+                session.submit(msg["bytes"])
+                continue
+            text = msg.get("text") or ""
+            try:
+                request = json.loads(text)
+            except json.JSONDecodeError as e:
+                reply({"type": "error", "error": f"text message is not JSON ({e.msg} at {e.pos}); frames go as binary messages"})
+                continue
+            kind = request.get("type") if isinstance(request, dict) else None
+            if kind == "end":
+                update = await asyncio.to_thread(session.drain)
+                reply({"type": "end", "frames": session.counts["received"], "holes": len(update.report.holes), "coverage": update.report.coverage})
+                await _flush(session)
+                await ws.close(code=1000)
+                break
+            reply({"type": "error", "error": f"unknown message type {kind!r}: the only text message is {{\"type\": \"end\"}}"})
+    except WebSocketDisconnect:
+        pass
+    finally:
+        sender.cancel()
+        session.connections -= 1
+
+
+async def _flush(session: Session, timeout: float = 30.0) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while session.outbox.messages and loop.time() < deadline:
+        await asyncio.sleep(0.01)
+
+
+async def _janitor(registry: Registry, settings: Settings) -> None:
+    while True:
+        await asyncio.sleep(min(5.0, settings.idle_timeout_s / 4))
+        try:
+            await asyncio.to_thread(registry.expire_idle)
+        except Exception:
+            log.exception("idle expiry failed")

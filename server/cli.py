@@ -1,0 +1,70 @@
+"""``colde-serve``: parse, build the app, run uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+
+class JsonLogFormatter(logging.Formatter):
+    """One JSON object per line; messages that are JSON already are merged in."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {"time": self.formatTime(record, "%Y-%m-%dT%H:%M:%S"), "level": record.levelname.lower(), "logger": record.name}
+        msg = record.getMessage()
+        try:
+            parsed = json.loads(msg)
+            entry.update(parsed if isinstance(parsed, dict) else {"message": msg})
+        except json.JSONDecodeError:
+            entry["message"] = msg
+        if record.exc_info:
+            entry["exception"] = self.formatException(record.exc_info)
+        return json.dumps(entry)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="colde-serve", description="Run the ColDE reconstruction service (CONTRACTS.md section 3). Settings also come from COLDE_* environment variables.")
+    p.add_argument("--host", help="bind address (default 127.0.0.1; COLDE_HOST)")
+    p.add_argument("--port", type=int, help="port (default 8000; COLDE_PORT)")
+    p.add_argument("--model", help="model folder (default: the shipped models/colde-phantom; COLDE_MODEL)")
+    p.add_argument("--token", help="API token (or COLDE_API_TOKEN); without one the API is open")
+    p.add_argument("--max-sessions", type=int, help="concurrent sessions (default 4)")
+    p.add_argument("--data-dir", help="snapshot sessions here and restore them on start")
+    p.add_argument("--snapshot-interval", type=float, dest="snapshot_interval_s", help="seconds between snapshots of a changed session (default 10)")
+    p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s", help="end sessions idle this many seconds (default 1800)")
+    p.add_argument("--queue-frames", type=int, help="frames waiting per session before the oldest is dropped (default 2)")
+    p.add_argument("--max-frame-bytes", type=int, help="largest accepted websocket message (default 8 MiB)")
+    p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
+    p.add_argument("--provider", action="append", dest="providers", help="ONNX Runtime execution provider(s), in order")
+    p.add_argument("--recon-config", help="JSON file of fusion/config.py settings for every session")
+    p.add_argument("--log-level", help="debug, info, warning (default info)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import uvicorn
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    overrides = {k: v for k, v in vars(args).items() if v is not None}
+    if "providers" in overrides:
+        overrides["providers"] = tuple(overrides["providers"])
+    try:
+        settings = Settings.from_env(**overrides)
+    except ValueError as e:
+        print(f"colde-serve: error: {e}", file=sys.stderr)
+        return 2
+    handler = logging.StreamHandler()
+    handler.setFormatter(JsonLogFormatter())
+    logging.basicConfig(level=settings.log_level.upper(), handlers=[handler], force=True)
+    app = create_app(settings)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, ws_max_size=settings.max_frame_bytes * 2 + 1024)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,182 @@
+"""A small client for the service, and ``colde-stream`` on top of it.
+
+    client = ColdeClient("http://127.0.0.1:8000", token=None)
+    sid = client.create_session(camera)["session_id"]
+    summary = asyncio.run(client.stream(sid, jpeg_frames, fps=20, on_message=print))
+    open("mesh.ply", "wb").write(client.mesh(sid))
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import httpx
+
+
+class ServiceError(RuntimeError):
+    pass
+
+
+class ColdeClient:
+    def __init__(self, url: str, token: str | None = None, timeout: float = 60.0) -> None:
+        self.url = url.rstrip("/")
+        self.token = token
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+
+    def _check(self, r: httpx.Response) -> httpx.Response:
+        if r.status_code >= 400:
+            try:
+                detail = r.json().get("detail", r.text)
+            except ValueError:
+                detail = r.text
+            raise ServiceError(f"{r.request.method} {r.request.url.path}: HTTP {r.status_code}: {detail}")
+        return r
+
+    # -- HTTP ------------------------------------------------------------------------------------
+    def health(self) -> dict:
+        return self._check(self.http.get("/healthz")).json()
+
+    def create_session(self, camera: dict | None = None) -> dict:
+        return self._check(self.http.post("/v1/sessions", json={"camera": camera} if camera else {})).json()
+
+    def state(self, sid: str) -> dict:
+        return self._check(self.http.get(f"/v1/sessions/{sid}")).json()
+
+    def holes(self, sid: str) -> dict:
+        return self._check(self.http.get(f"/v1/sessions/{sid}/holes")).json()
+
+    def mesh(self, sid: str, fmt: str = "ply") -> bytes:
+        return self._check(self.http.get(f"/v1/sessions/{sid}/mesh", params={"format": fmt})).content
+
+    def trajectory(self, sid: str) -> str:
+        return self._check(self.http.get(f"/v1/sessions/{sid}/trajectory")).text
+
+    def delete(self, sid: str) -> None:
+        self._check(self.http.delete(f"/v1/sessions/{sid}"))
+
+    # -- websocket -------------------------------------------------------------------------------
+    def stream_url(self, sid: str) -> str:
+        return self.url.replace("http://", "ws://", 1).replace("https://", "wss://", 1) + f"/v1/sessions/{sid}/stream"
+
+    async def stream(self, sid: str, frames: Iterable[bytes], fps: float | None = None, on_message: Callable[[dict], None] | None = None, end: bool = True) -> dict:
+        """Send encoded frames (paced at ``fps`` when given), collect every answer; returns the
+        ``end`` message (or a summary when ``end`` is False)."""
+        import websockets
+
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
+        answers: dict[str, int] = {}
+        last: dict = {}
+        sent = 0
+        async with websockets.connect(self.stream_url(sid), additional_headers=headers, max_size=None) as ws:
+            done = asyncio.Event()
+
+            async def receive():
+                nonlocal last
+                async for text in ws:
+                    msg = json.loads(text)
+                    if msg["type"] == "frame":
+                        answers[msg["status"]] = answers.get(msg["status"], 0) + 1
+                    if on_message:
+                        on_message(msg)
+                    if msg["type"] == "end":
+                        last = msg
+                        break
+                done.set()
+
+            reader = asyncio.create_task(receive())
+            t0 = time.perf_counter()
+            for data in frames:
+                if fps:
+                    delay = t0 + sent / fps - time.perf_counter()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                await ws.send(data)
+                sent += 1
+            if end:
+                await ws.send(json.dumps({"type": "end"}))
+                await reader
+            else:
+                while sum(answers.values()) < sent and not done.is_set():
+                    await asyncio.sleep(0.02)
+                reader.cancel()
+        return last or {"type": "summary", "frames": sent, "answers": answers}
+
+
+def encode_frames(seq, quality: int = 90) -> Iterable[bytes]:
+    import cv2
+
+    for i in range(len(seq)):
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise ServiceError(f"frame {i}: JPEG encoding failed")
+        yield buf.tobytes()
+
+
+def stream_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="colde-stream", description="Stream a video or sequence folder to a running colde-serve, show live coverage, save the results.")
+    p.add_argument("input", help="colde-seq / C3VD / SimCol3D folder, image folder or video file")
+    p.add_argument("--server", default="http://127.0.0.1:8000", help="service URL (default %(default)s)")
+    p.add_argument("--token", help="API token (or COLDE_API_TOKEN)")
+    p.add_argument("--fps", type=float, help="send rate (default: the input's frame rate; 0 = as fast as possible)")
+    p.add_argument("--camera", help="camera.json for a video or image folder")
+    p.add_argument("--session", help="continue this session instead of creating one")
+    p.add_argument("--out", help="save mesh.ply, holes.json and trajectory.txt here at the end")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    import os
+
+    from tqdm import tqdm
+
+    from colde_core.readers import DatasetError, open_sequence
+    from server.session import camera_to_json
+
+    token = args.token or os.environ.get("COLDE_API_TOKEN")
+    try:
+        seq = open_sequence(args.input, camera=args.camera)
+        client = ColdeClient(args.server, token)
+        client.health()
+        sid = args.session or client.create_session(camera_to_json(seq.intrinsics))["session_id"]
+    except (DatasetError, ValueError, FileNotFoundError, ServiceError, httpx.HTTPError) as e:
+        print(f"colde-stream: error: {e}", file=sys.stderr)
+        return 2
+    fps = seq.fps if args.fps is None else (args.fps or None)
+    bar = tqdm(total=len(seq), desc=f"colde-stream {sid}", unit="frame", disable=args.quiet)
+    status = {"tracked": 0, "lost": 0, "dropped": 0, "rejected": 0}
+
+    def on_message(msg: dict) -> None:
+        if msg["type"] == "frame":
+            status[msg["status"]] = status.get(msg["status"], 0) + 1
+            bar.update(1)
+            if msg["status"] == "rejected":
+                tqdm.write(f"frame {msg['index']}: rejected: {msg.get('error')}")
+        cov = msg.get("coverage") or {}
+        bar.set_postfix(coverage=f"{100 * cov.get('fraction', 0):.0f}%", holes=cov.get("holes", 0), lost=status["lost"], dropped=status["dropped"], refresh=False)
+
+    try:
+        end = asyncio.run(client.stream(sid, encode_frames(seq), fps=fps, on_message=on_message))
+    except (OSError, ServiceError) as e:
+        print(f"colde-stream: error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        bar.close()
+    cov = end.get("coverage", {})
+    print(f"session {sid}: {end.get('frames')} frames ({status['tracked']} tracked, {status['lost']} lost, {status['dropped']} dropped, {status['rejected']} rejected); coverage {100 * cov.get('fraction', 0):.1f}%, {end.get('holes')} holes")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "mesh.ply").write_bytes(client.mesh(sid))
+        (out / "holes.json").write_text(json.dumps(client.holes(sid), indent=2))
+        (out / "trajectory.txt").write_text(client.trajectory(sid))
+        print(f"saved {out}/mesh.ply, holes.json, trajectory.txt")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(stream_main())

@@ -1,0 +1,78 @@
+"""Process-wide counters and latency histograms, written in Prometheus' text format."""
+
+from __future__ import annotations
+
+import threading
+from collections import defaultdict
+
+BUCKETS_MS = (5, 10, 20, 35, 50, 75, 100, 150, 250, 500, 1000, 2500, 5000)
+
+
+class Histogram:
+    def __init__(self) -> None:
+        self.counts = [0] * (len(BUCKETS_MS) + 1)
+        self.total = 0.0
+        self.n = 0
+
+    def observe(self, value_ms: float) -> None:
+        for i, edge in enumerate(BUCKETS_MS):
+            if value_ms <= edge:
+                self.counts[i] += 1
+                break
+        else:
+            self.counts[-1] += 1
+        self.total += value_ms
+        self.n += 1
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.frames = defaultdict(int)  # status -> count
+        self.received = 0
+        self.stages: dict[str, Histogram] = defaultdict(Histogram)
+        self.sessions_created = 0
+        self.sessions_active = 0
+
+    def frame_received(self) -> None:
+        with self._lock:
+            self.received += 1
+
+    def frame_done(self, status: str, latency_ms: float | None = None, stages: dict[str, float] | None = None) -> None:
+        with self._lock:
+            self.frames[status] += 1
+            if latency_ms is not None:
+                self.stages["end_to_end"].observe(latency_ms)
+            for name, ms in (stages or {}).items():
+                self.stages[name].observe(ms)
+
+    def render(self) -> str:
+        with self._lock:
+            lines = [
+                "# HELP colde_frames_received_total Frames received over websockets.",
+                "# TYPE colde_frames_received_total counter",
+                f"colde_frames_received_total {self.received}",
+                "# HELP colde_frames_total Frames answered, by status (tracked, lost, dropped, rejected).",
+                "# TYPE colde_frames_total counter",
+            ]
+            for status in ("tracked", "lost", "dropped", "rejected"):
+                lines.append(f'colde_frames_total{{status="{status}"}} {self.frames.get(status, 0)}')
+            lines += [
+                "# HELP colde_sessions_active Sessions currently open.",
+                "# TYPE colde_sessions_active gauge",
+                f"colde_sessions_active {self.sessions_active}",
+                "# HELP colde_sessions_created_total Sessions created (or restored) since start.",
+                "# TYPE colde_sessions_created_total counter",
+                f"colde_sessions_created_total {self.sessions_created}",
+                "# HELP colde_stage_latency_ms Per-frame latency by pipeline stage, milliseconds.",
+                "# TYPE colde_stage_latency_ms histogram",
+            ]
+            for name, h in sorted(self.stages.items()):
+                cumulative = 0
+                for edge, c in zip(BUCKETS_MS, h.counts):
+                    cumulative += c
+                    lines.append(f'colde_stage_latency_ms_bucket{{stage="{name}",le="{edge}"}} {cumulative}')
+                lines.append(f'colde_stage_latency_ms_bucket{{stage="{name}",le="+Inf"}} {h.n}')
+                lines.append(f'colde_stage_latency_ms_sum{{stage="{name}"}} {h.total:.3f}')
+                lines.append(f'colde_stage_latency_ms_count{{stage="{name}"}} {h.n}')
+        return "\n".join(lines) + "\n"

@@ -1,0 +1,73 @@
+"""Service settings: one typed object, filled from the command line and ``COLDE_*`` variables."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+
+def shipped_model() -> str:
+    return str(Path(__file__).resolve().parents[1] / "models" / "colde-phantom")
+
+
+@dataclass
+class Settings:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    model: str = field(default_factory=shipped_model)
+    """Model folder (CONTRACTS section 2); the shipped phantom model by default."""
+    token: str | None = None
+    """API token; every route but /healthz then needs ``Authorization: Bearer <token>``."""
+    max_sessions: int = 4
+    """More concurrent sessions than this: 503."""
+    data_dir: str | None = None
+    """Where sessions are snapshotted (fused volume, trajectory, holes) and restored from."""
+    snapshot_interval_s: float = 10.0
+    """How often a session with new frames is snapshotted to ``data_dir``."""
+    idle_timeout_s: float = 1800.0
+    """A session with no frames and no client for this long is ended."""
+    queue_frames: int = 2
+    """Frames waiting per session; when full the oldest waiting frame is dropped (newest wins)."""
+    max_frame_bytes: int = 8 * 1024 * 1024
+    """Largest accepted websocket message."""
+    threads: int | None = None
+    """ONNX Runtime intra-op threads (default: its own choice)."""
+    providers: tuple[str, ...] = ()
+    """ONNX Runtime execution providers in order (default: CUDA when present, then CPU)."""
+    recon_config: str | None = None
+    """Optional JSON file of fusion/config.py overrides for every session."""
+    log_level: str = "info"
+
+    @classmethod
+    def from_env(cls, **overrides) -> Settings:
+        """Defaults, then ``COLDE_<FIELD>`` variables (e.g. COLDE_API_TOKEN, COLDE_MAX_SESSIONS), then overrides."""
+        values = {}
+        env_names = {f.name: f"COLDE_{f.name.upper()}" for f in fields(cls)}
+        env_names["token"] = "COLDE_API_TOKEN"
+        for f in fields(cls):
+            raw = os.environ.get(env_names[f.name])
+            if raw is None:
+                continue
+            if f.name == "providers":
+                values[f.name] = tuple(p for p in raw.split(",") if p)
+            elif f.type in ("int", "int | None"):
+                values[f.name] = int(raw)
+            elif f.type == "float":
+                values[f.name] = float(raw)
+            else:
+                values[f.name] = raw
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        s = cls(**values)
+        s.validate()
+        return s
+
+    def validate(self) -> None:
+        if self.max_sessions < 1:
+            raise ValueError(f"max_sessions must be at least 1, got {self.max_sessions}")
+        if self.queue_frames < 1:
+            raise ValueError(f"queue_frames must be at least 1, got {self.queue_frames}")
+        if self.max_frame_bytes < 1024:
+            raise ValueError(f"max_frame_bytes must be at least 1024, got {self.max_frame_bytes}")
+        if not (Path(self.model) / "depth_normal.onnx").is_file():
+            raise ValueError(f"model {self.model}: no depth_normal.onnx there (not a ColDE model folder)")
