@@ -63,6 +63,13 @@ class HoleReport:
         return {"holes": [h.to_json() for h in self.holes], "coverage": self.coverage, "frame": self.frame}
 
     @classmethod
+    def from_json(cls, value: dict) -> HoleReport:
+        """A report as sent on the wire (no grid)."""
+        names = set(Hole.__dataclass_fields__)
+        holes = [Hole(**{k: v for k, v in h.items() if k in names}) for h in value.get("holes", [])]
+        return cls(holes, value.get("coverage", {}), int(value.get("frame", -1)))
+
+    @classmethod
     def empty(cls) -> HoleReport:
         return cls([], {"fraction": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
 

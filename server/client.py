@@ -119,6 +119,29 @@ def encode_frames(seq, quality: int = 90) -> Iterable[bytes]:
         yield buf.tobytes()
 
 
+def write_picture(out: Path, title: str = "") -> Path:
+    """picture.png from a folder's mesh.ply, holes.json and trajectory.txt (mesh, holes, path)."""
+    import cv2
+    import numpy as np
+    import trimesh
+
+    from colde_core.geometry import read_tum
+    from fusion.holes import HoleReport
+    from fusion.picture import picture
+
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), np.float32)
+    t = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), np.int32)
+    colors = getattr(getattr(mesh, "visual", None), "vertex_colors", None)
+    c = np.asarray(colors[:, :3], np.float32) / 255 if colors is not None and len(colors) == len(v) else np.full((len(v), 3), 0.7, np.float32)
+    text = (out / "trajectory.txt").read_text().strip()
+    poses = read_tum(out / "trajectory.txt")[1] if text else None
+    report = HoleReport.from_json(json.loads((out / "holes.json").read_text()))
+    path = out / "picture.png"
+    cv2.imwrite(str(path), cv2.cvtColor(picture(v, t, c, poses, report, title=title), cv2.COLOR_RGB2BGR))
+    return path
+
+
 def stream_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="colde-stream", description="Stream a video or sequence folder to a running colde-serve, show live coverage, save the results.")
     p.add_argument("input", help="colde-seq / C3VD / SimCol3D folder, image folder or video file")
@@ -174,7 +197,8 @@ def stream_main(argv: list[str] | None = None) -> int:
         (out / "mesh.ply").write_bytes(client.mesh(sid))
         (out / "holes.json").write_text(json.dumps(client.holes(sid), indent=2))
         (out / "trajectory.txt").write_text(client.trajectory(sid))
-        print(f"saved {out}/mesh.ply, holes.json, trajectory.txt")
+        write_picture(out, title=f"session {sid}")
+        print(f"saved {out}/mesh.ply, holes.json, trajectory.txt, picture.png")
     return 0
 
 
