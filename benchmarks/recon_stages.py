@@ -1,0 +1,93 @@
+"""Per-stage cost of the reconstruction along a long phantom run: does a frame get dearer as
+the map grows? Prints median milliseconds per stage around frames 100, 1000 and 5000 (a
+window of 50 frames each), mesher update times, and peak memory of both processes.
+
+    .venv/bin/python benchmarks/recon_stages.py [--frames 5000] [--depth-source gt|model] [--pose-source gt|track] [--model DIR]
+
+Frames are rendered on the fly (not counted); ground-truth depth and pose by default, so the
+figures isolate fusion, tracking and meshing from the network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import time
+
+import numpy as np
+
+from colde_core.phantom.simulate import PhantomConfig, build_phantom
+from fusion.config import ReconConfig
+from fusion.reconstruction import Reconstruction
+
+
+def vm_hwm_mib(pid: int) -> float:
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--frames", type=int, default=5000)
+    p.add_argument("--seed", type=int, default=4000)
+    p.add_argument("--depth-source", default="gt")
+    p.add_argument("--pose-source", default="gt")
+    p.add_argument("--model")
+    p.add_argument("--json")
+    args = p.parse_args()
+    cfg = PhantomConfig(seed=args.seed, frames=args.frames)
+    phantom = build_phantom(cfg)
+    model = None
+    if args.model:
+        from colde_core.inference import ModelFolder
+
+        model = ModelFolder(args.model)
+    rc = ReconConfig(depth_source=args.depth_source, pose_source=args.pose_source)
+    marks = [m for m in (100, 1000, 5000) if m <= args.frames]
+    timings, updates, child_peak = [], [], 0.0
+    t_render = 0.0
+    with Reconstruction(phantom.intrinsics, rc, model=model, on_update=lambda u: updates.append((u.version, len(u.triangles), u.timings_ms))) as recon:
+        for i in range(args.frames):
+            t0 = time.perf_counter()
+            frame, _ = phantom.render_frame(i)
+            t_render += time.perf_counter() - t0
+            r = recon.step(frame)
+            timings.append(r.timings_ms)
+            if recon.mesher is not None and recon.mesher._proc is not None and i % 100 == 0:
+                child_peak = max(child_peak, vm_hwm_mib(recon.mesher._proc.pid))
+            if (i + 1) % 500 == 0:
+                print(f"  frame {i + 1}: {recon.volumes[-1].blocks if recon.volumes else 0} blocks, {len(recon.latest.triangles)} triangles in the latest mesh", flush=True)
+        if recon.mesher is not None and recon.mesher._proc is not None:
+            child_peak = max(child_peak, vm_hwm_mib(recon.mesher._proc.pid))
+        blocks = sum(v.blocks for v in recon.volumes)
+    stages = sorted(set().union(*timings))
+    rows = {}
+    for m in marks:
+        window = timings[max(0, m - 50) : m]
+        rows[m] = {s: float(np.median([t.get(s, 0.0) for t in window])) for s in stages}
+        rows[m]["total"] = float(np.median([sum(t.values()) for t in window]))
+    print(f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; depth {args.depth_source}, pose {args.pose_source}; 288 x 224; rendering excluded ({args.frames / t_render:.1f} fps)")
+    print("frame  " + "  ".join(f"{s:>9}" for s in stages + ["total"]) + "   (median ms over the 50 frames before)")
+    for m, row in rows.items():
+        print(f"{m:>5}  " + "  ".join(f"{row[s]:9.2f}" for s in stages + ["total"]))
+    if updates:
+        mesh_ms = [u[2].get("mesh", 0) for u in updates]
+        holes_ms = [u[2].get("holes", 0) for u in updates]
+        print(f"mesher: {len(updates)} updates; first/last mesh extraction {mesh_ms[0]:.0f} / {mesh_ms[-1]:.0f} ms, hole finding {holes_ms[0]:.0f} / {holes_ms[-1]:.0f} ms; last mesh {updates[-1][1]} triangles; {blocks} blocks")
+    parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak memory: frame process {parent:.0f} MiB, mesher process {child_peak:.0f} MiB")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"rows": rows, "updates": [{"version": u[0], "triangles": u[1], **u[2]} for u in updates], "peak_mib": {"frame": parent, "mesher": child_peak}}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""K concurrent phantom streams at 20 fps against a real colde-serve on loopback.
+
+    .venv/bin/python benchmarks/stream_load.py [--k 1 2 4] [--seconds 60] [--model DIR] [--clip SEQ]
+
+For each K a fresh server is started; K clients stream the clip (looped) at 20 fps for the
+given time; printed per K: p50 / p95 / p99 frame latency (receive to answer, processed
+frames), the drop rate, and peak memory of the server with its mesher processes (sampled).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from colde_core.readers import open_sequence
+from server.client import ColdeClient, encode_frames
+from server.session import camera_to_json
+
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tree_rss_mib(pid: int) -> float:
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in open(f"/proc/{p}/status"):
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+            for t in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in open(f"/proc/{p}/task/{t}/children").read().split()]
+        except OSError:
+            continue
+    return total / 1024
+
+
+def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict, model: str | None) -> dict:
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--max-sessions", str(k), "--log-level", "warning"] + (["--model", model] if model else [])
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(240):
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.25)
+        peak = [0.0]
+        stop = threading.Event()
+
+        def sample():
+            while not stop.is_set():
+                peak[0] = max(peak[0], tree_rss_mib(proc.pid))
+                time.sleep(0.5)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        n = int(seconds * fps)
+        clip = [frames[i % len(frames)] for i in range(n)]
+        client = ColdeClient(url)
+        sids = [client.create_session(camera)["session_id"] for _ in range(k)]
+        results: list[list[dict]] = [[] for _ in range(k)]
+
+        async def all_streams():
+            await asyncio.gather(*(client.stream(sid, clip, fps=fps, on_message=(lambda m, j=j: results[j].append(m) if m["type"] == "frame" else None)) for j, sid in enumerate(sids)))
+
+        t0 = time.perf_counter()
+        asyncio.run(all_streams())
+        wall = time.perf_counter() - t0
+        stop.set()
+        sampler.join()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    msgs = [m for r in results for m in r]
+    lat = np.array([m["latency_ms"] for m in msgs if m["status"] in ("tracked", "lost")])
+    dropped = sum(m["status"] == "dropped" for m in msgs)
+    return {
+        "k": k, "frames_sent": n * k, "answered": len(msgs), "wall_s": wall,
+        "p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+        "p95_ms": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
+        "p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "drop_rate": dropped / max(1, len(msgs)),
+        "lost_rate": sum(m["status"] == "lost" for m in msgs) / max(1, len(msgs)),
+        "peak_mib": peak[0],
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--k", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--fps", type=float, default=20.0)
+    p.add_argument("--model", help="model folder (default: the server's, the shipped model)")
+    p.add_argument("--clip", default="data/phantom/test/seed-3000", help="sequence to stream (looped)")
+    p.add_argument("--json")
+    args = p.parse_args()
+    seq = open_sequence(args.clip)
+    frames = list(encode_frames(seq))
+    camera = camera_to_json(seq.intrinsics)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; clip {args.clip} ({seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90), {args.fps:g} fps for {args.seconds:g} s per stream")
+    print("  K   sent  answered   p50 ms   p95 ms   p99 ms   dropped   lost   peak MiB")
+    rows = []
+    for k in args.k:
+        r = run_k(k, args.seconds, args.fps, frames, camera, args.model)
+        rows.append(r)
+        print(f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['p50_ms']:8.1f} {r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% {100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
