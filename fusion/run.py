@@ -59,7 +59,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         "depth_scale": scale,
         "fps": len(results) / elapsed if elapsed > 0 else 0.0,
         "stage_ms": percentile_table(results),
-        "mesh": {"vertices": int(len(update.vertices)), "triangles": int(len(update.triangles)), **update.timings_ms},
+        "mesh": {"vertices": len(update.vertices), "triangles": len(update.triangles), **update.timings_ms},
         "coverage": update.report.coverage,
         "holes": len(update.report.holes),
         "config": dataclasses.asdict(cfg),

@@ -17,6 +17,14 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   $sudo apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $sudo apt-get update -q >/dev/null && $sudo apt-get install -y -q libusb-1.0-0 >/dev/null; }
 fi
 
+# The viewer test drives Debian's Chromium (browser downloads do not work everywhere).
+if [ "$mode" = dev ] && ! command -v chromium >/dev/null 2>&1; then
+  echo "== installing chromium (for the viewer test)"
+  sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
+  $sudo apt-get install -y -q chromium >/dev/null 2>&1 || { $sudo apt-get update -q >/dev/null && $sudo apt-get install -y -q chromium >/dev/null; } \
+    || echo "   (could not install chromium: the viewer test will be skipped)"
+fi
+
 PY="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || { echo "== creating .venv"; "$PY" -m venv .venv; }
 pip=(.venv/bin/python -m pip install -q --disable-pip-version-check)

@@ -10,12 +10,23 @@ import asyncio
 import json
 import logging
 import secrets
+import time
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import (
+    Depends,
+    FastAPI,
+    HTTPException,
+    Query,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+)
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from colde_core.inference import ModelFolder
@@ -27,6 +38,7 @@ from server.settings import Settings
 
 log = logging.getLogger("colde.server")
 API_VERSION = 1
+STATIC = Path(__file__).parent / "static"
 
 
 class CreateSession(BaseModel):
@@ -106,6 +118,28 @@ def create_app(settings: Settings) -> FastAPI:
         s = await asyncio.to_thread(reg.create, camera)
         return {"session_id": s.id, "stream": f"/v1/sessions/{s.id}/stream"}
 
+    @app.get("/v1/sessions")
+    async def list_sessions(_: Auth, reg: Reg):
+        """Extension: every session, most recently active first (the viewer's picker)."""
+        items = sorted(reg.sessions.values(), key=lambda s: s.last_activity, reverse=True)
+        return {"sessions": [{"session_id": s.id, "frames": s.counts["received"], "tracking": s.state, "idle_s": round(time.time() - s.last_activity, 1)} for s in items]}
+
+    @app.get("/v1/sessions/{sid}/frame.jpg")
+    async def latest_frame(sid: str, _: Auth, reg: Reg):
+        """Extension: the newest processed frame, small (memory only, never stored)."""
+        return _image(reg.get(sid), 1, "image/jpeg")
+
+    @app.get("/v1/sessions/{sid}/depth.png")
+    async def latest_depth(sid: str, _: Auth, reg: Reg):
+        """Extension: the newest predicted depth map, colour-coded (near = red, far = blue)."""
+        return _image(reg.get(sid), 2, "image/png")
+
+    @app.get("/", include_in_schema=False)
+    async def viewer():
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
     @app.get("/v1/sessions/{sid}")
     async def session_state(sid: str, _: Auth, reg: Reg):
         return reg.get(sid).describe()
@@ -152,6 +186,13 @@ def create_app(settings: Settings) -> FastAPI:
         await _stream(ws, session)
 
     return app
+
+
+def _image(session: Session, part: int, media: str) -> Response:
+    latest = session.latest_images
+    if latest is None or not latest[part]:
+        raise HTTPException(404, "no frame processed yet")
+    return Response(latest[part], media_type=media, headers={"Cache-Control": "no-store", "X-Frame-Index": str(latest[0])})
 
 
 def _mesh(session: Session, fmt: str) -> Response:

@@ -137,6 +137,9 @@ class Session:
         self._last_snapshot = time.monotonic()
         self._dirty = False
         self._holes_signature = None
+        self._recent: deque[tuple[float, float]] = deque(maxlen=200)  # (time, latency ms) of processed frames
+        self.latest_images: tuple[int, bytes, bytes] | None = None
+        """(frame index, JPEG of the frame, PNG of its depth) of the newest processed frame, in memory only."""
         self._count_lock = threading.Lock()
         self._lock = threading.Lock()  # the Reconstruction is used by the worker and by snapshot/trajectory readers
         self._worker = threading.Thread(target=self._run, name=f"colde-session-{sid}", daemon=True)
@@ -210,10 +213,31 @@ class Session:
         self._dirty = True
         if result.status != REJECTED:
             self.state = result.status
+            self._keep_images(item.index, rgb, result.depth)
         self._answer(item.index, result.status, result.T_world_cam, result.error, item.received, result.timings_ms)
+
+    def _keep_images(self, index: int, rgb: np.ndarray, depth: np.ndarray | None) -> None:
+        """Small previews of the newest frame and its depth for viewers (never written to disk)."""
+        h, w = rgb.shape[:2]
+        scale = min(1.0, 320 / w)
+        size = (max(1, int(w * scale)), max(1, int(h * scale)))
+        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        frame_jpg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+        depth_png = b""
+        if depth is not None:
+            d = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+            ok = d > 0
+            lo, hi = (np.percentile(d[ok], 2), np.percentile(d[ok], 98)) if ok.any() else (0.0, 1.0)
+            norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+            colour = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)
+            colour[~ok] = 0
+            depth_png = cv2.imencode(".png", colour)[1].tobytes()
+        self.latest_images = (index, frame_jpg, depth_png)
 
     def _answer(self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None) -> None:
         latency = 1000 * (time.perf_counter() - received) if received is not None else None
+        if latency is not None and status in ("tracked", "lost"):
+            self._recent.append((time.time(), latency))
         with self._count_lock:
             if status in ("tracked", "lost"):
                 self.counts["processed"] += 1
@@ -247,9 +271,22 @@ class Session:
         self.outbox.other({"type": "holes", **report.to_json()})
 
     # -- queries -----------------------------------------------------------------------------
+    def live(self) -> dict:
+        """Frame rate and latency over the last few seconds of processed frames."""
+        now = time.time()
+        recent = [(t, ms) for t, ms in list(self._recent) if now - t <= 5.0]
+        lat = np.array([ms for _, ms in recent]) if recent else np.zeros(0)
+        span = (recent[-1][0] - recent[0][0]) if len(recent) > 1 else 0.0
+        return {
+            "fps": round((len(recent) - 1) / span, 2) if span > 0 else 0.0,
+            "latency_ms": {"p50": round(float(np.percentile(lat, 50)), 1), "p95": round(float(np.percentile(lat, 95)), 1)} if len(lat) else None,
+            "last_frame": self.latest_images[0] if self.latest_images else None,
+        }
+
     def describe(self) -> dict:
         latest = self.recon.latest
         return {
+            "live": self.live(),
             "session_id": self.id,
             "camera": camera_to_json(self.camera),
             "frames": {k: v for k, v in self.counts.items()},
@@ -257,7 +294,7 @@ class Session:
             "segments": len(self.recon.volumes),
             "coverage": latest.report.coverage,
             "holes": len(latest.report.holes),
-            "mesh": {"vertices": int(len(latest.vertices)), "triangles": int(len(latest.triangles)), "version": latest.version},
+            "mesh": {"vertices": len(latest.vertices), "triangles": len(latest.triangles), "version": latest.version},
             "connected": self.connections,
             "created": self.created,
             "idle_s": round(time.time() - self.last_activity, 1),

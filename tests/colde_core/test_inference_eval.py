@@ -7,10 +7,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from colde_core.eval_cli import main as eval_main  # noqa: E402
-from colde_core.inference import ModelFolder  # noqa: E402
-from colde_core.train.networks import DepthNormalNet, PoseNet  # noqa: E402
-from exporters.onnx_model import export_model  # noqa: E402
+from colde_core.eval_cli import main as eval_main
+from colde_core.inference import ModelFolder
+from colde_core.train.networks import DepthNormalNet, PoseNet
+from exporters.onnx_model import export_model
 
 
 @pytest.fixture(scope="module")

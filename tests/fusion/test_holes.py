@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from fusion.config import HoleConfig
-from fusion.holes import SEEN, UNSEEN, Centreline, HoleFinder, close_wrapped, wrapped_components
+from fusion.holes import (
+    SEEN,
+    UNSEEN,
+    Centreline,
+    HoleFinder,
+    close_wrapped,
+    wrapped_components,
+)
 
 
 def straight_path(n=60, length=120.0):

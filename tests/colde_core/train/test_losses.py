@@ -5,9 +5,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from colde_core import geometry as npgeo  # noqa: E402
-from colde_core.train import losses as L  # noqa: E402
-from colde_core.train.geometry import backproject, pose_from_axis_angle, project, to_grid, warp  # noqa: E402
+from colde_core import geometry as npgeo
+from colde_core.train import losses as L
+from colde_core.train.geometry import (
+    backproject,
+    pose_from_axis_angle,
+    project,
+    to_grid,
+    warp,
+)
 
 H, W = 24, 32
 K = torch.tensor([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])

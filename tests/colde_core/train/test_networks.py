@@ -2,8 +2,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from colde_core.train.config import load_config  # noqa: E402
-from colde_core.train.networks import DepthNormalNet, PoseNet, ResnetEncoder  # noqa: E402
+from colde_core.train.config import load_config
+from colde_core.train.networks import DepthNormalNet, PoseNet, ResnetEncoder
 
 
 def torchvision_resnet18_keys():

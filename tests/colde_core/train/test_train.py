@@ -12,9 +12,9 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from colde_core.train.cli import main as train_main  # noqa: E402
-from colde_core.train.config import load_config  # noqa: E402
-from colde_core.train.trainer import Trainer  # noqa: E402
+from colde_core.train.cli import main as train_main
+from colde_core.train.config import load_config
+from colde_core.train.trainer import Trainer
 
 TINY = ["--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "5", "--set", "checkpoint_every=2"]
 
