@@ -44,6 +44,8 @@ class TrackerConfig:
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 20
     """ICP iterations per level."""
+    pca_normals: bool = True
+    """Keyframe normals by local plane fits (Open3D) rather than image-neighbour cross products."""
     photometric: bool = True
     """keyframe method: coloured ICP (geometry + texture) rather than geometry alone."""
     geometric_weight: float = 0.968

@@ -147,10 +147,15 @@ class Tracker:
             if result.overlap >= self.cfg.keyframe_overlap and moved < self.cfg.keyframe_distance_rel * self.scale:
                 return
         points, valid = self._points(depth, volume)
-        normals = depth_normals(points)
-        ok = valid & (np.abs(normals).sum(-1) > 0)
+        ok = valid
         cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
-        cloud.point.normals = o3c.Tensor(np.ascontiguousarray(normals[ok]))
+        if self.cfg.pca_normals:
+            cloud.estimate_normals(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
+        else:
+            normals = depth_normals(points)
+            ok = valid & (np.abs(normals).sum(-1) > 0)
+            cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
+            cloud.point.normals = o3c.Tensor(np.ascontiguousarray(normals[ok]))
         if self.cfg.photometric:
             cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self._small(rgb)[ok].astype(np.float32) / 255))
             cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
