@@ -1,0 +1,94 @@
+"""The paper's Table 3 on our phantom: the same budget for every variant, scored on the test colons.
+
+    .venv/bin/python benchmarks/ablation.py [--steps 1200] [--height 128 --width 160] [--device cpu|cuda] [--only NAME ...]
+
+Each variant trains with `colde-train` (the full three-stage schedule, `--max-steps` shared the
+same way) on the training split of scripts/phantom_dataset.py into runs/ablation/<name>/,
+resumable, then `colde-eval depth` scores its model on the test split. The table goes to
+docs/ablation.md with this command line. Variants:
+
+  photometric        Eq. 2 (+ edge-aware smoothness, as in monodepth2), no feature, depth or normal terms
+  +feature           + Eq. 3 feature similarity on conv1 features
+  +depth             + Eq. 4 depth consistency
+  full               + Eq. 5-7 normal consistency and depth-normal orthogonality (ColDE)
+  full-specular      full, without the specular mask
+  full-valid         full, without the valid mask
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+OFF_ALL = ["loss.use_feature=false", "loss.use_depth=false", "loss.use_normal=false", "loss.use_orthogonality=false"]
+VARIANTS = {
+    "photometric": OFF_ALL,
+    "+feature": ["loss.use_depth=false", "loss.use_normal=false", "loss.use_orthogonality=false"],
+    "+depth": ["loss.use_normal=false", "loss.use_orthogonality=false"],
+    "full": [],
+    "full-specular": ["loss.specular_mask=false"],
+    "full-valid": ["loss.valid_mask=false"],
+}
+METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--data", default="data/phantom")
+    p.add_argument("--runs", default="runs/ablation")
+    p.add_argument("--only", nargs="*")
+    p.add_argument("--every", type=int, default=2, help="evaluate every k-th test frame")
+    args = p.parse_args()
+    subprocess.run([sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test"], check=True)
+    train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
+    test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
+    results = {}
+    for name, sets in VARIANTS.items():
+        if args.only and name not in args.only:
+            continue
+        run = Path(args.runs) / name
+        if not (run / "model" / "depth_normal.onnx").is_file():
+            cmd = [str(BIN / "colde-train"), "--data", *train, "--out", str(run), "--height", str(args.height), "--width", str(args.width),
+                   "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--seed", "0", "--device", args.device,
+                   "--set", "frame_gap=3", "--set", "checkpoint_every=100"]
+            for s in sets:
+                cmd += ["--set", s]
+            if (run / "checkpoints" / "last.pt").is_file():
+                cmd.append("--resume")
+            print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+            subprocess.run(cmd, check=True)
+        out = run / "eval.json"
+        subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(run / "model"), *test, "--every", str(args.every), "--json", str(out)], check=True)
+        results[name] = json.loads(out.read_text())["overall"]
+    lines = [
+        "# Ablation on the phantom (the paper's Table 3)",
+        "",
+        "```",
+        "$ " + " ".join(shlex.quote(a) for a in [".venv/bin/python", "benchmarks/ablation.py", *sys.argv[1:]]),
+        "```",
+        "",
+        f"Every variant: the three-stage schedule capped at {args.steps} steps in all, batch {args.batch_size}, input {args.height} x {args.width},",
+        "the 8 training colons, seed 0; scored on the 3 test colons (every "
+        f"{args.every}nd frame) with per-frame median scaling, depth capped at 100 mm.",
+        "",
+        "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | d < 1.25 | d < 1.25^2 | d < 1.25^3 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in results.items():
+        lines.append(f"| {name} | " + " | ".join(f"{m[k]:.4f}" if k in m else "-" for k in METRICS) + " |")
+    Path("docs/ablation.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
