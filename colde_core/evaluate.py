@@ -12,19 +12,31 @@ from colde_core.metrics import METRICS, depth_metrics, mean_metrics
 from colde_core.readers import DatasetError, open_sequence
 
 
+def normal_errors_deg(pred: np.ndarray, gt: np.ndarray, depth_mm: np.ndarray, max_depth: float) -> np.ndarray:
+    """Angles (degrees) between predicted and true unit normals where the truth is known.
+
+    Sign-agnostic (0-90 degrees): the self-supervised normal losses (Eq. 5-7, with |N . V|)
+    fix a normal's line, not which way along it it points."""
+    ok = (depth_mm > 0) & (depth_mm <= max_depth) & (np.linalg.norm(gt, axis=-1) > 0.5)
+    cos = np.clip(np.abs(np.sum(pred[ok] * gt[ok], axis=-1)), 0.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
 def evaluate_depth(model: ModelFolder, paths: list[str], max_depth: float = 100.0, every: int = 1, progress: bool = True) -> dict:
     """Per-sequence and overall metrics (per-frame median scaling) and inference speed."""
-    per_sequence, all_rows, times = {}, [], []
+    per_sequence, all_rows, times, all_angles = {}, [], [], []
     for path in paths:
         seq = open_sequence(path)
         if not seq.has_depth:
             raise DatasetError(f"{path}: has no ground-truth depth to evaluate against")
-        rows = []
+        rows, angles = [], []
         for i in tqdm(range(0, len(seq), every), desc=f"eval {seq.name}", unit="frame", disable=not progress):
             frame = seq[i]
             t0 = time.perf_counter()
-            pred, _ = model.predict(frame.rgb)
+            pred, normals = model.predict(frame.rgb)
             times.append(time.perf_counter() - t0)
+            if frame.normals is not None:
+                angles.append(normal_errors_deg(normals, frame.normals, frame.depth_mm, max_depth))
             try:
                 rows.append(depth_metrics(pred, frame.depth_mm, max_depth=max_depth))
             except ValueError:
@@ -32,6 +44,10 @@ def evaluate_depth(model: ModelFolder, paths: list[str], max_depth: float = 100.
         if not rows:
             raise DatasetError(f"{path}: no frame has ground-truth depth within {max_depth} mm")
         per_sequence[seq.name] = {**mean_metrics(rows), "frames": len(rows)}
+        if angles:
+            a = np.concatenate(angles)
+            per_sequence[seq.name]["normal_median_deg"] = float(np.median(a))
+            all_angles.append(a)
         all_rows.extend(rows)
     ms = 1000 * np.array(times[1:] if len(times) > 1 else times)
     return {
@@ -41,16 +57,17 @@ def evaluate_depth(model: ModelFolder, paths: list[str], max_depth: float = 100.
         "max_depth": max_depth,
         "median_scaling": "per frame",
         "sequences": per_sequence,
-        "overall": {**mean_metrics(all_rows), "frames": len(all_rows)},
+        "overall": {**mean_metrics(all_rows), "frames": len(all_rows), **({"normal_median_deg": float(np.median(np.concatenate(all_angles)))} if all_angles else {})},
         "speed_ms": {"mean": float(ms.mean()), "p50": float(np.median(ms)), "p95": float(np.percentile(ms, 95))},
     }
 
 
 def format_table(result: dict) -> str:
-    head = f"{'sequence':<24}" + "".join(f"{m:>10}" for m in METRICS) + f"{'frames':>8}"
+    head = f"{'sequence':<24}" + "".join(f"{m:>10}" for m in METRICS) + f"{'normal°':>9}{'frames':>8}"
     lines = [head, "-" * len(head)]
     for name, row in [*result["sequences"].items(), ("overall", result["overall"])]:
-        lines.append(f"{name:<24}" + "".join(f"{row[m]:>10.4f}" for m in METRICS) + f"{row['frames']:>8d}")
+        normal = f"{row['normal_median_deg']:>9.2f}" if "normal_median_deg" in row else f"{'-':>9}"
+        lines.append(f"{name:<24}" + "".join(f"{row[m]:>10.4f}" for m in METRICS) + normal + f"{row['frames']:>8d}")
     s = result["speed_ms"]
     lines.append(f"depth+normal net via ONNX Runtime ({', '.join(result['providers'])}), input {result['input'][0]} x {result['input'][1]}, "
                  f"resize included: mean {s['mean']:.1f} ms, p50 {s['p50']:.1f} ms, p95 {s['p95']:.1f} ms per frame")

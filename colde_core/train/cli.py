@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-weights", help="local torchvision resnet18 state dict (e.g. ImageNet) for both encoders")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key, e.g. loss.specular_mask=false (JSON values)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
+    p.add_argument("--export-only", action="store_true", help="export OUT/checkpoints/last.pt as it is (no training), e.g. to look at a run midway")
+    p.add_argument("--export-to", help="model folder to write (default OUT/model)")
     return p
 
 
@@ -54,16 +56,20 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, _overrides(args))
         if cfg.model.encoder_weights and not os.path.isfile(cfg.model.encoder_weights):
             raise ValueError(f"--encoder-weights {cfg.model.encoder_weights}: no such file")
-        trainer = Trainer(cfg, args.data, args.out, command=command, resume=args.resume)
+        trainer = Trainer(cfg, args.data, args.out, command=command, resume=args.resume or args.export_only)
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"colde-train: error: {e}", file=sys.stderr)
         return 2
     if trainer.rank == 0:
         print(f"{len(trainer.dataset)} training samples; steps per stage {trainer.stage_steps}; device {trainer.device}; world size {trainer.world}")
-    if not trainer.run():
+    if args.export_only:
+        if not trainer.ckpt_path.is_file():
+            print(f"colde-train: error: --export-only: no checkpoint at {trainer.ckpt_path}", file=sys.stderr)
+            return 2
+    elif not trainer.run():
         return 130
     if trainer.rank == 0:
-        model = export_model(trainer.depth_net, trainer.pose_net, trainer.out / "model", cfg.height, cfg.width, trainer.metadata())
+        model = export_model(trainer.depth_net, trainer.pose_net, args.export_to or trainer.out / "model", cfg.height, cfg.width, trainer.metadata())
         print(f"model folder: {model}")
     return 0
 

@@ -197,7 +197,9 @@ class Trainer:
             self._optimizer_state = state["optimizer"]
 
     def metadata(self) -> dict:
+        cam = self.dataset.sequences[0].intrinsics
         return {
+            "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None},
             "training_data": [str(p) for p in self.data],
             "frames": len(self.dataset),
             "losses": {k: v for k, v in config_to_json(self.cfg)["loss"].items()},
