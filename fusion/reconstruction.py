@@ -47,6 +47,19 @@ class FrameResult:
     """The depth used (camera size), for viewers."""
 
 
+@dataclass
+class Prepared:
+    """A frame after ``Reconstruction.prepare``: ready for ``fuse``, or rejected (``error``)."""
+
+    frame: Frame
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    T_cur_prev: np.ndarray | None
+    """PoseNet's motion from the previous usable frame (None without PoseNet)."""
+    error: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
 class StageTimer:
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}
@@ -137,7 +150,8 @@ class Reconstruction:
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # last frame's rgb, last good T_world_cam
+        self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet (prepare side)
+        self._last_good: np.ndarray | None = None  # the last tracked T_world_cam (fuse side)
         self._lost_run = 0
         self._segment_frames = 0
         self._last_update = 0.0
@@ -146,6 +160,12 @@ class Reconstruction:
 
     # -- the per-frame step -------------------------------------------------------------------
     def step(self, frame: Frame) -> FrameResult:
+        """One frame: ``fuse(prepare(frame))``."""
+        return self.fuse(self.prepare(frame))
+
+    def prepare(self, frame: Frame) -> Prepared:
+        """The per-frame work that needs no map: undistort, depth (and normals), PoseNet's
+        relative motion. It may run for frame i + 1 while ``fuse`` runs for frame i."""
         timer = StageTimer()
         try:
             with timer("undistort"):
@@ -153,24 +173,37 @@ class Reconstruction:
             with timer("depth"):
                 depth = self._depth(frame, rgb)
             with timer("pose"):
-                guess = self._guess(frame, rgb)
-            with timer("track"):
-                track = self._track(depth, rgb, guess)
-            if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
-                with timer("integrate"):
-                    depth = self.window(depth, track.T_world_cam)
-                    self._integrate(frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
-                    self.tracker.accept(depth, rgb, track.T_world_cam, track, self.volumes[-1])
+                T_cur_prev = self._relative_motion(frame, rgb)
         except FrameError as e:
+            return Prepared(frame, None, None, None, str(e), timer.ms)
+        self._last_rgb = rgb
+        return Prepared(frame, rgb, depth, T_cur_prev, "", timer.ms)
+
+    def fuse(self, p: Prepared) -> FrameResult:
+        """Track the prepared frame against the map and integrate it (frames in order)."""
+        timer = StageTimer()
+        timer.ms.update(p.timings_ms)
+        if p.error:
             self.counts[REJECTED] += 1
-            return FrameResult(frame.index, REJECTED, None, str(e), timer.ms, max(0, len(self.volumes) - 1))
-        # a lost frame's pose is a guess: the next guess starts again from the last good pose
-        self._prev = (rgb, track.T_world_cam if track.state == TRACKED or self._prev is None else self._prev[1])
+            return FrameResult(p.frame.index, REJECTED, None, p.error, timer.ms, max(0, len(self.volumes) - 1))
+        depth, rgb = p.depth, p.rgb
+        if self.scale is None:
+            self.scale = float(np.median(depth[depth > 0]))
+        guess = self._guess(p)
+        with timer("track"):
+            track = self._track(depth, rgb, guess)
+        if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
+            with timer("integrate"):
+                depth = self.window(depth, track.T_world_cam)
+                self._integrate(p.frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
+                self.tracker.accept(depth, rgb, track.T_world_cam, track, self.volumes[-1])
+        if track.state == TRACKED or self._last_good is None:
+            self._last_good = track.T_world_cam  # a lost frame's pose is a guess: not a base for the next one
         self.counts[track.state] += 1
         with timer("handover"):
             self._maybe_update()
         pose = track.T_world_cam if track.state == TRACKED else None
-        return FrameResult(frame.index, track.state, pose, track.reason, timer.ms, len(self.volumes) - 1, track, depth)
+        return FrameResult(p.frame.index, track.state, pose, track.reason, timer.ms, len(self.volumes) - 1, track, depth)
 
     # -- stages --------------------------------------------------------------------------------
     def _depth(self, frame: Frame, rgb: np.ndarray) -> np.ndarray:
@@ -186,24 +219,28 @@ class Reconstruction:
             raise FrameError("depth has NaN or infinite values")
         if not (depth > 0).any():
             raise FrameError("depth is empty (no positive value)")
-        if self.scale is None:
-            self.scale = float(np.median(depth[depth > 0]))
         return depth
 
-    def _guess(self, frame: Frame, rgb: np.ndarray) -> np.ndarray:
+    def _relative_motion(self, frame: Frame, rgb: np.ndarray) -> np.ndarray | None:
+        """PoseNet's T_cur_prev against the previous usable frame (None: no PoseNet or no previous)."""
         if self.cfg.pose_source == "gt":
             if frame.T_world_cam is None:
                 raise FrameError("pose_source gt, but the frame has no ground-truth pose")
-            return np.asarray(frame.T_world_cam, np.float64)
-        if self._prev is None:
+            return None
+        if self._last_rgb is None or self.model is None or self.model.pose_session is None:
+            return None
+        return self.model.predict_pose(self._last_rgb, rgb)
+
+    def _guess(self, p: Prepared) -> np.ndarray:
+        if self.cfg.pose_source == "gt":
+            return np.asarray(p.frame.T_world_cam, np.float64)
+        if self._last_good is None:
             return np.eye(4)
-        prev_rgb, T_world_prev = self._prev
-        if prev_rgb is not None and self.model is not None and self.model.pose_session is not None:
-            T_cur_prev = self.model.predict_pose(prev_rgb, rgb)
-            return T_world_prev @ invert_pose(T_cur_prev)
+        if p.T_cur_prev is not None:
+            return self._last_good @ invert_pose(p.T_cur_prev)
         # No PoseNet: guess no motion. A constant-velocity guess fed the tracker's slide along
         # the lumen back into itself on the phantom (docs/reconstruction.md).
-        return T_world_prev
+        return self._last_good
 
     def _track(self, depth: np.ndarray, rgb: np.ndarray, guess: np.ndarray) -> TrackResult:
         if not self.volumes:
@@ -304,7 +341,7 @@ class Reconstruction:
         self.mesher.full_state = self._full_handover
         self._segment_frames = 3
         if self.poses:
-            self._prev = (None, self.poses[-1])
+            self._last_good = self.poses[-1]
         self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:

@@ -12,6 +12,7 @@ import asyncio
 import json
 import logging
 import os
+import queue
 import secrets
 import shutil
 import threading
@@ -142,8 +143,14 @@ class Session:
         """(frame index, JPEG of the frame, PNG of its depth) of the newest processed frame, in memory only."""
         self._count_lock = threading.Lock()
         self._lock = threading.Lock()  # the Reconstruction is used by the worker and by snapshot/trajectory readers
-        self._worker = threading.Thread(target=self._run, name=f"colde-session-{sid}", daemon=True)
+        # Two workers, so frame i + 1's decode and networks overlap frame i's tracking and
+        # fusion; the one-slot hand-off keeps the order and the backpressure.
+        self._fuse_queue: queue.Queue = queue.Queue(maxsize=1)
+        self._in_flight = 0
+        self._worker = threading.Thread(target=self._run, name=f"colde-prepare-{sid}", daemon=True)
+        self._fuser = threading.Thread(target=self._run_fuse, name=f"colde-fuse-{sid}", daemon=True)
         self._worker.start()
+        self._fuser.start()
 
     # -- event-loop side ---------------------------------------------------------------------
     def submit(self, data: bytes) -> None:
@@ -167,7 +174,7 @@ class Session:
         """Block until every queued frame is processed; then a final, up-to-date mesh and report."""
         deadline = time.monotonic() + timeout
         with self._cond:
-            while (self._queue or self._busy) and time.monotonic() < deadline:
+            while (self._queue or self._busy or self._in_flight) and time.monotonic() < deadline:
                 self._cond.wait(0.1)
         with self._lock:
             update = self.recon.finish()
@@ -177,6 +184,7 @@ class Session:
 
     # -- worker thread -----------------------------------------------------------------------
     def _run(self) -> None:
+        """First worker: decode and ``Reconstruction.prepare`` (networks), in arrival order."""
         while True:
             with self._cond:
                 if not self._queue and not self._closed:
@@ -186,26 +194,53 @@ class Session:
                 item = self._queue.popleft() if self._queue else None
                 self._busy = item is not None
             if item is not None:
-                self._process(item)
+                prepared = self._prepare(item)
+                if prepared is not None:
+                    with self._cond:
+                        self._in_flight += 1
+                    self._fuse_queue.put((item, prepared))
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
-            self._maybe_snapshot()
+            else:
+                self._maybe_snapshot()
 
-    def _process(self, item: Item) -> None:
-        rgb = None
-        error = ""
+    def _prepare(self, item: Item):
+        t0 = time.perf_counter()
         bgr = cv2.imdecode(np.frombuffer(item.data, np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
-            error = "undecodable image: send one JPEG or PNG per binary message"
-        else:
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        if rgb is None:
-            self._answer(item.index, REJECTED, error=error, received=item.received)
-            return
+            self._answer(item.index, REJECTED, error="undecodable image: send one JPEG or PNG per binary message", received=item.received)
+            return None
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        decode_ms = 1000 * (time.perf_counter() - t0)
+        try:
+            prepared = self.recon.prepare(Frame(item.index, rgb))
+        except Exception as e:  # a bug must not end the session: report it for this frame
+            log.exception("session %s frame %d failed", self.id, item.index)
+            self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
+            return None
+        prepared.timings_ms["decode"] = decode_ms
+        return prepared
+
+    def _run_fuse(self) -> None:
+        """Second worker: ``Reconstruction.fuse`` (tracking, integration) and the answer, in order."""
+        while True:
+            job = self._fuse_queue.get()
+            if job is None:
+                return
+            item, prepared = job
+            try:
+                self._fuse(item, prepared)
+            finally:
+                with self._cond:
+                    self._in_flight -= 1
+                    self._cond.notify_all()
+            self._maybe_snapshot()
+
+    def _fuse(self, item: Item, prepared) -> None:
         try:
             with self._lock:
-                result = self.recon.step(Frame(item.index, rgb))
+                result = self.recon.fuse(prepared)
         except Exception as e:  # a bug must not end the session: report it for this frame
             log.exception("session %s frame %d failed", self.id, item.index)
             self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
@@ -213,7 +248,7 @@ class Session:
         self._dirty = True
         if result.status != REJECTED:
             self.state = result.status
-            self._keep_images(item.index, rgb, result.depth)
+            self._keep_images(item.index, prepared.rgb, result.depth)
         self._answer(item.index, result.status, result.T_world_cam, result.error, item.received, result.timings_ms)
 
     def _keep_images(self, index: int, rgb: np.ndarray, depth: np.ndarray | None) -> None:
@@ -345,6 +380,8 @@ class Session:
             self._closed = True
             self._cond.notify_all()
         self._worker.join(timeout=10)
+        self._fuse_queue.put(None)
+        self._fuser.join(timeout=30)
         self.recon.close()
         if remove and self.data_dir is not None:
             shutil.rmtree(self.data_dir / "sessions" / self.id, ignore_errors=True)
