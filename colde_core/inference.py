@@ -7,10 +7,15 @@ back, so callers work at their camera's resolution.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+
+PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "OpenVINOExecutionProvider", "CPUExecutionProvider")
+"""Chosen automatically in this order from what ONNX Runtime offers here; override with ``providers``."""
 
 
 def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> None:
@@ -33,7 +38,8 @@ class ModelFolder:
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = threads
-        self.providers = providers or [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in ort.get_available_providers()]
+        self.providers = providers or [p for p in PREFERRED_PROVIDERS if p in ort.get_available_providers()]
+        self.precision = self.meta.get("precision", "fp32")
         self.depth_session = ort.InferenceSession(str(self.path / "depth_normal.onnx"), options, providers=self.providers)
         shape = self.depth_session.get_inputs()[0].shape
         size = self.meta.get("input", {})
@@ -47,16 +53,25 @@ class ModelFolder:
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
         return (rgb.astype(np.float32) / np.float32(255.0)).transpose(2, 0, 1)[None]
 
-    def predict(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 RGB -> depth (H, W) float32 (relative units) and normals (H, W, 3)."""
+    def predict(self, rgb: np.ndarray, timings: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 RGB -> depth (H, W) float32 (relative units) and normals (H, W, 3).
+
+        ``timings``, when given, receives milliseconds for "resize" (both ways) and "net"."""
         _check_rgb(rgb)
-        depth, normal = self.depth_session.run(["depth", "normal"], {"image": self._tensor(rgb)})
+        t0 = time.perf_counter()
+        x = self._tensor(rgb)
+        t1 = time.perf_counter()
+        depth, normal = self.depth_session.run(["depth", "normal"], {"image": x})
+        t2 = time.perf_counter()
         h, w = rgb.shape[:2]
         depth, normal = depth[0, 0], normal[0].transpose(1, 2, 0)
         if (h, w) != (self.height, self.width):
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
             normal = cv2.resize(normal, (w, h), interpolation=cv2.INTER_LINEAR)
             normal /= np.maximum(np.linalg.norm(normal, axis=2, keepdims=True), 1e-6)
+        if timings is not None:
+            timings["resize"] = timings.get("resize", 0.0) + 1000 * (t1 - t0 + time.perf_counter() - t2)
+            timings["net"] = timings.get("net", 0.0) + 1000 * (t2 - t1)
         return depth.astype(np.float32), normal.astype(np.float32)
 
     def predict_pose(self, rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ at a time, so the hand-over stays small and the newest state always wins.
 from __future__ import annotations
 
 import multiprocessing as mp
+import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -109,6 +110,7 @@ class Mesher:
         self._idle = threading.Event()
         self._idle.set()
         self._closed = False
+        self._failed = False
         self.full_state = None
         """Set by the owner: a callable giving a Handover with every block (used after a child failure)."""
         if background:
@@ -119,6 +121,11 @@ class Mesher:
             child.close()
             self._reader = threading.Thread(target=self._read, daemon=True, name="colde-mesher-reader")
             self._reader.start()
+            # Pickling and writing a hand-over (several MB) takes tens of milliseconds: a sender
+            # thread does it, so the frame path only queues it.
+            self._outgoing: queue.Queue = queue.Queue()
+            self._sender = threading.Thread(target=self._send_loop, daemon=True, name="colde-mesher-sender")
+            self._sender.start()
             self._state = None
         else:
             self._proc = None
@@ -131,16 +138,27 @@ class Mesher:
     def submit(self, handover: Handover) -> None:
         """Send an update; the caller checks ``busy`` first (one in flight)."""
         self._idle.clear()
-        if self._proc is not None:
+        if self._proc is not None and not self._failed:
+            self._outgoing.put(handover)
+            return
+        if self._state is None:  # the child died: mesh inline from now on, starting from every block
+            self._state = MeshState(self.cfg, self.scale)
+            self._proc = None
+            handover = self._resend(handover)
+        self._deliver(self._state.update(handover))
+
+    def _send_loop(self) -> None:
+        while True:
+            handover = self._outgoing.get()
+            if handover is None:
+                return
             try:
                 self._conn.send(handover)
-                return
-            except (OSError, BrokenPipeError) as e:  # the child died: carry on inline, say so once
+            except (OSError, BrokenPipeError) as e:  # the child died: the next submit meshes inline
                 self.error = f"mesher process failed ({e}); meshing inline from now on"
-                self._proc = None
-                self._state = MeshState(self.cfg, self.scale)
-                handover = self._resend(handover)
-        self._deliver(self._state.update(handover))
+                self._failed = True
+                self._idle.set()
+                return
 
     def _resend(self, handover: Handover) -> Handover:
         """After losing the child, the new inline state needs every block, not just the latest."""
@@ -173,6 +191,9 @@ class Mesher:
             return
         self._closed = True
         if self._proc is not None:
+            if not self._failed:
+                self._outgoing.put(None)
+                self._sender.join(timeout=30)
             try:
                 self._conn.send(None)
             except (OSError, BrokenPipeError):

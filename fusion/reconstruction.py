@@ -171,7 +171,7 @@ class Reconstruction:
             with timer("undistort"):
                 rgb = self.camera.prepare(frame.rgb)
             with timer("depth"):
-                depth = self._depth(frame, rgb)
+                depth = self._depth(frame, rgb, timer.ms)
             with timer("pose"):
                 T_cur_prev = self._relative_motion(frame, rgb)
         except FrameError as e:
@@ -206,7 +206,7 @@ class Reconstruction:
         return FrameResult(p.frame.index, track.state, pose, track.reason, timer.ms, len(self.volumes) - 1, track, depth)
 
     # -- stages --------------------------------------------------------------------------------
-    def _depth(self, frame: Frame, rgb: np.ndarray) -> np.ndarray:
+    def _depth(self, frame: Frame, rgb: np.ndarray, timings: dict[str, float] | None = None) -> np.ndarray:
         if self.cfg.depth_source == "gt":
             if frame.depth_mm is None:
                 raise FrameError("depth_source gt, but the frame has no ground-truth depth")
@@ -214,7 +214,7 @@ class Reconstruction:
             if self.camera.raw.distortion is not None:
                 depth = cv2.remap(depth, self.camera._maps[0], self.camera._maps[1], cv2.INTER_NEAREST)
         else:
-            depth, _ = self.model.predict(rgb)
+            depth, _ = self.model.predict(rgb, timings)
         if not np.isfinite(depth).all():
             raise FrameError("depth has NaN or infinite values")
         if not (depth > 0).any():

@@ -141,3 +141,21 @@ def test_state_round_trip_continues_the_same_map(phantom_seq):
         assert len(restored.triangles) == pytest.approx(len(mesh_a.triangles), rel=0.01)
         assert b.frames == list(range(20)) and b.counts["tracked"] == 20
         assert b.step(seq[20]).status == "tracked"
+
+
+def test_a_dead_mesher_process_falls_back_to_inline_meshing(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = gt_config()
+    cfg.holes.interval_s = 0.0
+    with Reconstruction(seq.intrinsics, cfg, background=True) as recon:
+        for i in range(10):
+            recon.step(seq[i])
+        recon.mesher.wait(60)
+        recon.mesher._proc.kill()
+        recon.mesher._proc.join(10)
+        for i in range(10, len(seq)):
+            assert recon.step(seq[i]).status == "tracked"
+        update = recon.finish()
+    assert "meshing inline" in (recon.mesher.error or "") or recon.mesher._state is not None
+    assert len(update.triangles) > 1000

@@ -1,0 +1,228 @@
+"""The real-time benchmark: a phantom clip through the real per-frame pipeline, as the server
+runs it (JPEG decode, two workers: prepare = undistort + depth/normal net + PoseNet, fuse =
+tracking + integration; answer JSON encoded; mesh and holes in the mesher process).
+
+    .venv/bin/python benchmarks/bench.py [--model models/colde-phantom] [--clip data/phantom/test/seed-3000]
+        [--fp32-model DIR] [--provider CPUExecutionProvider] [--threads N] [--json FILE]
+
+Prints, for both "as fast as possible" and "paced at 20 fps" (queue of 2, the oldest waiting
+frame dropped as in the server): per-stage milliseconds (median, p95), frames per second,
+p50 / p95 / p99 latency (arrival to answer), drops, peak memory; then the depth+normal network
+alone in ONNX Runtime against PyTorch eager (same architecture and input, torch's threads = the
+machine's cores), and the accuracy gate of the model's precision when the fp32 model is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import queue
+import resource
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colde_core.inference import ModelFolder
+from colde_core.readers import open_sequence
+from colde_core.types import Frame
+from fusion.config import ReconConfig
+from fusion.reconstruction import Reconstruction
+
+
+def cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run(model, seq, jpegs, paced_fps: float | None) -> dict:
+    """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on two workers."""
+    n = len(jpegs)
+    arrivals = np.zeros(n)
+    answers = np.full(n, np.nan)
+    status = [""] * n
+    stages: list[dict] = [None] * n
+    waiting: deque[int] = deque()
+    cond = threading.Condition()
+    handoff: queue.Queue = queue.Queue(maxsize=1)
+    updates = []
+    recon = Reconstruction(seq.intrinsics, ReconConfig(), model=model, on_update=lambda u: updates.append(u.timings_ms))
+    done_feeding = threading.Event()
+
+    def prepare_worker():
+        while True:
+            with cond:
+                while not waiting and not done_feeding.is_set():
+                    cond.wait(0.05)
+                if not waiting and done_feeding.is_set():
+                    handoff.put(None)
+                    return
+                i = waiting.popleft()
+            t0 = time.perf_counter()
+            rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpegs[i], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            decode = 1000 * (time.perf_counter() - t0)
+            p = recon.prepare(Frame(i, rgb))
+            p.timings_ms["decode"] = decode
+            handoff.put((i, p))
+
+    def fuse_worker():
+        while True:
+            job = handoff.get()
+            if job is None:
+                return
+            i, p = job
+            r = recon.fuse(p)
+            t0 = time.perf_counter()
+            json.dumps({"type": "frame", "index": i, "status": r.status, "T_world_cam": None if r.T_world_cam is None else r.T_world_cam.reshape(-1).tolist(), "coverage": recon.latest.report.coverage})
+            r.timings_ms["encode"] = 1000 * (time.perf_counter() - t0)
+            answers[i] = time.perf_counter()
+            status[i] = r.status
+            stages[i] = r.timings_ms
+
+    workers = [threading.Thread(target=prepare_worker), threading.Thread(target=fuse_worker)]
+    for w in workers:
+        w.start()
+    t_start = time.perf_counter()
+    for i in range(n):
+        if paced_fps:
+            delay = t_start + i / paced_fps - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        with cond:
+            if paced_fps is None:
+                while len(waiting) >= 2:  # as fast as possible: never drop, keep two waiting
+                    cond.wait(0.001)
+            elif len(waiting) >= 2:
+                j = waiting.popleft()
+                status[j] = "dropped"
+                answers[j] = time.perf_counter()
+            arrivals[i] = time.perf_counter()
+            waiting.append(i)
+            cond.notify_all()
+    done_feeding.set()
+    for w in workers:
+        w.join()
+    wall = time.perf_counter() - t_start
+    recon.finish()
+    recon.close()
+    processed = [i for i in range(n) if status[i] in ("tracked", "lost")]
+    lat = 1000 * (answers[processed] - arrivals[processed])
+    names = ["decode", "undistort", "resize", "net", "pose", "track", "integrate", "handover", "encode"]
+    table = {}
+    for name in names:
+        v = np.array([stages[i].get(name, 0.0) for i in processed])
+        table[name] = {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+    mesh = np.array([u.get("mesh", 0.0) + u.get("holes", 0.0) for u in updates]) if updates else np.zeros(1)
+    table["mesh+holes (mesher process, per update)"] = {"p50": float(np.median(mesh)), "p95": float(np.percentile(mesh, 95))}
+    return {
+        "fps": len(processed) / wall, "frames": n, "processed": len(processed), "dropped": status.count("dropped"), "lost": status.count("lost"),
+        "latency_ms": {k: float(np.percentile(lat, q)) for k, q in (("p50", 50), ("p95", 95), ("p99", 99))},
+        "stages_ms": table, "mesher_updates": len(updates),
+    }
+
+
+def time_ort(model: ModelFolder, rgb: np.ndarray, runs: int = 40) -> float:
+    x = model._tensor(rgb)
+    for _ in range(5):
+        model.depth_session.run(["depth", "normal"], {"image": x})
+    t = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        model.depth_session.run(["depth", "normal"], {"image": x})
+        t.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(t))
+
+
+def time_torch(height: int, width: int, rgb: np.ndarray, runs: int = 40) -> float | None:
+    try:
+        import torch
+
+        from colde_core.train.networks import DepthNormalNet
+    except ImportError:
+        return None
+    torch.set_num_threads(os.cpu_count() or 1)
+    net = DepthNormalNet().eval()
+    x = torch.from_numpy(cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None].float() / 255
+    with torch.inference_mode():
+        for _ in range(5):
+            net(x, with_normals=True)
+        t = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            net(x, with_normals=True)
+            t.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(t))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--model", default="models/colde-phantom")
+    p.add_argument("--clip", default="data/phantom/test/seed-3000")
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--fp32-model", help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate")
+    p.add_argument("--provider", action="append")
+    p.add_argument("--threads", type=int)
+    p.add_argument("--json")
+    args = p.parse_args()
+    seq = open_sequence(args.clip)
+    jpegs = [cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in range(min(args.frames, len(seq)))]
+    model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.precision}, input {model.height} x {model.width}); providers {model.providers}")
+    print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
+    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.precision, "providers": model.providers}
+    for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
+        r = run(model, seq, jpegs, fps)
+        out[label] = r
+        lat = r["latency_ms"]
+        print(f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} / p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, lost {r['lost']}")
+        print("   stage                                   p50 ms    p95 ms")
+        for name, v in r["stages_ms"].items():
+            print(f"   {name:<38}{v['p50']:8.2f}  {v['p95']:8.2f}")
+    rgb = seq[0].rgb
+    ort_ms = time_ort(model, rgb)
+    torch_ms = time_torch(model.height, model.width, rgb)
+    print(f"\n== depth+normal network alone, input {model.height} x {model.width}, batch 1")
+    print(f"   ONNX Runtime {model.precision} ({model.providers[0]}): {ort_ms:.1f} ms")
+    out["net_ms"] = {"ort": ort_ms}
+    if args.fp32_model:
+        fp32 = ModelFolder(args.fp32_model, providers=args.provider, threads=args.threads)
+        out["net_ms"]["ort_fp32"] = time_ort(fp32, rgb)
+        print(f"   ONNX Runtime fp32 ({fp32.providers[0]}): {out['net_ms']['ort_fp32']:.1f} ms")
+    if torch_ms is not None:
+        out["net_ms"]["torch_eager"] = torch_ms
+        print(f"   PyTorch eager fp32 ({os.cpu_count()} threads): {torch_ms:.1f} ms  ->  ONNX Runtime {model.precision} is {torch_ms / ort_ms:.1f}x faster")
+    else:
+        print("   PyTorch eager: torch is not installed (the [train] extra)")
+    if args.fp32_model:
+        from colde_core.evaluate import evaluate_depth
+
+        test = [str(p) for p in sorted(Path(args.clip).parent.glob("seed-*"))]
+        a = evaluate_depth(ModelFolder(args.fp32_model), test, every=4, progress=False)["overall"]
+        b = evaluate_depth(model, test, every=4, progress=False)["overall"]
+        d_abs = b["abs_rel"] - a["abs_rel"]
+        d_n = b.get("normal_median_deg", 0) - a.get("normal_median_deg", 0)
+        ok = abs(d_abs) <= 0.005 and abs(d_n) <= 1.0
+        out["gate"] = {"fp32": a, "model": b, "pass": ok}
+        print(f"\n== accuracy gate on {len(test)} test colons (every 4th frame): Abs Rel {a['abs_rel']:.4f} fp32 vs {b['abs_rel']:.4f} {model.precision} "
+              f"(diff {d_abs:+.4f}, allowed 0.005); normals median {a.get('normal_median_deg', float('nan')):.2f} vs {b.get('normal_median_deg', float('nan')):.2f} deg "
+              f"(diff {d_n:+.2f}, allowed 1): {'PASS' if ok else 'FAIL'}")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\npeak memory of the frame process: {peak:.0f} MiB")
+    out["peak_mib"] = peak
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
