@@ -1,0 +1,73 @@
+"""Turn the default model's training run into the shipped model folder, with its measurements.
+
+    .venv/bin/python scripts/ship_model.py [--run runs/colde-phantom] [--dest models/colde-phantom]
+
+1. the run's fp32 model folder (``colde-train`` wrote it at the end of the run);
+2. an int8 QDQ copy calibrated on training frames (``exporters/quantize.py``);
+3. both scored on the phantom test colons with ``colde-eval depth`` (every frame);
+4. the accuracy gate: int8 ships only if its Abs Rel is within 0.005 of fp32 and its normals'
+   median angle within 1 degree; otherwise fp32 ships;
+5. the chosen folder is copied to ``--dest`` with the test metrics, speed and gate in model.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def evaluate(model: Path, test: list[str], out: Path) -> dict:
+    subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(model), *test, "--json", str(out)], check=True)
+    return json.loads(out.read_text())
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--run", default="runs/colde-phantom")
+    p.add_argument("--dest", default="models/colde-phantom")
+    p.add_argument("--data", default="data/phantom")
+    args = p.parse_args()
+    run, dest = Path(args.run), Path(args.dest)
+    fp32 = run / "model"
+    if not (fp32 / "depth_normal.onnx").is_file():
+        print(f"{fp32}: no model yet (has the training run finished? colde-train --export-only exports a checkpoint)", file=sys.stderr)
+        return 2
+    train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
+    test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
+    int8 = run / "model-int8"
+    if int8.exists():
+        shutil.rmtree(int8)
+    subprocess.run([sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *train, "--frames", "96"], check=True, cwd=ROOT)
+    a = evaluate(fp32, test, run / "eval-fp32.json")
+    b = evaluate(int8, test, run / "eval-int8.json")
+    d_abs = b["overall"]["abs_rel"] - a["overall"]["abs_rel"]
+    d_n = b["overall"].get("normal_median_deg", 0.0) - a["overall"].get("normal_median_deg", 0.0)
+    gate = {"abs_rel_fp32": a["overall"]["abs_rel"], "abs_rel_int8": b["overall"]["abs_rel"], "normal_deg_fp32": a["overall"].get("normal_median_deg"),
+            "normal_deg_int8": b["overall"].get("normal_median_deg"), "rule": "int8 within 0.005 Abs Rel and 1 degree median normal error of fp32",
+            "pass": abs(d_abs) <= 0.005 and abs(d_n) <= 1.0}
+    chosen, result = (int8, b) if gate["pass"] else (fp32, a)
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(chosen, dest)
+    meta = json.loads((dest / "model.json").read_text())
+    meta["evaluation"] = {
+        "test_split": test, "command": f"colde-eval depth --model {dest} " + " ".join(test),
+        "overall": result["overall"], "sequences": result["sequences"], "speed_ms": result["speed_ms"], "providers": result["providers"],
+        "fp32_speed_ms": a["speed_ms"], "int8_speed_ms": b["speed_ms"], "gate": gate,
+    }
+    (dest / "model.json").write_text(json.dumps(meta, indent=2))
+    size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
+    print(f"shipped {chosen.name} -> {dest} ({size:.1f} MiB); Abs Rel {result['overall']['abs_rel']:.4f}; gate {'passed' if gate['pass'] else 'failed'} "
+          f"(int8 - fp32: Abs Rel {d_abs:+.4f}, normals {d_n:+.2f} deg)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
