@@ -57,6 +57,13 @@ def main() -> int:
         shutil.rmtree(dest)
     shutil.copytree(chosen, dest)
     meta = json.loads((dest / "model.json").read_text())
+    log = run / "train_log.jsonl"
+    if log.is_file():  # the schedule actually run, from the step log (a run may be resumed with another cap)
+        done: dict[str, int] = {}
+        for line in log.read_text().splitlines():
+            entry = json.loads(line)
+            done[entry["stage"]] = max(done.get(entry["stage"], 0), int(entry["step"]) + 1)
+        meta["stages_run"] = [{"name": k, "steps": v} for k, v in done.items()]
     meta["evaluation"] = {
         "test_split": test, "command": f"colde-eval depth --model {dest} " + " ".join(test),
         "overall": result["overall"], "sequences": result["sequences"], "speed_ms": result["speed_ms"], "providers": result["providers"],
