@@ -59,7 +59,7 @@ def main() -> None:
         tot["correct"] += correct
         print(f"| {name} | {e['frames_tracked']}/{e['frames_total']} | {100 * e['trajectory']['ate_fraction_of_path']:.2f} | {e['surface']['accuracy_median_mm']:.3f} | {100 * e['surface']['completeness']:.1f}% | {h.get('recall', float('nan')):.2f} ({recalled}/{h.get('true_holes', 0)}) | {h.get('precision', float('nan')):.2f} ({correct}/{h.get('reported_in_range', 0)}) | {s['fps']:.1f} |")
     n = len(rows)
-    mean = lambda f: sum(f(r) for r in rows) / n  # noqa: E731
+    mean = lambda f: sum(f(r) for r in rows) / n
     print(
         f"| **all {n}** | {sum(r[1]['frames_tracked'] for r in rows)}/{sum(r[1]['frames_total'] for r in rows)} | {100 * mean(lambda r: r[1]['trajectory']['ate_fraction_of_path']):.2f} | "
         f"{mean(lambda r: r[1]['surface']['accuracy_median_mm']):.3f} | {100 * mean(lambda r: r[1]['surface']['completeness']):.1f}% | "

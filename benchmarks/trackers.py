@@ -40,7 +40,7 @@ def main() -> None:
                 ms.append(r.timings_ms.get("track", 0.0))
                 if r.T_world_cam is not None:
                     errors[i] = float(np.linalg.norm(r.T_world_cam[:3, 3] - truth[i][:3, 3]))
-        at = lambda k: errors.get(k, float("nan"))  # noqa: E731
+        at = lambda k: errors.get(k, float("nan"))
         print(f"{method:<16} {at(min(20, args.frames - 1)):9.3f}  {at(args.frames - 1):10.3f}  {lost:4d}  {np.median(ms):8.1f}")
 
 

@@ -37,7 +37,12 @@ def _tensor(rgb: np.ndarray, h: int, w: int) -> np.ndarray:
 
 
 def quantize_model(model_dir: str | Path, out_dir: str | Path, sequences: list[str], frames: int = 96) -> Path:
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import (
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from colde_core.readers import open_sequence

@@ -22,7 +22,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colde_core.readers.base import DatasetError, Sequence, numbered_files, read_rgb, read_uint16
+from colde_core.readers.base import (
+    DatasetError,
+    Sequence,
+    numbered_files,
+    read_rgb,
+    read_uint16,
+)
 from colde_core.seqio import decode_depth, decode_normals
 from colde_core.types import Frame, Intrinsics
 

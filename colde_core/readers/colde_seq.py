@@ -8,9 +8,16 @@ from pathlib import Path
 import numpy as np
 
 from colde_core.geometry import read_tum
-from colde_core.readers.base import DatasetError, Sequence, numbered_files, read_rgb, read_uint16
+from colde_core.readers.base import (
+    DatasetError,
+    Sequence,
+    numbered_files,
+    read_rgb,
+    read_uint16,
+)
 from colde_core.seqio import FORMAT, VERSION, decode_depth, decode_normals
 from colde_core.types import Distortion, Frame, Intrinsics
+
 
 def _frame_number(path: Path) -> int:
     try:

@@ -45,7 +45,7 @@ def _overrides(args) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    import torch  # noqa: F401  (fail here, clearly, if the [train] extra is missing)
+    import torch
 
     from colde_core.train.config import load_config
     from colde_core.train.trainer import Trainer

@@ -93,7 +93,7 @@ class Trainer:
             self._optimizer_state = None
         depth_net, pose_net = self.depth_net, self.pose_net
         if self.distributed:
-            wrap = lambda m: DDP(m, find_unused_parameters=True) if any(p.requires_grad for p in m.parameters()) else m  # noqa: E731
+            wrap = lambda m: DDP(m, find_unused_parameters=True) if any(p.requires_grad for p in m.parameters()) else m
             depth_net, pose_net = wrap(self.depth_net), wrap(self.pose_net)
         return stage, depth_net, pose_net
 
