@@ -152,6 +152,7 @@ class Reconstruction:
         self.frames: list[int] = []
         self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet (prepare side)
         self._last_good: np.ndarray | None = None  # the last tracked T_world_cam (fuse side)
+        self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
         self._lost_run = 0
         self._segment_frames = 0
         self._last_update = 0.0
@@ -198,7 +199,8 @@ class Reconstruction:
                 self._integrate(p.frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
                 self.tracker.accept(depth, rgb, track.T_world_cam, track, self.volumes[-1])
         if track.state == TRACKED or self._last_good is None:
-            self._last_good = track.T_world_cam  # a lost frame's pose is a guess: not a base for the next one
+            self._last_good = track.T_world_cam
+        self._last_pose = track.T_world_cam  # tracked, or (lost) the guess: PoseNet chains on it
         self.counts[track.state] += 1
         with timer("handover"):
             self._maybe_update()
@@ -237,7 +239,9 @@ class Reconstruction:
         if self._last_good is None:
             return np.eye(4)
         if p.T_cur_prev is not None:
-            return self._last_good @ invert_pose(p.T_cur_prev)
+            # PoseNet's motion is from the previous usable frame, so it chains on that frame's
+            # pose, the guess if it was lost (dead reckoning until the tracker locks on again)
+            return self._last_pose @ invert_pose(p.T_cur_prev)
         # No PoseNet: guess no motion. A constant-velocity guess fed the tracker's slide along
         # the lumen back into itself on the phantom (docs/reconstruction.md).
         return self._last_good
@@ -341,7 +345,7 @@ class Reconstruction:
         self.mesher.full_state = self._full_handover
         self._segment_frames = 3
         if self.poses:
-            self._last_good = self.poses[-1]
+            self._last_good = self._last_pose = self.poses[-1]
         self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:
