@@ -53,7 +53,7 @@ def reconstruct_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", help="camera.json for a video or image folder")
     p.add_argument("--depth-source", choices=("model", "gt"), default="model", help="network depth or the sequence's ground truth")
     p.add_argument("--pose-source", choices=("track", "gt"), default="track", help="PoseNet + frame-to-model tracking, or ground-truth poses")
-    p.add_argument("--tracker", choices=("keyframe", "model_icp", "model_odometry", "none"), help="pose refinement: keyframe (default), model_icp, model_odometry, none")
+    p.add_argument("--tracker", choices=("auto", "keyframe", "model_icp", "model_odometry", "none"), help="pose refinement: auto (default: keyframe on ground-truth depth, none = PoseNet alone on network depth), keyframe, model_icp, model_odometry, none")
     p.add_argument("--depth-window", type=int, help="RNNSLAM-style windowed depth averaging over N frames (paper's comparison: 7); default off")
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
     p.add_argument("--provider", action="append", help="ONNX Runtime execution provider(s), in order")

@@ -30,14 +30,17 @@ class VolumeConfig:
     """Minimum fused weight for a voxel to produce surface."""
 
 
-TRACKERS = ("keyframe", "model_icp", "model_odometry", "none")
+TRACKERS = ("auto", "keyframe", "model_icp", "model_odometry", "none")
 
 
 @dataclass
 class TrackerConfig:
-    method: str = "keyframe"
+    method: str = "auto"
     """keyframe (point-to-plane ICP against the last keyframe's depth), model_icp (against the
-    TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none."""
+    TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none
+    (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, none
+    on network depth (with the shipped model the keyframe ICP loses the camera within a few
+    frames: the network's depth scale wobbles from frame to frame; docs/reconstruction.md)."""
     stride: int = 4
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
@@ -65,6 +68,10 @@ class TrackerConfig:
     """A tracked frame whose overlap with the keyframe fell below this becomes the keyframe ..."""
     keyframe_distance_rel: float = 0.15
     """... as does one this far (x depth scale) from it."""
+    max_photometric: float = 0.08
+    """PoseNet alone (method none): lost when the previous frame, warped by this frame's depth
+    and PoseNet's motion, differs from it by more than this mean grey level (0..1). On the
+    phantom test colons consecutive frames gave 0.026-0.046, frames of two colons 0.12-0.26."""
     min_model_pixels: float = 0.1
     """Below this share of the view rendered from the model, the guess is taken unrefined."""
     max_lost: int = 15

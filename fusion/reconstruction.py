@@ -56,6 +56,8 @@ class Prepared:
     depth: np.ndarray | None
     T_cur_prev: np.ndarray | None
     """PoseNet's motion from the previous usable frame (None without PoseNet)."""
+    prev_rgb: np.ndarray | None = None
+    """That previous usable frame (for the photometric check)."""
     error: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
 
@@ -176,9 +178,9 @@ class Reconstruction:
             with timer("pose"):
                 T_cur_prev = self._relative_motion(frame, rgb)
         except FrameError as e:
-            return Prepared(frame, None, None, None, str(e), timer.ms)
-        self._last_rgb = rgb
-        return Prepared(frame, rgb, depth, T_cur_prev, "", timer.ms)
+            return Prepared(frame, None, None, None, None, str(e), timer.ms)
+        prev, self._last_rgb = self._last_rgb, rgb
+        return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms)
 
     def fuse(self, p: Prepared) -> FrameResult:
         """Track the prepared frame against the map and integrate it (frames in order)."""
@@ -192,7 +194,7 @@ class Reconstruction:
             self.scale = float(np.median(depth[depth > 0]))
         guess = self._guess(p)
         with timer("track"):
-            track = self._track(depth, rgb, guess)
+            track = self._track(depth, rgb, guess, p)
         if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
             with timer("integrate"):
                 depth = self.window(depth, track.T_world_cam)
@@ -246,12 +248,13 @@ class Reconstruction:
         # the lumen back into itself on the phantom (docs/reconstruction.md).
         return self._last_good
 
-    def _track(self, depth: np.ndarray, rgb: np.ndarray, guess: np.ndarray) -> TrackResult:
+    def _track(self, depth: np.ndarray, rgb: np.ndarray, guess: np.ndarray, p: Prepared) -> TrackResult:
         if not self.volumes:
             return TrackResult(guess, TRACKED, False, 1.0, 0.0, "first frame")
         if self.cfg.pose_source == "gt":
             return TrackResult(guess, TRACKED, False, 1.0, 0.0)
-        result = self.tracker.track(depth, rgb, guess, self.volumes[-1], young=self._segment_frames < 3)
+        result = self.tracker.track(depth, rgb, guess, self.volumes[-1], young=self._segment_frames < 3, T_prev=self._last_pose,
+                                    prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev)
         self._lost_run = self._lost_run + 1 if result.state == LOST else 0
         return result
 
@@ -261,7 +264,7 @@ class Reconstruction:
             self._lost_run = 0
             self._segment_frames = 0
             if self.tracker is None:
-                self.tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
+                self.tracker = self._new_tracker()
                 self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
                 self.mesher.full_state = self._full_handover
             self.tracker.reset()
@@ -269,6 +272,12 @@ class Reconstruction:
         self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)
+
+    def _new_tracker(self) -> Tracker:
+        tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
+        if tracker.method == "auto":
+            tracker.method = "keyframe" if self.cfg.depth_source == "gt" else "none"
+        return tracker
 
     # -- mesh and holes ------------------------------------------------------------------------
     def _handover(self) -> Handover:
@@ -340,7 +349,7 @@ class Reconstruction:
             vol = TSDFVolume(self.cfg.volume, scale)
             vol.load_blocks(state[f"seg{k}_keys"], [state[f"seg{k}_{n}"] for n in ("tsdf", "weight", "color")])
             self.volumes.append(vol)
-        self.tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
+        self.tracker = self._new_tracker()
         self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
         self.mesher.full_state = self._full_handover
         self._segment_frames = 3

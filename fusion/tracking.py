@@ -79,6 +79,7 @@ class Tracker:
         h, w = len(range(0, intrinsics.height, n)), len(range(0, intrinsics.width, n))
         self.small = Intrinsics(w, h, K)
         self.keyframe: Keyframe | None = None
+        self.method = cfg.method
 
     def _small(self, image: np.ndarray) -> np.ndarray:
         n = self.cfg.stride
@@ -90,17 +91,24 @@ class Tracker:
         return backproject(small, self.small.K).astype(np.float32), valid
 
     # -- the entry point -------------------------------------------------------------------------
-    def track(self, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume, young: bool = False) -> TrackResult:
+    def track(self, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume, young: bool = False,
+              T_prev: np.ndarray | None = None, prev_rgb: np.ndarray | None = None, T_cur_prev: np.ndarray | None = None) -> TrackResult:
         """Refine ``T_guess`` (T_world_cam) for a frame (depth (H, W), rgb (H, W, 3) uint8).
 
         ``young``: the segment has only just started, so a view the model does not cover yet
         is expected and the guess is taken; later, it means the camera left the map (lost)."""
-        if self.cfg.method == "none":
-            return TrackResult(T_guess, TRACKED, False, 1.0, 0.0)
+        if self.method == "none":
+            result = self._plausible(T_guess, T_prev)
+            if result.state == TRACKED and prev_rgb is not None and T_cur_prev is not None:
+                residual = self.photometric_residual(depth, rgb, prev_rgb, T_cur_prev)
+                result.residual = residual
+                if residual > self.cfg.max_photometric:
+                    return TrackResult(T_guess, LOST, False, 0.0, residual, f"the motion does not explain the image (photometric error {residual:.3f} > {self.cfg.max_photometric})")
+            return result
         points, valid = self._points(depth, volume)
         if valid.sum() < 50:
             return TrackResult(T_guess, LOST, False, 0.0, 0.0, "too few valid depth pixels")
-        if self.cfg.method == "keyframe":
+        if self.method == "keyframe":
             if self.keyframe is None:
                 return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
             colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
@@ -114,7 +122,7 @@ class Tracker:
                 if young:
                     return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
                 return TrackResult(T_guess, LOST, False, float(have.mean()), 0.0, "the view is off the map")
-            if self.cfg.method == "model_icp":
+            if self.method == "model_icp":
                 ok = have & np.isfinite(model.normals_world).all(-1)
                 target = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(model.points_world[ok])))
                 target.point.normals = o3c.Tensor(np.ascontiguousarray(model.normals_world[ok]))
@@ -122,6 +130,36 @@ class Tracker:
             else:
                 T, overlap, residual = self._odometry(self._small(depth), self._small(rgb), model, T_guess)
         return self._judge(T, T_guess, overlap, residual)
+
+    def photometric_residual(self, depth: np.ndarray, rgb: np.ndarray, prev_rgb: np.ndarray, T_cur_prev: np.ndarray) -> float:
+        """Mean |grey difference| (0..1) between this frame and the previous one warped into it
+        by this frame's depth and the motion (the self-supervised signal, every n-th pixel)."""
+        import cv2
+
+        d = self._small(depth)
+        P = backproject(d, self.small.K).reshape(-1, 3)
+        T_prev_cur = invert_pose(T_cur_prev)
+        Q = P @ T_prev_cur[:3, :3].T + T_prev_cur[:3, 3]
+        z = Q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (self.small.K[0, 0] * Q[:, 0] / z + self.small.K[0, 2]).astype(np.float32).reshape(d.shape)
+            v = (self.small.K[1, 1] * Q[:, 1] / z + self.small.K[1, 2]).astype(np.float32).reshape(d.shape)
+        grey_prev = cv2.cvtColor(self._small(prev_rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
+        grey = cv2.cvtColor(self._small(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
+        warped = cv2.remap(grey_prev, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        ok = (warped >= 0) & (z.reshape(d.shape) > 0) & (d > 0)
+        if ok.mean() < 0.2:
+            return 1.0
+        return float(np.mean(np.abs(warped[ok] - grey[ok])))
+
+    def _plausible(self, T_guess: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
+        """No refinement: the guess stands unless the motion from the last pose is implausible."""
+        if T_prev is not None:
+            step = invert_pose(T_prev) @ T_guess
+            moved, turned = float(np.linalg.norm(step[:3, 3])), rotation_deg(step[:3, :3])
+            if moved > self.cfg.max_jump_rel * self.scale or turned > self.cfg.max_jump_deg:
+                return TrackResult(T_guess, LOST, False, 0.0, 0.0, f"implausible motion ({moved / self.scale:.2f} x scale, {turned:.1f} deg in one frame)")
+        return TrackResult(T_guess, TRACKED, False, 1.0, 0.0)
 
     def _judge(self, T, T_guess, overlap, residual) -> TrackResult:
         if not np.isfinite(T).all():
@@ -140,7 +178,7 @@ class Tracker:
     # -- keyframes --------------------------------------------------------------------------------
     def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
         """After a frame was tracked (and integrated): make it the keyframe when the view moved on."""
-        if self.cfg.method != "keyframe":
+        if self.method != "keyframe":
             return
         if self.keyframe is not None and result.refined:
             moved = np.linalg.norm((invert_pose(self.keyframe.T_world_cam) @ T_world_cam)[:3, 3])

@@ -9,7 +9,7 @@ const params = new URLSearchParams(location.search);
 const token = params.get('token') || '';
 const headers = token ? { Authorization: `Bearer ${token}` } : {};
 const $ = (id) => document.getElementById(id);
-const POLL_MS = 500, HOLES_MS = 1000;
+const POLL_MS = 500, HOLES_MS = 1000, LOST_HOLD_MS = 4000;
 
 async function api(path, kind = 'json') {
   const r = await fetch(path, { headers, cache: 'no-store' });
@@ -52,7 +52,7 @@ function resize() {
   }
 }
 
-const state = { sid: null, meshVersion: -1, lastFrame: null, holes: [], firstSeen: new Map(), poses: [], fitted: false, lastHolesFetch: 0, loadingMesh: false, scale: 1 };
+const state = { lostCount: 0, lostUntil: 0, sid: null, meshVersion: -1, lastFrame: null, holes: [], firstSeen: new Map(), poses: [], fitted: false, lastHolesFetch: 0, loadingMesh: false, scale: 1 };
 
 function fitView() {
   if (!meshObject) return;
@@ -214,7 +214,10 @@ function showStatus(s) {
   $('coverage-fill').style.width = `${pct}%`;
   $('coverage-bar').setAttribute('aria-valuenow', String(pct));
   state.scale = s.depth_scale || state.scale;
-  banner(t === 'lost' ? 'lost' : null);
+  // a loss between two polls would flash by unseen: hold the banner for a few seconds
+  if (f.lost > state.lostCount) state.lostUntil = Date.now() + LOST_HOLD_MS;
+  state.lostCount = f.lost;
+  banner(t === 'lost' || Date.now() < state.lostUntil ? 'lost' : null);
 }
 
 function banner(kind) {
@@ -259,6 +262,8 @@ function switchTo(sid) {
   state.lastFrame = null;
   state.fitted = false;
   state.firstSeen.clear();
+  state.lostCount = 0;
+  state.lostUntil = 0;
   holeGroup.clear();
   if (meshObject) { scene.remove(meshObject); meshObject = null; }
 }
