@@ -142,6 +142,7 @@ class Session:
         self.latest_images: tuple[int, bytes, bytes] | None = None
         """(frame index, JPEG of the frame, PNG of its depth) of the newest processed frame, in memory only."""
         self._count_lock = threading.Lock()
+        self._snapshot_lock = threading.Lock()
         self._lock = threading.Lock()  # the Reconstruction is used by the worker and by snapshot/trajectory readers
         # Two workers, so frame i + 1's decode and networks overlap frame i's tracking and
         # fusion; the one-slot hand-off keeps the order and the backpressure.
@@ -346,9 +347,15 @@ class Session:
             self.snapshot()
 
     def snapshot(self) -> None:
-        """Write session.json, state.npz and holes.json atomically under data_dir/sessions/<id>/."""
+        """Write session.json, state.npz and holes.json atomically under data_dir/sessions/<id>/.
+
+        Any thread (the fuse worker at intervals, ``drain``, shutdown): one at a time."""
         if self.data_dir is None:
             return
+        with self._snapshot_lock:
+            self._snapshot()
+
+    def _snapshot(self) -> None:
         folder = self.data_dir / "sessions" / self.id
         folder.mkdir(parents=True, exist_ok=True)
         with self._lock:
