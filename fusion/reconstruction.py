@@ -260,7 +260,12 @@ class Reconstruction:
 
     def _integrate(self, index: int, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, new_segment: bool) -> None:
         if not self.volumes or new_segment:
-            self.volumes.append(TSDFVolume(self.cfg.volume, self.scale))
+            # one memory budget for the whole session, shared by its segments
+            remaining = self.cfg.volume.max_blocks - sum(v.blocks for v in self.volumes)
+            if self.volumes and remaining < 0.05 * self.cfg.volume.max_blocks:
+                self._lost_run = 0  # the budget is spent: keep the map, start nothing new
+                return
+            self.volumes.append(TSDFVolume(self.cfg.volume, self.scale, budget=remaining))
             self._lost_run = 0
             self._segment_frames = 0
             if self.tracker is None:

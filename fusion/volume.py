@@ -46,8 +46,10 @@ class Rendered:
 class TSDFVolume:
     """One map segment. Lengths in depth units; ``scale`` is the session's depth scale."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float) -> None:
+    def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None) -> None:
         self.cfg, self.scale = cfg, float(scale)
+        self.budget = cfg.max_blocks if budget is None else int(budget)
+        """Blocks this segment may hold (the session's budget less its other segments')."""
         self.voxel = cfg.voxel_rel * self.scale
         self.depth_min = cfg.depth_min_rel * self.scale
         self.depth_max = cfg.depth_max_rel * self.scale
@@ -74,7 +76,7 @@ class TSDFVolume:
         K64, T_cam_world = _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam))
         blocks = self.grid.compute_unique_block_coordinates(d, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
         size = self.grid.hashmap().size()
-        if size + blocks.shape[0] > self.cfg.max_blocks:
+        if size + blocks.shape[0] > self.budget:
             # Budget spent: integrate only into blocks that already exist.
             self.full = True
             _, found = self.grid.hashmap().find(blocks)

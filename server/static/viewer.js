@@ -217,7 +217,7 @@ function showStatus(s) {
   // a loss between two polls would flash by unseen: hold the banner for a few seconds
   if (f.lost > state.lostCount) state.lostUntil = Date.now() + LOST_HOLD_MS;
   state.lostCount = f.lost;
-  banner(t === 'lost' || Date.now() < state.lostUntil ? 'lost' : null);
+  banner(t === 'lost' ? 'lost' : Date.now() < state.lostUntil ? 'was-lost' : null);
 }
 
 function banner(kind) {
@@ -225,6 +225,9 @@ function banner(kind) {
   if (kind === 'lost') {
     b.className = 'banner';
     b.textContent = '⚠ TRACKING LOST: new wall is not being mapped. Hold still or go back to wall already seen.';
+  } else if (kind === 'was-lost') {
+    b.className = 'banner';
+    b.textContent = '⚠ TRACKING LOST a moment ago, now tracking again: check that the wall just passed was mapped.';
   } else if (kind === 'offline') {
     b.className = 'banner offline';
     b.textContent = '⚠ Service unreachable: reconnecting…';

@@ -159,3 +159,16 @@ def test_a_dead_mesher_process_falls_back_to_inline_meshing(phantom_seq):
         update = recon.finish()
     assert "meshing inline" in (recon.mesher.error or "") or recon.mesher._state is not None
     assert len(update.triangles) > 1000
+
+
+def test_segments_share_one_block_budget(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = gt_config()
+    cfg.volume.max_blocks = 400
+    cfg.tracker.max_lost = 0
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        for i in range(len(seq)):
+            recon.step(seq[i])
+            recon._integrate(i, seq[i].depth_mm, seq[i].rgb, seq[i].T_world_cam, new_segment=True)  # force a segment a frame
+        assert sum(v.blocks for v in recon.volumes) <= 400
