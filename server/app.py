@@ -127,12 +127,12 @@ def create_app(settings: Settings) -> FastAPI:
     @app.get("/v1/sessions/{sid}/frame.jpg")
     async def latest_frame(sid: str, _: Auth, reg: Reg):
         """Extension: the newest processed frame, small (memory only, never stored)."""
-        return _image(reg.get(sid), 1, "image/jpeg")
+        return await asyncio.to_thread(_image, reg.get(sid), "frame", "image/jpeg")
 
     @app.get("/v1/sessions/{sid}/depth.png")
     async def latest_depth(sid: str, _: Auth, reg: Reg):
         """Extension: the newest predicted depth map, colour-coded (near = red, far = blue)."""
-        return _image(reg.get(sid), 2, "image/png")
+        return await asyncio.to_thread(_image, reg.get(sid), "depth", "image/png")
 
     @app.get("/", include_in_schema=False)
     async def viewer():
@@ -188,11 +188,12 @@ def create_app(settings: Settings) -> FastAPI:
     return app
 
 
-def _image(session: Session, part: int, media: str) -> Response:
-    latest = session.latest_images
-    if latest is None or not latest[part]:
+def _image(session: Session, part: str, media: str) -> Response:
+    found = session.preview(part)
+    if found is None:
         raise HTTPException(404, "no frame processed yet")
-    return Response(latest[part], media_type=media, headers={"Cache-Control": "no-store", "X-Frame-Index": str(latest[0])})
+    index, data = found
+    return Response(data, media_type=media, headers={"Cache-Control": "no-store", "X-Frame-Index": str(index)})
 
 
 def _mesh(session: Session, fmt: str) -> Response:

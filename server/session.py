@@ -139,8 +139,8 @@ class Session:
         self._dirty = False
         self._holes_signature = None
         self._recent: deque[tuple[float, float]] = deque(maxlen=200)  # (time, latency ms) of processed frames
-        self.latest_images: tuple[int, bytes, bytes] | None = None
-        """(frame index, JPEG of the frame, PNG of its depth) of the newest processed frame, in memory only."""
+        self.latest_images: tuple[int, np.ndarray, np.ndarray | None] | None = None
+        """(frame index, RGB, depth) of the newest processed frame, in memory only (see ``preview``)."""
         self._count_lock = threading.Lock()
         self._snapshot_lock = threading.Lock()
         self._lock = threading.Lock()  # the Reconstruction is used by the worker and by snapshot/trajectory readers
@@ -249,26 +249,32 @@ class Session:
         self._dirty = True
         if result.status != REJECTED:
             self.state = result.status
-            self._keep_images(item.index, prepared.rgb, result.depth)
+            self.latest_images = (item.index, prepared.rgb, result.depth)
         self._answer(item.index, result.status, result.T_world_cam, result.error, item.received, result.timings_ms)
 
-    def _keep_images(self, index: int, rgb: np.ndarray, depth: np.ndarray | None) -> None:
-        """Small previews of the newest frame and its depth for viewers (never written to disk)."""
+    def preview(self, part: str) -> tuple[int, bytes] | None:
+        """The newest processed frame ("frame": JPEG) or its depth ("depth": colour PNG), small.
+
+        Encoded when a viewer asks, not per frame: the fuse worker only keeps references."""
+        latest = self.latest_images
+        if latest is None:
+            return None
+        index, rgb, depth = latest
         h, w = rgb.shape[:2]
         scale = min(1.0, 320 / w)
         size = (max(1, int(w * scale)), max(1, int(h * scale)))
-        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-        frame_jpg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
-        depth_png = b""
-        if depth is not None:
-            d = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
-            ok = d > 0
-            lo, hi = (np.percentile(d[ok], 2), np.percentile(d[ok], 98)) if ok.any() else (0.0, 1.0)
-            norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
-            colour = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)
-            colour[~ok] = 0
-            depth_png = cv2.imencode(".png", colour)[1].tobytes()
-        self.latest_images = (index, frame_jpg, depth_png)
+        if part == "frame":
+            small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+            return index, cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+        if depth is None:
+            return None
+        d = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+        ok = d > 0
+        lo, hi = (np.percentile(d[ok], 2), np.percentile(d[ok], 98)) if ok.any() else (0.0, 1.0)
+        norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+        colour = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)
+        colour[~ok] = 0
+        return index, cv2.imencode(".png", colour)[1].tobytes()
 
     def _answer(self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None) -> None:
         latency = 1000 * (time.perf_counter() - received) if received is not None else None
