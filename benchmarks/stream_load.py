@@ -21,7 +21,6 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 from colde_core.readers import open_sequence
@@ -58,12 +57,8 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
     cmd = [str(BIN / "colde-serve"), "--port", str(port), "--max-sessions", str(k), "--log-level", "warning"] + (["--model", model] if model else [])
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        for _ in range(240):
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.25)
+        client = ColdeClient(url)
+        client.wait_until_up()
         peak = [0.0]
         stop = threading.Event()
 
@@ -76,7 +71,6 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         sampler.start()
         n = int(seconds * fps)
         clip = [frames[i % len(frames)] for i in range(n)]
-        client = ColdeClient(url)
         sids = [client.create_session(camera)["session_id"] for _ in range(k)]
         results: list[list[dict]] = [[] for _ in range(k)]
 

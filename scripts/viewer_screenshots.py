@@ -19,7 +19,6 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
@@ -43,14 +42,9 @@ def main() -> int:
     url = f"http://127.0.0.1:{port}"
     server = subprocess.Popen([str(BIN / "colde-serve"), "--model", args.model, "--port", str(port), "--log-level", "warning"])
     try:
-        for _ in range(240):
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.25)
-        a, b = open_sequence(args.clip), open_sequence(args.jump)
         client = ColdeClient(url)
+        client.wait_until_up()
+        a, b = open_sequence(args.clip), open_sequence(args.jump)
         sid = client.create_session(camera_to_json(a.intrinsics))["session_id"]
         frames = list(encode_frames(a))
         jump = list(encode_frames(b))[:40]

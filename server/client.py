@@ -43,6 +43,17 @@ class ColdeClient:
     def health(self) -> dict:
         return self._check(self.http.get("/healthz")).json()
 
+    def wait_until_up(self, timeout: float = 60.0) -> dict:
+        """Poll /healthz until the service answers (e.g. right after starting it)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return self.health()
+            except (httpx.HTTPError, ServiceError):
+                if time.monotonic() > deadline:
+                    raise ServiceError(f"{self.url}: no answer on /healthz within {timeout:g} s") from None
+                time.sleep(0.25)
+
     def create_session(self, camera: dict | None = None) -> dict:
         return self._check(self.http.post("/v1/sessions", json={"camera": camera} if camera else {})).json()
 
