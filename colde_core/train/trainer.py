@@ -123,9 +123,13 @@ class Trainer:
         log = open(self.out / "train_log.jsonl", "a") if self.rank == 0 else None
         try:
             for k in range(self.position.stage, len(self.cfg.stages)):
-                if not self._run_stage(k, log):
+                if k != self.position.stage:
+                    self.position = Position(k, 0, self.position.global_step)
+                    self._optimizer_state = None  # it belonged to the stage before
+                # A finished stage keeps its position (k, its steps), so resuming with a larger
+                # --max-steps goes on with the unfinished part of the schedule.
+                if self.position.step < self.stage_steps[k] and not self._run_stage(k, log):
                     return False
-                self.position = Position(k + 1, 0, self.position.global_step)
                 self._save_checkpoint()
         finally:
             signal.signal(signal.SIGINT, previous)

@@ -137,3 +137,23 @@ def test_torchrun_trains_data_parallel_on_two_cpu_processes(tiny_seq, tmp_path):
     assert info["world_size"] == 2
     rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert len(rows) == info["steps"]  # only rank 0 logs
+
+
+def test_resume_with_more_steps_goes_on_with_the_last_stage(tiny_seq, tmp_path):
+    short = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 5, "checkpoint_every": 100})
+    first = Trainer(short, [str(tiny_seq)], tmp_path)
+    assert first.run()
+    done = first.stage_steps
+    assert first.position.global_step == sum(done)
+    longer = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 10, "checkpoint_every": 100})
+    resumed = Trainer(longer, [str(tiny_seq)], tmp_path, resume=True)
+    more = resumed.stage_steps
+    assert more[-1] > done[-1]
+    before = {k: v.clone() for k, v in resumed.depth_net.state_dict().items()}
+    assert resumed.run()
+    # Stages 1 and 2 were finished; only the last one goes on, from where it stopped.
+    assert resumed.position.global_step == sum(done) + more[-1] - done[-1]
+    assert any(not torch.equal(before[k], v) for k, v in resumed.depth_net.state_dict().items())
+    rows = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    last_stage = [r["step"] for r in rows if r["stage"] == "3-finetune"]
+    assert last_stage == list(range(more[-1]))
