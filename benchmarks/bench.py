@@ -127,18 +127,30 @@ def run(model, seq, jpegs, paced_fps: float | None) -> dict:
     return {
         "fps": len(processed) / wall, "frames": n, "processed": len(processed), "dropped": status.count("dropped"), "lost": status.count("lost"),
         "latency_ms": {k: float(np.percentile(lat, q)) for k, q in (("p50", 50), ("p95", 95), ("p99", 99))},
-        "stages_ms": table, "mesher_updates": len(updates),
+        "stages_ms": table, "mesher_updates": len(updates), "dropped_at": ranges([i for i in range(n) if status[i] == "dropped"]),
     }
 
 
-def time_ort(model: ModelFolder, rgb: np.ndarray, runs: int = 40) -> float:
+def ranges(indices: list[int]) -> str:
+    """[3, 4, 5, 9] -> "3-5, 9"."""
+    out, start = [], None
+    for k, i in enumerate(indices):
+        if start is None:
+            start = i
+        if k + 1 == len(indices) or indices[k + 1] != i + 1:
+            out.append(f"{start}-{i}" if i > start else f"{i}")
+            start = None
+    return ", ".join(out)
+
+
+def time_net(model: ModelFolder, rgb: np.ndarray, runs: int = 40) -> float:
     x = model._tensor(rgb)
     for _ in range(5):
-        model.depth_session.run(["depth", "normal"], {"image": x})
+        model.depth_session(["depth", "normal"], {"image": x})
     t = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        model.depth_session.run(["depth", "normal"], {"image": x})
+        model.depth_session(["depth", "normal"], {"image": x})
         t.append(time.perf_counter() - t0)
     return 1000 * float(np.median(t))
 
@@ -177,45 +189,64 @@ def main() -> None:
     seq = open_sequence(args.clip)
     jpegs = [cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in range(min(args.frames, len(seq)))]
     model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
-    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.precision}, input {model.height} x {model.width}); providers {model.providers}")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.runtime_precision}, input {model.height} x {model.width}); providers {model.providers}")
     print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
-    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.precision, "providers": model.providers}
+    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers}
     for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
         r = run(model, seq, jpegs, fps)
         out[label] = r
         lat = r["latency_ms"]
         print(f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} / p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, lost {r['lost']}")
+        if r["dropped"]:
+            print(f"   dropped frames: {r['dropped_at']}")
         print("   stage                                   p50 ms    p95 ms")
         for name, v in r["stages_ms"].items():
             print(f"   {name:<38}{v['p50']:8.2f}  {v['p95']:8.2f}")
     rgb = seq[0].rgb
-    ort_ms = time_ort(model, rgb)
     torch_ms = time_torch(model.height, model.width, rgb)
-    print(f"\n== depth+normal network alone, input {model.height} x {model.width}, batch 1")
-    print(f"   ONNX Runtime {model.precision} ({model.providers[0]}): {ort_ms:.1f} ms")
-    out["net_ms"] = {"ort": ort_ms}
+    # The same network on each runtime installed here: the one the pipeline ran, ONNX Runtime's
+    # CPU provider, and the fp32 model (when given) on each.
+    variants = {f"{model.providers[0]}, {model.runtime_precision}": model}
+    if model.providers[0] != "CPUExecutionProvider":
+        cpu = ModelFolder(args.model, providers=["CPUExecutionProvider"], threads=args.threads)
+        variants[f"CPUExecutionProvider, {cpu.runtime_precision}"] = cpu
     if args.fp32_model:
-        fp32 = ModelFolder(args.fp32_model, providers=args.provider, threads=args.threads)
-        out["net_ms"]["ort_fp32"] = time_ort(fp32, rgb)
-        print(f"   ONNX Runtime fp32 ({fp32.providers[0]}): {out['net_ms']['ort_fp32']:.1f} ms")
+        for prov in dict.fromkeys([model.providers[0], "CPUExecutionProvider"]):
+            m = ModelFolder(args.fp32_model, providers=[prov], threads=args.threads)
+            variants[f"{prov}, {m.runtime_precision}"] = m
+    print(f"\n== depth+normal network alone, input {model.height} x {model.width}, batch 1, {os.cpu_count()} cores")
+    print(f"   {'runtime, precision':<58}{'ms':>8}   vs PyTorch eager")
+    out["net_ms"] = {}
+    for label, m in variants.items():
+        ms = time_net(m, rgb)
+        out["net_ms"][label] = ms
+        ratio = f"{torch_ms / ms:.1f}x faster" if torch_ms else "-"
+        print(f"   {label:<58}{ms:8.2f}   {ratio}")
     if torch_ms is not None:
-        out["net_ms"]["torch_eager"] = torch_ms
-        print(f"   PyTorch eager fp32 ({os.cpu_count()} threads): {torch_ms:.1f} ms  ->  ONNX Runtime {model.precision} is {torch_ms / ort_ms:.1f}x faster")
+        out["net_ms"]["torch_eager_fp32"] = torch_ms
+        print(f"   {'PyTorch eager, fp32 (' + str(os.cpu_count()) + ' threads)':<58}{torch_ms:8.2f}")
+        used = out["net_ms"][next(iter(variants))]
+        print(f"   the pipeline's runtime is {torch_ms / used:.1f}x faster than PyTorch eager (bar: 3x)")
     else:
         print("   PyTorch eager: torch is not installed (the [train] extra)")
     if args.fp32_model:
         from colde_core.evaluate import evaluate_depth
 
         test = [str(p) for p in sorted(Path(args.clip).parent.glob("seed-*"))]
-        a = evaluate_depth(ModelFolder(args.fp32_model), test, every=4, progress=False)["overall"]
-        b = evaluate_depth(model, test, every=4, progress=False)["overall"]
-        d_abs = b["abs_rel"] - a["abs_rel"]
-        d_n = b.get("normal_median_deg", 0) - a.get("normal_median_deg", 0)
-        ok = abs(d_abs) <= 0.005 and abs(d_n) <= 1.0
-        out["gate"] = {"fp32": a, "model": b, "pass": ok}
-        print(f"\n== accuracy gate on {len(test)} test colons (every 4th frame): Abs Rel {a['abs_rel']:.4f} fp32 vs {b['abs_rel']:.4f} {model.precision} "
-              f"(diff {d_abs:+.4f}, allowed 0.005); normals median {a.get('normal_median_deg', float('nan')):.2f} vs {b.get('normal_median_deg', float('nan')):.2f} deg "
-              f"(diff {d_n:+.2f}, allowed 1): {'PASS' if ok else 'FAIL'}")
+        ref = evaluate_depth(ModelFolder(args.fp32_model, providers=["CPUExecutionProvider"]), test, every=4, progress=False)["overall"]
+        print(f"\n== accuracy gate on {len(test)} test colons (every 4th frame), against fp32 on ONNX Runtime CPU: "
+              f"Abs Rel {ref['abs_rel']:.4f}, normals median {ref.get('normal_median_deg', float('nan')):.2f} deg")
+        out["gate"] = {"fp32 reference": ref}
+        for label, m in variants.items():
+            if m.runtime_precision == "fp32":
+                continue
+            r = evaluate_depth(m, test, every=4, progress=False)["overall"]
+            d_abs = r["abs_rel"] - ref["abs_rel"]
+            d_n = r.get("normal_median_deg", 0) - ref.get("normal_median_deg", 0)
+            ok = abs(d_abs) <= 0.005 and abs(d_n) <= 1.0
+            out["gate"][label] = {**r, "pass": ok}
+            print(f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({d_abs:+.4f}, allowed 0.005); normals {r.get('normal_median_deg', float('nan')):.2f} deg "
+                  f"({d_n:+.2f}, allowed 1): {'PASS' if ok else 'FAIL'}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory of the frame process: {peak:.0f} MiB")
     out["peak_mib"] = peak

@@ -1,20 +1,88 @@
-"""The model folder (CONTRACTS.md section 2) through ONNX Runtime: depth, normals, pose.
+"""The model folder (CONTRACTS.md section 2) through ONNX Runtime or OpenVINO: depth, normals, pose.
 
 Frames of any size go in; they are resized to the model's input and the outputs resized
 back, so callers work at their camera's resolution.
+
+The runtime is chosen from what the machine has, in ``PREFERRED_PROVIDERS`` order: ONNX
+Runtime's TensorRT and CUDA providers on a GPU, then OpenVINO on an Intel CPU (ONNX Runtime's
+OpenVINO provider, or the OpenVINO runtime itself, "OpenVINO", which the base install brings),
+then ONNX Runtime's CPU provider. OpenVINO runs an fp32 model in bf16 where the CPU has it
+(AMX / AVX512-BF16) and an int8 QDQ model with its int8 kernels (VNNI / AMX).
 """
 
 from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "OpenVINOExecutionProvider", "CPUExecutionProvider")
-"""Chosen automatically in this order from what ONNX Runtime offers here; override with ``providers``."""
+OPENVINO = "OpenVINO"
+"""The OpenVINO runtime directly (not an ONNX Runtime provider): CPU only here."""
+PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "OpenVINOExecutionProvider", OPENVINO, "CPUExecutionProvider")
+"""Chosen automatically in this order from what is installed here; override with ``providers``."""
+
+
+def available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    found = list(ort.get_available_providers())
+    try:
+        import openvino  # noqa: F401
+
+        found.append(OPENVINO)
+    except ImportError:
+        pass
+    return found
+
+
+class _OrtRunner:
+    def __init__(self, path: Path, providers: list[str], threads: int | None) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = threads
+        # Idle ONNX Runtime threads spin by default, taking the core that tracking, fusion
+        # and the mesher share with the network.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(str(path), options, providers=providers)
+        self.input_shape = self.session.get_inputs()[0].shape
+
+    def __call__(self, outputs: list[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        return self.session.run(outputs, feeds)
+
+
+class _OpenVinoRunner:
+    def __init__(self, path: Path, threads: int | None, precision: str) -> None:
+        import openvino as ov
+
+        core = ov.Core()
+        config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
+        if threads:
+            config["INFERENCE_NUM_THREADS"] = threads
+        model = core.read_model(str(path))
+        # Batch 1, as the pipeline runs it: a static shape lets OpenVINO plan its kernels once.
+        model.reshape({i.get_any_name(): [1, *[d.get_length() for d in i.get_partial_shape()[1:]]] for i in model.inputs})
+        self.compiled = core.compile_model(model, "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self.input_shape = list(self.compiled.inputs[0].get_shape())
+
+    def __call__(self, outputs: list[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        result = self.request.infer(feeds)
+        return [result[name].copy() for name in outputs]  # the request reuses its buffers
+
+
+def default_openvino_precision(model_precision: str) -> str:
+    """bf16 for an fp32 model where the CPU computes it natively, else f32 (int8 stays int8)."""
+    import openvino as ov
+
+    if model_precision.startswith("fp32") and "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        return "bf16"
+    return "f32"
 
 
 def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> None:
@@ -24,28 +92,57 @@ def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> None:
 
 
 class ModelFolder:
-    """ONNX Runtime sessions for ``depth_normal.onnx`` and, when present, ``pose.onnx``."""
+    """Runtime sessions for ``depth_normal.onnx`` and, when present, ``pose.onnx``.
 
-    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None) -> None:
-        import onnxruntime as ort
+    ``providers``: ONNX Runtime execution providers in order, or ``["OpenVINO"]`` for the
+    OpenVINO runtime; default the first of ``PREFERRED_PROVIDERS`` installed here.
+    ``openvino_precision``: "bf16" or "f32" to override OpenVINO's automatic choice."""
 
+    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None, openvino_precision: str | None = None) -> None:
         self.path = Path(path)
         meta_path = self.path / "model.json"
         if not (self.path / "depth_normal.onnx").is_file():
             raise FileNotFoundError(f"{self.path}: no depth_normal.onnx (not a ColDE model folder)")
         self.meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-        options = ort.SessionOptions()
-        if threads:
-            options.intra_op_num_threads = threads
-        self.providers = providers or [p for p in PREFERRED_PROVIDERS if p in ort.get_available_providers()]
         self.precision = self.meta.get("precision", "fp32")
-        self.depth_session = ort.InferenceSession(str(self.path / "depth_normal.onnx"), options, providers=self.providers)
-        shape = self.depth_session.get_inputs()[0].shape
+        available = available_providers()
+        if providers:
+            missing = [p for p in providers if p not in available]
+            if missing:
+                raise ValueError(f"provider(s) {missing} not available here; available: {available}")
+            self.providers = list(providers)
+        else:
+            self.providers = [next(p for p in PREFERRED_PROVIDERS if p in available)]
+            if self.providers[0] != "CPUExecutionProvider" and self.providers[0] != OPENVINO:
+                self.providers.append("CPUExecutionProvider")
+        short = self.precision.split(" ")[0]
+        self.runtime_precision = short
+        """What the runtime computes in: the model's precision (fp32, int8), or bf16 on OpenVINO."""
+        if self.providers[0] == OPENVINO:
+            hint = openvino_precision or default_openvino_precision(self.precision)
+            if hint not in ("bf16", "f32"):
+                raise ValueError(f"openvino_precision must be bf16 or f32, got {hint!r}")
+            self.runtime_precision = "bf16" if hint == "bf16" and short == "fp32" else short
+
+            def make(p: Path):
+                try:
+                    return _OpenVinoRunner(p, threads, hint)
+                except RuntimeError as e:  # an operator OpenVINO cannot compile: that file on ONNX Runtime
+                    first = str(e).strip().splitlines()[-1][:200] if str(e).strip() else type(e).__name__
+                    warnings.warn(f"{p.name}: OpenVINO could not compile it ({first}); running it on ONNX Runtime's CPU provider")
+                    self.fallbacks[p.name] = "CPUExecutionProvider"
+                    return _OrtRunner(p, ["CPUExecutionProvider"], threads)
+        else:
+            make = lambda p: _OrtRunner(p, self.providers, threads)
+        self.fallbacks: dict[str, str] = {}
+        """Files run on another runtime than ``providers[0]``, and which."""
+        self.depth_session = make(self.path / "depth_normal.onnx")
+        shape = self.depth_session.input_shape
         size = self.meta.get("input", {})
         self.height = int(size.get("height") or shape[2])
         self.width = int(size.get("width") or shape[3])
         pose_path = self.path / "pose.onnx"
-        self.pose_session = ort.InferenceSession(str(pose_path), options, providers=self.providers) if pose_path.is_file() else None
+        self.pose_session = make(pose_path) if pose_path.is_file() else None
 
     def _tensor(self, rgb: np.ndarray) -> np.ndarray:
         if rgb.shape[:2] != (self.height, self.width):
@@ -60,7 +157,7 @@ class ModelFolder:
         t0 = time.perf_counter()
         x = self._tensor(rgb)
         t1 = time.perf_counter()
-        depth, normal = self.depth_session.run(["depth", "normal"], {"image": x})
+        depth, normal = self.depth_session(["depth", "normal"], {"image": x})
         t2 = time.perf_counter()
         h, w = rgb.shape[:2]
         depth, normal = depth[0, 0], normal[0].transpose(1, 2, 0)
@@ -79,5 +176,5 @@ class ModelFolder:
             raise FileNotFoundError(f"{self.path}: no pose.onnx")
         _check_rgb(rgb_a, "rgb_a")
         _check_rgb(rgb_b, "rgb_b")
-        (T,) = self.pose_session.run(["T_b_a"], {"image_a": self._tensor(rgb_a), "image_b": self._tensor(rgb_b)})
+        (T,) = self.pose_session(["T_b_a"], {"image_a": self._tensor(rgb_a), "image_b": self._tensor(rgb_b)})
         return T[0].astype(np.float64)

@@ -56,7 +56,7 @@ def reconstruct_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", choices=("auto", "keyframe", "model_icp", "model_odometry", "none"), help="pose refinement: auto (default: keyframe on ground-truth depth, none = PoseNet alone on network depth), keyframe, model_icp, model_odometry, none")
     p.add_argument("--depth-window", type=int, help="RNNSLAM-style windowed depth averaging over N frames (paper's comparison: 7); default off")
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
-    p.add_argument("--provider", action="append", help="ONNX Runtime execution provider(s), in order")
+    p.add_argument("--provider", action="append", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any fusion/config.py key, e.g. volume.voxel_rel=0.02")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

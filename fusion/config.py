@@ -26,6 +26,11 @@ class VolumeConfig:
     """Voxels per block edge (Open3D VoxelBlockGrid)."""
     max_blocks: int = 60000
     """Memory budget: at most this many voxel blocks (about 10 KiB each with colour)."""
+    initial_blocks: int = 16384
+    """Blocks allocated up front (160 MiB). Open3D doubles its hash map when it fills, and that
+    stalls the frame that triggers it (280 ms at 4096 -> 8192 blocks, 550 ms at 8192 -> 16384 on
+    this 2-core machine, both within a 200-frame clip); this size takes a 200-frame phantom clip
+    without growing."""
     weight_threshold: float = 1.0
     """Minimum fused weight for a voxel to produce surface."""
 
@@ -81,7 +86,11 @@ class TrackerConfig:
 @dataclass
 class HoleConfig:
     interval_s: float = 1.0
-    """Mesh and hole report refresh period (background thread)."""
+    """Mesh and hole report refresh period (the mesher process)."""
+    mesher_threads: int = 1
+    """Open3D (OpenMP) threads of the mesher process. One: it shares the cores with the frame path."""
+    mesher_nice: int = 10
+    """The mesher process's niceness: the frame path comes first, the mesh uses what is left."""
     cell_rel: float = 0.08
     """Unrolled-wall cell length along the path (x depth scale)."""
     angle_bins: int = 72

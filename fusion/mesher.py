@@ -10,6 +10,7 @@ at a time, so the hand-over stays small and the newest state always wins.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -20,6 +21,8 @@ import numpy as np
 from fusion.config import ReconConfig
 from fusion.holes import HoleFinder, HoleReport
 from fusion.volume import BlockMirror
+
+_SPAWN_LOCK = threading.Lock()
 
 
 @dataclass
@@ -81,6 +84,8 @@ class MeshState:
 
 
 def _child(conn, cfg: ReconConfig, scale: float) -> None:
+    if cfg.holes.mesher_nice:
+        os.nice(cfg.holes.mesher_nice)
     state = MeshState(cfg, scale)
     while True:
         try:
@@ -117,7 +122,16 @@ class Mesher:
             ctx = mp.get_context("spawn")
             self._conn, child = ctx.Pipe()
             self._proc = ctx.Process(target=_child, args=(child, cfg, scale), daemon=True, name="colde-mesher")
-            self._proc.start()
+            with _SPAWN_LOCK:  # the child reads OpenMP's thread count from its environment at import
+                saved = os.environ.get("OMP_NUM_THREADS")
+                os.environ["OMP_NUM_THREADS"] = str(cfg.holes.mesher_threads)
+                try:
+                    self._proc.start()
+                finally:
+                    if saved is None:
+                        os.environ.pop("OMP_NUM_THREADS")
+                    else:
+                        os.environ["OMP_NUM_THREADS"] = saved
             child.close()
             self._reader = threading.Thread(target=self._read, daemon=True, name="colde-mesher-reader")
             self._reader.start()

@@ -105,7 +105,7 @@ def create_app(settings: Settings) -> FastAPI:
     async def healthz(request: Request):
         reg = request.app.state.registry
         model = request.app.state.model
-        return {"status": "ok", "api_version": API_VERSION, "sessions": len(reg.sessions), "model": str(model.path), "providers": model.providers, "precision": model.precision, "input": {"height": model.height, "width": model.width}}
+        return {"status": "ok", "api_version": API_VERSION, "sessions": len(reg.sessions), "model": str(model.path), "providers": model.providers, "precision": model.precision, "inference_precision": model.runtime_precision, "fallbacks": model.fallbacks, "input": {"height": model.height, "width": model.width}}
 
     @app.post("/v1/sessions", status_code=201)
     async def create_session(_: Auth, reg: Reg, body: CreateSession | None = None):

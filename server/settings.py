@@ -32,9 +32,10 @@ class Settings:
     max_frame_bytes: int = 8 * 1024 * 1024
     """Largest accepted websocket message."""
     threads: int | None = None
-    """ONNX Runtime intra-op threads (default: its own choice)."""
+    """Threads of the network runtime (default: its own choice)."""
     providers: tuple[str, ...] = ()
-    """ONNX Runtime execution providers in order (default: CUDA when present, then CPU)."""
+    """Runtimes in order: ONNX Runtime execution providers or "OpenVINO" (default: the first of
+    TensorRT, CUDA, OpenVINO, CPU installed here; see colde_core/inference.py)."""
     recon_config: str | None = None
     """Optional JSON file of fusion/config.py overrides for every session."""
     log_level: str = "info"

@@ -54,3 +54,49 @@ def test_colde_eval_refuses_a_sequence_without_depth(model_dir, tmp_path, capsys
         cv2.imwrite(str(tmp_path / f"f{i}.png"), np.zeros((64, 96, 3), np.uint8))
     assert eval_main(["depth", "--model", str(model_dir), str(tmp_path)]) == 2
     assert "has no ground-truth depth" in capsys.readouterr().err
+
+
+def test_openvino_is_chosen_when_installed_and_agrees_with_onnx_runtime(model_dir):
+    pytest.importorskip("openvino")
+    auto = ModelFolder(model_dir)
+    assert auto.providers == ["OpenVINO"] and auto.fallbacks == {}
+    ort_cpu = ModelFolder(model_dir, providers=["CPUExecutionProvider"])
+    assert ort_cpu.providers == ["CPUExecutionProvider"] and ort_cpu.runtime_precision == "fp32"
+    exact = ModelFolder(model_dir, openvino_precision="f32")
+    rgb = np.random.default_rng(1).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    rgb_b = np.roll(rgb, 2, axis=1)
+    ref_depth, ref_normals = ort_cpu.predict(rgb)
+    depth, normals = exact.predict(rgb)
+    assert np.abs(depth - ref_depth).max() <= 1e-4 * np.abs(ref_depth).max()
+    assert np.abs(normals - ref_normals).max() < 1e-3
+    assert np.allclose(exact.predict_pose(rgb, rgb_b), ort_cpu.predict_pose(rgb, rgb_b), atol=1e-5)
+    # bf16 (where the CPU has it) is close, not exact: the accuracy gate in benchmarks/bench.py judges it
+    rel = np.abs(auto.predict(rgb)[0] - ref_depth).max() / np.abs(ref_depth).max()
+    assert rel < 0.05
+
+
+def test_a_missing_provider_is_an_error_naming_what_is_there(model_dir):
+    with pytest.raises(ValueError, match=r"provider\(s\) \['NoSuchExecutionProvider'\] not available here; available: \[.*'CPUExecutionProvider'"):
+        ModelFolder(model_dir, providers=["NoSuchExecutionProvider"])
+    pytest.importorskip("openvino")
+    with pytest.raises(ValueError, match="openvino_precision must be bf16 or f32, got 'int4'"):
+        ModelFolder(model_dir, openvino_precision="int4")
+
+
+def test_a_file_openvino_cannot_compile_runs_on_onnx_runtime(model_dir, monkeypatch):
+    pytest.importorskip("openvino")
+    import colde_core.inference as inference
+
+    real = inference._OpenVinoRunner
+
+    def refuse_pose(path, threads, precision):
+        if path.name == "pose.onnx":
+            raise RuntimeError("Exception from src/core: index '0' out of range")
+        return real(path, threads, precision)
+
+    monkeypatch.setattr(inference, "_OpenVinoRunner", refuse_pose)
+    with pytest.warns(UserWarning, match="pose.onnx: OpenVINO could not compile it"):
+        model = ModelFolder(model_dir)
+    assert model.providers == ["OpenVINO"] and model.fallbacks == {"pose.onnx": "CPUExecutionProvider"}
+    rgb = np.random.default_rng(2).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    assert np.allclose(model.predict_pose(rgb, rgb), ModelFolder(model_dir, providers=["CPUExecutionProvider"]).predict_pose(rgb, rgb), atol=1e-5)

@@ -50,7 +50,13 @@ def collect(ws, until_frames: int, messages: list, timeout=120):
 
 def test_auth_and_bad_requests(served):
     server = served(max_sessions=2)
-    assert httpx.get(server.url + "/healthz").json()["status"] == "ok"
+    health = httpx.get(server.url + "/healthz").json()
+    assert health["status"] == "ok"
+    # the runtime actually chosen is reported: OpenVINO on this CPU (installed with the base deps)
+    from colde_core.inference import available_providers
+
+    assert health["providers"][0] == next(p for p in ("TensorrtExecutionProvider", "CUDAExecutionProvider", "OpenVINOExecutionProvider", "OpenVINO", "CPUExecutionProvider") if p in available_providers())
+    assert health["inference_precision"] in ("fp32", "bf16", "int8") and health["fallbacks"] == {}
     assert httpx.post(server.url + "/v1/sessions", json={}).status_code == 401
     assert httpx.post(server.url + "/v1/sessions", json={}, headers={"Authorization": "Bearer nope"}).status_code == 401
     bad = httpx.post(server.url + "/v1/sessions", json={"camera": {"width": 10, "height": 10}}, headers=AUTH)
