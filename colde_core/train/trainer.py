@@ -147,6 +147,12 @@ class Trainer:
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
             loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, stage.lambdas, channel)
+            if not loss.requires_grad:  # e.g. stage 2 (normal decoder) with every normal term switched off
+                bar.close()
+                if self.rank == 0:
+                    print(f"stage {stage.name}: no enabled loss term depends on {', '.join(stage.train)}; nothing to train, stage skipped")
+                self.position = Position(k, count, self.position.global_step)
+                return True
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

@@ -157,3 +157,15 @@ def test_resume_with_more_steps_goes_on_with_the_last_stage(tiny_seq, tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
     last_stage = [r["step"] for r in rows if r["stage"] == "3-finetune"]
     assert last_stage == list(range(more[-1]))
+
+
+def test_a_stage_with_nothing_to_train_is_skipped(tiny_seq, tmp_path, capsys):
+    off = {"use_feature": False, "use_depth": False, "use_normal": False, "use_orthogonality": False}
+    cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 5, "checkpoint_every": 100, "loss": off})
+    trainer = Trainer(cfg, [str(tiny_seq)], tmp_path)
+    assert trainer.run()
+    assert "stage 2-normal: no enabled loss term depends on normal_decoder; nothing to train, stage skipped" in capsys.readouterr().out
+    steps = trainer.stage_steps
+    assert trainer.position.global_step == steps[0] + steps[2]
+    rows = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    assert [r["stage"] for r in rows].count("2-normal") == 0 and [r["stage"] for r in rows].count("3-finetune") == steps[2]
