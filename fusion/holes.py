@@ -143,22 +143,22 @@ class UnrolledGrid:
     def rows(self) -> int:
         return len(self.line.s)
 
-    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cells(self, points: np.ndarray, unrolled=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Row, column of each point (and a mask of points inside the path's s range).
 
         A row is one centreline sample's slice of the wall (its nearest points): binning by the
         continuous s instead would compress the inner side of a bend and leave rows that no
         wall maps to."""
-        s, theta, _, rows = self.line.unroll(points)
+        s, theta, _, rows = unrolled if unrolled is not None else self.line.unroll(points)
         half = 0.5 * self.line.step
         inside = (s >= -half) & (s <= self.line.length + half)
         cols = np.clip((theta / (2 * np.pi) * self.bins).astype(np.int64), 0, self.bins - 1)
         return rows, cols, inside
 
-    def mark(self, points: np.ndarray) -> np.ndarray:
+    def mark(self, points: np.ndarray, unrolled=None) -> np.ndarray:
         """Bool (rows, bins): cells holding at least one of ``points``."""
         seen = np.zeros((self.rows, self.bins), bool)
-        r, c, inside = self.cells(points)
+        r, c, inside = self.cells(points, unrolled)
         seen[r[inside], c[inside]] = True
         return seen
 
@@ -203,9 +203,10 @@ def wrapped_components(mask: np.ndarray) -> np.ndarray:
     return compact[labels]
 
 
-def hole_grid(grid: UnrolledGrid, seen_points: np.ndarray, closing: int) -> np.ndarray:
-    """(rows, bins) uint8 of OUT_OF_RANGE / SEEN / UNSEEN for wall points marked as seen."""
-    seen = close_wrapped(grid.mark(seen_points), closing)
+def hole_grid(grid: UnrolledGrid, seen_points: np.ndarray, closing: int, unrolled=None) -> np.ndarray:
+    """(rows, bins) uint8 of OUT_OF_RANGE / SEEN / UNSEEN for wall points marked as seen
+    (``unrolled``: their ``Centreline.unroll``, when the caller has it already)."""
+    seen = close_wrapped(grid.mark(seen_points, unrolled), closing)
     out = np.where(seen, SEEN, UNSEEN).astype(np.uint8)
     out[~grid.judged_rows()] = OUT_OF_RANGE
     return out
@@ -237,9 +238,10 @@ class HoleFinder:
             report = HoleReport.empty()
             report.frame = last
             return report
-        cells = hole_grid(grid, vertices, self.cfg.closing)
+        unrolled = grid.line.unroll(vertices)  # once: the nearest-sample search is most of the cost
+        cells = hole_grid(grid, vertices, self.cfg.closing, unrolled)
         labels = wrapped_components(cells == UNSEEN)
-        _, _, radius_v, rows_v = grid.line.unroll(vertices)
+        _, _, radius_v, rows_v = unrolled
         radius = self._radius_by_row(grid, rows_v, radius_v)
         self._used: set[int] = set()
         dtheta = 2 * np.pi / grid.bins

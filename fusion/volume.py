@@ -164,27 +164,97 @@ def insert_blocks(grid: o3d.t.geometry.VoxelBlockGrid, keys: np.ndarray, values:
     grid.hashmap().insert(k, [_tensor(v.astype(np.float32, copy=False)) for v in values])
 
 
-class BlockMirror:
-    """A copy of one segment's grid, fed with ``take_touched`` hand-overs; extracts the mesh."""
+_CORNERS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
 
-    def __init__(self, cfg: VolumeConfig, scale: float) -> None:
-        self.cfg = cfg
-        self.grid = _grid(cfg.voxel_rel * scale, cfg.block_resolution, 4096)
+
+class BlockMirror:
+    """A copy of one segment's grid, fed with ``take_touched`` hand-overs; extracts the mesh.
+
+    The mesh is kept per chunk of ``chunk`` x ``chunk`` x ``chunk`` blocks, and an update
+    re-extracts only the chunks whose blocks (or the blocks just past their far faces, which
+    marching cubes reads) changed: the cost follows the camera, not the size of the map."""
+
+    def __init__(self, cfg: VolumeConfig, scale: float, chunk: int = 4) -> None:
+        self.cfg, self.chunk = cfg, int(chunk)
+        self.voxel = cfg.voxel_rel * scale
+        self.grid = _grid(self.voxel, cfg.block_resolution, 4096)
+        self.chunk_size = self.voxel * cfg.block_resolution * self.chunk
+        self._dirty = np.zeros((0, 3), np.int64)
+        self._parts: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.full_share = 0.5
+        """When the chunks to redo hold more than this share of the blocks, extract everything."""
+        self.extractions = {"full": 0, "partial": 0}
 
     def update(self, keys: np.ndarray, values: list[np.ndarray]) -> None:
         if len(keys):
             insert_blocks(self.grid, keys, values)
+            # a cell of block b reads b + (0|1, 0|1, 0|1): a changed block changes the cells of b - those
+            owners = (keys.astype(np.int64)[:, None, :] - _CORNERS[None]).reshape(-1, 3)
+            self._dirty = np.concatenate([self._dirty, np.floor_divide(owners, self.chunk)])
 
     @property
     def blocks(self) -> int:
         return self.grid.hashmap().size()
 
+    def _refresh(self) -> None:
+        """Re-extract the dirty chunks: their blocks plus a one-block border, in one scratch grid."""
+        if not len(self._dirty):
+            return
+        chunks = np.unique(self._dirty, axis=0)
+        self._dirty = np.zeros((0, 3), np.int64)
+        c = self.chunk
+        span = np.stack(np.meshgrid(*[np.arange(c + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        wanted = np.unique((chunks[:, None, :] * c + span[None]).reshape(-1, 3), axis=0).astype(np.int32)
+        hm = self.grid.hashmap()
+        index, found = hm.find(_tensor(wanted))
+        found = found.numpy()
+        dirty = set(map(tuple, chunks.tolist()))
+        if found.sum() > self.full_share * self.blocks:
+            # most of the map changed (a short clip, a restore): one extraction of everything
+            self._parts.clear()
+            v, t, col = _extract(self.grid, self.cfg.weight_threshold)
+            dirty = None
+            self.extractions["full"] += 1
+        else:
+            for key in dirty:
+                self._parts.pop(key, None)
+            if not found.any():
+                return
+            scratch = _grid(self.voxel, self.cfg.block_resolution, int(found.sum()))
+            insert_blocks(scratch, wanted[found], _gather(hm, index.numpy()[found].astype(np.int64)))
+            v, t, col = _extract(scratch, self.cfg.weight_threshold)
+            self.extractions["partial"] += 1
+        if not len(t):
+            return
+        # each triangle lies inside the cell that made it, so its centroid names its chunk
+        owner = np.floor(v[t].mean(axis=1) / self.chunk_size).astype(np.int64)
+        order = np.lexsort(owner.T[::-1])
+        owner, t = owner[order], t[order]
+        starts = np.flatnonzero(np.r_[True, np.any(owner[1:] != owner[:-1], axis=1), True])
+        for a, b in zip(starts[:-1], starts[1:]):
+            key = tuple(owner[a].tolist())
+            if dirty is not None and key not in dirty:
+                continue  # a border block's cells: its own chunk keeps them
+            used, local = np.unique(t[a:b], return_inverse=True)
+            self._parts[key] = (v[used], local.reshape(-1, 3).astype(np.int32), col[used])
+
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertices (n, 3) float32, triangles (m, 3) int32, vertex colours (n, 3) float32 in [0, 1]."""
-        if self.grid.hashmap().size() == 0:
+        self._refresh()
+        if not self._parts:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
-        m = self.grid.extract_triangle_mesh(weight_threshold=self.cfg.weight_threshold)
-        if "positions" not in m.vertex or m.vertex.positions.shape[0] == 0:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
-        colors = m.vertex.colors.numpy() if "colors" in m.vertex else np.full((m.vertex.positions.shape[0], 3), 0.7, np.float32)
-        return m.vertex.positions.numpy(), m.triangle.indices.numpy().astype(np.int32), np.clip(colors, 0, 1)
+        parts = list(self._parts.values())
+        sizes = np.array([len(p[0]) for p in parts])
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        tris = np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32)
+        return np.concatenate([p[0] for p in parts]), tris, np.concatenate([p[2] for p in parts])
+
+
+def _extract(grid, weight_threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if grid.hashmap().size() == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+    m = grid.extract_triangle_mesh(weight_threshold=weight_threshold)
+    if "positions" not in m.vertex or m.vertex.positions.shape[0] == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+    colors = m.vertex.colors.numpy() if "colors" in m.vertex else np.full((m.vertex.positions.shape[0], 3), 0.7, np.float32)
+    return m.vertex.positions.numpy(), m.triangle.indices.numpy().astype(np.int32), np.clip(colors, 0, 1)

@@ -68,3 +68,38 @@ def test_touched_blocks_are_handed_over_once():
     assert len(again) == 0
     all_keys, _ = vol.all_blocks()
     assert len(all_keys) == vol.blocks
+
+
+def _area(v, t):
+    return float(0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1).sum())
+
+
+def test_the_mirror_re_meshes_only_what_changed_and_matches_a_full_extraction():
+    from colde_core.geometry import make_pose as pose_from_rt
+    from fusion.volume import _extract
+
+    vol = TSDFVolume(VolumeConfig(), scale=20.0)
+    mirror = BlockMirror(vol.cfg, 20.0)
+    wall = plane(20.0) + np.linspace(0, 4, CAM.width, dtype=np.float32)[None]  # a slanted wall
+    for step in range(10):  # the camera slides sideways: each hand-over is a new strip plus an overlap
+        T = pose_from_rt(np.eye(3), np.array([10.0 * step, 0.0, 0.0]))
+        for _ in range(3):
+            vol.integrate(wall, rgb(), CAM.K, T)
+        keys, values = vol.take_touched()
+        mirror.update(keys, values)
+        v, t, c = mirror.mesh()
+        v_full, t_full, _ = _extract(vol.grid, vol.cfg.weight_threshold)
+        assert len(t) == len(t_full) and len(t) > 500
+        assert abs(_area(v, t) - _area(v_full, t_full)) < 1e-3 * _area(v_full, t_full)
+        assert len(v) == len(c) and t.max() < len(v)
+    assert len(mirror._parts) > 4
+    assert mirror.extractions["full"] >= 1 and mirror.extractions["partial"] >= 1  # both paths ran
+    # an update that touches one corner of the map leaves the other chunks' meshes as they were
+    far = max(mirror._parts, key=lambda k: k[0])
+    kept = mirror._parts[far][0]
+    near = min(mirror._parts, key=lambda k: k[0])
+    keys, values = vol.all_blocks()
+    pick = np.all(np.floor_divide(keys, mirror.chunk) == near, axis=1)
+    mirror.update(keys[pick], [x[pick] for x in values])
+    mirror.mesh()
+    assert mirror._parts[far][0] is kept
