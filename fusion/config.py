@@ -105,6 +105,10 @@ class HoleConfig:
     scope wobbles, and a wobbly centreline leaves cells that no wall maps to."""
     closing: int = 1
     """Morphological closing radius, cells, before hole components are taken."""
+    sample_rel: float | None = 0.025
+    """The hole finder reads one mesh vertex per cube of this edge (x depth scale; one voxel),
+    not every vertex: 26% fewer points on a test colon, the same hole recall and precision on
+    the three (0.04 kept a third of the points but cost 3 false holes). None: every vertex."""
 
 
 @dataclass

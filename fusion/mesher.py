@@ -68,7 +68,10 @@ class MeshState:
     def update(self, h: Handover) -> MeshUpdate:
         t0 = time.perf_counter()
         for segment, keys, values in h.blocks:
-            self.mirrors.setdefault(segment, BlockMirror(self.cfg.volume, self.scale)).update(keys, values)
+            if segment not in self.mirrors:
+                spacing = None if self.cfg.holes.sample_rel is None else self.cfg.holes.sample_rel * self.scale
+                self.mirrors[segment] = BlockMirror(self.cfg.volume, self.scale, sample_spacing=spacing)
+            self.mirrors[segment].update(keys, values)
         parts = [m.mesh() for _, m in sorted(self.mirrors.items())]
         offset, tris = 0, []
         for v, t, _ in parts:
@@ -78,7 +81,9 @@ class MeshState:
         colors = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 3), np.float32)
         triangles = np.concatenate(tris) if tris else np.zeros((0, 3), np.int32)
         t1 = time.perf_counter()
-        report = self.finder.find(vertices, triangle_area(vertices, triangles), h.poses, h.frames)
+        samples = [m.samples() for _, m in sorted(self.mirrors.items())]
+        samples = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
+        report = self.finder.find(samples, triangle_area(vertices, triangles), h.poses, h.frames)
         t2 = time.perf_counter()
         return MeshUpdate(vertices, triangles, colors, report, h.version, {"mesh": 1000 * (t1 - t0), "holes": 1000 * (t2 - t1)})
 

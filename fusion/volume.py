@@ -174,8 +174,11 @@ class BlockMirror:
     re-extracts only the chunks whose blocks (or the blocks just past their far faces, which
     marching cubes reads) changed: the cost follows the camera, not the size of the map."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float, chunk: int = 4) -> None:
+    def __init__(self, cfg: VolumeConfig, scale: float, chunk: int = 4, sample_spacing: float | None = None) -> None:
         self.cfg, self.chunk = cfg, int(chunk)
+        self.sample_spacing = sample_spacing
+        """``samples()`` keeps one vertex per cube of this edge (None: every vertex)."""
+        self._samples: dict[tuple[int, int, int], np.ndarray] = {}
         self.voxel = cfg.voxel_rel * scale
         self.grid = _grid(self.voxel, cfg.block_resolution, 4096)
         self.chunk_size = self.voxel * cfg.block_resolution * self.chunk
@@ -212,12 +215,14 @@ class BlockMirror:
         if found.sum() > self.full_share * self.blocks:
             # most of the map changed (a short clip, a restore): one extraction of everything
             self._parts.clear()
+            self._samples.clear()
             v, t, col = _extract(self.grid, self.cfg.weight_threshold)
             dirty = None
             self.extractions["full"] += 1
         else:
             for key in dirty:
                 self._parts.pop(key, None)
+                self._samples.pop(key, None)
             if not found.any():
                 return
             scratch = _grid(self.voxel, self.cfg.block_resolution, int(found.sum()))
@@ -237,6 +242,13 @@ class BlockMirror:
                 continue  # a border block's cells: its own chunk keeps them
             used, local = np.unique(t[a:b], return_inverse=True)
             self._parts[key] = (v[used], local.reshape(-1, 3).astype(np.int32), col[used])
+            self._samples[key] = _thin(v[used], self.sample_spacing)
+
+    def samples(self) -> np.ndarray:
+        """Wall points for the hole finder: the mesh vertices thinned to one per
+        ``sample_spacing`` cube, kept per chunk, so an update thins only what changed."""
+        self._refresh()
+        return np.concatenate(list(self._samples.values())) if self._samples else np.zeros((0, 3), np.float32)
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertices (n, 3) float32, triangles (m, 3) int32, vertex colours (n, 3) float32 in [0, 1]."""
@@ -248,6 +260,15 @@ class BlockMirror:
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         tris = np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32)
         return np.concatenate([p[0] for p in parts]), tris, np.concatenate([p[2] for p in parts])
+
+
+def _thin(points: np.ndarray, spacing: float | None) -> np.ndarray:
+    if spacing is None or len(points) == 0:
+        return points
+    q = np.floor(points / spacing).astype(np.int64) + (1 << 20)  # 21 bits an axis: +-1 M cubes
+    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+    _, first = np.unique(key, return_index=True)
+    return points[first]
 
 
 def _extract(grid, weight_threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -4,9 +4,11 @@
 
 1. the run's fp32 model folder (``colde-train`` wrote it at the end of the run);
 2. an int8 QDQ copy calibrated on training frames (``exporters/quantize.py``);
-3. both scored on the phantom test colons with ``colde-eval depth`` (every frame);
-4. the accuracy gate: int8 ships only if its Abs Rel is within 0.005 of fp32 and its normals'
-   median angle within 1 degree; otherwise fp32 ships;
+3. both scored on the phantom test colons with ``colde-eval depth`` (every frame): fp32 on ONNX
+   Runtime's CPU provider (the exact reference), int8 on it and on OpenVINO when installed (the
+   runtime the service picks by default on an Intel CPU);
+4. the accuracy gate: int8 ships only if, on every runtime, its Abs Rel is within 0.005 of fp32
+   and its normals' median angle within 1 degree; otherwise fp32 ships;
 5. the chosen folder is copied to ``--dest`` with the test metrics, speed and gate in model.json.
 """
 
@@ -23,8 +25,8 @@ BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def evaluate(model: Path, test: list[str], out: Path) -> dict:
-    subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(model), *test, "--json", str(out)], check=True)
+def evaluate(model: Path, test: list[str], out: Path, provider: str) -> dict:
+    subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(model), *test, "--provider", provider, "--json", str(out)], check=True)
     return json.loads(out.read_text())
 
 
@@ -45,13 +47,21 @@ def main() -> int:
     if int8.exists():
         shutil.rmtree(int8)
     subprocess.run([sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *train, "--frames", "96"], check=True, cwd=ROOT)
-    a = evaluate(fp32, test, run / "eval-fp32.json")
-    b = evaluate(int8, test, run / "eval-int8.json")
-    d_abs = b["overall"]["abs_rel"] - a["overall"]["abs_rel"]
-    d_n = b["overall"].get("normal_median_deg", 0.0) - a["overall"].get("normal_median_deg", 0.0)
-    gate = {"abs_rel_fp32": a["overall"]["abs_rel"], "abs_rel_int8": b["overall"]["abs_rel"], "normal_deg_fp32": a["overall"].get("normal_median_deg"),
-            "normal_deg_int8": b["overall"].get("normal_median_deg"), "rule": "int8 within 0.005 Abs Rel and 1 degree median normal error of fp32",
-            "pass": abs(d_abs) <= 0.005 and abs(d_n) <= 1.0}
+    from colde_core.inference import OPENVINO, available_providers
+
+    a = evaluate(fp32, test, run / "eval-fp32.json", "CPUExecutionProvider")
+    runtimes = ["CPUExecutionProvider"] + ([OPENVINO] if OPENVINO in available_providers() else [])
+    gate = {"abs_rel_fp32": a["overall"]["abs_rel"], "normal_deg_fp32": a["overall"].get("normal_median_deg"),
+            "rule": "int8 within 0.005 Abs Rel and 1 degree median normal error of fp32 (ONNX Runtime CPU), on every runtime", "runtimes": {}}
+    results = {}
+    for rt in runtimes:
+        b = results[rt] = evaluate(int8, test, run / f"eval-int8-{rt}.json", rt)
+        d_abs = b["overall"]["abs_rel"] - a["overall"]["abs_rel"]
+        d_n = b["overall"].get("normal_median_deg", 0.0) - a["overall"].get("normal_median_deg", 0.0)
+        gate["runtimes"][rt] = {"abs_rel_int8": b["overall"]["abs_rel"], "normal_deg_int8": b["overall"].get("normal_median_deg"),
+                                "diff_abs_rel": d_abs, "diff_normal_deg": d_n, "pass": abs(d_abs) <= 0.005 and abs(d_n) <= 1.0}
+    gate["pass"] = all(g["pass"] for g in gate["runtimes"].values())
+    b = results[runtimes[-1]]  # the runtime the service picks here by default
     chosen, result = (int8, b) if gate["pass"] else (fp32, a)
     if dest.exists():
         shutil.rmtree(dest)
@@ -67,12 +77,12 @@ def main() -> int:
     meta["evaluation"] = {
         "test_split": test, "command": f"colde-eval depth --model {dest} " + " ".join(test),
         "overall": result["overall"], "sequences": result["sequences"], "speed_ms": result["speed_ms"], "providers": result["providers"],
-        "fp32_speed_ms": a["speed_ms"], "int8_speed_ms": b["speed_ms"], "gate": gate,
+        "fp32_speed_ms": a["speed_ms"], "int8_speed_ms": {rt: r["speed_ms"] for rt, r in results.items()}, "gate": gate,
     }
     (dest / "model.json").write_text(json.dumps(meta, indent=2))
     size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
-    print(f"shipped {chosen.name} -> {dest} ({size:.1f} MiB); Abs Rel {result['overall']['abs_rel']:.4f}; gate {'passed' if gate['pass'] else 'failed'} "
-          f"(int8 - fp32: Abs Rel {d_abs:+.4f}, normals {d_n:+.2f} deg)")
+    diffs = "; ".join(f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg" for rt, g in gate["runtimes"].items())
+    print(f"shipped {chosen.name} -> {dest} ({size:.1f} MiB); Abs Rel {result['overall']['abs_rel']:.4f}; gate {'passed' if gate['pass'] else 'failed'} (int8 - fp32, {diffs})")
     return 0
 
 
