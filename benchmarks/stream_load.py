@@ -30,6 +30,25 @@ from server.session import camera_to_json
 BIN = Path(sys.executable).parent
 
 
+def ranges(indices: list[int]) -> str:
+    """[3, 4, 5, 9] -> "3-5, 9"."""
+    out, start = [], None
+    for k, i in enumerate(indices):
+        if start is None:
+            start = i
+        if k + 1 == len(indices) or indices[k + 1] != i + 1:
+            out.append(f"{start}-{i}" if i > start else f"{i}")
+            start = None
+    return ", ".join(out)
+
+
+def pingpong(i: int, n: int) -> int:
+    """Frame i of the clip played forward, then backward, and so on: a scope going back over the
+    same colon. (Looping would teleport the camera to the start, which loses tracking on purpose.)"""
+    j = i % (2 * n - 2)
+    return j if j < n else 2 * n - 2 - j
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -70,7 +89,7 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         n = int(seconds * fps)
-        clip = [frames[i % len(frames)] for i in range(n)]
+        clip = [frames[pingpong(i, len(frames))] for i in range(n)]
         sids = [client.create_session(camera)["session_id"] for _ in range(k)]
         results: list[list[dict]] = [[] for _ in range(k)]
 
@@ -96,6 +115,9 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         "drop_rate": dropped / max(1, len(msgs)),
         "lost_rate": sum(m["status"] == "lost" for m in msgs) / max(1, len(msgs)),
         "peak_mib": peak[0],
+        "dropped_at": [ranges(sorted(m["index"] for m in r if m["status"] == "dropped")) for r in results],
+        "slowest": [sorted(({"index": m["index"], "latency_ms": m["latency_ms"], "stages_ms": m.get("stages_ms", {})} for m in r if "latency_ms" in m),
+                           key=lambda x: -x["latency_ms"])[:5] for r in results],
     }
 
 
@@ -107,6 +129,7 @@ def main() -> None:
     p.add_argument("--model", help="model folder (default: the server's, the shipped model)")
     p.add_argument("--clip", default="data/phantom/test/seed-3000", help="sequence to stream (looped)")
     p.add_argument("--json")
+    p.add_argument("--verbose", action="store_true", help="per stream: the dropped frames and the slowest frames' stages")
     args = p.parse_args()
     seq = open_sequence(args.clip)
     frames = list(encode_frames(seq))
@@ -118,6 +141,10 @@ def main() -> None:
         r = run_k(k, args.seconds, args.fps, frames, camera, args.model)
         rows.append(r)
         print(f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['p50_ms']:8.1f} {r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% {100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}", flush=True)
+        if args.verbose:
+            for j, (d, slow) in enumerate(zip(r["dropped_at"], r["slowest"])):
+                print(f"      stream {j}: dropped {d or 'none'}; slowest: " + "; ".join(
+                    f"#{x['index']} {x['latency_ms']:.0f} ms ({', '.join(f'{k} {v:.0f}' for k, v in x['stages_ms'].items() if v >= 5)})" for x in slow[:3]))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 

@@ -143,6 +143,12 @@ class ModelFolder:
         self.width = int(size.get("width") or shape[3])
         pose_path = self.path / "pose.onnx"
         self.pose_session = make(pose_path) if pose_path.is_file() else None
+        # One run each now: a runtime's first inference plans its kernels (OpenVINO: ~100 ms),
+        # which would otherwise stall a session's first frame.
+        blank = np.zeros((self.height, self.width, 3), np.uint8)
+        self.predict(blank)
+        if self.pose_session is not None:
+            self.predict_pose(blank, blank)
 
     def _tensor(self, rgb: np.ndarray) -> np.ndarray:
         if rgb.shape[:2] != (self.height, self.width):

@@ -26,11 +26,16 @@ class VolumeConfig:
     """Voxels per block edge (Open3D VoxelBlockGrid)."""
     max_blocks: int = 60000
     """Memory budget: at most this many voxel blocks (about 10 KiB each with colour)."""
-    initial_blocks: int = 16384
-    """Blocks allocated up front (160 MiB). Open3D doubles its hash map when it fills, and that
-    stalls the frame that triggers it (280 ms at 4096 -> 8192 blocks, 550 ms at 8192 -> 16384 on
-    this 2-core machine, both within a 200-frame clip); this size takes a 200-frame phantom clip
-    without growing."""
+    handover_blocks: int = 3000
+    """At most this many changed blocks go to the mesher per update (about 30 MB, ~15 ms of copying
+    on the frame path); a larger backlog (after a slow update) goes over the next updates."""
+    preallocate: bool = True
+    """The first map segment allocates its whole block budget when it starts (about 600 MiB at
+    60 000 blocks, once, at the session's first frame). Open3D doubles a full hash map in one
+    go, and that stalls the frame that triggers it: 280 ms at 4096 -> 8192 blocks, 1.2 s at
+    16 384 -> 32 768 and 2.4 s at 32 768 -> 65 536 on this 2-core machine, all within a few
+    hundred frames of network depth. Later segments (after tracking was lost) start at 4096
+    blocks and grow. False: every segment starts small (tests, many small sessions)."""
     weight_threshold: float = 1.0
     """Minimum fused weight for a voxel to produce surface."""
 

@@ -48,6 +48,7 @@ class Handover:
     poses: np.ndarray  # (N, 4, 4) T_world_cam of tracked frames
     frames: np.ndarray  # (N,) their indices
     version: int
+    scale: float  # the session's depth scale (known from its first frame)
 
 
 def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
@@ -60,13 +61,17 @@ def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
 class MeshState:
     """The mesher's side: one mirror per map segment and the hole finder."""
 
-    def __init__(self, cfg: ReconConfig, scale: float) -> None:
-        self.cfg, self.scale = cfg, scale
+    def __init__(self, cfg: ReconConfig) -> None:
+        self.cfg = cfg
+        self.scale: float | None = None
         self.mirrors: dict[int, BlockMirror] = {}
-        self.finder = HoleFinder(cfg.holes, scale)
+        self.finder: HoleFinder | None = None
 
     def update(self, h: Handover) -> MeshUpdate:
         t0 = time.perf_counter()
+        if self.finder is None:  # the first hand-over brings the depth scale
+            self.scale = h.scale
+            self.finder = HoleFinder(self.cfg.holes, h.scale)
         for segment, keys, values in h.blocks:
             if segment not in self.mirrors:
                 spacing = None if self.cfg.holes.sample_rel is None else self.cfg.holes.sample_rel * self.scale
@@ -88,13 +93,37 @@ class MeshState:
         return MeshUpdate(vertices, triangles, colors, report, h.version, {"mesh": 1000 * (t1 - t0), "holes": 1000 * (t2 - t1)})
 
 
-def _child(conn, cfg: ReconConfig, scale: float) -> None:
+def send_handover(conn, h: Handover) -> None:
+    """A small pickled head, then every array as raw bytes: pickling would copy tens of MB while
+    holding the GIL (stalling the frame threads); ``send_bytes`` writes the arrays' own memory
+    and releases the GIL while it writes."""
+    arrays, layout = [], []
+    for segment, keys, values in h.blocks:
+        layout.append((segment, len(values)))
+        arrays += [keys, *values]
+    specs = [(a.dtype.str, a.shape) for a in arrays]
+    conn.send((layout, specs, h.poses, h.frames, h.version, h.scale))
+    for a in arrays:
+        conn.send_bytes(memoryview(np.ascontiguousarray(a)).cast("B"))
+
+
+def recv_handover(conn) -> Handover | None:
+    head = conn.recv()
+    if head is None:
+        return None
+    layout, specs, poses, frames, version, scale = head
+    arrays = iter([np.frombuffer(bytearray(conn.recv_bytes()), np.dtype(d)).reshape(shape) for d, shape in specs])
+    blocks = [(segment, next(arrays), [next(arrays) for _ in range(n)]) for segment, n in layout]
+    return Handover(blocks, poses, frames, version, scale)
+
+
+def _child(conn, cfg: ReconConfig) -> None:
     if cfg.holes.mesher_nice:
         os.nice(cfg.holes.mesher_nice)
-    state = MeshState(cfg, scale)
+    state = MeshState(cfg)
     while True:
         try:
-            msg = conn.recv()
+            msg = recv_handover(conn)
         except EOFError:
             return
         if msg is None:
@@ -113,8 +142,10 @@ class Mesher:
     ``if __name__ == "__main__":``.
     """
 
-    def __init__(self, cfg: ReconConfig, scale: float, background: bool = True, on_update=None) -> None:
-        self.cfg, self.scale, self.on_update = cfg, scale, on_update
+    def __init__(self, cfg: ReconConfig, background: bool = True, on_update=None) -> None:
+        """Started before the session's first frame, so the child's start-up (importing Open3D,
+        a second or two of one core) is not paid by the first frames."""
+        self.cfg, self.on_update = cfg, on_update
         self.latest = MeshUpdate.empty()
         self.error: str | None = None
         self._idle = threading.Event()
@@ -126,7 +157,7 @@ class Mesher:
         if background:
             ctx = mp.get_context("spawn")
             self._conn, child = ctx.Pipe()
-            self._proc = ctx.Process(target=_child, args=(child, cfg, scale), daemon=True, name="colde-mesher")
+            self._proc = ctx.Process(target=_child, args=(child, cfg), daemon=True, name="colde-mesher")
             with _SPAWN_LOCK:  # the child reads OpenMP's thread count from its environment at import
                 saved = os.environ.get("OMP_NUM_THREADS")
                 os.environ["OMP_NUM_THREADS"] = str(cfg.holes.mesher_threads)
@@ -148,7 +179,7 @@ class Mesher:
             self._state = None
         else:
             self._proc = None
-            self._state = MeshState(cfg, scale)
+            self._state = MeshState(cfg)
 
     @property
     def busy(self) -> bool:
@@ -161,7 +192,7 @@ class Mesher:
             self._outgoing.put(handover)
             return
         if self._state is None:  # the child died: mesh inline from now on, starting from every block
-            self._state = MeshState(self.cfg, self.scale)
+            self._state = MeshState(self.cfg)
             self._proc = None
             handover = self._resend(handover)
         self._deliver(self._state.update(handover))
@@ -172,7 +203,7 @@ class Mesher:
             if handover is None:
                 return
             try:
-                self._conn.send(handover)
+                send_handover(self._conn, handover)
             except (OSError, BrokenPipeError) as e:  # the child died: the next submit meshes inline
                 self.error = f"mesher process failed ({e}); meshing inline from now on"
                 self._failed = True

@@ -148,7 +148,8 @@ class Reconstruction:
         self.scale: float | None = self.cfg.depth_scale
         self.volumes: list[TSDFVolume] = []
         self.tracker: Tracker | None = None
-        self.mesher: Mesher | None = None
+        self.mesher = Mesher(self.cfg, background, on_update)
+        self.mesher.full_state = self._full_handover
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
@@ -265,13 +266,12 @@ class Reconstruction:
             if self.volumes and remaining < 0.05 * self.cfg.volume.max_blocks:
                 self._lost_run = 0  # the budget is spent: keep the map, start nothing new
                 return
-            self.volumes.append(TSDFVolume(self.cfg.volume, self.scale, budget=remaining))
+            first = not self.volumes
+            self.volumes.append(TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=first and self.cfg.volume.preallocate))
             self._lost_run = 0
             self._segment_frames = 0
             if self.tracker is None:
                 self.tracker = self._new_tracker()
-                self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
-                self.mesher.full_state = self._full_handover
             self.tracker.reset()
         self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
         self._segment_frames += 1
@@ -285,34 +285,34 @@ class Reconstruction:
         return tracker
 
     # -- mesh and holes ------------------------------------------------------------------------
-    def _handover(self) -> Handover:
+    def _handover(self, limit: int | None = None) -> Handover:
         blocks = []
         for k, vol in enumerate(self.volumes):
-            keys, values = vol.take_touched()
+            keys, values = vol.take_touched(limit)
             if len(keys):
                 blocks.append((k, keys, values))
         self._version += 1
         poses = np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
-        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version)
+        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale)
 
     def _full_handover(self, latest: Handover) -> Handover:
         blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
-        return Handover(blocks, latest.poses, latest.frames, latest.version)
+        return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale)
 
     def _maybe_update(self) -> None:
         now = time.monotonic()
-        if self.mesher is None or self.mesher.busy or now - self._last_update < self.cfg.holes.interval_s:
+        if not self.volumes or self.mesher.busy or now - self._last_update < self.cfg.holes.interval_s:
             return
         self._last_update = now
-        self.mesher.submit(self._handover())
+        self.mesher.submit(self._handover(self.cfg.volume.handover_blocks))
 
     @property
     def latest(self) -> MeshUpdate:
-        return self.mesher.latest if self.mesher is not None else MeshUpdate.empty()
+        return self.mesher.latest
 
     def finish(self, timeout: float = 120.0) -> MeshUpdate:
         """Wait for the update in flight, then make one with everything integrated so far."""
-        if self.mesher is None:
+        if not self.volumes:
             return MeshUpdate.empty()
         self.mesher.wait(timeout)
         self.mesher.submit(self._handover())
@@ -350,21 +350,22 @@ class Reconstruction:
         self.poses = [p for p in np.asarray(state["poses"])]
         self.frames = [int(i) for i in state["frames"]]
         self.counts = dict(zip(("tracked", "lost", "rejected"), (int(c) for c in state["counts"])))
-        for k in range(int(state["segments"])):
-            vol = TSDFVolume(self.cfg.volume, scale)
+        count = int(state["segments"])
+        used = sum(len(state[f"seg{k}_keys"]) for k in range(count))
+        for k in range(count):
+            # the last segment goes on growing: it gets the rest of the budget up front, as a first one does
+            last = k == count - 1 and self.cfg.volume.preallocate
+            vol = TSDFVolume(self.cfg.volume, scale, budget=self.cfg.volume.max_blocks - used + len(state[f"seg{k}_keys"]) if last else None, preallocate=last)
             vol.load_blocks(state[f"seg{k}_keys"], [state[f"seg{k}_{n}"] for n in ("tsdf", "weight", "color")])
             self.volumes.append(vol)
         self.tracker = self._new_tracker()
-        self.mesher = Mesher(self.cfg, self.scale, self.background, self.on_update)
-        self.mesher.full_state = self._full_handover
         self._segment_frames = 3
         if self.poses:
             self._last_good = self._last_pose = self.poses[-1]
         self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:
-        if self.mesher is not None:
-            self.mesher.close()
+        self.mesher.close()
 
     def __enter__(self) -> Reconstruction:
         return self

@@ -46,14 +46,15 @@ class Rendered:
 class TSDFVolume:
     """One map segment. Lengths in depth units; ``scale`` is the session's depth scale."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None) -> None:
+    def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None, preallocate: bool = False) -> None:
         self.cfg, self.scale = cfg, float(scale)
         self.budget = cfg.max_blocks if budget is None else int(budget)
         """Blocks this segment may hold (the session's budget less its other segments')."""
         self.voxel = cfg.voxel_rel * self.scale
         self.depth_min = cfg.depth_min_rel * self.scale
         self.depth_max = cfg.depth_max_rel * self.scale
-        self.grid = _grid(self.voxel, cfg.block_resolution, max(1, min(cfg.initial_blocks, self.budget)))
+        # preallocate: the whole budget now, so the hash map never doubles mid-stream (VolumeConfig.preallocate)
+        self.grid = _grid(self.voxel, cfg.block_resolution, max(1, self.budget if preallocate else min(4096, self.budget)))
         self._touched: list[o3c.Tensor] = []
         self._warm = False
         self.full = False
@@ -125,13 +126,18 @@ class TSDFVolume:
         return self.grid.hashmap().size()
 
     # -- hand-over to the mesher ---------------------------------------------------------------
-    def take_touched(self) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Keys (n, 3) int32 and values (tsdf, weight, color) of blocks integrated since the last call."""
+    def take_touched(self, limit: int | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Keys (n, 3) int32 and values (tsdf, weight, color) of blocks integrated since the last
+        call; at most ``limit`` of them (the copy is on the frame path), the rest stay for the next."""
         if not self._touched:
             return np.zeros((0, 3), np.int32), []
         keys = self._touched[0] if len(self._touched) == 1 else o3c.concatenate(self._touched, 0)
+        keys = unique_keys(keys.numpy())
         self._touched = []
-        keys = _tensor(np.unique(keys.numpy(), axis=0))
+        if limit is not None and len(keys) > limit:
+            keys, rest = keys[:limit], keys[limit:]
+            self._touched = [_tensor(rest)]
+        keys = _tensor(keys)
         hm = self.grid.hashmap()
         index, found = hm.find(keys)
         keys, index = keys[found], index[found].to(o3c.int64)
@@ -149,6 +155,18 @@ class TSDFVolume:
         if len(keys):
             insert_blocks(self.grid, keys, values)
             self._touched.append(_tensor(keys.astype(np.int32)))
+
+
+def unique_keys(keys: np.ndarray) -> np.ndarray:
+    """Distinct rows of (n, 3) integer keys (|coordinate| < 2^20), in sorted order: one int64 per
+    key and a 1-D unique (np.unique with axis=0 sorts rows as records, several times slower)."""
+    return keys[_first_of_each(keys)] if len(keys) else keys.reshape(0, 3)
+
+
+def _first_of_each(keys: np.ndarray) -> np.ndarray:
+    k = keys.astype(np.int64) + (1 << 20)  # 21 bits an axis
+    _, first = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2], return_index=True)
+    return first
 
 
 def _gather(hm, index: np.ndarray) -> list[np.ndarray]:
@@ -203,11 +221,11 @@ class BlockMirror:
         """Re-extract the dirty chunks: their blocks plus a one-block border, in one scratch grid."""
         if not len(self._dirty):
             return
-        chunks = np.unique(self._dirty, axis=0)
+        chunks = unique_keys(self._dirty)
         self._dirty = np.zeros((0, 3), np.int64)
         c = self.chunk
         span = np.stack(np.meshgrid(*[np.arange(c + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        wanted = np.unique((chunks[:, None, :] * c + span[None]).reshape(-1, 3), axis=0).astype(np.int32)
+        wanted = unique_keys((chunks[:, None, :] * c + span[None]).reshape(-1, 3)).astype(np.int32)
         hm = self.grid.hashmap()
         index, found = hm.find(_tensor(wanted))
         found = found.numpy()
@@ -265,10 +283,7 @@ class BlockMirror:
 def _thin(points: np.ndarray, spacing: float | None) -> np.ndarray:
     if spacing is None or len(points) == 0:
         return points
-    q = np.floor(points / spacing).astype(np.int64) + (1 << 20)  # 21 bits an axis: +-1 M cubes
-    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
-    _, first = np.unique(key, return_index=True)
-    return points[first]
+    return points[_first_of_each(np.floor(points / spacing).astype(np.int64))]
 
 
 def _extract(grid, weight_threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -103,3 +103,16 @@ def test_the_mirror_re_meshes_only_what_changed_and_matches_a_full_extraction():
     mirror.update(keys[pick], [x[pick] for x in values])
     mirror.mesh()
     assert mirror._parts[far][0] is kept
+
+
+def test_a_hand_over_takes_at_most_its_limit_and_keeps_the_rest():
+    vol = TSDFVolume(VolumeConfig(), scale=20.0)
+    for _ in range(2):
+        vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
+    everything = len(vol.all_blocks()[0])
+    assert everything > 10
+    first, _ = vol.take_touched(limit=7)
+    second, values = vol.take_touched()
+    assert len(first) == 7 and len(second) == everything - 7 and len(values[0]) == len(second)
+    assert not set(map(tuple, first.tolist())) & set(map(tuple, second.tolist()))
+    assert len(vol.take_touched()[0]) == 0
