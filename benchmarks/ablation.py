@@ -34,7 +34,7 @@ VARIANTS = {
     "full-specular": ["loss.specular_mask=false"],
     "full-valid": ["loss.valid_mask=false"],
 }
-METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "normal_median_deg")
 
 
 def main() -> None:
@@ -81,11 +81,23 @@ def main() -> None:
         "the 8 training colons, seed 0; scored on the 3 test colons (every "
         f"{args.every}nd frame) with per-frame median scaling, depth capped at 100 mm.",
         "",
-        "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | d < 1.25 | d < 1.25^2 | d < 1.25^3 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | d < 1.25 | d < 1.25^2 | d < 1.25^3 | normals, median deg |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in results.items():
         lines.append(f"| {name} | " + " | ".join(f"{m[k]:.4f}" if k in m else "-" for k in METRICS) + " |")
+    lines += [
+        "",
+        "Stage 2 trains the normal decoder alone, so a variant without normal terms skips it (nothing",
+        "would get a gradient; `colde-train` says so): every variant gives the encoder and depth decoder",
+        "the same steps of stages 1 and 3.",
+    ]
+    if "full" in results and "photometric" in results:
+        f, ph = results["full"], results["photometric"]
+        better = [k for k, lower in (("abs_rel", True), ("a1", False)) if (f[k] < ph[k]) == lower]
+        lines += ["", f"Full ColDE against photometric only: Abs Rel {f['abs_rel']:.4f} vs {ph['abs_rel']:.4f}, "
+                  f"d < 1.25 {f['a1']:.4f} vs {ph['a1']:.4f}: full is better on "
+                  + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither") + "."]
     Path("docs/ablation.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
