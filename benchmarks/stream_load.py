@@ -1,8 +1,8 @@
 """K concurrent phantom streams at 20 fps against a real colde-serve on loopback.
 
-    .venv/bin/python benchmarks/stream_load.py [--k 1 2 4] [--seconds 60] [--model DIR] [--clip SEQ]
+    .venv/bin/python benchmarks/stream_load.py [--k 1 2 4] [--seconds 60] [--model DIR] [--clip SEQ] [--verbose]
 
-For each K a fresh server is started; K clients stream the clip (looped) at 20 fps for the
+For each K a fresh server is started; K clients stream the clip (forward, then backward, and so on) at 20 fps for the
 given time; printed per K: p50 / p95 / p99 frame latency (receive to answer, processed
 frames), the drop rate, and peak memory of the server with its mesher processes (sampled).
 """
@@ -77,7 +77,7 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         client = ColdeClient(url)
-        client.wait_until_up()
+        health = client.wait_until_up()
         peak = [0.0]
         stop = threading.Event()
 
@@ -108,6 +108,7 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
     lat = np.array([m["latency_ms"] for m in msgs if m["status"] in ("tracked", "lost")])
     dropped = sum(m["status"] == "dropped" for m in msgs)
     return {
+        "runtime": f"{health['providers'][0]}, {health.get('inference_precision', health.get('precision'))}", "model": health["model"],
         "k": k, "frames_sent": n * k, "answered": len(msgs), "wall_s": wall,
         "p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "p95_ms": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
@@ -127,7 +128,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--model", help="model folder (default: the server's, the shipped model)")
-    p.add_argument("--clip", default="data/phantom/test/seed-3000", help="sequence to stream (looped)")
+    p.add_argument("--clip", default="data/phantom/test/seed-3000", help="sequence to stream (played forward and back)")
     p.add_argument("--json")
     p.add_argument("--verbose", action="store_true", help="per stream: the dropped frames and the slowest frames' stages")
     args = p.parse_args()
@@ -140,6 +141,8 @@ def main() -> None:
     for k in args.k:
         r = run_k(k, args.seconds, args.fps, frames, camera, args.model)
         rows.append(r)
+        if len(rows) == 1:
+            print(f"  (server: model {r['model']}, runtime {r['runtime']})")
         print(f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['p50_ms']:8.1f} {r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% {100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}", flush=True)
         if args.verbose:
             for j, (d, slow) in enumerate(zip(r["dropped_at"], r["slowest"])):
