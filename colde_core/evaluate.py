@@ -69,6 +69,6 @@ def format_table(result: dict) -> str:
         normal = f"{row['normal_median_deg']:>9.2f}" if "normal_median_deg" in row else f"{'-':>9}"
         lines.append(f"{name:<24}" + "".join(f"{row[m]:>10.4f}" for m in METRICS) + normal + f"{row['frames']:>8d}")
     s = result["speed_ms"]
-    lines.append(f"depth+normal net via ONNX Runtime ({', '.join(result['providers'])}), input {result['input'][0]} x {result['input'][1]}, "
+    lines.append(f"depth+normal net on {', '.join(result['providers'])}, input {result['input'][0]} x {result['input'][1]}, "
                  f"resize included: mean {s['mean']:.1f} ms, p50 {s['p50']:.1f} ms, p95 {s['p95']:.1f} ms per frame")
     return "\n".join(lines)

@@ -150,6 +150,15 @@ class Reconstruction:
         self.tracker: Tracker | None = None
         self.mesher = Mesher(self.cfg, background, on_update)
         self.mesher.full_state = self._full_handover
+        # The depth scale (the unit of every length in the config) is the first frame's median
+        # depth, or, for a model whose model.json gives its typical median depth, that value,
+        # checked against the first frame. Known now, the first map segment's memory (hundreds of
+        # MB, ~0.3 s holding the GIL) is allocated here, at session start, not on the first frame.
+        typical = model.meta.get("depth_median") if model is not None and self.cfg.depth_source == "model" else None
+        self._provisional = self.scale is None and bool(typical)
+        if self._provisional:
+            self.scale = float(typical)
+        self._spare = TSDFVolume(self.cfg.volume, self.scale, preallocate=self.cfg.volume.preallocate) if self.scale is not None else None
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
@@ -191,8 +200,11 @@ class Reconstruction:
             self.counts[REJECTED] += 1
             return FrameResult(p.frame.index, REJECTED, None, p.error, timer.ms, max(0, len(self.volumes) - 1))
         depth, rgb = p.depth, p.rgb
-        if self.scale is None:
-            self.scale = float(np.median(depth[depth > 0]))
+        if self.scale is None or (self._provisional and not self.volumes):
+            median = float(np.median(depth[depth > 0]))
+            if self.scale is None or not 0.5 <= median / self.scale <= 2.0:
+                self.scale, self._spare = median, None  # not the model's usual range: the frame decides
+            self._provisional = False
         guess = self._guess(p)
         with timer("track"):
             track = self._track(depth, rgb, guess, p)
@@ -266,8 +278,11 @@ class Reconstruction:
             if self.volumes and remaining < 0.05 * self.cfg.volume.max_blocks:
                 self._lost_run = 0  # the budget is spent: keep the map, start nothing new
                 return
-            first = not self.volumes
-            self.volumes.append(TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=first and self.cfg.volume.preallocate))
+            if not self.volumes and self._spare is not None:
+                volume, self._spare = self._spare, None  # allocated at construction
+            else:
+                volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate)
+            self.volumes.append(volume)
             self._lost_run = 0
             self._segment_frames = 0
             if self.tracker is None:
@@ -343,6 +358,7 @@ class Reconstruction:
         """Load a ``state()`` into this fresh Reconstruction (same camera and config)."""
         if self.volumes or self.poses:
             raise RuntimeError("restore() needs a fresh Reconstruction")
+        self._spare, self._provisional = None, False
         scale = float(state["scale"])
         if not np.isfinite(scale):
             return  # nothing had been integrated

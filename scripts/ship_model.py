@@ -9,7 +9,9 @@
    runtime the service picks by default on an Intel CPU);
 4. the accuracy gate: int8 ships only if, on every runtime, its Abs Rel is within 0.005 of fp32
    and its normals' median angle within 1 degree; otherwise fp32 ships;
-5. the chosen folder is copied to ``--dest`` with the test metrics, speed and gate in model.json.
+5. the chosen folder is copied to ``--dest`` with the test metrics, speed and gate in model.json,
+   and ``depth_median``: the model's usual median depth on training frames (``fusion`` takes it
+   as a session's depth scale before the first frame arrives).
 """
 
 from __future__ import annotations
@@ -28,6 +30,24 @@ ROOT = Path(__file__).resolve().parents[1]
 def evaluate(model: Path, test: list[str], out: Path, provider: str) -> dict:
     subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(model), *test, "--provider", provider, "--json", str(out)], check=True)
     return json.loads(out.read_text())
+
+
+def typical_depth(model_dir: Path, sequences: list[str], frames: int = 32) -> float:
+    """The model's usual median depth on training frames: the service takes it as a session's depth
+    scale before the first frame (checked against it), so the map is allocated at session start."""
+    import numpy as np
+
+    from colde_core.inference import ModelFolder
+    from colde_core.readers import open_sequence
+
+    model = ModelFolder(model_dir)
+    medians = []
+    for path in sequences:
+        seq = open_sequence(path)
+        for i in np.linspace(0, len(seq) - 1, max(1, frames // len(sequences))).astype(int):
+            depth, _ = model.predict(seq[int(i)].rgb)
+            medians.append(float(np.median(depth)))
+    return float(np.median(medians))
 
 
 def main() -> int:
@@ -74,11 +94,13 @@ def main() -> int:
             entry = json.loads(line)
             done[entry["stage"]] = max(done.get(entry["stage"], 0), int(entry["step"]) + 1)
         meta["stages_run"] = [{"name": k, "steps": v} for k, v in done.items()]
+        meta["stages_note"] = "stages[].steps: the step cap of the run's last invocation; stages_run: the steps that ran"
     meta["evaluation"] = {
         "test_split": test, "command": f"colde-eval depth --model {dest} " + " ".join(test),
         "overall": result["overall"], "sequences": result["sequences"], "speed_ms": result["speed_ms"], "providers": result["providers"],
         "fp32_speed_ms": a["speed_ms"], "int8_speed_ms": {rt: r["speed_ms"] for rt, r in results.items()}, "gate": gate,
     }
+    meta["depth_median"] = typical_depth(dest, train)
     (dest / "model.json").write_text(json.dumps(meta, indent=2))
     size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
     diffs = "; ".join(f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg" for rt, g in gate["runtimes"].items())

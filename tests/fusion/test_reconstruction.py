@@ -172,3 +172,24 @@ def test_segments_share_one_block_budget(phantom_seq):
             recon.step(seq[i])
             recon._integrate(i, seq[i].depth_mm, seq[i].rgb, seq[i].T_world_cam, new_segment=True)  # force a segment a frame
         assert sum(v.blocks for v in recon.volumes) <= 400
+
+
+@pytest.mark.parametrize("ratio, kept", [(1.2, True), (5.0, False)])
+def test_a_models_typical_depth_scale_allocates_the_map_before_the_first_frame(phantom_seq, tiny_model, ratio, kept):
+    from colde_core.inference import ModelFolder
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    model = ModelFolder(tiny_model)
+    first_median = float(np.median(model.predict(seq[0].rgb)[0]))
+    model.meta["depth_median"] = first_median * ratio
+    cfg = ReconConfig()
+    cfg.volume.max_blocks = 2000
+    with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
+        spare = recon._spare
+        assert spare is not None and recon.scale == pytest.approx(first_median * ratio)  # before any frame
+        assert recon.step(seq[0]).status == "tracked"
+        if kept:  # within a factor 2 of the first frame: that scale and that memory are used
+            assert recon.volumes[0] is spare and recon.scale == pytest.approx(first_median * ratio)
+        else:  # far off: the first frame sets the scale, as without a typical depth
+            assert recon.volumes[0] is not spare and recon.scale == pytest.approx(first_median, rel=1e-4)
