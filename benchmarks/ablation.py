@@ -98,7 +98,10 @@ def main() -> None:
         lines += ["", f"Full ColDE against photometric only: Abs Rel {f['abs_rel']:.4f} vs {ph['abs_rel']:.4f}, "
                   f"d < 1.25 {f['a1']:.4f} vs {ph['a1']:.4f}: full is better on "
                   + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither") + "."]
-    Path("docs/ablation.md").write_text("\n".join(lines) + "\n")
+    doc = Path("docs/ablation.md")
+    marker = "\n## What this shows"  # the hand-written reading of the table is kept across re-runs
+    kept = doc.read_text()[doc.read_text().index(marker):] if doc.is_file() and marker in doc.read_text() else ""
+    doc.write_text("\n".join(lines) + "\n" + kept)
     print("\n".join(lines))
 
 
