@@ -33,6 +33,7 @@ from colde_core.readers import open_sequence
 from colde_core.types import Frame
 from fusion.config import ReconConfig
 from fusion.reconstruction import Reconstruction
+from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
 
 def cpu_name() -> str:
@@ -129,18 +130,6 @@ def run(model, seq, jpegs, paced_fps: float | None) -> dict:
         "latency_ms": {k: float(np.percentile(lat, q)) for k, q in (("p50", 50), ("p95", 95), ("p99", 99))},
         "stages_ms": table, "mesher_updates": len(updates), "dropped_at": ranges([i for i in range(n) if status[i] == "dropped"]),
     }
-
-
-def ranges(indices: list[int]) -> str:
-    """[3, 4, 5, 9] -> "3-5, 9"."""
-    out, start = [], None
-    for k, i in enumerate(indices):
-        if start is None:
-            start = i
-        if k + 1 == len(indices) or indices[k + 1] != i + 1:
-            out.append(f"{start}-{i}" if i > start else f"{i}")
-            start = None
-    return ", ".join(out)
 
 
 def time_net(model: ModelFolder, rgb: np.ndarray, runs: int = 40) -> float:

@@ -26,20 +26,9 @@ import numpy as np
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
 from server.session import camera_to_json
+from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
 BIN = Path(sys.executable).parent
-
-
-def ranges(indices: list[int]) -> str:
-    """[3, 4, 5, 9] -> "3-5, 9"."""
-    out, start = [], None
-    for k, i in enumerate(indices):
-        if start is None:
-            start = i
-        if k + 1 == len(indices) or indices[k + 1] != i + 1:
-            out.append(f"{start}-{i}" if i > start else f"{i}")
-            start = None
-    return ", ".join(out)
 
 
 def pingpong(i: int, n: int) -> int:
