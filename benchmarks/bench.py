@@ -219,7 +219,7 @@ def main() -> None:
     else:
         print("   PyTorch eager: torch is not installed (the [train] extra)")
     if args.fp32_model:
-        from colde_core.evaluate import evaluate_depth
+        from colde_core.evaluate import GATE_ABS_REL, GATE_NORMAL_DEG, evaluate_depth, precision_gate
 
         test = [str(p) for p in sorted(Path(args.clip).parent.glob("seed-*"))]
         ref = evaluate_depth(ModelFolder(args.fp32_model, providers=["CPUExecutionProvider"]), test, every=4, progress=False)["overall"]
@@ -230,12 +230,10 @@ def main() -> None:
             if m.runtime_precision == "fp32":
                 continue
             r = evaluate_depth(m, test, every=4, progress=False)["overall"]
-            d_abs = r["abs_rel"] - ref["abs_rel"]
-            d_n = r.get("normal_median_deg", 0) - ref.get("normal_median_deg", 0)
-            ok = abs(d_abs) <= 0.005 and abs(d_n) <= 1.0
-            out["gate"][label] = {**r, "pass": ok}
-            print(f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({d_abs:+.4f}, allowed 0.005); normals {r.get('normal_median_deg', float('nan')):.2f} deg "
-                  f"({d_n:+.2f}, allowed 1): {'PASS' if ok else 'FAIL'}")
+            g = precision_gate(ref, r)
+            out["gate"][label] = {**r, "pass": g["pass"]}
+            print(f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({g['diff_abs_rel']:+.4f}, allowed {GATE_ABS_REL}); normals {r.get('normal_median_deg', float('nan')):.2f} deg "
+                  f"({g['diff_normal_deg']:+.2f}, allowed {GATE_NORMAL_DEG:g}): {'PASS' if g['pass'] else 'FAIL'}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory of the frame process: {peak:.0f} MiB")
     out["peak_mib"] = peak

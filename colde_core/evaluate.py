@@ -62,6 +62,19 @@ def evaluate_depth(model: ModelFolder, paths: list[str], max_depth: float = 100.
     }
 
 
+GATE_ABS_REL = 0.005
+GATE_NORMAL_DEG = 1.0
+"""A precision (int8, bf16) is offered by default only within these of fp32 (overall metrics)."""
+
+
+def precision_gate(fp32: dict, other: dict) -> dict:
+    """Compare ``evaluate_depth(...)["overall"]`` of a precision against fp32's: the differences
+    and whether they are within ``GATE_ABS_REL`` and ``GATE_NORMAL_DEG``."""
+    d_abs = other["abs_rel"] - fp32["abs_rel"]
+    d_n = other.get("normal_median_deg", 0.0) - fp32.get("normal_median_deg", 0.0)
+    return {"diff_abs_rel": d_abs, "diff_normal_deg": d_n, "pass": abs(d_abs) <= GATE_ABS_REL and abs(d_n) <= GATE_NORMAL_DEG}
+
+
 def format_table(result: dict) -> str:
     head = f"{'sequence':<24}" + "".join(f"{m:>10}" for m in METRICS) + f"{'normal°':>9}{'frames':>8}"
     lines = [head, "-" * len(head)]

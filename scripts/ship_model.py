@@ -67,6 +67,7 @@ def main() -> int:
     if int8.exists():
         shutil.rmtree(int8)
     subprocess.run([sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *train, "--frames", "96"], check=True, cwd=ROOT)
+    from colde_core.evaluate import precision_gate
     from colde_core.inference import OPENVINO, available_providers
 
     a = evaluate(fp32, test, run / "eval-fp32.json", "CPUExecutionProvider")
@@ -76,10 +77,8 @@ def main() -> int:
     results = {}
     for rt in runtimes:
         b = results[rt] = evaluate(int8, test, run / f"eval-int8-{rt}.json", rt)
-        d_abs = b["overall"]["abs_rel"] - a["overall"]["abs_rel"]
-        d_n = b["overall"].get("normal_median_deg", 0.0) - a["overall"].get("normal_median_deg", 0.0)
         gate["runtimes"][rt] = {"abs_rel_int8": b["overall"]["abs_rel"], "normal_deg_int8": b["overall"].get("normal_median_deg"),
-                                "diff_abs_rel": d_abs, "diff_normal_deg": d_n, "pass": abs(d_abs) <= 0.005 and abs(d_n) <= 1.0}
+                                **precision_gate(a["overall"], b["overall"])}
     gate["pass"] = all(g["pass"] for g in gate["runtimes"].values())
     b = results[runtimes[-1]]  # the runtime the service picks here by default
     chosen, result = (int8, b) if gate["pass"] else (fp32, a)
