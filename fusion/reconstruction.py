@@ -200,7 +200,7 @@ class Reconstruction:
             self.counts[REJECTED] += 1
             return FrameResult(p.frame.index, REJECTED, None, p.error, timer.ms, max(0, len(self.volumes) - 1))
         depth, rgb = p.depth, p.rgb
-        if self.scale is None or (self._provisional and not self.volumes):
+        if self.scale is None or self._provisional:
             median = float(np.median(depth[depth > 0]))
             if self.scale is None or not 0.5 <= median / self.scale <= 2.0:
                 self.scale, self._spare = median, None  # not the model's usual range: the frame decides
