@@ -37,8 +37,9 @@ def resolve_device(name: str) -> torch.device:
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False) -> None:
+    def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False, init: str | Path | None = None) -> None:
         self.cfg, self.out, self.command = cfg, Path(out), command
+        self.init = None
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
@@ -60,8 +61,12 @@ class Trainer:
         self.optimizer = None
         self.ckpt_path = self.out / "checkpoints" / "last.pt"
         self._optimizer_state = None
-        if resume:
+        if resume and self.ckpt_path.is_file():
             self._load_checkpoint()
+        elif resume and init is None:
+            raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
+        elif init is not None:
+            self._load_init(Path(init))
         self._stop = False
 
     # -- schedule ------------------------------------------------------------------------------
@@ -191,18 +196,35 @@ class Trainer:
             "pose_net": self.pose_net.state_dict(),
             "optimizer": self.optimizer.state_dict() if self.optimizer else None,
             "config": config_to_json(self.cfg),
+            "init": self.init,
         }
         tmp = self.ckpt_path.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, self.ckpt_path)
 
+    def _load_init(self, path: Path) -> None:
+        """Start the schedule from another run's weights (its checkpoint), not from scratch."""
+        if not path.is_file():
+            raise FileNotFoundError(f"--init {path}: no such file")
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as e:  # a truncated or foreign file
+            raise ValueError(f"--init {path}: cannot read it as a checkpoint ({e})") from None
+        if not isinstance(state, dict) or not {"depth_net", "pose_net"} <= set(state):
+            raise ValueError(f"--init {path}: not a colde-train checkpoint (needs depth_net and pose_net weights)")
+        try:
+            self.depth_net.load_state_dict(state["depth_net"])
+            self.pose_net.load_state_dict(state["pose_net"])
+        except RuntimeError as e:
+            raise ValueError(f"--init {path}: weights do not fit these networks ({str(e).splitlines()[0]})") from None
+        self.init = str(path)
+
     def _load_checkpoint(self) -> None:
-        if not self.ckpt_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
         state = torch.load(self.ckpt_path, map_location=self.device, weights_only=False)
         self.depth_net.load_state_dict(state["depth_net"])
         self.pose_net.load_state_dict(state["pose_net"])
         self.position = Position(**state["position"])
+        self.init = state.get("init")
         if state.get("optimizer") and self.position.step > 0:
             self._optimizer_state = state["optimizer"]
 
@@ -219,4 +241,5 @@ class Trainer:
             "world_size": self.world,
             "seed": self.cfg.seed,
             "command": self.command,
+            **({"init": self.init} if self.init else {}),
         }

@@ -169,3 +169,36 @@ def test_a_stage_with_nothing_to_train_is_skipped(tiny_seq, tmp_path, capsys):
     assert trainer.position.global_step == steps[0] + steps[2]
     rows = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
     assert [r["stage"] for r in rows].count("2-normal") == 0 and [r["stage"] for r in rows].count("3-finetune") == steps[2]
+
+
+def test_init_starts_a_fresh_schedule_from_another_runs_weights(trained, tiny_seq, tmp_path):
+    source = trained / "checkpoints" / "last.pt"
+    weights = torch.load(source, map_location="cpu", weights_only=False)["depth_net"]
+    cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 3, "checkpoint_every": 100})
+    fresh = Trainer(cfg, [str(tiny_seq)], tmp_path / "b", init=source)
+    assert fresh.position.global_step == 0
+    assert all(torch.equal(v, fresh.depth_net.state_dict()[k]) for k, v in weights.items())
+    assert fresh.run()
+    assert fresh.position.global_step == sum(fresh.stage_steps)
+    assert fresh.metadata()["init"] == str(source)
+    # --resume with --init: the run's own checkpoint wins, and still names where it started.
+    again = Trainer(cfg, [str(tiny_seq)], tmp_path / "b", resume=True, init=tiny_seq / "nothing-here.pt")
+    assert again.position.global_step == sum(fresh.stage_steps) and again.init == str(source)
+
+
+@pytest.mark.parametrize("content, message", [(None, "no such file"), (b"not a checkpoint", "cannot read it as a checkpoint")])
+def test_init_with_a_bad_file_fails_before_training(tiny_seq, tmp_path, capsys, content, message):
+    path = tmp_path / "weights.pt"
+    if content is not None:
+        path.write_bytes(content)
+    assert train_main(["--data", str(tiny_seq), "--out", str(tmp_path / "o"), *TINY, "--init", str(path)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o" / "checkpoints").exists()
+
+
+def test_init_with_weights_of_other_networks_is_refused(tiny_seq, tmp_path):
+    path = tmp_path / "other.pt"
+    torch.save({"depth_net": {"nonsense": torch.zeros(1)}, "pose_net": {}}, path)
+    cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 3})
+    with pytest.raises(ValueError, match="weights do not fit these networks"):
+        Trainer(cfg, [str(tiny_seq)], tmp_path / "o", init=path)
