@@ -167,6 +167,7 @@ class Reconstruction:
         self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
         self._lost_run = 0
         self._segment_frames = 0
+        self._mm_per_unit: float | None = None  # network depth to mm, with ground-truth poses only
         self._last_update = 0.0
         self._version = 0
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0}
@@ -232,11 +233,26 @@ class Reconstruction:
                 depth = cv2.remap(depth, self.camera._maps[0], self.camera._maps[1], cv2.INTER_NEAREST)
         else:
             depth, _ = self.model.predict(rgb, timings)
+            if self.cfg.pose_source == "gt":
+                depth = depth * self._to_mm(frame, depth)
         if not np.isfinite(depth).all():
             raise FrameError("depth has NaN or infinite values")
         if not (depth > 0).any():
             raise FrameError("depth is empty (no positive value)")
         return depth
+
+    def _to_mm(self, frame: Frame, depth: np.ndarray) -> float:
+        """Network depth is relative and the phantom's poses are in mm: with ground-truth poses,
+        one factor for the whole session puts the network's depth in mm (the first frame's
+        median ratio to its ground truth, the single scale a Sim(3) alignment would fix), so
+        what remains of the error is the depth network's own, frame to frame."""
+        if self._mm_per_unit is None:
+            gt = None if frame.depth_mm is None else np.asarray(frame.depth_mm, np.float32)
+            ok = None if gt is None or gt.shape != depth.shape else (gt > 0) & np.isfinite(gt) & (depth > 0) & np.isfinite(depth)
+            if ok is None or not ok.any():
+                raise FrameError("pose_source gt with network depth: the first frame needs ground-truth depth to put the network's relative depth in mm")
+            self._mm_per_unit = float(np.median(gt[ok]) / np.median(depth[ok]))
+        return self._mm_per_unit
 
     def _relative_motion(self, frame: Frame, rgb: np.ndarray) -> np.ndarray | None:
         """PoseNet's T_cur_prev against the previous usable frame (None: no PoseNet or no previous)."""

@@ -193,3 +193,26 @@ def test_a_models_typical_depth_scale_allocates_the_map_before_the_first_frame(p
             assert recon.volumes[0] is spare and recon.scale == pytest.approx(first_median * ratio)
         else:  # far off: the first frame sets the scale, as without a typical depth
             assert recon.volumes[0] is not spare and recon.scale == pytest.approx(first_median, rel=1e-4)
+
+
+def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phantom_seq, tiny_model):
+    from colde_core.inference import ModelFolder
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    model = ModelFolder(tiny_model)
+    raw = [model.predict(seq[i].rgb)[0] for i in range(3)]
+    factor = np.median(seq[0].depth_mm[seq[0].depth_mm > 0]) / np.median(raw[0])
+    cfg = ReconConfig(depth_source="model", pose_source="gt")
+    cfg.volume.max_blocks = 2000
+    with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
+        results = [recon.step(seq[i]) for i in range(3)]
+        assert recon._mm_per_unit == pytest.approx(factor, rel=0.05)
+        # one factor for the session, fixed by the first frame, not re-fitted per frame
+        for r, d in zip(results, raw):
+            assert r.status == "tracked" and np.allclose(r.depth, d * recon._mm_per_unit, rtol=1e-5)
+        assert recon.scale == pytest.approx(np.median(results[0].depth), rel=1e-3)
+    no_truth = replace(seq[0], depth_mm=None)
+    with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
+        first = recon.step(no_truth)
+    assert first.status == "rejected" and "needs ground-truth depth" in first.error
