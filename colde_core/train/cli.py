@@ -22,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--device", help="auto, cpu, cuda, cuda:N")
+    p.add_argument("--precision", choices=("fp32", "bf16"), help="bf16: the networks under bfloat16 autocast (faster on CPUs with AMX and recent GPUs); default fp32")
     p.add_argument("--encoder-weights", help="local torchvision resnet18 state dict (e.g. ImageNet) for both encoders")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key, e.g. loss.specular_mask=false (JSON values)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
@@ -32,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _overrides(args) -> dict:
-    out = {"height": args.height, "width": args.width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "model.encoder_weights": args.encoder_weights}
+    out = {"height": args.height, "width": args.width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "precision": args.precision, "model.encoder_weights": args.encoder_weights}
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep:

@@ -84,6 +84,9 @@ class TrainConfig:
     num_workers: int = 0
     device: str = "auto"
     """auto (CUDA when present), cpu, cuda or cuda:N."""
+    precision: str = "fp32"
+    """fp32, or bf16: the networks' forward passes under bfloat16 autocast (CPUs with AMX or
+    AVX512-BF16, recent GPUs), losses and geometry in float32."""
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     stages: list[StageConfig] = field(default_factory=paper_stages)
@@ -97,6 +100,8 @@ class TrainConfig:
             raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
         if self.frame_gap < 1:
             raise ValueError(f"frame_gap must be at least 1, got {self.frame_gap}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         if not self.stages:
             raise ValueError("stages must not be empty")
         modules = {"encoder", "depth_decoder", "normal_decoder", "pose"}

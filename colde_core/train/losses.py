@@ -11,16 +11,34 @@ import torch.nn.functional as F
 from colde_core.train.geometry import backproject
 
 
+def _box3(x: torch.Tensor) -> torch.Tensor:
+    """Mean over 3x3 windows of a map padded by one pixel: (.., H + 2, W + 2) -> (.., H, W).
+    The same values as ``avg_pool2d(x, 3, 1)``, as shifted sums (several times faster on CPU)."""
+    rows = x[..., :-2, :] + x[..., 1:-1, :] + x[..., 2:, :]
+    return (rows[..., :-2] + rows[..., 1:-1] + rows[..., 2:]) / 9.0
+
+
 def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
     """Per-pixel SSIM (B, C, H, W) over 3x3 windows with reflection padding (monodepth2's)."""
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    mu_x, mu_y = _box3(x), _box3(y)
+    sigma_x = _box3(x * x) - mu_x**2
+    sigma_y = _box3(y * y) - mu_y**2
+    sigma_xy = _box3(x * y) - mu_x * mu_y
     num = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
     den = (mu_x**2 + mu_y**2 + c1) * (sigma_x + sigma_y + c2)
     return (num / den).clamp(-1, 1)
+
+
+def argmin_sources(x: torch.Tensor) -> torch.Tensor:
+    """``x.argmin(1, keepdim=True)`` for (B, S, H, W) with few sources S, ties to the first;
+    torch's reduction over a short dimension took 17 ms a call on CPU, this a fraction."""
+    best, idx = x[:, :1], torch.zeros_like(x[:, :1], dtype=torch.long)
+    for s in range(1, x.shape[1]):
+        better = x[:, s : s + 1] < best
+        best = torch.where(better, x[:, s : s + 1], best)
+        idx = torch.where(better, torch.full_like(idx, s), idx)
+    return idx
 
 
 def photometric_loss(warped: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor:

@@ -158,10 +158,11 @@ class DepthNormalNet(nn.Module):
     def forward(self, image: torch.Tensor, with_normals: bool = True):
         """image (B, 3, H, W) in [0, 1] -> (depths {s: (B,1,h,w)}, normals {s: (B,3,h,w)} or None, features)."""
         features = self.encoder(image)
-        depths = {s: disp_to_depth(torch.sigmoid(d), self.min_depth, self.max_depth) for s, d in self.depth_decoder(features).items()}
+        # .float(): under bf16 autocast the convolutions run in bfloat16, the outputs do not
+        depths = {s: disp_to_depth(torch.sigmoid(d.float()), self.min_depth, self.max_depth) for s, d in self.depth_decoder(features).items()}
         normals = None
         if with_normals:
-            normals = {s: F.normalize(n, dim=1, eps=1e-6) for s, n in self.normal_decoder(features).items()}
+            normals = {s: F.normalize(n.float(), dim=1, eps=1e-6) for s, n in self.normal_decoder(features).items()}
         return depths, normals, features
 
 
@@ -183,5 +184,5 @@ class PoseNet(nn.Module):
         x = self.relu(self.squeeze(f))
         x = self.relu(self.pose0(x))
         x = self.relu(self.pose1(x))
-        x = 0.01 * self.pose2(x).mean(dim=(2, 3))
+        x = 0.01 * self.pose2(x).float().mean(dim=(2, 3))
         return pose_from_axis_angle(x[:, :3], x[:, 3:])

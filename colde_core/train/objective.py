@@ -32,23 +32,27 @@ def _up(x: torch.Tensor, size) -> torch.Tensor:
     return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
-def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int) -> tuple[torch.Tensor, dict[str, float]]:
-    """Total loss (Eq. 9) and each term's value (averaged over scales) for logging."""
+def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int, bf16: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss (Eq. 9) and each term's value (averaged over scales) for logging.
+
+    ``bf16``: the networks' forward passes under bfloat16 autocast (their outputs come back
+    float32); the warping, projection and every loss term stay float32."""
     l1, l2, l3, l4, l5 = lambdas
     tgt, src = batch.target, batch.sources
     B, S, _, H, W = src.shape
     use_feat, use_depth = cfg.use_feature and l1 > 0, cfg.use_depth and l2 > 0
     use_norm, use_orth = cfg.use_normal and l3 > 0, cfg.use_orthogonality and l4 > 0
     images = torch.cat([tgt, src.reshape(B * S, 3, H, W)], 0)
-    depths, normals, features = depth_net(images, with_normals=use_norm or use_orth)
     tgt_rep = tgt.repeat_interleave(S, 0)
     src_flat = src.reshape(B * S, 3, H, W)
-    T_s_t = pose_net(tgt_rep, src_flat)  # maps target-camera points into each source camera
+    with torch.autocast(tgt.device.type, dtype=torch.bfloat16, enabled=bf16):
+        depths, normals, features = depth_net(images, with_normals=use_norm or use_orth)
+        T_s_t = pose_net(tgt_rep, src_flat)  # maps target-camera points into each source camera
     K_rep, K_inv_rep = batch.K.repeat_interleave(S, 0), batch.K_inv.repeat_interleave(S, 0)
     identity = L.photometric_loss(src_flat, tgt_rep, cfg.alpha).view(B, S, H, W)
     spec_t = L.specular_mask(tgt, cfg.specular_value_min, cfg.specular_saturation_max) if cfg.specular_mask else None
     if use_feat:
-        f0 = features[0][:, feature_channel : feature_channel + 1]
+        f0 = features[0][:, feature_channel : feature_channel + 1].float()
         f0 = _up(f0, (H, W))
         feat_t, feat_s = f0[:B].repeat_interleave(S, 0), f0[B:]
 
@@ -77,7 +81,7 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
         # monodepth2's minimum over sources picks, per pixel, the source the other terms use too
         photo_bs = photo.view(B, S, H, W)
         choose = photo_bs + (1.0 - valid.view(B, S, H, W)) * 1e3 if cfg.valid_mask else photo_bs
-        idx = choose.argmin(1, keepdim=True)
+        idx = L.argmin_sources(choose)
         pick = {k: v.view(B, S, H, W).gather(1, idx) for k, v in terms.items()}
         auto = L.auto_mask(photo_bs, identity) if cfg.auto_mask else None
         val = valid.view(B, S, H, W).gather(1, idx) if cfg.valid_mask else None

@@ -151,7 +151,7 @@ class Trainer:
             batch = batch.to(self.device)
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
-            loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, stage.lambdas, channel)
+            loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, stage.lambdas, channel, bf16=self.cfg.precision == "bf16")
             if not loss.requires_grad:  # e.g. stage 2 (normal decoder) with every normal term switched off
                 bar.close()
                 if self.rank == 0:
@@ -238,6 +238,7 @@ class Trainer:
             "stages": [{"name": s.name, "epochs": s.epochs, "lr": s.lr, "lambdas": list(s.lambdas), "train": list(s.train), "steps": n} for s, n in zip(self.cfg.stages, self.stage_steps)],
             "steps": self.position.global_step,
             "batch_size": self.cfg.batch_size,
+            "precision": self.cfg.precision,
             "world_size": self.world,
             "seed": self.cfg.seed,
             "command": self.command,

@@ -124,3 +124,24 @@ def test_total_loss_combines_terms_with_mask_and_weights():
     switched_off = L.total_loss(photo, None, None, None, None, None, mask, (0.1, 0.1, 0.1, 0.5, 0.01))
     assert torch.isclose(switched_off, torch.tensor(0.3))
     assert torch.equal(L.combined_mask(mask, ones, None), mask)
+
+
+def test_ssim_box_filter_equals_monodepth2s_average_pooling():
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(2, 3, 17, 23, generator=g), torch.rand(2, 3, 17, 23, generator=g)
+    xp, yp = (torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect") for t in (x, y))
+    pool = lambda t: torch.nn.functional.avg_pool2d(t, 3, 1)
+    mu_x, mu_y = pool(xp), pool(yp)
+    sx, sy, sxy = pool(xp * xp) - mu_x**2, pool(yp * yp) - mu_y**2, pool(xp * yp) - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    ref = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2) / ((mu_x**2 + mu_y**2 + c1) * (sx + sy + c2))).clamp(-1, 1)
+    assert torch.allclose(L.ssim(x, y), ref, atol=1e-5)
+    assert float(L.ssim(x, x).min()) == pytest.approx(1.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("sources", [1, 2, 3])
+def test_argmin_over_sources_matches_torch_and_breaks_ties_to_the_first(sources):
+    g = torch.Generator().manual_seed(sources)
+    x = torch.randint(0, 4, (2, sources, 9, 11), generator=g).float()  # many ties
+    assert torch.equal(L.argmin_sources(x), x.argmin(1, keepdim=True))
+    assert torch.equal(L.argmin_sources(torch.zeros(1, sources, 3, 3)), torch.zeros(1, 1, 3, 3, dtype=torch.long))

@@ -202,3 +202,27 @@ def test_init_with_weights_of_other_networks_is_refused(tiny_seq, tmp_path):
     cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 3})
     with pytest.raises(ValueError, match="weights do not fit these networks"):
         Trainer(cfg, [str(tiny_seq)], tmp_path / "o", init=path)
+
+
+def test_bf16_autocast_gives_the_fp32_loss_and_float32_outputs(tiny_seq):
+    from colde_core.train.data import TripletDataset, collate
+    from colde_core.train.networks import DepthNormalNet, PoseNet
+    from colde_core.train.objective import colde_loss
+
+    cfg = load_config(overrides={"height": 64, "width": 96})
+    batch = collate([TripletDataset([str(tiny_seq)], 64, 96, 1)[i] for i in range(2)])
+    torch.manual_seed(0)
+    depth_net, pose_net = DepthNormalNet(), PoseNet()
+    lambdas = cfg.stages[2].lambdas  # every term on
+    full, terms = colde_loss(depth_net, pose_net, batch, cfg.loss, lambdas, 3)
+    half, half_terms = colde_loss(depth_net, pose_net, batch, cfg.loss, lambdas, 3, bf16=True)
+    assert float(half) == pytest.approx(float(full), rel=0.02)
+    assert all(half_terms[k] == pytest.approx(terms[k], rel=0.05, abs=1e-4) for k in ("photo", "feat", "depth", "norm", "orth"))
+    half.backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in depth_net.parameters())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        depths, normals, _ = depth_net(batch.target)
+        T = pose_net(batch.target, batch.target)
+    assert depths[0].dtype == normals[0].dtype == T.dtype == torch.float32
+    with pytest.raises(ValueError, match="precision must be fp32 or bf16"):
+        load_config(overrides={"precision": "fp16"})
