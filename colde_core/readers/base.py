@@ -34,7 +34,10 @@ class Sequence:
     def _load(self, index: int) -> Frame:
         raise NotImplementedError
 
-    def __getitem__(self, index: int) -> Frame:
+    def _load_rgb(self, index: int) -> np.ndarray:
+        return self._load(index).rgb
+
+    def _checked(self, index: int) -> int:
         if not isinstance(index, (int, np.integer)):
             raise TypeError(f"frame index must be an integer, got {type(index).__name__}")
         n = len(self)
@@ -42,11 +45,19 @@ class Sequence:
             index += n
         if not 0 <= index < n:
             raise IndexError(f"{self.name}: frame {index} out of range (0..{n - 1})")
-        return self._load(int(index))
+        return int(index)
+
+    def __getitem__(self, index: int) -> Frame:
+        return self._load(self._checked(index))
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self._load(i)
+
+    def rgb(self, index: int) -> np.ndarray:
+        """Only frame ``index``'s image (H, W, 3) uint8 RGB, no ground truth decoded (training
+        needs none, and a phantom frame's depth and normals took most of its load time)."""
+        return self._load_rgb(self._checked(index))
 
 
 def read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:

@@ -146,6 +146,9 @@ class C3VDSequence(Sequence):
         interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
         return cv2.remap(image, self.map_x, self.map_y, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
+    def _load_rgb(self, index: int) -> np.ndarray:
+        return self._remap(read_rgb(self.rgb_files[index], (self.camera.width, self.camera.height)), nearest=False)
+
     def _load(self, index: int) -> Frame:
         size = (self.camera.width, self.camera.height)
         rgb = self._remap(read_rgb(self.rgb_files[index], size), nearest=False)

@@ -99,6 +99,9 @@ class ColdeSequence(Sequence):
     def __len__(self) -> int:
         return len(self.rgb_files)
 
+    def _load_rgb(self, index: int) -> np.ndarray:
+        return read_rgb(self.rgb_files[index], self._size)
+
     def _load(self, index: int) -> Frame:
         rgb = read_rgb(self.rgb_files[index], self._size)
         depth = decode_depth(read_uint16(self.depth_files[index], 1, self._size)) if self.depth_files else None

@@ -88,6 +88,9 @@ class SimCol3DSequence(Sequence):
     def __len__(self) -> int:
         return len(self.rgb_files)
 
+    def _load_rgb(self, index: int) -> np.ndarray:
+        return read_rgb(self.rgb_files[index], self.size)
+
     def _load(self, index: int) -> Frame:
         rgb = read_rgb(self.rgb_files[index], self.size)
         depth = None

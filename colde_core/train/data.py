@@ -16,10 +16,13 @@ from colde_core.train.objective import Batch
 class TripletDataset(Dataset):
     """Every (t - gap, t, t + gap) triplet of every sequence (any reader's input)."""
 
-    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1) -> None:
+    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1, cache_bytes: int = 1 << 30) -> None:
         if not paths:
             raise DatasetError("no training data given")
         self.height, self.width, self.gap = height, width, gap
+        # Resized frames are kept (up to cache_bytes) and read from disk once: each frame is a
+        # target once and a source twice an epoch, and reading one took about 4 ms of a step.
+        self.cache_bytes, self._cache, self._cached = cache_bytes, {}, 0
         self.sequences = []
         self.index: list[tuple[int, int]] = []
         for path in paths:
@@ -35,16 +38,22 @@ class TripletDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
-    def _image(self, seq, i: int) -> np.ndarray:
-        rgb = seq[i].rgb
+    def _image(self, k: int, i: int) -> np.ndarray:
+        rgb = self._cache.get((k, i))
+        if rgb is not None:
+            return rgb
+        rgb = self.sequences[k].rgb(i)
         if rgb.shape[:2] != (self.height, self.width):
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        if self._cached + rgb.nbytes <= self.cache_bytes:
+            self._cache[(k, i)] = rgb
+            self._cached += rgb.nbytes
         return rgb
 
     def __getitem__(self, item: int):
         k, t = self.index[item]
         seq = self.sequences[k]
-        frames = [self._image(seq, i) for i in (t, t - self.gap, t + self.gap)]
+        frames = [self._image(k, i) for i in (t, t - self.gap, t + self.gap)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
         K = torch.from_numpy(seq.intrinsics.scaled(self.width, self.height).K).float()
         return images, K

@@ -40,6 +40,9 @@ def test_colde_seq_round_trip(phantom_seq):
     assert f.depth_mm.dtype == np.float32 and 1.0 < np.median(f.depth_mm[f.depth_mm > 0]) < 100.0
     n = np.linalg.norm(f.normals[f.depth_mm > 0], axis=1)
     assert np.abs(n - 1).max() < 1e-3
+    assert np.array_equal(seq.rgb(5), f.rgb)  # the image alone, without decoding depth and normals
+    with pytest.raises(IndexError, match="out of range"):
+        seq.rgb(cfg.frames)
 
 
 def test_depth_encoding_is_the_contracts():
@@ -133,6 +136,7 @@ def test_c3vd_poses_transposed_depth_scaled_calibration_read(tmp_path):
     assert np.isclose(seq.intrinsics.fx, 40.0) and np.isclose(seq.intrinsics.cx, 31.5)
     assert np.allclose(f.depth_mm[5:-5, 5:-5], 25.0, atol=0.002)
     assert np.array_equal(f.rgb[5:-5, 5:-5], rgb_image(64, 48, 0)[5:-5, 5:-5, ::-1])  # written as BGR
+    assert np.array_equal(seq.rgb(2), seq[2].rgb) and np.array_equal(seq.rgb(-1), seq[2].rgb)  # image alone, same pixels
 
 
 def test_c3vd_omnidirectional_projection_follows_the_polynomial(tmp_path):
@@ -193,6 +197,7 @@ def test_simcol3d_units_and_handedness(tmp_path):
     assert np.allclose(seq[2].T_world_cam[:3, :3], axis_angle_to_matrix([-0.3, 0, 0]), atol=1e-9)
     assert np.allclose(seq[0].depth_mm, 32768 / 65535 * 200.0, atol=1e-3)  # 0..20 cm
     assert np.allclose(seq.intrinsics.K, [[20, 0, 19.5], [0, 20, 19.5], [0, 0, 1]])
+    assert np.array_equal(seq.rgb(1), seq[1].rgb)
 
 
 def test_simcol3d_conversion_maps_points_consistently():
@@ -231,6 +236,7 @@ def test_video_file_reader(tmp_path):
     assert [f.index for f in frames] == list(range(6))
     assert abs(int(frames[3].rgb.mean()) - 120) <= 3
     assert abs(int(seq[4].rgb.mean()) - 160) <= 3
+    assert abs(int(seq.rgb(4).mean()) - 160) <= 3  # the base class's rgb(): through the frame
     cam = tmp_path / "camera.json"
     cam.write_text(json.dumps({"width": 32, "height": 24, "K": [[20, 0, 16], [0, 20, 12], [0, 0, 1]]}))
     with pytest.raises(DatasetError, match=r"frames are 64 x 48 but the camera says 32 x 24"):

@@ -226,3 +226,15 @@ def test_bf16_autocast_gives_the_fp32_loss_and_float32_outputs(tiny_seq):
     assert depths[0].dtype == normals[0].dtype == T.dtype == torch.float32
     with pytest.raises(ValueError, match="precision must be fp32 or bf16"):
         load_config(overrides={"precision": "fp16"})
+
+
+def test_training_frames_are_cached_within_the_byte_budget(tiny_seq):
+    from colde_core.train.data import TripletDataset
+
+    full = TripletDataset([str(tiny_seq)], 64, 96, 1)
+    small = TripletDataset([str(tiny_seq)], 64, 96, 1, cache_bytes=64 * 96 * 3 * 2)  # room for two frames
+    for i in range(len(full)):
+        a, b = full[i][0], small[i][0]
+        assert torch.equal(a, b) and torch.equal(a, full[i][0])  # the cached read is the first read
+    assert len(full._cache) == len(full.sequences[0]) and full._cached == len(full._cache) * 64 * 96 * 3
+    assert len(small._cache) == 2 and small._cached <= small.cache_bytes
