@@ -50,6 +50,15 @@ def typical_depth(model_dir: Path, sequences: list[str], frames: int = 32) -> fl
     return float(np.median(medians))
 
 
+def stages_run(log: Path) -> list[dict]:
+    """The steps each stage actually ran, from a run's step log (a run may be resumed with another cap)."""
+    done: dict[str, int] = {}
+    for line in log.read_text().splitlines():
+        entry = json.loads(line)
+        done[entry["stage"]] = max(done.get(entry["stage"], 0), int(entry["step"]) + 1)
+    return [{"name": k, "steps": v} for k, v in done.items()]
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--run", default="runs/colde-phantom")
@@ -87,13 +96,13 @@ def main() -> int:
     shutil.copytree(chosen, dest)
     meta = json.loads((dest / "model.json").read_text())
     log = run / "train_log.jsonl"
-    if log.is_file():  # the schedule actually run, from the step log (a run may be resumed with another cap)
-        done: dict[str, int] = {}
-        for line in log.read_text().splitlines():
-            entry = json.loads(line)
-            done[entry["stage"]] = max(done.get(entry["stage"], 0), int(entry["step"]) + 1)
-        meta["stages_run"] = [{"name": k, "steps": v} for k, v in done.items()]
+    if log.is_file():
+        meta["stages_run"] = stages_run(log)
         meta["stages_note"] = "stages[].steps: the step cap of the run's last invocation; stages_run: the steps that ran"
+    init_log = Path(meta["init"]).parents[1] / "train_log.jsonl" if meta.get("init") else None
+    if init_log is not None and init_log.is_file():  # a run started from another's weights (--init): that run's schedule first
+        meta["init_stages_run"] = stages_run(init_log)
+        meta["stages_note"] += "; init_stages_run: the run whose weights it started from (init)"
     meta["evaluation"] = {
         "test_split": test, "command": f"colde-eval depth --model {dest} " + " ".join(test),
         "overall": result["overall"], "sequences": result["sequences"], "speed_ms": result["speed_ms"], "providers": result["providers"],
