@@ -4,7 +4,7 @@
 # and it continues from the run's checkpoints/last.pt).
 #   1. runs/colde-phantom: the three stages capped at COLDE_STEPS (1600 / 960 / 1500 steps ran),
 #   2. runs/colde-phantom-v3: the three stages again from run 1's weights (--init), with
-#      stage 1 five more epochs at lr 1e-4, stage 2 half an epoch, stage 3 half an epoch,
+#      stage 1 six more epochs at lr 1e-4, stage 2 half an epoch, stage 3 one epoch,
 #      the networks under bf16 autocast (1.8x faster stage-1 steps on this CPU).
 #   bash scripts/train_default_model.sh            # then: see docs/model-card.md for evaluation
 set -euo pipefail
@@ -19,8 +19,8 @@ resume=()
 [ -f "$RUN/checkpoints/last.pt" ] && resume=(--resume)
 .venv/bin/colde-train "${common[@]}" --out "$RUN" --max-steps "${COLDE_STEPS:-4000}" "${resume[@]}"
 
-stages='[{"name": "1-depth-pose", "epochs": 5, "lr": 1e-4, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", "depth_decoder", "pose"]},
+stages='[{"name": "1-depth-pose", "epochs": 6, "lr": 1e-4, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", "depth_decoder", "pose"]},
          {"name": "2-normal", "epochs": 0.5, "lr": 1e-4, "lambdas": [0.1, 0.1, 0.1, 0.5, 0.01], "train": ["normal_decoder"]},
-         {"name": "3-finetune", "epochs": 0.5, "lr": 1e-5, "lambdas": [0.1, 0.1, 0.005, 0.001, 0.01], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"]}]'
+         {"name": "3-finetune", "epochs": 1, "lr": 1e-5, "lambdas": [0.1, 0.1, 0.005, 0.001, 0.01], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"]}]'
 .venv/bin/colde-train "${common[@]}" --out "$RUN3" --init "$RUN/checkpoints/last.pt" --resume \
     --precision bf16 --set "stages=$stages" "$@"   # (its first 216 steps ran in fp32)
