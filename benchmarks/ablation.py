@@ -1,6 +1,6 @@
 """The paper's Table 3 on our phantom: the same budget for every variant, scored on the test colons.
 
-    .venv/bin/python benchmarks/ablation.py [--steps 1200] [--height 128 --width 160] [--device cpu|cuda] [--only NAME ...]
+    .venv/bin/python benchmarks/ablation.py [--steps 1200] [--height 128 --width 160] [--device cpu|cuda] [--precision bf16] [--only NAME ...]
 
 Each variant trains with `colde-train` (the full three-stage schedule, `--max-steps` shared the
 same way) on the training split of scripts/phantom_dataset.py into runs/ablation/<name>/,
@@ -43,6 +43,7 @@ def main() -> None:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="colde-train --precision (bf16: faster on CPUs with AMX and recent GPUs)")
     p.add_argument("--device", default="auto")
     p.add_argument("--data", default="data/phantom")
     p.add_argument("--runs", default="runs/ablation")
@@ -59,7 +60,7 @@ def main() -> None:
         run = Path(args.runs) / name
         if not (run / "model" / "depth_normal.onnx").is_file():
             cmd = [str(BIN / "colde-train"), "--data", *train, "--out", str(run), "--height", str(args.height), "--width", str(args.width),
-                   "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--seed", "0", "--device", args.device,
+                   "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--seed", "0", "--device", args.device, "--precision", args.precision,
                    "--set", "frame_gap=3", "--set", "checkpoint_every=100"]
             for s in sets:
                 cmd += ["--set", s]
