@@ -48,6 +48,7 @@ def main() -> None:
     p.add_argument("--data", default="data/phantom")
     p.add_argument("--runs", default="runs/ablation")
     p.add_argument("--only", nargs="*")
+    p.add_argument("--doc", default="docs/ablation.md", help="where the table goes (its hand-written '## What this shows' section is kept)")
     p.add_argument("--every", type=int, default=2, help="evaluate every k-th test frame")
     args = p.parse_args()
     subprocess.run([sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test"], check=True)
@@ -99,7 +100,7 @@ def main() -> None:
         lines += ["", f"Full ColDE against photometric only: Abs Rel {f['abs_rel']:.4f} vs {ph['abs_rel']:.4f}, "
                   f"d < 1.25 {f['a1']:.4f} vs {ph['a1']:.4f}: full is better on "
                   + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither") + "."]
-    doc = Path("docs/ablation.md")
+    doc = Path(args.doc)
     marker = "\n## What this shows"  # the hand-written reading of the table is kept across re-runs
     kept = doc.read_text()[doc.read_text().index(marker):] if doc.is_file() and marker in doc.read_text() else ""
     doc.write_text("\n".join(lines) + "\n" + kept)
