@@ -238,7 +238,7 @@ class Trainer:
             "stages": [{"name": s.name, "epochs": s.epochs, "lr": s.lr, "lambdas": list(s.lambdas), "train": list(s.train), "steps": n} for s, n in zip(self.cfg.stages, self.stage_steps)],
             "steps": self.position.global_step,
             "batch_size": self.cfg.batch_size,
-            "precision": self.cfg.precision,
+            "train_precision": self.cfg.precision,  # not "precision": that key is the weights' (fp32, int8)
             "world_size": self.world,
             "seed": self.cfg.seed,
             "command": self.command,
