@@ -102,7 +102,8 @@ def main() -> None:
                   + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither") + "."]
     doc = Path(args.doc)
     marker = "\n## What this shows"  # the hand-written reading of the table is kept across re-runs
-    kept = doc.read_text()[doc.read_text().index(marker):] if doc.is_file() and marker in doc.read_text() else ""
+    text = doc.read_text() if doc.is_file() else ""
+    kept = text[text.index(marker):] if marker in text else ""
     doc.write_text("\n".join(lines) + "\n" + kept)
     print("\n".join(lines))
 

@@ -151,7 +151,7 @@ class C3VDSequence(Sequence):
 
     def _load(self, index: int) -> Frame:
         size = (self.camera.width, self.camera.height)
-        rgb = self._remap(read_rgb(self.rgb_files[index], size), nearest=False)
+        rgb = self._load_rgb(index)
         depth = normals = None
         if self.depth_files:
             depth = decode_depth(self._remap(read_uint16(self.depth_files[index], 1, size), nearest=True))

@@ -103,7 +103,7 @@ class ColdeSequence(Sequence):
         return read_rgb(self.rgb_files[index], self._size)
 
     def _load(self, index: int) -> Frame:
-        rgb = read_rgb(self.rgb_files[index], self._size)
+        rgb = self._load_rgb(index)
         depth = decode_depth(read_uint16(self.depth_files[index], 1, self._size)) if self.depth_files else None
         normals = decode_normals(read_uint16(self.normal_files[index], 3, self._size)) if self.normal_files else None
         pose = self.poses[index] if self.poses is not None else None

@@ -92,7 +92,7 @@ class SimCol3DSequence(Sequence):
         return read_rgb(self.rgb_files[index], self.size)
 
     def _load(self, index: int) -> Frame:
-        rgb = read_rgb(self.rgb_files[index], self.size)
+        rgb = self._load_rgb(index)
         depth = None
         if self.depth_files:
             path = self.depth_files[index]
