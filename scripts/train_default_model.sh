@@ -17,7 +17,11 @@ common=(--data data/phantom/train/seed-* --height 128 --width 160 --batch-size 4
         --set frame_gap=3 --set checkpoint_every=100)
 resume=()
 [ -f "$RUN/checkpoints/last.pt" ] && resume=(--resume)
-.venv/bin/colde-train "${common[@]}" --out "$RUN" --max-steps "${COLDE_STEPS:-4000}" "${resume[@]}"
+# run 1 trained before stage 1 had a warm-up by default (config.paper_stages): the paper's stages as they were
+paper='[{"name": "1-depth-pose", "epochs": 20, "lr": 1e-4, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", "depth_decoder", "pose"], "warmup": 0},
+        {"name": "2-normal", "epochs": 20, "lr": 1e-4, "lambdas": [0.1, 0.1, 0.1, 0.5, 0.01], "train": ["normal_decoder"]},
+        {"name": "3-finetune", "epochs": 10, "lr": 1e-5, "lambdas": [0.1, 0.1, 0.005, 0.001, 0.01], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"]}]'
+.venv/bin/colde-train "${common[@]}" --out "$RUN" --max-steps "${COLDE_STEPS:-4000}" --set "stages=$paper" "${resume[@]}"
 
 stages='[{"name": "1-depth-pose", "epochs": 6, "lr": 1e-4, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", "depth_decoder", "pose"]},
          {"name": "2-normal", "epochs": 0.5, "lr": 1e-4, "lambdas": [0.1, 0.1, 0.1, 0.5, 0.01], "train": ["normal_decoder"]},

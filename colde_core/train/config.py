@@ -59,11 +59,15 @@ class StageConfig:
     """(l1 feature, l2 depth, l3 normal, l4 orthogonality, l5 smoothness) of Eq. 9."""
     train: tuple[str, ...]
     """Modules trained: any of encoder, depth_decoder, normal_decoder, pose."""
+    warmup: float = 0.0
+    """Share of the stage's steps over which l1-l4 rise linearly from 0 to their values, so the
+    photometric term shapes depth and pose first. From random weights, the feature and depth
+    consistency terms are otherwise met by a flat depth map and little motion (see docs/ablation.md)."""
 
 
 def paper_stages() -> list[StageConfig]:
     return [
-        StageConfig("1-depth-pose", 20, 1e-4, (0.1, 0.1, 0.0, 0.0, 0.01), ("encoder", "depth_decoder", "pose")),
+        StageConfig("1-depth-pose", 20, 1e-4, (0.1, 0.1, 0.0, 0.0, 0.01), ("encoder", "depth_decoder", "pose"), warmup=0.5),
         StageConfig("2-normal", 20, 1e-4, (0.1, 0.1, 0.1, 0.5, 0.01), ("normal_decoder",)),
         StageConfig("3-finetune", 10, 1e-5, (0.1, 0.1, 0.005, 0.001, 0.01), ("encoder", "depth_decoder", "normal_decoder", "pose")),
     ]
@@ -111,6 +115,8 @@ class TrainConfig:
                 raise ValueError(f"stage {s.name}: unknown modules {sorted(bad)}; choose from {sorted(modules)}")
             if len(s.lambdas) != 5:
                 raise ValueError(f"stage {s.name}: lambdas must have 5 values (l1..l5), got {len(s.lambdas)}")
+            if not 0.0 <= s.warmup <= 1.0:
+                raise ValueError(f"stage {s.name}: warmup is a share of the stage's steps, in [0, 1], got {s.warmup}")
 
 
 def _build(cls, data: dict, where: str):

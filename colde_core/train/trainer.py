@@ -15,7 +15,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from colde_core.train.config import TrainConfig, config_to_json
+from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
 from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.objective import colde_loss
@@ -34,6 +34,14 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} asked for, but no CUDA device is available")
     return torch.device(name)
+
+
+def ramped_lambdas(stage: StageConfig, step: int, count: int) -> tuple[float, ...]:
+    """The stage's (l1, ..., l5) at ``step`` of ``count``: l1-l4 scaled by a linear warm-up over
+    the first ``stage.warmup`` share of the stage (1 from then on); l5 (smoothness) never ramps."""
+    ramp = min(1.0, (step + 1) / (stage.warmup * count)) if stage.warmup > 0 and count > 0 else 1.0
+    *terms, smooth = stage.lambdas
+    return (*(ramp * w for w in terms), smooth)
 
 
 class Trainer:
@@ -151,7 +159,7 @@ class Trainer:
             batch = batch.to(self.device)
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
-            loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, stage.lambdas, channel, bf16=self.cfg.precision == "bf16")
+            loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, ramped_lambdas(stage, step, count), channel, bf16=self.cfg.precision == "bf16")
             if not loss.requires_grad:  # e.g. stage 2 (normal decoder) with every normal term switched off
                 bar.close()
                 if self.rank == 0:

@@ -239,3 +239,17 @@ def test_training_frames_are_cached_within_the_byte_budget(tiny_seq):
         assert torch.equal(a, b) and torch.equal(a, full[i][0])  # the cached read is the first read
     assert len(full._cache) == len(full.sequences[0]) and full._cached == len(full._cache) * 64 * 96 * 3
     assert len(small._cache) == 2 and small._cached <= small.cache_bytes
+
+
+def test_warmup_ramps_the_consistency_weights_but_not_smoothness():
+    from colde_core.train.config import StageConfig
+    from colde_core.train.trainer import ramped_lambdas
+
+    stage = StageConfig("1", 1, 1e-4, (0.1, 0.2, 0.3, 0.4, 0.01), ("encoder",), warmup=0.5)
+    first, mid, after = (ramped_lambdas(stage, s, 100) for s in (0, 24, 60))
+    assert first == pytest.approx((0.002, 0.004, 0.006, 0.008, 0.01))
+    assert mid == pytest.approx((0.05, 0.1, 0.15, 0.2, 0.01))
+    assert after == pytest.approx(stage.lambdas)
+    assert ramped_lambdas(StageConfig("3", 1, 1e-5, stage.lambdas, ("encoder",)), 0, 100) == stage.lambdas
+    with pytest.raises(ValueError, match="warmup is a share of the stage's steps"):
+        load_config(overrides={"stages": [{"name": "1", "epochs": 1, "lr": 1e-4, "lambdas": [0.1] * 5, "train": ["encoder"], "warmup": 2}]})
