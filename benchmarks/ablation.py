@@ -43,6 +43,7 @@ def main() -> None:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0, help="colde-train --seed: one seed for every variant")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="colde-train --precision (bf16: faster on CPUs with AMX and recent GPUs)")
     p.add_argument("--device", default="auto")
     p.add_argument("--data", default="data/phantom")
@@ -61,7 +62,7 @@ def main() -> None:
         run = Path(args.runs) / name
         if not (run / "model" / "depth_normal.onnx").is_file():
             cmd = [str(BIN / "colde-train"), "--data", *train, "--out", str(run), "--height", str(args.height), "--width", str(args.width),
-                   "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--seed", "0", "--device", args.device, "--precision", args.precision,
+                   "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--seed", str(args.seed), "--device", args.device, "--precision", args.precision,
                    "--set", "frame_gap=3", "--set", "checkpoint_every=100"]
             for s in sets:
                 cmd += ["--set", s]
@@ -80,7 +81,7 @@ def main() -> None:
         "```",
         "",
         f"Every variant: the three-stage schedule capped at {args.steps} steps in all, batch {args.batch_size}, input {args.height} x {args.width},",
-        "the 8 training colons, seed 0; scored on the 3 test colons (every "
+        f"the 8 training colons, seed {args.seed}; scored on the 3 test colons (every "
         f"{args.every}nd frame) with per-frame median scaling, depth capped at 100 mm.",
         "",
         "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | d < 1.25 | d < 1.25^2 | d < 1.25^3 | normals, median deg |",
