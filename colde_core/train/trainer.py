@@ -243,7 +243,7 @@ class Trainer:
             "training_data": [str(p) for p in self.data],
             "frames": len(self.dataset),
             "losses": {k: v for k, v in config_to_json(self.cfg)["loss"].items()},
-            "stages": [{"name": s.name, "epochs": s.epochs, "lr": s.lr, "lambdas": list(s.lambdas), "warmup": s.warmup, "train": list(s.train), "steps": n} for s, n in zip(self.cfg.stages, self.stage_steps)],
+            "stages": [{**s, "steps": n} for s, n in zip(config_to_json(self.cfg)["stages"], self.stage_steps)],
             "steps": self.position.global_step,
             "batch_size": self.cfg.batch_size,
             "train_precision": self.cfg.precision,  # not "precision": that key is the weights' (fp32, int8)
