@@ -73,6 +73,20 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
     return make_pose(R.T, -R.T @ t)
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform (rotation projected onto SO(3) by SVD, translation kept).
+
+    Chained poses must be kept rigid: ``invert_pose`` transposes the rotation, so a rotation
+    that is off by e gives keyframe @ invert_pose(keyframe) @ guess off by about 3 e, and the
+    error triples with every frame tracked against the one before (float32 PoseNet output at
+    1e-7 reached 2e-2 within 12 frames)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    return make_pose(R, T[:3, 3])
+
+
 def transform_points(T_b_a: np.ndarray, points_a: np.ndarray) -> np.ndarray:
     """Points (..., 3) in frame a mapped into frame b."""
     return points_a @ T_b_a[:3, :3].T + T_b_a[:3, 3]

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from colde_core.geometry import backproject, invert_pose, project, transform_points
+from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.types import Frame, Intrinsics
 from fusion.config import ReconConfig
 from fusion.mesher import Handover, Mesher, MeshUpdate
@@ -209,6 +209,7 @@ class Reconstruction:
         guess = self._guess(p)
         with timer("track"):
             track = self._track(depth, rgb, guess, p)
+            track.T_world_cam = orthonormalize(track.T_world_cam)  # every later pose chains on it
         if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
             with timer("integrate"):
                 depth = self.window(depth, track.T_world_cam)

@@ -5,6 +5,7 @@ from colde_core.geometry import (
     axis_angle_to_matrix,
     backproject,
     invert_pose,
+    orthonormalize,
     make_pose,
     matrix_to_quat,
     project,
@@ -73,6 +74,29 @@ def test_pose_chain_and_inverse():
     p_b = rng.normal(size=(4, 3))
     assert np.allclose(transform_points(T_world_b, p_b), transform_points(T_world_a, transform_points(T_a_b, p_b)))
     assert np.allclose(invert_pose(T_world_b) @ T_world_b, np.eye(4))
+
+
+def test_orthonormalize_keeps_a_chain_of_tracked_poses_rigid():
+    """A keyframe tracker composes keyframe @ invert_pose(keyframe) @ guess every frame; with a
+    rotation slightly off SO(3) (float32 network output) the error triples per frame unless
+    each pose is projected back."""
+    rng = np.random.default_rng(3)
+    step = random_pose(rng)
+    step[:3, :3] = step[:3, :3].astype(np.float32)  # what PoseNet's float32 output gives
+
+    def chain(fix):
+        T = np.eye(4)
+        for _ in range(12):
+            guess = T @ step
+            T = T @ invert_pose(T) @ guess  # the keyframe is the previous frame
+            T = orthonormalize(T) if fix else T
+        return np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max()
+
+    assert chain(fix=False) > 1e-3
+    assert chain(fix=True) < 1e-12
+    T = random_pose(rng)
+    assert np.allclose(orthonormalize(T), T)  # a rigid transform is left as it is
+    assert np.isclose(np.linalg.det(orthonormalize(T * 1.1)[:3, :3]), 1.0)
 
 
 def test_intrinsics_scaled_keeps_pixel_centre_convention():

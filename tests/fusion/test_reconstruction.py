@@ -125,6 +125,8 @@ def test_keyframe_tracker_follows_ground_truth_depth(phantom_seq):
     assert len(errors) == 15
     assert moved > 3.0  # the camera really moved ...
     assert max(errors) < 0.15 * moved  # ... and the tracker followed it
+    rigid = [np.abs(r.T_world_cam[:3, :3].T @ r.T_world_cam[:3, :3] - np.eye(3)).max() for r in results]
+    assert max(rigid) < 1e-9  # chained poses stay rigid (colde_core.geometry.orthonormalize)
 
 
 def test_state_round_trip_continues_the_same_map(phantom_seq):
