@@ -12,6 +12,7 @@ import json
 import sys
 
 from colde_core.readers import DatasetError
+from fusion.config import TRACKERS
 
 DEFAULT_MODEL = "models/colde-phantom"
 
@@ -53,7 +54,7 @@ def reconstruct_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", help="camera.json for a video or image folder")
     p.add_argument("--depth-source", choices=("model", "gt"), default="model", help="network depth or the sequence's ground truth")
     p.add_argument("--pose-source", choices=("track", "gt"), default="track", help="PoseNet + frame-to-model tracking, or ground-truth poses")
-    p.add_argument("--tracker", choices=("auto", "keyframe", "model_icp", "model_odometry", "none"), help="pose refinement: auto (default: keyframe on ground-truth depth, none = PoseNet alone on network depth), keyframe, model_icp, model_odometry, none")
+    p.add_argument("--tracker", choices=TRACKERS, help="pose refinement: auto (default: keyframe on ground-truth depth, frame on network depth), " + ", ".join(TRACKERS[1:]))
     p.add_argument("--depth-window", type=int, help="RNNSLAM-style windowed depth averaging over N frames (paper's comparison: 7); default off")
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
     p.add_argument("--provider", action="append", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")

@@ -41,17 +41,17 @@ class VolumeConfig:
     """Minimum fused weight for a voxel to produce surface."""
 
 
-TRACKERS = ("auto", "keyframe", "model_icp", "model_odometry", "none")
+TRACKERS = ("auto", "frame", "keyframe", "model_icp", "model_odometry", "none")
 
 
 @dataclass
 class TrackerConfig:
     method: str = "auto"
-    """keyframe (point-to-plane ICP against the last keyframe's depth), model_icp (against the
+    """keyframe (coloured point-to-plane ICP against the last keyframe's depth), frame (against
+    the previous frame's depth, this frame's depth first scaled to it), model_icp (against the
     TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none
-    (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, none
-    on network depth (with the shipped model the keyframe ICP loses the camera within a few
-    frames: the network's depth scale wobbles from frame to frame; docs/reconstruction.md)."""
+    (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, frame
+    on network depth (whose scale wobbles from frame to frame; docs/reconstruction.md)."""
     stride: int = 4
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08

@@ -211,6 +211,8 @@ class Reconstruction:
             track = self._track(depth, rgb, guess, p)
             track.T_world_cam = orthonormalize(track.T_world_cam)  # every later pose chains on it
         if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
+            if track.depth_gain != 1.0:
+                depth = depth * np.float32(track.depth_gain)  # the frame tracker's scale (fusion.tracking)
             with timer("integrate"):
                 depth = self.window(depth, track.T_world_cam)
                 self._integrate(p.frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
@@ -313,7 +315,7 @@ class Reconstruction:
     def _new_tracker(self) -> Tracker:
         tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
         if tracker.method == "auto":
-            tracker.method = "keyframe" if self.cfg.depth_source == "gt" else "none"
+            tracker.method = "keyframe" if self.cfg.depth_source == "gt" else "frame"
         return tracker
 
     # -- mesh and holes ------------------------------------------------------------------------

@@ -3,9 +3,13 @@
 The guess (PoseNet's relative motion chained onto the last pose, or constant velocity) is
 refined by point-to-plane ICP of the frame's back-projected depth against a target:
 
-- ``keyframe`` (default): the last keyframe's own depth. A new keyframe is taken when the
-  overlap or the distance from it says the view has moved on, so error grows per keyframe,
-  not per frame.
+- ``keyframe`` (ground-truth depth): the last keyframe's own depth. A new keyframe is taken
+  when the overlap or the distance from it says the view has moved on, so error grows per
+  keyframe, not per frame.
+- ``frame`` (network depth): the previous tracked frame's depth, after this frame's depth is
+  scaled to it (median ratio where the previous frame's points land); the network's depth
+  scale wobbles from frame to frame, and rigid ICP cannot absorb that. The scaled depth is
+  what gets integrated, so the map keeps one scale.
 - ``model_icp`` / ``model_odometry``: the TSDF ray-cast at the guessed pose (ICP, or Open3D's
   projective RGB-D odometry). On our phantom the ray-cast surface sits about a quarter voxel
   off the true wall along the view rays, and aligning to it walked the camera away by about
@@ -24,7 +28,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from colde_core.geometry import backproject, invert_pose
+from colde_core.geometry import backproject, invert_pose, project
 from colde_core.types import Intrinsics
 from fusion.config import TrackerConfig
 from fusion.volume import TSDFVolume
@@ -45,12 +49,16 @@ class TrackResult:
     residual: float
     """RMS distance of those points (depth units)."""
     reason: str = ""
+    depth_gain: float = 1.0
+    """``frame`` method: the factor the frame's depth was multiplied by to match the previous
+    frame's; the caller integrates the depth times this."""
 
 
 @dataclass
 class Keyframe:
     T_world_cam: np.ndarray
     cloud: o3d.t.geometry.PointCloud  # camera frame, with normals
+    points: np.ndarray  # (n, 3) the same points, for the depth-gain estimate
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -108,12 +116,17 @@ class Tracker:
         points, valid = self._points(depth, volume)
         if valid.sum() < 50:
             return TrackResult(T_guess, LOST, False, 0.0, 0.0, "too few valid depth pixels")
-        if self.method == "keyframe":
+        if self.method in ("keyframe", "frame"):
             if self.keyframe is None:
                 return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
             colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
-            T_key_cam, overlap, residual = self._icp(points[valid], self.keyframe.cloud, invert_pose(self.keyframe.T_world_cam) @ T_guess, colors)
+            T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
+            gain = self._depth_gain(self._small(depth), T_key_cam) if self.method == "frame" else 1.0
+            T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
             T = self.keyframe.T_world_cam @ T_key_cam
+            result = self._judge(T, T_guess, overlap, residual)
+            result.depth_gain = gain if result.state == TRACKED else 1.0
+            return result
         else:
             blocks = volume.frustum_blocks(self._small(depth), self.small.K, T_guess)
             model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
@@ -152,6 +165,25 @@ class Tracker:
             return 1.0
         return float(np.mean(np.abs(warped[ok] - grey[ok])))
 
+    def _depth_gain(self, small_depth: np.ndarray, T_key_cam: np.ndarray) -> float:
+        """The factor that brings this frame's depth to the keyframe's (``frame`` method): the
+        keyframe's points seen from the guessed pose, their depth against this frame's depth at
+        the same pixels (median ratio). A network's depth scale wobbles by 5-8% (std) from frame
+        to frame on the phantom validation colons, more than rigid ICP can absorb. 1 when too
+        few pixels overlap."""
+        import cv2
+
+        T_cam_key = invert_pose(T_key_cam)
+        uv, z = project(self.keyframe.points @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], self.small.K)
+        # bilinear, not the nearest pixel: on exact depth and poses the nearest pixel read the
+        # previous frame's points 0.6% too far on average, and the kept scale crept up with it
+        here = cv2.remap(small_depth.astype(np.float32), uv[:, 0].astype(np.float32).reshape(-1, 1), uv[:, 1].astype(np.float32).reshape(-1, 1),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
+        ok = (here > 0) & (z > 0)
+        ratio = z[ok] / here[ok]
+        ratio = ratio[np.abs(np.log(ratio)) < 0.3]
+        return float(np.median(ratio)) if len(ratio) >= 50 else 1.0
+
     def _plausible(self, T_guess: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
         """No refinement: the guess stands unless the motion from the last pose is implausible."""
         if T_prev is not None:
@@ -178,9 +210,9 @@ class Tracker:
     # -- keyframes --------------------------------------------------------------------------------
     def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
         """After a frame was tracked (and integrated): make it the keyframe when the view moved on."""
-        if self.method != "keyframe":
+        if self.method not in ("keyframe", "frame"):
             return
-        if self.keyframe is not None and result.refined:
+        if self.method == "keyframe" and self.keyframe is not None and result.refined:
             moved = np.linalg.norm((invert_pose(self.keyframe.T_world_cam) @ T_world_cam)[:3, 3])
             if result.overlap >= self.cfg.keyframe_overlap and moved < self.cfg.keyframe_distance_rel * self.scale:
                 return
@@ -197,7 +229,7 @@ class Tracker:
         if self.cfg.photometric:
             cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self._small(rgb)[ok].astype(np.float32) / 255))
             cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
-        self.keyframe = Keyframe(T_world_cam, cloud)
+        self.keyframe = Keyframe(T_world_cam, cloud, cloud.point.positions.numpy().copy())
 
     def reset(self) -> None:
         self.keyframe = None

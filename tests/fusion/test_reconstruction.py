@@ -218,3 +218,31 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
         first = recon.step(no_truth)
     assert first.status == "rejected" and "needs ground-truth depth" in first.error
+
+
+def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq):
+    """Network depth's scale wobbles from frame to frame (5-8% std on the phantom): the frame
+    tracker scales each frame's depth to the previous frame's before ICP and integrates it so
+    scaled. Ground-truth depth times a random factor per frame stands in for the network's
+    depth, and the true relative motion for PoseNet's guess."""
+    from colde_core.geometry import invert_pose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
+    frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
+    cfg = ReconConfig(depth_source="gt", pose_source="track")
+    cfg.tracker.method = "frame"
+    cfg.tracker.stride = 2  # 80 x 64 points; at stride 4 (40 x 32) ICP itself slid 0.2 mm a frame on this small clip
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        results = [recon.step(f) for f in frames]
+    assert [r.status for r in results] == ["tracked"] * 15
+    assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames ...
+    kept = np.array([np.median(r.depth[r.depth > 0] / seq[r.index].depth_mm[r.depth > 0]) for r in results])
+    assert np.abs(kept - 1).max() < 0.01  # ... the integrated depth stays within 1% of the first frame's
+    assert np.allclose([r.track.depth_gain for r in results], kept / wobble, rtol=1e-3)
+    G0 = seq[0].T_world_cam
+    moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
+    errors = [np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results]
+    assert moved > 3.0 and max(errors) < 0.05 * moved
