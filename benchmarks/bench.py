@@ -31,7 +31,7 @@ import numpy as np
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
 from colde_core.types import Frame
-from fusion.config import ReconConfig
+from fusion.config import LIVE_TRACKER, ReconConfig
 from fusion.reconstruction import Reconstruction
 from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
@@ -46,7 +46,7 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def run(model, seq, jpegs, paced_fps: float | None) -> dict:
+def run(model, seq, jpegs, paced_fps: float | None, tracker: str = LIVE_TRACKER) -> dict:
     """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on two workers."""
     n = len(jpegs)
     arrivals = np.zeros(n)
@@ -57,7 +57,9 @@ def run(model, seq, jpegs, paced_fps: float | None) -> dict:
     cond = threading.Condition()
     handoff: queue.Queue = queue.Queue(maxsize=1)
     updates = []
-    recon = Reconstruction(seq.intrinsics, ReconConfig(), model=model, on_update=lambda u: updates.append(u.timings_ms))
+    cfg = ReconConfig()
+    cfg.tracker.method = tracker
+    recon = Reconstruction(seq.intrinsics, cfg, model=model, on_update=lambda u: updates.append(u.timings_ms))
     done_feeding = threading.Event()
 
     def prepare_worker():
@@ -173,6 +175,7 @@ def main() -> None:
     p.add_argument("--fp32-model", help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate")
     p.add_argument("--provider", action="append")
     p.add_argument("--threads", type=int)
+    p.add_argument("--tracker", default=LIVE_TRACKER, help="tracking method (default: the live service's, %(default)s)")
     p.add_argument("--json")
     args = p.parse_args()
     seq = open_sequence(args.clip)
@@ -180,9 +183,10 @@ def main() -> None:
     model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.runtime_precision}, input {model.height} x {model.width}); providers {model.providers}")
     print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
-    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers}
+    print(f"tracker: {args.tracker}")
+    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers, "tracker": args.tracker}
     for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
-        r = run(model, seq, jpegs, fps)
+        r = run(model, seq, jpegs, fps, args.tracker)
         out[label] = r
         lat = r["latency_ms"]
         print(f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} / p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, lost {r['lost']}")

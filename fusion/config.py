@@ -42,6 +42,9 @@ class VolumeConfig:
 
 
 TRACKERS = ("auto", "frame", "keyframe", "model_icp", "model_odometry", "none")
+LIVE_TRACKER = "none"
+"""The live service's tracker unless its --recon-config names one: PoseNet alone keeps 20 frames
+a second on two cores; ``frame`` (auto's choice offline) costs ~35 ms a frame more there."""
 
 
 @dataclass
@@ -56,8 +59,9 @@ class TrackerConfig:
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
-    iterations: int = 20
-    """ICP iterations per level."""
+    iterations: int = 10
+    """ICP iterations per level (10 and 20 gave the same figures on the test colons' ground-truth
+    depth, and 1.78 / 1.79 mm on the validation colons' network depth; 10 is half the cost)."""
     pca_normals: bool = True
     """Keyframe normals by local plane fits (Open3D) rather than image-neighbour cross products."""
     photometric: bool = True
@@ -80,9 +84,10 @@ class TrackerConfig:
     keyframe_distance_rel: float = 0.15
     """... as does one this far (x depth scale) from it."""
     max_photometric: float = 0.08
-    """PoseNet alone (method none): lost when the previous frame, warped by this frame's depth
-    and PoseNet's motion, differs from it by more than this mean grey level (0..1). On the
-    phantom test colons consecutive frames gave 0.026-0.046, frames of two colons 0.12-0.26."""
+    """Methods none and frame: lost when the previous frame, warped by this frame's depth and
+    the motion (PoseNet's, or the refined one), differs from it by more than this mean grey level
+    (0..1). On the phantom test colons consecutive frames gave 0.026-0.046 with PoseNet's motion,
+    frames of two colons 0.12-0.26."""
     min_model_pixels: float = 0.1
     """Below this share of the view rendered from the model, the guess is taken unrefined."""
     max_lost: int = 15

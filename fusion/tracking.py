@@ -59,6 +59,7 @@ class Keyframe:
     T_world_cam: np.ndarray
     cloud: o3d.t.geometry.PointCloud  # camera frame, with normals
     points: np.ndarray  # (n, 3) the same points, for the depth-gain estimate
+    rgb: np.ndarray | None = None  # the frame (frame method: its photometric check)
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -125,6 +126,11 @@ class Tracker:
             T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
             T = self.keyframe.T_world_cam @ T_key_cam
             result = self._judge(T, T_guess, overlap, residual)
+            if result.state == TRACKED and self.method == "frame":
+                # tubes look alike: ICP can fit a frame of another place; the image must agree too
+                photometric = self.photometric_residual(gain * depth, rgb, self.keyframe.rgb, invert_pose(T) @ self.keyframe.T_world_cam)
+                if photometric > self.cfg.max_photometric:
+                    return TrackResult(T_guess, LOST, True, overlap, residual, f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})")
             result.depth_gain = gain if result.state == TRACKED else 1.0
             return result
         else:
@@ -229,7 +235,7 @@ class Tracker:
         if self.cfg.photometric:
             cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self._small(rgb)[ok].astype(np.float32) / 255))
             cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
-        self.keyframe = Keyframe(T_world_cam, cloud, cloud.point.positions.numpy().copy())
+        self.keyframe = Keyframe(T_world_cam, cloud, cloud.point.positions.numpy().copy(), rgb)
 
     def reset(self) -> None:
         self.keyframe = None

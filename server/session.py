@@ -341,6 +341,7 @@ class Session:
             "created": self.created,
             "idle_s": round(time.time() - self.last_activity, 1),
             "depth_scale": self.recon.scale,
+            "tracker": self.recon.cfg.tracker.method,
         }
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
