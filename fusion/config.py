@@ -55,6 +55,12 @@ class TrackerConfig:
     TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none
     (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, frame
     on network depth (whose scale wobbles from frame to frame; docs/reconstruction.md)."""
+    scale_anchor: float = 0.0
+    """frame method: each frame's depth gain is the ratio to the previous frame's raised to
+    (1 - this), pulling the map's scale towards the network's own instead of letting it wander
+    with the chain of ratios. Off: 0.05 helped on the validation colons (completeness 51.8 ->
+    63.0%) and hurt on the test colons (47.6 -> 44.3%, accuracy 2.11 -> 2.80 mm); the network's
+    own scale drifts over a colon too (docs/reconstruction.md)."""
     stride: int = 4
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08

@@ -122,7 +122,7 @@ class Tracker:
                 return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
             colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
             T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
-            gain = self._depth_gain(self._small(depth), T_key_cam) if self.method == "frame" else 1.0
+            gain = self._depth_gain(self._small(depth), T_key_cam) ** (1 - self.cfg.scale_anchor) if self.method == "frame" else 1.0
             T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
             T = self.keyframe.T_world_cam @ T_key_cam
             result = self._judge(T, T_guess, overlap, residual)

@@ -220,11 +220,13 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     assert first.status == "rejected" and "needs ground-truth depth" in first.error
 
 
-def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq):
+@pytest.mark.parametrize("anchor", [0.0, 0.3])
+def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
     """Network depth's scale wobbles from frame to frame (5-8% std on the phantom): the frame
     tracker scales each frame's depth to the previous frame's before ICP and integrates it so
-    scaled. Ground-truth depth times a random factor per frame stands in for the network's
-    depth, and the true relative motion for PoseNet's guess."""
+    scaled; ``scale_anchor`` lets that much of the network's own scale through, so that a chain
+    of ratios cannot drift away. Ground-truth depth times a random factor per frame stands in
+    for the network's depth, and the true relative motion for PoseNet's guess."""
     from colde_core.geometry import invert_pose
 
     path, _, _ = phantom_seq
@@ -232,17 +234,22 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq):
     wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
     frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
     cfg = ReconConfig(depth_source="gt", pose_source="track")
-    cfg.tracker.method = "frame"
+    cfg.tracker.method, cfg.tracker.scale_anchor = "frame", anchor
     cfg.tracker.stride = 2  # 80 x 64 points; at stride 4 (40 x 32) ICP itself slid 0.2 mm a frame on this small clip
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
         recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
         results = [recon.step(f) for f in frames]
     assert [r.status for r in results] == ["tracked"] * 15
-    assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames ...
+    assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames
     kept = np.array([np.median(r.depth[r.depth > 0] / seq[r.index].depth_mm[r.depth > 0]) for r in results])
-    assert np.abs(kept - 1).max() < 0.01  # ... the integrated depth stays within 1% of the first frame's
     assert np.allclose([r.track.depth_gain for r in results], kept / wobble, rtol=1e-3)
-    G0 = seq[0].T_world_cam
-    moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
-    errors = [np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results]
-    assert moved > 3.0 and max(errors) < 0.05 * moved
+    # kept scale = the network's own ^ anchor x the previous frame's kept scale ^ (1 - anchor)
+    assert np.allclose(kept[1:], wobble[1:] ** anchor * kept[:-1] ** (1 - anchor), rtol=0.005)
+    if anchor == 0:
+        assert np.abs(kept - 1).max() < 0.01  # the integrated depth stays within 1% of the first frame's
+        G0 = seq[0].T_world_cam
+        moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
+        errors = [np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results]
+        assert moved > 3.0 and max(errors) < 0.05 * moved
+    else:
+        assert np.std(np.log(kept)) < 0.5 * np.std(np.log(wobble))  # mostly absorbed, a share let through
