@@ -15,6 +15,7 @@ machine's cores), and the accuracy gate of the model's precision when the fp32 m
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -31,7 +32,8 @@ import numpy as np
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
 from colde_core.types import Frame
-from fusion.config import LIVE_TRACKER, ReconConfig
+from fusion.cli import set_overrides
+from fusion.config import LIVE_TRACKER, ReconConfig, config_from_dict
 from fusion.reconstruction import Reconstruction
 from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
@@ -46,7 +48,7 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def run(model, seq, jpegs, paced_fps: float | None, tracker: str = LIVE_TRACKER) -> dict:
+def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
     """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on two workers."""
     n = len(jpegs)
     arrivals = np.zeros(n)
@@ -57,9 +59,7 @@ def run(model, seq, jpegs, paced_fps: float | None, tracker: str = LIVE_TRACKER)
     cond = threading.Condition()
     handoff: queue.Queue = queue.Queue(maxsize=1)
     updates = []
-    cfg = ReconConfig()
-    cfg.tracker.method = tracker
-    recon = Reconstruction(seq.intrinsics, cfg, model=model, on_update=lambda u: updates.append(u.timings_ms))
+    recon = Reconstruction(seq.intrinsics, copy.deepcopy(cfg), model=model, on_update=lambda u: updates.append(u.timings_ms))
     done_feeding = threading.Event()
 
     def prepare_worker():
@@ -175,7 +175,7 @@ def main() -> None:
     p.add_argument("--fp32-model", help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate")
     p.add_argument("--provider", action="append")
     p.add_argument("--threads", type=int)
-    p.add_argument("--tracker", default=LIVE_TRACKER, help="tracking method (default: the live service's, %(default)s)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fusion/config.py setting, e.g. tracker.method=frame (default: the live service's config, tracker %s)" % LIVE_TRACKER)
     p.add_argument("--json")
     args = p.parse_args()
     seq = open_sequence(args.clip)
@@ -183,10 +183,13 @@ def main() -> None:
     model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.runtime_precision}, input {model.height} x {model.width}); providers {model.providers}")
     print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
-    print(f"tracker: {args.tracker}")
-    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers, "tracker": args.tracker}
+    cfg = config_from_dict(set_overrides(args.set))
+    if cfg.tracker.method == "auto":
+        cfg.tracker.method = LIVE_TRACKER  # what the service does
+    print(f"tracker: {cfg.tracker.method}" + (f" ({', '.join(args.set)})" if args.set else ""))
+    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers, "tracker": cfg.tracker.method, "set": args.set}
     for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
-        r = run(model, seq, jpegs, fps, args.tracker)
+        r = run(model, seq, jpegs, fps, cfg)
         out[label] = r
         lat = r["latency_ms"]
         print(f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} / p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, lost {r['lost']}")

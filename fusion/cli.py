@@ -17,7 +17,8 @@ from fusion.config import TRACKERS
 DEFAULT_MODEL = "models/colde-phantom"
 
 
-def _set(cfg_overrides: list[str]) -> dict:
+def set_overrides(cfg_overrides: list[str]) -> dict:
+    """``--set a.b=VALUE`` items (VALUE parsed as JSON when it is JSON) as a nested dict for config_from_dict."""
     out: dict = {}
     for item in cfg_overrides:
         key, sep, value = item.partition("=")
@@ -75,7 +76,7 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
         path.write_bytes(mesh_bytes(v, t, c, "ply"))
 
     try:
-        values = _set(args.set)
+        values = set_overrides(args.set)
         values.update({"depth_source": args.depth_source, "pose_source": args.pose_source})
         if args.depth_window:
             values["depth_window"] = args.depth_window

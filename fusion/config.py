@@ -55,6 +55,9 @@ class TrackerConfig:
     TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none
     (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, frame
     on network depth (whose scale wobbles from frame to frame; docs/reconstruction.md)."""
+    icp_every: int = 1
+    """frame method: ICP on every n-th frame only; the frames between take PoseNet's guess, with
+    their depth still rescaled to the last ICP frame (a cheaper frame tracker for live use)."""
     scale_anchor: float = 0.0
     """frame method: each frame's depth gain is the ratio to the previous frame's raised to
     (1 - this), pulling the map's scale towards the network's own instead of letting it wander
@@ -153,6 +156,8 @@ class ReconConfig:
             raise ValueError(f"depth_window must be at least 1, got {self.depth_window}")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
+        if self.tracker.icp_every < 1:
+            raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
         if self.volume.max_blocks < 100:
             raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
 

@@ -89,6 +89,7 @@ class Tracker:
         self.small = Intrinsics(w, h, K)
         self.keyframe: Keyframe | None = None
         self.method = cfg.method
+        self._skipped = 0  # frame method: frames since the last ICP (icp_every)
 
     def _small(self, image: np.ndarray) -> np.ndarray:
         n = self.cfg.stride
@@ -123,6 +124,17 @@ class Tracker:
             colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
             T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
             gain = self._depth_gain(self._small(depth), T_key_cam) ** (1 - self.cfg.scale_anchor) if self.method == "frame" else 1.0
+            if self.method == "frame" and self._skipped + 1 < self.cfg.icp_every:
+                # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
+                self._skipped += 1
+                result = self._plausible(T_guess, T_prev)
+                if result.state == TRACKED:
+                    photometric = self.photometric_residual(gain * depth, rgb, self.keyframe.rgb, invert_pose(T_guess) @ self.keyframe.T_world_cam)
+                    if photometric > self.cfg.max_photometric:
+                        return TrackResult(T_guess, LOST, False, 0.0, 0.0, f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})")
+                    result.depth_gain = gain
+                return result
+            self._skipped = 0
             T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
             T = self.keyframe.T_world_cam @ T_key_cam
             result = self._judge(T, T_guess, overlap, residual)
@@ -218,6 +230,8 @@ class Tracker:
         """After a frame was tracked (and integrated): make it the keyframe when the view moved on."""
         if self.method not in ("keyframe", "frame"):
             return
+        if self.method == "frame" and self.keyframe is not None and not result.refined:
+            return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
         if self.method == "keyframe" and self.keyframe is not None and result.refined:
             moved = np.linalg.norm((invert_pose(self.keyframe.T_world_cam) @ T_world_cam)[:3, 3])
             if result.overlap >= self.cfg.keyframe_overlap and moved < self.cfg.keyframe_distance_rel * self.scale:
@@ -239,6 +253,7 @@ class Tracker:
 
     def reset(self) -> None:
         self.keyframe = None
+        self._skipped = 0
 
     # -- aligners ---------------------------------------------------------------------------------
     def _icp(self, points: np.ndarray, target: o3d.t.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None):

@@ -220,13 +220,10 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     assert first.status == "rejected" and "needs ground-truth depth" in first.error
 
 
-@pytest.mark.parametrize("anchor", [0.0, 0.3])
-def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
-    """Network depth's scale wobbles from frame to frame (5-8% std on the phantom): the frame
-    tracker scales each frame's depth to the previous frame's before ICP and integrates it so
-    scaled; ``scale_anchor`` lets that much of the network's own scale through, so that a chain
-    of ratios cannot drift away. Ground-truth depth times a random factor per frame stands in
-    for the network's depth, and the true relative motion for PoseNet's guess."""
+def wobbling_run(phantom_seq, **tracker):
+    """15 frames of ground-truth depth times a random factor per frame (standing in for the
+    network's wobbling depth scale), the true relative motion standing in for PoseNet's guess,
+    through the frame tracker: (results, kept scale per frame, wobble, sequence)."""
     from colde_core.geometry import invert_pose
 
     path, _, _ = phantom_seq
@@ -234,14 +231,24 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
     wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
     frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
     cfg = ReconConfig(depth_source="gt", pose_source="track")
-    cfg.tracker.method, cfg.tracker.scale_anchor = "frame", anchor
-    cfg.tracker.stride = 2  # 80 x 64 points; at stride 4 (40 x 32) ICP itself slid 0.2 mm a frame on this small clip
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, **tracker)  # stride 2: 80 x 64 points; at 4 ICP itself slid 0.2 mm a frame on this small clip
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
         recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
         results = [recon.step(f) for f in frames]
+    kept = np.array([np.median(r.depth[r.depth > 0] / seq[r.index].depth_mm[r.depth > 0]) for r in results])
+    return results, kept, wobble, seq
+
+
+@pytest.mark.parametrize("anchor", [0.0, 0.3])
+def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
+    """The frame tracker scales each frame's depth to the previous frame's before ICP and
+    integrates it so scaled; ``scale_anchor`` lets that much of the network's own scale
+    through, so that a chain of ratios cannot drift away."""
+    from colde_core.geometry import invert_pose
+
+    results, kept, wobble, seq = wobbling_run(phantom_seq, scale_anchor=anchor)
     assert [r.status for r in results] == ["tracked"] * 15
     assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames
-    kept = np.array([np.median(r.depth[r.depth > 0] / seq[r.index].depth_mm[r.depth > 0]) for r in results])
     assert np.allclose([r.track.depth_gain for r in results], kept / wobble, rtol=1e-3)
     # kept scale = the network's own ^ anchor x the previous frame's kept scale ^ (1 - anchor)
     assert np.allclose(kept[1:], wobble[1:] ** anchor * kept[:-1] ** (1 - anchor), rtol=0.005)
@@ -253,3 +260,14 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
         assert moved > 3.0 and max(errors) < 0.05 * moved
     else:
         assert np.std(np.log(kept)) < 0.5 * np.std(np.log(wobble))  # mostly absorbed, a share let through
+
+
+def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
+    results, kept, _, _ = wobbling_run(phantom_seq, icp_every=3)
+    assert [r.status for r in results] == ["tracked"] * 15
+    assert [i for i, r in enumerate(results) if r.track.refined] == [3, 6, 9, 12]
+    assert np.abs(kept - 1).max() < 0.01  # the frames between are rescaled too (to the last ICP frame)
+    from fusion.config import config_from_dict
+
+    with pytest.raises(ValueError, match="tracker.icp_every must be at least 1, got 0"):
+        config_from_dict({"tracker": {"icp_every": 0}})
