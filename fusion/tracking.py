@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -121,30 +122,7 @@ class Tracker:
         if self.method in ("keyframe", "frame"):
             if self.keyframe is None:
                 return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
-            colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
-            T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
-            gain = self._depth_gain(self._small(depth), T_key_cam) ** (1 - self.cfg.scale_anchor) if self.method == "frame" else 1.0
-            if self.method == "frame" and self._skipped + 1 < self.cfg.icp_every:
-                # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
-                self._skipped += 1
-                result = self._plausible(T_guess, T_prev)
-                if result.state == TRACKED:
-                    photometric = self.photometric_residual(gain * depth, rgb, self.keyframe.rgb, invert_pose(T_guess) @ self.keyframe.T_world_cam)
-                    if photometric > self.cfg.max_photometric:
-                        return TrackResult(T_guess, LOST, False, 0.0, 0.0, f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})")
-                    result.depth_gain = gain
-                return result
-            self._skipped = 0
-            T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
-            T = self.keyframe.T_world_cam @ T_key_cam
-            result = self._judge(T, T_guess, overlap, residual)
-            if result.state == TRACKED and self.method == "frame":
-                # tubes look alike: ICP can fit a frame of another place; the image must agree too
-                photometric = self.photometric_residual(gain * depth, rgb, self.keyframe.rgb, invert_pose(T) @ self.keyframe.T_world_cam)
-                if photometric > self.cfg.max_photometric:
-                    return TrackResult(T_guess, LOST, True, overlap, residual, f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})")
-            result.depth_gain = gain if result.state == TRACKED else 1.0
-            return result
+            return self._to_keyframe(depth, rgb, points, valid, T_guess, T_prev)
         else:
             blocks = volume.frustum_blocks(self._small(depth), self.small.K, T_guess)
             model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
@@ -162,11 +140,42 @@ class Tracker:
                 T, overlap, residual = self._odometry(self._small(depth), self._small(rgb), model, T_guess)
         return self._judge(T, T_guess, overlap, residual)
 
+    def _to_keyframe(self, depth, rgb, points, valid, T_guess, T_prev) -> TrackResult:
+        """keyframe and frame methods: coloured ICP against the keyframe (for ``frame``, the
+        previous ICP frame, with this frame's depth first scaled to it)."""
+        T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
+        frame = self.method == "frame"
+        gain = self._depth_gain(self._small(depth), T_key_cam) ** (1 - self.cfg.scale_anchor) if frame else 1.0
+        if frame and self._skipped + 1 < self.cfg.icp_every:
+            # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
+            self._skipped += 1
+            result = self._plausible(T_guess, T_prev)
+            if result.state == TRACKED:
+                result = self._image_agrees(result, gain * depth, rgb, T_guess)
+                result.depth_gain = gain if result.state == TRACKED else 1.0
+            return result
+        self._skipped = 0
+        colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+        T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+        result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
+        if frame and result.state == TRACKED:
+            # tubes look alike: ICP can fit a frame of another place; the image must agree too
+            result = self._image_agrees(result, gain * depth, rgb, T_guess)
+            result.depth_gain = gain if result.state == TRACKED else 1.0
+        return result
+
+    def _image_agrees(self, result: TrackResult, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray) -> TrackResult:
+        """``result``, or lost (at the guess) when the keyframe's image, warped into this frame by
+        its (scaled) depth and the result's pose, differs from it by more than ``max_photometric``."""
+        photometric = self.photometric_residual(depth, rgb, self.keyframe.rgb, invert_pose(result.T_world_cam) @ self.keyframe.T_world_cam)
+        if photometric <= self.cfg.max_photometric:
+            return result
+        reason = f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})"
+        return TrackResult(T_guess, LOST, result.refined, result.overlap, result.residual, reason)
+
     def photometric_residual(self, depth: np.ndarray, rgb: np.ndarray, prev_rgb: np.ndarray, T_cur_prev: np.ndarray) -> float:
         """Mean |grey difference| (0..1) between this frame and the previous one warped into it
         by this frame's depth and the motion (the self-supervised signal, every n-th pixel)."""
-        import cv2
-
         d = self._small(depth)
         P = backproject(d, self.small.K).reshape(-1, 3)
         T_prev_cur = invert_pose(T_cur_prev)
@@ -189,8 +198,6 @@ class Tracker:
         the same pixels (median ratio). A network's depth scale wobbles by 5-8% (std) from frame
         to frame on the phantom validation colons, more than rigid ICP can absorb. 1 when too
         few pixels overlap."""
-        import cv2
-
         T_cam_key = invert_pose(T_key_cam)
         uv, z = project(self.keyframe.points @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], self.small.K)
         # bilinear, not the nearest pixel: on exact depth and poses the nearest pixel read the
