@@ -162,6 +162,13 @@ class ReconConfig:
             raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
 
 
+def live_config(cfg: ReconConfig) -> ReconConfig:
+    """``cfg`` as the live service runs it: a tracker left at ``auto`` becomes ``LIVE_TRACKER``."""
+    if cfg.tracker.method == "auto":
+        cfg.tracker.method = LIVE_TRACKER
+    return cfg
+
+
 def config_from_dict(data: dict) -> ReconConfig:
     """A ReconConfig from nested JSON-like values; an unknown key is an error naming it."""
     parts = {"volume": VolumeConfig, "tracker": TrackerConfig, "holes": HoleConfig}

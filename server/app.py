@@ -31,7 +31,7 @@ from pydantic import BaseModel
 
 from colde_core.inference import ModelFolder
 from exporters.mesh import MESH_FORMATS, mesh_bytes, trajectory_text
-from fusion.config import LIVE_TRACKER, ReconConfig, config_from_dict
+from fusion.config import ReconConfig, config_from_dict, live_config
 from server.metrics import Metrics
 from server.session import Registry, Session, SessionError, camera_from_json
 from server.settings import Settings
@@ -75,10 +75,7 @@ def create_app(settings: Settings) -> FastAPI:
         if settings.recon_config:
             with open(settings.recon_config) as f:
                 cfg = config_from_dict(json.load(f))
-        if cfg.tracker.method == "auto":
-            # live: PoseNet alone keeps 20 frames a second on 2 cores; the frame tracker's map is
-            # better but costs ~45 ms a frame here (docs/reconstruction.md); --recon-config picks it
-            cfg.tracker.method = LIVE_TRACKER
+        cfg = live_config(cfg)  # PoseNet alone unless --recon-config names a tracker (fusion.config.LIVE_TRACKER)
         registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
         restored = registry.restore_all()
         app.state.registry, app.state.model = registry, model
