@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/recon_phantom.py --depth-source gt --pose-source gt
     .venv/bin/python benchmarks/recon_phantom.py --model models/colde-phantom [--tracker keyframe]
+    .venv/bin/python benchmarks/recon_phantom.py --root data/phantom/val --root data/phantom/tune ...   # tuning: 6 colons
 
 Runs colde-reconstruct and colde-eval recon on every test sequence and prints one row per
 sequence and a pooled row (means; hole recall and precision pooled over all holes), as a
@@ -21,7 +22,7 @@ BIN = Path(sys.executable).parent
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--root", default="data/phantom/test")
+    p.add_argument("--root", action="append", help="folder of seed-* sequences; repeatable (default data/phantom/test)")
     p.add_argument("--out", default="out/bench-recon")
     p.add_argument("--model")
     p.add_argument("--depth-source", default="model")
@@ -30,7 +31,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[])
     args = p.parse_args()
     rows = []
-    for seq in sorted(Path(args.root).glob("seed-*")):
+    for seq in [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]:
         out = Path(args.out) / f"{args.depth_source}-{args.pose_source}-{args.tracker or 'default'}" / seq.name
         cmd = [str(BIN / "colde-reconstruct"), str(seq), "--out", str(out), "--depth-source", args.depth_source, "--pose-source", args.pose_source, "--quiet"]
         if args.model:

@@ -39,6 +39,15 @@ class VolumeConfig:
     blocks and grow. False: every segment starts small (tests, many small sessions)."""
     weight_threshold: float = 1.0
     """Minimum fused weight for a voxel to produce surface."""
+    near_passes: int = 0
+    """Extra integrations of each frame's near depth (nearer than ``near_rel`` x depth scale), so
+    that near views outweigh far ones where both saw the wall (a network's depth error grows with depth)."""
+    near_rel: float = 1.0
+    """Depth nearer than this (x depth scale) counts as near for ``near_passes``."""
+    max_view_angle_deg: float | None = None
+    """Depth pixels whose surface (from the depth's own slope, over ``slope_px`` pixels) is seen
+    more obliquely than this are not integrated; None: all are."""
+    slope_px: int = 4
 
 
 TRACKERS = ("auto", "frame", "keyframe", "model_icp", "model_odometry", "none")

@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from colde_core.geometry import invert_pose
+from colde_core.geometry import backproject, invert_pose
 from fusion.config import VolumeConfig
 
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # range-map reallocation chatter
@@ -70,9 +70,17 @@ class TSDFVolume:
         d, _ = self._images(depth, None)
         return self.grid.compute_unique_block_coordinates(d, _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam)), 1.0, self.depth_max, self.cfg.trunc_voxels)
 
+    def integrable(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """The pixels a frame may fuse: depth within range and, with a view-angle limit, surface
+        that faces the camera closely enough."""
+        keep = (depth >= self.depth_min) & (depth <= self.depth_max)
+        if self.cfg.max_view_angle_deg is not None:
+            keep &= _facing(depth, K, self.cfg.slope_px) >= np.cos(np.radians(self.cfg.max_view_angle_deg))
+        return keep
+
     def integrate(self, depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> int:
         """Fuse one frame; returns how many blocks the map holds. Depth outside range is skipped."""
-        depth = np.where((depth >= self.depth_min) & (depth <= self.depth_max), depth, 0).astype(np.float32)
+        depth = np.where(self.integrable(depth, K), depth, 0).astype(np.float32)
         d, c = self._images(depth, rgb)
         K64, T_cam_world = _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam))
         blocks = self.grid.compute_unique_block_coordinates(d, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
@@ -85,6 +93,10 @@ class TSDFVolume:
             if blocks.shape[0] == 0:
                 return size
         self.grid.integrate(blocks, d, c, K64, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
+        if self.cfg.near_passes > 0:
+            near, _ = self._images(np.where(depth <= self.cfg.near_rel * self.scale, depth, 0).astype(np.float32), None)
+            for _ in range(self.cfg.near_passes):
+                self.grid.integrate(blocks, near, c, K64, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
         self._touched.append(blocks)
         return self.grid.hashmap().size()
 
@@ -155,6 +167,23 @@ class TSDFVolume:
         if len(keys):
             insert_blocks(self.grid, keys, values)
             self._touched.append(_tensor(keys.astype(np.int32)))
+
+
+def _facing(depth: np.ndarray, K: np.ndarray, s: int) -> np.ndarray:
+    """|cos| of the angle between each pixel's view ray and the surface normal of its depth,
+    the normal from central differences ``s`` pixels apart (edges copy their neighbours)."""
+    p = backproject(depth.astype(np.float32), K)
+    dx = np.zeros_like(p)
+    dy = np.zeros_like(p)
+    dx[:, s:-s] = p[:, 2 * s:] - p[:, : -2 * s]
+    dy[s:-s] = p[2 * s:] - p[: -2 * s]
+    n = np.cross(dx, dy)
+    cos = np.abs((n * p).sum(-1)) / (np.linalg.norm(n, axis=-1) * np.linalg.norm(p, axis=-1) + 1e-12)
+    cos[:, :s] = cos[:, s : s + 1]
+    cos[:, -s:] = cos[:, -s - 1 : -s]
+    cos[:s] = cos[s : s + 1]
+    cos[-s:] = cos[-s - 1 : -s]
+    return cos
 
 
 def unique_keys(keys: np.ndarray) -> np.ndarray:

@@ -24,6 +24,8 @@ RECIPE = {
     "splits": {
         "train": {"seeds": list(range(1000, 1008)), "frames": 300},
         "val": {"seeds": [2000, 2001], "frames": 150},
+        # tuning the reconstruction's settings: the two validation colons proved a weak guide
+        "tune": {"seeds": [2002, 2003, 2004, 2005], "frames": 200},
         "test": {"seeds": [3000, 3001, 3002], "frames": 200},
     },
 }

@@ -5,7 +5,8 @@ import pytest
 
 from colde_core.types import Intrinsics
 from fusion.config import VolumeConfig
-from fusion.volume import BlockMirror, TSDFVolume
+from colde_core.geometry import camera_rays
+from fusion.volume import BlockMirror, TSDFVolume, _facing
 
 CAM = Intrinsics.from_fov(96, 80, 90.0)
 
@@ -116,3 +117,48 @@ def test_a_hand_over_takes_at_most_its_limit_and_keeps_the_rest():
     assert len(first) == 7 and len(second) == everything - 7 and len(values[0]) == len(second)
     assert not set(map(tuple, first.tolist())) & set(map(tuple, second.tolist()))
     assert len(vol.take_touched()[0]) == 0
+
+
+def tilted_plane(deg: float, z0: float = 20.0) -> np.ndarray:
+    """z-depth of the plane through (0, 0, z0) whose normal is tilted ``deg`` about the y axis."""
+    n = np.array([np.sin(np.radians(deg)), 0.0, -np.cos(np.radians(deg))])
+    rays = camera_rays(CAM.K, CAM.width, CAM.height)
+    t = (n @ [0.0, 0.0, z0]) / (rays @ n)
+    return (rays[..., 2] * t).astype(np.float32)
+
+
+@pytest.mark.parametrize("deg", [0.0, 30.0, 60.0])
+def test_facing_reads_the_angle_between_view_ray_and_surface(deg):
+    cos = _facing(tilted_plane(deg), CAM.K, 2)
+    centre = cos[CAM.height // 2, CAM.width // 2]
+    assert centre == pytest.approx(np.cos(np.radians(deg)), abs=0.01)
+    assert cos.shape == (CAM.height, CAM.width) and np.isfinite(cos).all()
+
+
+def test_oblique_depth_is_not_integrated_when_a_view_angle_limit_is_set():
+    depth = tilted_plane(40.0)  # the 90-degree view meets it at 0-85 degrees across the image
+    n = np.array([np.sin(np.radians(40.0)), 0.0, -np.cos(np.radians(40.0))])
+    rays = camera_rays(CAM.K, CAM.width, CAM.height)
+    true_deg = np.degrees(np.arccos(np.abs(rays @ n) / np.linalg.norm(rays, axis=-1)))
+    in_range = depth <= 2.5 * 20.0  # VolumeConfig.depth_max_rel x scale
+    for limit in (30.0, 60.0):
+        keep = TSDFVolume(VolumeConfig(max_view_angle_deg=limit), scale=20.0).integrable(depth, CAM.K)
+        assert 0.1 < keep.mean() < 0.9
+        assert (keep == (in_range & (true_deg <= limit))).mean() > 0.98
+    assert (TSDFVolume(VolumeConfig(), scale=20.0).integrable(depth, CAM.K) == in_range).all()
+
+
+def test_near_passes_let_the_near_view_outweigh_the_far_one():
+    surfaces = {}
+    for passes in (0, 3):
+        vol = TSDFVolume(VolumeConfig(near_passes=passes, near_rel=1.0), scale=20.0)
+        vol.integrate(plane(15.0), rgb(), CAM.K, np.eye(4))  # the wall seen near: z = 15
+        far = np.eye(4)
+        far[2, 3] = -20.0  # the same wall seen from 20 farther back, its depth read 0.3 too far
+        vol.integrate(plane(35.3), rgb(), CAM.K, far)
+        mirror = BlockMirror(vol.cfg, 20.0)
+        mirror.update(*vol.take_touched())
+        v, _, _ = mirror.mesh()
+        surfaces[passes] = float(np.median(v[:, 2]))
+    assert surfaces[0] == pytest.approx(15.15, abs=0.1)  # the two views averaged
+    assert surfaces[3] == pytest.approx(15.0 + 0.3 / 5, abs=0.1)  # weights 4 : 1
