@@ -39,15 +39,16 @@ class VolumeConfig:
     blocks and grow. False: every segment starts small (tests, many small sessions)."""
     weight_threshold: float = 1.0
     """Minimum fused weight for a voxel to produce surface."""
-    near_passes: int = 0
-    """Extra integrations of each frame's near depth (nearer than ``near_rel`` x depth scale), so
-    that near views outweigh far ones where both saw the wall (a network's depth error grows with depth)."""
-    near_rel: float = 1.0
-    """Depth nearer than this (x depth scale) counts as near for ``near_passes``."""
-    max_view_angle_deg: float | None = None
-    """Depth pixels whose surface (from the depth's own slope, over ``slope_px`` pixels) is seen
-    more obliquely than this are not integrated; None: all are."""
-    slope_px: int = 4
+    max_view_angle_deg: float | None = 45.0
+    """Network depth only: a pixel whose surface (the depth's own slope over ``slope_px`` pixels)
+    the view ray meets more obliquely than this is not fused. The network draws a smooth slope
+    from a fold's crest to the wall behind it, over the pocket the fold hides, and that slope
+    would mark the pocket as seen: on the 6 tuning colons hole recall 0.32 -> 0.75, accuracy
+    2.12 -> 1.92 mm, completeness 49.0 -> 42.6% (docs/reconstruction.md). Ground-truth depth is
+    fused whole. None: every pixel is fused."""
+    slope_px: int = 8
+    """Pixel spacing of the slope ``max_view_angle_deg`` reads (8 at 288 x 224: about 4 pixels of
+    the shipped model's 160 x 128 output; 4 and 12 did no better)."""
 
 
 TRACKERS = ("auto", "frame", "keyframe", "model_icp", "model_odometry", "none")
@@ -167,6 +168,11 @@ class ReconConfig:
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
+        a = self.volume.max_view_angle_deg
+        if a is not None and not 0 < a <= 90:
+            raise ValueError(f"volume.max_view_angle_deg must be in (0, 90] degrees or null, got {a}")
+        if self.volume.slope_px < 1:
+            raise ValueError(f"volume.slope_px must be at least 1, got {self.volume.slope_px}")
         if self.volume.max_blocks < 100:
             raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -140,6 +140,8 @@ class Reconstruction:
     def __init__(self, intrinsics: Intrinsics, config: ReconConfig | None = None, model=None, background: bool = True, on_update=None) -> None:
         self.cfg = config or ReconConfig()
         self.cfg.validate()
+        if self.cfg.depth_source == "gt":  # the view-angle limit is for the network's depth
+            self.cfg = replace(self.cfg, volume=replace(self.cfg.volume, max_view_angle_deg=None))
         if self.cfg.depth_source == "model" and model is None:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
         self.camera = Camera(intrinsics)

@@ -93,10 +93,6 @@ class TSDFVolume:
             if blocks.shape[0] == 0:
                 return size
         self.grid.integrate(blocks, d, c, K64, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
-        if self.cfg.near_passes > 0:
-            near, _ = self._images(np.where(depth <= self.cfg.near_rel * self.scale, depth, 0).astype(np.float32), None)
-            for _ in range(self.cfg.near_passes):
-                self.grid.integrate(blocks, near, c, K64, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
         self._touched.append(blocks)
         return self.grid.hashmap().size()
 

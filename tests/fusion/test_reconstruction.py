@@ -271,3 +271,26 @@ def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
 
     with pytest.raises(ValueError, match="tracker.icp_every must be at least 1, got 0"):
         config_from_dict({"tracker": {"icp_every": 0}})
+
+
+def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_model):
+    """Ground-truth depth is fused whole; the network's depth loses the pixels whose surface its
+    view ray meets more obliquely than ``volume.max_view_angle_deg``."""
+    from colde_core.inference import ModelFolder
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    model = ModelFolder(tiny_model)
+
+    def blocks(depth_source, limit):
+        cfg = ReconConfig(depth_source=depth_source, pose_source="gt")
+        cfg.volume = replace(cfg.volume, max_blocks=4000, max_view_angle_deg=limit)
+        with Reconstruction(seq.intrinsics, cfg, model=model if depth_source == "model" else None, background=False) as recon:
+            for i in range(3):
+                recon.step(seq[i])
+            assert cfg.volume.max_view_angle_deg == limit  # the caller's config is left as it was
+            return recon.volumes[0].blocks
+
+    assert blocks("gt", 45.0) == blocks("gt", None)
+    whole, limited = blocks("model", None), blocks("model", 20.0)
+    assert 0 < limited < 0.9 * whole

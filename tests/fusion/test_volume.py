@@ -142,23 +142,7 @@ def test_oblique_depth_is_not_integrated_when_a_view_angle_limit_is_set():
     true_deg = np.degrees(np.arccos(np.abs(rays @ n) / np.linalg.norm(rays, axis=-1)))
     in_range = depth <= 2.5 * 20.0  # VolumeConfig.depth_max_rel x scale
     for limit in (30.0, 60.0):
-        keep = TSDFVolume(VolumeConfig(max_view_angle_deg=limit), scale=20.0).integrable(depth, CAM.K)
+        keep = TSDFVolume(VolumeConfig(max_view_angle_deg=limit, slope_px=2), scale=20.0).integrable(depth, CAM.K)
         assert 0.1 < keep.mean() < 0.9
         assert (keep == (in_range & (true_deg <= limit))).mean() > 0.98
-    assert (TSDFVolume(VolumeConfig(), scale=20.0).integrable(depth, CAM.K) == in_range).all()
-
-
-def test_near_passes_let_the_near_view_outweigh_the_far_one():
-    surfaces = {}
-    for passes in (0, 3):
-        vol = TSDFVolume(VolumeConfig(near_passes=passes, near_rel=1.0), scale=20.0)
-        vol.integrate(plane(15.0), rgb(), CAM.K, np.eye(4))  # the wall seen near: z = 15
-        far = np.eye(4)
-        far[2, 3] = -20.0  # the same wall seen from 20 farther back, its depth read 0.3 too far
-        vol.integrate(plane(35.3), rgb(), CAM.K, far)
-        mirror = BlockMirror(vol.cfg, 20.0)
-        mirror.update(*vol.take_touched())
-        v, _, _ = mirror.mesh()
-        surfaces[passes] = float(np.median(v[:, 2]))
-    assert surfaces[0] == pytest.approx(15.15, abs=0.1)  # the two views averaged
-    assert surfaces[3] == pytest.approx(15.0 + 0.3 / 5, abs=0.1)  # weights 4 : 1
+    assert (TSDFVolume(VolumeConfig(max_view_angle_deg=None), scale=20.0).integrable(depth, CAM.K) == in_range).all()
