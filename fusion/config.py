@@ -192,6 +192,7 @@ def config_from_dict(data: dict) -> ReconConfig:
         if not isinstance(values, dict):
             raise ValueError(f"{where}: expected an object")
         names = {f.name for f in dataclasses.fields(cls)}
+        optional = {f.name for f in dataclasses.fields(cls) if "None" in str(f.type)}
         unknown = sorted(set(values) - names)
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
@@ -202,7 +203,9 @@ def config_from_dict(data: dict) -> ReconConfig:
                 kwargs[k] = build(parts[k], v, f"{where}.{k}")
                 continue
             expected = type(getattr(defaults, k))
-            if expected is float and isinstance(v, int) and not isinstance(v, bool):
+            if v is None and k in optional:
+                pass  # null for an optional setting (e.g. volume.max_view_angle_deg: off)
+            elif expected is float and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)  # JSON "4" for a float field
             elif getattr(defaults, k) is not None and not isinstance(v, expected):
                 raise ValueError(f"{where}.{k}: expected {expected.__name__}, got {v!r}")

@@ -294,3 +294,10 @@ def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_mo
     assert blocks("gt", 45.0) == blocks("gt", None)
     whole, limited = blocks("model", None), blocks("model", 20.0)
     assert 0 < limited < 0.9 * whole
+    from fusion.config import config_from_dict
+
+    assert config_from_dict({"volume": {"max_view_angle_deg": None}}).volume.max_view_angle_deg is None  # JSON null: off
+    assert config_from_dict({"volume": {"max_view_angle_deg": 60}}).volume.max_view_angle_deg == 60.0
+    for bad, message in (({"max_view_angle_deg": 120}, "in \\(0, 90\\]"), ({"voxel_rel": None}, "expected float, got None"), ({"slope_px": 0}, "at least 1")):
+        with pytest.raises(ValueError, match=message):
+            config_from_dict({"volume": bad})
