@@ -167,19 +167,15 @@ class TSDFVolume:
 
 def _facing(depth: np.ndarray, K: np.ndarray, s: int) -> np.ndarray:
     """|cos| of the angle between each pixel's view ray and the surface normal of its depth,
-    the normal from central differences ``s`` pixels apart (edges copy their neighbours)."""
-    p = backproject(depth.astype(np.float32), K)
-    dx = np.zeros_like(p)
-    dy = np.zeros_like(p)
-    dx[:, s:-s] = p[:, 2 * s:] - p[:, : -2 * s]
-    dy[s:-s] = p[2 * s:] - p[: -2 * s]
-    n = np.cross(dx, dy)
-    cos = np.abs((n * p).sum(-1)) / (np.linalg.norm(n, axis=-1) * np.linalg.norm(p, axis=-1) + 1e-12)
-    cos[:, :s] = cos[:, s : s + 1]
-    cos[:, -s:] = cos[:, -s - 1 : -s]
-    cos[:s] = cos[s : s + 1]
-    cos[-s:] = cos[-s - 1 : -s]
-    return cos
+    the normal from central differences ``s`` pixels apart (the border copies its neighbours)."""
+    p = np.moveaxis(backproject(depth.astype(np.float32), K), -1, 0)  # (3, h, w)
+    c = p[:, s:-s, s:-s]
+    ax, ay, az = p[:, s:-s, 2 * s:] - p[:, s:-s, : -2 * s]  # along the row
+    bx, by, bz = p[:, 2 * s:, s:-s] - p[:, : -2 * s, s:-s]  # along the column
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    dot = np.abs(nx * c[0] + ny * c[1] + nz * c[2])
+    cos = dot / (np.sqrt((nx * nx + ny * ny + nz * nz) * (c * c).sum(0)) + 1e-12)
+    return np.pad(cos, s, mode="edge")
 
 
 def unique_keys(keys: np.ndarray) -> np.ndarray:
