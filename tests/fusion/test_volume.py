@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from colde_core.geometry import camera_rays
 from colde_core.types import Intrinsics
 from fusion.config import VolumeConfig
-from colde_core.geometry import camera_rays
 from fusion.volume import BlockMirror, TSDFVolume, _facing
 
 CAM = Intrinsics.from_fov(96, 80, 90.0)
