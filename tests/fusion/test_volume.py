@@ -1,4 +1,4 @@
-"""TSDF fusion on synthetic depth: surface position, block budget, hand-over to a mirror."""
+"""TSDF fusion on synthetic depth: surface position, the view-angle limit, block budget, hand-over to a mirror."""
 
 import numpy as np
 import pytest
