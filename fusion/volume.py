@@ -168,6 +168,9 @@ class TSDFVolume:
 def _facing(depth: np.ndarray, K: np.ndarray, s: int) -> np.ndarray:
     """|cos| of the angle between each pixel's view ray and the surface normal of its depth,
     the normal from central differences ``s`` pixels apart (the border copies its neighbours)."""
+    s = min(s, (min(depth.shape) - 1) // 2)
+    if s < 1:
+        return np.ones(depth.shape, np.float32)  # too small a frame to read a slope: all facing
     p = np.moveaxis(backproject(depth.astype(np.float32), K), -1, 0)  # (3, h, w)
     c = p[:, s:-s, s:-s]
     ax, ay, az = p[:, s:-s, 2 * s:] - p[:, s:-s, : -2 * s]  # along the row

@@ -133,6 +133,8 @@ def test_facing_reads_the_angle_between_view_ray_and_surface(deg):
     centre = cos[CAM.height // 2, CAM.width // 2]
     assert centre == pytest.approx(np.cos(np.radians(deg)), abs=0.01)
     assert cos.shape == (CAM.height, CAM.width) and np.isfinite(cos).all()
+    assert _facing(tilted_plane(deg)[:9, :9], CAM.K, 8).shape == (9, 9)  # a tiny frame: the spacing shrinks to fit
+    assert (_facing(np.full((2, 2), 20.0, np.float32), CAM.K, 8) == 1).all()  # too small for any slope: kept
 
 
 def test_oblique_depth_is_not_integrated_when_a_view_angle_limit_is_set():
