@@ -59,7 +59,6 @@ class TrackResult:
 class Keyframe:
     T_world_cam: np.ndarray
     cloud: o3d.t.geometry.PointCloud  # camera frame, with normals
-    points: np.ndarray  # (n, 3) the same points, for the depth-gain estimate
     rgb: np.ndarray | None = None  # the frame (frame method: its photometric check)
 
 
@@ -150,16 +149,13 @@ class Tracker:
             # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
             self._skipped += 1
             result = self._plausible(T_guess, T_prev)
-            if result.state == TRACKED:
-                result = self._image_agrees(result, gain * depth, rgb, T_guess)
-                result.depth_gain = gain if result.state == TRACKED else 1.0
-            return result
-        self._skipped = 0
-        colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
-        T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
-        result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
+        else:
+            self._skipped = 0
+            colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+            T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+            result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
         if frame and result.state == TRACKED:
-            # tubes look alike: ICP can fit a frame of another place; the image must agree too
+            # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too
             result = self._image_agrees(result, gain * depth, rgb, T_guess)
             result.depth_gain = gain if result.state == TRACKED else 1.0
         return result
@@ -199,7 +195,7 @@ class Tracker:
         to frame on the phantom validation colons, more than rigid ICP can absorb. 1 when too
         few pixels overlap."""
         T_cam_key = invert_pose(T_key_cam)
-        uv, z = project(self.keyframe.points @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], self.small.K)
+        uv, z = project(self.keyframe.cloud.point.positions.numpy() @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], self.small.K)
         # bilinear, not the nearest pixel: on exact depth and poses the nearest pixel read the
         # previous frame's points 0.6% too far on average, and the kept scale crept up with it
         here = cv2.remap(small_depth.astype(np.float32), uv[:, 0].astype(np.float32).reshape(-1, 1), uv[:, 1].astype(np.float32).reshape(-1, 1),
@@ -256,7 +252,7 @@ class Tracker:
         if self.cfg.photometric:
             cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self._small(rgb)[ok].astype(np.float32) / 255))
             cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
-        self.keyframe = Keyframe(T_world_cam, cloud, cloud.point.positions.numpy().copy(), rgb)
+        self.keyframe = Keyframe(T_world_cam, cloud, rgb)
 
     def reset(self) -> None:
         self.keyframe = None
