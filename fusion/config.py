@@ -68,12 +68,13 @@ class TrackerConfig:
     icp_every: int = 1
     """frame method: ICP on every n-th frame only; the frames between take PoseNet's guess, with
     their depth still rescaled to the last ICP frame (a cheaper frame tracker for live use)."""
-    scale_anchor: float = 0.0
+    scale_anchor: float = 0.05
     """frame method: each frame's depth gain is the ratio to the previous frame's raised to
     (1 - this), pulling the map's scale towards the network's own instead of letting it wander
-    with the chain of ratios. Off: 0.05 helped on the validation colons (completeness 51.8 ->
-    63.0%) and hurt on the test colons (47.6 -> 44.3%, accuracy 2.11 -> 2.80 mm); the network's
-    own scale drifts over a colon too (docs/reconstruction.md)."""
+    with the chain of ratios. With the shipped model's ``depth_power`` (1.07), six tuning colons:
+    1.915 -> 1.772 mm, completeness 42.6 -> 48.8% against 0 (0.03: 1.857 mm / 46.4%, 0.08:
+    1.786 / 49.1%). Without the depth power it was a trade (2.128 mm / 47.6%; on the test colons,
+    before the view-angle limit, 2.11 -> 2.80 mm); docs/reconstruction.md."""
     stride: int = 4
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
@@ -149,6 +150,13 @@ class ReconConfig:
     """track (PoseNet guess refined against the map) or gt."""
     depth_scale: float | None = None
     """Fix the depth scale instead of taking the first frame's median depth."""
+    depth_power: float | None = None
+    """Network depth only: each frame's depth d becomes m (d / m) ^ this before anything else (m:
+    the model's ``depth_median``, else 1), undoing the network's compression of depth (near wall
+    too far, far wall too near). None: the model's own ``depth_power`` from its model.json, 1 (as
+    predicted) without one. The shipped model's 1.07 was chosen on the six tuning colons' maps,
+    with ``tracker.scale_anchor``: fitted to the training colons' true depth it would be 1.148,
+    which holds the scale with the true poses but not with the frame tracker (docs/reconstruction.md)."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
@@ -162,6 +170,8 @@ class ReconConfig:
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
         if self.tracker.method not in TRACKERS:
             raise ValueError(f"tracker.method must be one of {TRACKERS}, got {self.tracker.method!r}")
+        if self.depth_power is not None and not self.depth_power > 0:
+            raise ValueError(f"depth_power must be positive (1: depth as predicted) or null, got {self.depth_power}")
         if self.depth_window < 1:
             raise ValueError(f"depth_window must be at least 1, got {self.depth_window}")
         if self.depth_scale is not None and not self.depth_scale > 0:

@@ -146,6 +146,7 @@ class Reconstruction:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
         self.camera = Camera(intrinsics)
         self.model = model
+        self.depth_power = self._depth_power()
         self.background, self.on_update = background, on_update
         self.scale: float | None = self.cfg.depth_scale
         self.volumes: list[TSDFVolume] = []
@@ -238,6 +239,9 @@ class Reconstruction:
                 depth = cv2.remap(depth, self.camera._maps[0], self.camera._maps[1], cv2.INTER_NEAREST)
         else:
             depth, _ = self.model.predict(rgb, timings)
+            if self.depth_power != 1.0:
+                m = self._power_reference
+                depth = (m * (depth / m) ** self.depth_power).astype(np.float32)
             if self.cfg.pose_source == "gt":
                 depth = depth * self._to_mm(frame, depth)
         if not np.isfinite(depth).all():
@@ -245,6 +249,19 @@ class Reconstruction:
         if not (depth > 0).any():
             raise FrameError("depth is empty (no positive value)")
         return depth
+
+    def _depth_power(self) -> float:
+        """The exponent network depth is raised to (config, else the model's model.json, else 1)."""
+        if self.cfg.depth_source != "model":
+            return 1.0
+        meta = self.model.meta
+        self._power_reference = float(meta.get("depth_median") or 1.0)
+        if self.cfg.depth_power is not None:
+            return float(self.cfg.depth_power)
+        power = meta.get("depth_power", 1.0)
+        if isinstance(power, bool) or not isinstance(power, (int, float)) or not power > 0:
+            raise ValueError(f"{self.model.path}/model.json: depth_power must be a positive number, got {power!r}")
+        return float(power)
 
     def _to_mm(self, frame: Frame, depth: np.ndarray) -> float:
         """Network depth is relative and the phantom's poses are in mm: with ground-truth poses,

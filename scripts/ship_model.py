@@ -11,7 +11,8 @@
    and its normals' median angle within 1 degree; otherwise fp32 ships;
 5. the chosen folder is copied to ``--dest`` with the test metrics, speed and gate in model.json,
    and ``depth_median``: the model's usual median depth on training frames (``fusion`` takes it
-   as a session's depth scale before the first frame arrives).
+   as a session's depth scale before the first frame arrives); ``--depth-power`` adds
+   ``depth_power`` (fusion's calibration of the network's depth compression).
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ def main() -> int:
     p.add_argument("--run", default="runs/colde-phantom")
     p.add_argument("--dest", default="models/colde-phantom")
     p.add_argument("--data", default="data/phantom")
+    p.add_argument("--depth-power", type=float, help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)")
     args = p.parse_args()
     run, dest = Path(args.run), Path(args.dest)
     fp32 = run / "model"
@@ -109,6 +111,8 @@ def main() -> int:
         "fp32_speed_ms": a["speed_ms"], "int8_speed_ms": {rt: r["speed_ms"] for rt, r in results.items()}, "gate": gate,
     }
     meta["depth_median"] = typical_depth(dest, train)
+    if args.depth_power is not None:
+        meta["depth_power"] = args.depth_power
     (dest / "model.json").write_text(json.dumps(meta, indent=2))
     size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
     diffs = "; ".join(f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg" for rt, g in gate["runtimes"].items())

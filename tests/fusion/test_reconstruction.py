@@ -220,6 +220,37 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     assert first.status == "rejected" and "needs ground-truth depth" in first.error
 
 
+def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_model):
+    """The model's ``depth_power`` (model.json) undoes its depth compression about its typical
+    depth; the config can override it; ground-truth depth is left as it is."""
+    from colde_core.inference import ModelFolder
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    model = ModelFolder(tiny_model)
+    raw = model.predict(seq[0].rgb)[0]
+    m = float(np.median(raw))
+    model.meta.update(depth_median=m, depth_power=1.5)
+
+    def first_depth(**settings):
+        cfg = replace(ReconConfig(), **settings)
+        cfg.volume = replace(cfg.volume, max_blocks=2000)
+        with Reconstruction(seq.intrinsics, cfg, model=model if cfg.depth_source == "model" else None, background=False) as recon:
+            return recon.step(seq[0]).depth
+
+    expanded = first_depth()
+    assert np.allclose(expanded, m * (raw / m) ** 1.5, rtol=1e-5)
+    near, far = raw < np.percentile(raw, 10), raw > np.percentile(raw, 90)
+    assert (expanded[near] < raw[near]).all() and (expanded[far] > raw[far]).all()  # spread out about m
+    assert np.allclose(first_depth(depth_power=1.0), raw)  # the config overrides the model's
+    assert np.allclose(first_depth(depth_source="gt", pose_source="gt"), seq[0].depth_mm)
+    with pytest.raises(ValueError, match="depth_power must be positive"):
+        first_depth(depth_power=0.0)
+    model.meta["depth_power"] = "1.07"
+    with pytest.raises(ValueError, match="model.json: depth_power must be a positive number, got '1.07'"):
+        first_depth()
+
+
 def wobbling_run(phantom_seq, **tracker):
     """15 frames of ground-truth depth times a random factor per frame (standing in for the
     network's wobbling depth scale), the true relative motion standing in for PoseNet's guess,
@@ -263,7 +294,7 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
 
 
 def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
-    results, kept, _, _ = wobbling_run(phantom_seq, icp_every=3)
+    results, kept, _, _ = wobbling_run(phantom_seq, icp_every=3, scale_anchor=0.0)
     assert [r.status for r in results] == ["tracked"] * 15
     assert [i for i, r in enumerate(results) if r.track.refined] == [3, 6, 9, 12]
     assert np.abs(kept - 1).max() < 0.01  # the frames between are rescaled too (to the last ICP frame)
