@@ -203,6 +203,7 @@ def config_from_dict(data: dict) -> ReconConfig:
             raise ValueError(f"{where}: expected an object")
         names = {f.name for f in dataclasses.fields(cls)}
         optional = {f.name for f in dataclasses.fields(cls) if "None" in str(f.type)}
+        numeric = {f.name: float if str(f.type).startswith("float") else int for f in dataclasses.fields(cls) if str(f.type).split(" ")[0] in ("float", "int")}
         unknown = sorted(set(values) - names)
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
@@ -217,6 +218,11 @@ def config_from_dict(data: dict) -> ReconConfig:
                 pass  # null for an optional setting (e.g. volume.max_view_angle_deg: off)
             elif expected is float and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)  # JSON "4" for a float field
+            elif getattr(defaults, k) is None and k in numeric:
+                # an optional number whose default is None (depth_power, depth_scale): still a number
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or (numeric[k] is int and isinstance(v, float)):
+                    raise ValueError(f"{where}.{k}: expected {numeric[k].__name__} or null, got {v!r}")
+                v = numeric[k](v)
             elif getattr(defaults, k) is not None and not isinstance(v, expected):
                 raise ValueError(f"{where}.{k}: expected {expected.__name__}, got {v!r}")
             kwargs[k] = v

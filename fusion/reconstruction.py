@@ -146,7 +146,7 @@ class Reconstruction:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
         self.camera = Camera(intrinsics)
         self.model = model
-        self.depth_power = self._depth_power()
+        self.depth_power, self._power_reference = self._depth_calibration()
         self.background, self.on_update = background, on_update
         self.scale: float | None = self.cfg.depth_scale
         self.volumes: list[TSDFVolume] = []
@@ -250,18 +250,20 @@ class Reconstruction:
             raise FrameError("depth is empty (no positive value)")
         return depth
 
-    def _depth_power(self) -> float:
-        """The exponent network depth is raised to (config, else the model's model.json, else 1)."""
+    def _depth_calibration(self) -> tuple[float, float]:
+        """(power, reference): network depth d becomes reference (d / reference) ^ power; the power
+        from the config, else the model's model.json, else 1; the reference is the model's
+        ``depth_median`` (its usual depth stays where it was)."""
         if self.cfg.depth_source != "model":
-            return 1.0
+            return 1.0, 1.0
         meta = self.model.meta
-        self._power_reference = float(meta.get("depth_median") or 1.0)
+        reference = float(meta.get("depth_median") or 1.0)
         if self.cfg.depth_power is not None:
-            return float(self.cfg.depth_power)
+            return float(self.cfg.depth_power), reference
         power = meta.get("depth_power", 1.0)
         if isinstance(power, bool) or not isinstance(power, (int, float)) or not power > 0:
             raise ValueError(f"{self.model.path}/model.json: depth_power must be a positive number, got {power!r}")
-        return float(power)
+        return float(power), reference
 
     def _to_mm(self, frame: Frame, depth: np.ndarray) -> float:
         """Network depth is relative and the phantom's poses are in mm: with ground-truth poses,

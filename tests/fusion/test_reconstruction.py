@@ -249,6 +249,12 @@ def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_mod
     model.meta["depth_power"] = "1.07"
     with pytest.raises(ValueError, match="model.json: depth_power must be a positive number, got '1.07'"):
         first_depth()
+    from fusion.config import config_from_dict
+
+    assert config_from_dict({"depth_power": 1}).depth_power == 1.0 and config_from_dict({"depth_power": None}).depth_power is None
+    for bad in ("1.07", True):  # e.g. --set depth_power=abc, or JSON true: a number or null only
+        with pytest.raises(ValueError, match="config.depth_power: expected float or null"):
+            config_from_dict({"depth_power": bad})
 
 
 def wobbling_run(phantom_seq, **tracker):
