@@ -24,11 +24,12 @@ import argparse
 import cv2
 import numpy as np
 
-from colde_core.geometry import backproject, invert_pose, project
+from colde_core.geometry import backproject, invert_pose
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
 from fusion.config import ReconConfig
 from fusion.reconstruction import Reconstruction
+from fusion.tracking import depth_gain
 
 BINS = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5)
 
@@ -120,32 +121,30 @@ def plot_panel(title: str, curves: dict[str, np.ndarray], w: int = 760, h: int =
 
 
 def true_motion_chain(seq, model: ModelFolder, power: float, n: int = 4) -> np.ndarray:
-    """The frame tracker's depth-gain chain (median ratio of the previous frame's scaled points,
-    seen from this frame, to this frame's depth there; every n-th pixel, read bilinearly) along
-    the true motion: the kept scale (scaled depth over truth, against the first frame's) per frame."""
+    """The frame tracker's depth-gain chain (``fusion.tracking.depth_gain`` of the previous frame's
+    scaled points against this frame's depth, every n-th pixel) along the true motion, its
+    translation put in the network's units by the first frame's depth: the kept scale (scaled
+    depth over truth, against the first frame's) per frame."""
     m = float(model.meta.get("depth_median") or 1.0)
     K = seq.intrinsics.K.copy()
     K[:2] /= n
-    kept, prev = [], None
+    kept, prev, mm_per_unit = [], None, None
     for i in range(len(seq)):
         f = seq[i]
         d = (m * (model.predict(f.rgb)[0] / m) ** power)[::n, ::n].astype(np.float32)
         truth = f.depth_mm[::n, ::n]
         ok = (truth > 0) & (truth < 50)
-        if prev is None:  # the true motion is in mm: the first frame's depth is put in mm
-            gain = float(np.median(truth[ok]) / np.median(d[ok]))
+        gain = 1.0
+        if prev is None:
+            mm_per_unit = float(np.median(truth[ok]) / np.median(d[ok]))
         else:
             d_prev, T_prev = prev
             T = invert_pose(f.T_world_cam) @ T_prev
-            uv, z = project(backproject(d_prev, K)[d_prev > 0] @ T[:3, :3].T + T[:3, 3], K)
-            here = cv2.remap(d, uv[:, 0].astype(np.float32).reshape(-1, 1), uv[:, 1].astype(np.float32).reshape(-1, 1), cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
-            ratio = z[(here > 0) & (z > 0)] / here[(here > 0) & (z > 0)]
-            gain = float(np.median(ratio[np.abs(np.log(ratio / np.median(ratio))) < 0.3]))
+            T[:3, 3] /= mm_per_unit
+            gain = depth_gain(backproject(d_prev, K)[d_prev > 0], T, d, K)
         kept.append(np.median(d[ok] * gain / truth[ok]))
         prev = (d * np.float32(gain), f.T_world_cam)
     return np.array(kept) / kept[0]
-
 
 if __name__ == "__main__":
     main()

@@ -77,6 +77,21 @@ def depth_normals(points: np.ndarray) -> np.ndarray:
     return np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), 0).astype(np.float32)
 
 
+def depth_gain(points: np.ndarray, T_cam_key: np.ndarray, depth: np.ndarray, K: np.ndarray) -> float:
+    """The median ratio of another view's points (n, 3), moved into this camera by ``T_cam_key``,
+    to this camera's depth (h, w) where they land: the factor that brings the depth to their
+    scale. 1 when fewer than 50 land within 30% of it."""
+    uv, z = project(points @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], K)
+    # bilinear, not the nearest pixel: on exact depth and poses the nearest pixel read the
+    # previous frame's points 0.6% too far on average, and the kept scale crept up with it
+    here = cv2.remap(depth.astype(np.float32), uv[:, 0].astype(np.float32).reshape(-1, 1), uv[:, 1].astype(np.float32).reshape(-1, 1),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
+    ok = (here > 0) & (z > 0)
+    ratio = z[ok] / here[ok]
+    ratio = ratio[np.abs(np.log(ratio)) < 0.3]
+    return float(np.median(ratio)) if len(ratio) >= 50 else 1.0
+
+
 class Tracker:
     def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
         self.cfg, self.scale = cfg, scale
@@ -194,16 +209,7 @@ class Tracker:
         the same pixels (median ratio). A network's depth scale wobbles by 5-8% (std) from frame
         to frame on the phantom validation colons, more than rigid ICP can absorb. 1 when too
         few pixels overlap."""
-        T_cam_key = invert_pose(T_key_cam)
-        uv, z = project(self.keyframe.cloud.point.positions.numpy() @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], self.small.K)
-        # bilinear, not the nearest pixel: on exact depth and poses the nearest pixel read the
-        # previous frame's points 0.6% too far on average, and the kept scale crept up with it
-        here = cv2.remap(small_depth.astype(np.float32), uv[:, 0].astype(np.float32).reshape(-1, 1), uv[:, 1].astype(np.float32).reshape(-1, 1),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
-        ok = (here > 0) & (z > 0)
-        ratio = z[ok] / here[ok]
-        ratio = ratio[np.abs(np.log(ratio)) < 0.3]
-        return float(np.median(ratio)) if len(ratio) >= 50 else 1.0
+        return depth_gain(self.keyframe.cloud.point.positions.numpy(), invert_pose(T_key_cam), small_depth, self.small.K)
 
     def _plausible(self, T_guess: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
         """No refinement: the guess stands unless the motion from the last pose is implausible."""
