@@ -19,7 +19,7 @@ from pathlib import Path
 from colde_core.phantom.simulate import PhantomConfig, simulate
 
 RECIPE = {
-    "version": 1,
+    "version": 2,
     "camera": {"width": 288, "height": 224, "hfov_deg": 110.0, "fps": 20.0},
     "splits": {
         "train": {"seeds": list(range(1000, 1008)), "frames": 300},
@@ -27,6 +27,11 @@ RECIPE = {
         # tuning the reconstruction's settings: the two validation colons proved a weak guide
         "tune": {"seeds": [2002, 2003, 2004, 2005], "frames": 200},
         "test": {"seeds": [3000, 3001, 3002], "frames": 200},
+        # randomised rendering and geometry (style.py) for training; the orange family is held out
+        "train-random": {"seeds": list(range(4000, 4032)), "frames": 100, "style": "random", "hold_out": "orange"},
+        # leave-one-style-out: the held-out orange look, on colons of their own
+        "style-val": {"seeds": [2100, 2101], "frames": 100, "style": "orange"},
+        "style-test": {"seeds": [3100, 3101, 3102], "frames": 150, "style": "orange"},
     },
 }
 
@@ -39,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", help="output folder (e.g. data/phantom)")
     p.add_argument("--split", choices=sorted(RECIPE["splits"]), action="append", help="only these splits (default: all)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar per clip")
     args = p.parse_args(argv)
     root = Path(args.root)
     root.mkdir(parents=True, exist_ok=True)
@@ -51,8 +57,9 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             if out.exists():
                 shutil.rmtree(out)  # an interrupted clip: render it again
-            cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"])
-            summary = simulate(cfg, out)
+            cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"],
+                                style=spec.get("style", "classic"), hold_out=spec.get("hold_out"))
+            summary = simulate(cfg, out, progress=not args.quiet)
             print(f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% of the wall surveyed")
     return 0
 

@@ -30,6 +30,9 @@ class PathConfig:
     """Colon kept ahead of the first camera position (the view reaches that far)."""
     behind_mm: float = 40.0
     """Colon kept behind the last camera position."""
+    reversals: int = 0
+    """Times the scope is pushed back in over ``reversal_mm`` of wall already seen, then withdrawn again."""
+    reversal_mm: float = 30.0
 
 
 @dataclass
@@ -84,6 +87,13 @@ def build_path(cfg: PathConfig, colon: Colon, duration_s: float, seed: int) -> C
     dt = 0.01
     times = np.arange(0.0, duration_s + 2 * dt, dt)
     speed = cfg.speed_mm_s * (1.0 + cfg.speed_variation * smooth_1d(rng, times, (2.0, 12.0)))
+    if cfg.reversals > 0:  # its own stream: a path without reversals is unchanged
+        extra = np.random.default_rng([seed, 10])
+        back_s = cfg.reversal_mm / cfg.speed_mm_s
+        for k in range(cfg.reversals):
+            start = duration_s * (k + extra.uniform(0.25, 0.6)) / cfg.reversals
+            inside = (times >= start) & (times < start + back_s)
+            speed[inside] = -cfg.speed_mm_s
     s0 = colon.length_mm - cfg.ahead_mm
     s = s0 - np.concatenate([[0.0], np.cumsum(speed[:-1] * dt)])
     s = np.clip(s, cfg.behind_mm, s0)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from colde_core.phantom.preview import write_preview
 from colde_core.phantom.simulate import PhantomConfig, simulate
+from colde_core.phantom.style import FAMILIES, STYLES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,18 +25,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion-blur", type=int, default=d.appearance.motion_blur, help="sub-frames averaged per frame; 1 = off (default %(default)s)")
     p.add_argument("--flicker", type=float, default=d.appearance.flicker, help="per-frame light gain jitter, std (default %(default)s)")
     p.add_argument("--survey-max-depth", type=float, default=d.survey_max_depth_mm, help="wall closer than this counts as surveyed, mm (default %(default)s)")
+    p.add_argument("--style", choices=STYLES, default=d.style, help="how the clip looks and its colon's shape: a named style, or random (drawn from the seed; the training data's default); default %(default)s")
+    p.add_argument("--hold-out", choices=sorted(FAMILIES), help="with --style random: never draw this mucosa family (leave-one-style-out)")
+    p.add_argument("--set", action="append", default=[], metavar="PART.KEY=VALUE", help="override any knob after the style, e.g. appearance.gamma=2.0, colon.fold_lean=0.6, texture.mucus=0.2 (JSON values; see colde_core/phantom/*.py)")
     p.add_argument("--preview", action="store_true", help="also write preview.png: frames, depth and normals side by side")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
+def parse_sets(items: list[str]) -> dict[str, object]:
+    """``PART.KEY=VALUE`` strings -> {"part.key": value}; values are JSON where they parse."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key.count(".") != 1:
+            raise ValueError(f"--set {item!r}: expected PART.KEY=VALUE, e.g. appearance.gamma=2.0")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height, hfov_deg=args.fov, fps=args.fps, survey_max_depth_mm=args.survey_max_depth)
+    cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height, hfov_deg=args.fov, fps=args.fps, survey_max_depth_mm=args.survey_max_depth, style=args.style, hold_out=args.hold_out)
     cfg.path.speed_mm_s = args.speed
     cfg.appearance.motion_blur = args.motion_blur
     cfg.appearance.flicker = args.flicker
     try:
+        if args.hold_out and args.style != "random":
+            raise ValueError("--hold-out only applies to --style random")
+        cfg.overrides = parse_sets(args.set)
         summary = simulate(cfg, args.out, progress=not args.quiet)
     except (ValueError, FileExistsError) as e:
         print(f"colde-sim: error: {e}", file=sys.stderr)

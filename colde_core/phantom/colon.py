@@ -37,6 +37,17 @@ class ColonConfig:
     """Relative amplitude of small random bumps of the wall."""
     bend_radius_mm: float = 90.0
     """Smallest radius of curvature of the centreline, roughly."""
+    fold_lean: float = 0.0
+    """How far fold crests lean along the colon (each fold toward either end), as a share of
+    the local radius times the fold's height; above about 0.3 the folds overhang a pocket."""
+    fold_extent: tuple[float, float] = (1.0, 1.0)
+    """Range of the share of the circumference each fold spans (1 = all the way round)."""
+    ovality: float = 0.0
+    """Relative amplitude of an oval cross-section (its long axis turns slowly)."""
+    collapse: float = 0.0
+    """Share of the radius lost on one flattened side (a partly collapsed lumen)."""
+    diverticula_per_100mm: float = 0.0
+    """Side pockets (5-15 mm across) per 100 mm of colon."""
     ring_spacing_mm: float = 0.4
     """Mesh resolution along the colon."""
     segments_around: int = 192
@@ -124,8 +135,11 @@ def _centreline(rng: np.random.Generator, s: np.ndarray, bend_radius_mm: float) 
     return points, frames
 
 
-def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np.ndarray, mean_radius: float) -> np.ndarray:
-    """Wall distance from the centreline, (R, S)."""
+def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np.ndarray, mean_radius: float, extra: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Wall distance from the centreline (R, S), and each wall point's shift along it (R, S), mm.
+
+    ``extra`` draws what the classic phantom did not have (partial and leaning folds, an oval
+    or collapsed lumen, diverticula), so classic colons keep their shape for a seed."""
     S_, TH = np.meshgrid(s, theta, indexing="ij")
     base = mean_radius * (1.0 + cfg.radius_variation * smooth_1d(rng, s, (80.0, 250.0)))[:, None]
     # Three teniae: lobes between them; their angular position drifts slowly.
@@ -134,6 +148,7 @@ def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np
     lobes = 1.0 + cfg.lobe_amplitude * lobe_shape
     # Haustral folds: semilunar ridges, tallest between the teniae, shallow where one runs.
     folds = np.zeros_like(S_)
+    lean = np.zeros_like(S_)
     pos = rng.uniform(0.0, cfg.fold_spacing_mm[1])
     while pos < s[-1] + cfg.fold_spacing_mm[1]:
         height = rng.uniform(*cfg.fold_height)
@@ -142,7 +157,14 @@ def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np
         wobble = 2.0 * np.sin(TH + rng.uniform(0, 2 * np.pi))[0]
         profile = np.exp(-0.5 * ((S_ - pos - wobble[None, :]) / width) ** 2)
         around = np.clip(0.55 + 0.45 * lobe_shape, 0.0, 1.0) ** 0.7
-        folds = np.maximum(folds, height * profile * around)
+        if cfg.fold_extent != (1.0, 1.0):  # an incomplete, asymmetric fold: a smooth arc of the circumference
+            share, centre = extra.uniform(*cfg.fold_extent), extra.uniform(0, 2 * np.pi)
+            off = np.abs(np.angle(np.exp(1j * (TH - centre)))) / np.pi  # 0 at the arc's centre, 1 opposite
+            around = around * np.clip((share - off) / 0.15 + 0.5, 0.0, 1.0) if share < 1.0 else around
+        fold = height * profile * around
+        if cfg.fold_lean > 0:
+            lean = np.where(fold > folds, cfg.fold_lean * extra.choice([-1.0, 1.0]) * fold * mean_radius, lean)
+        folds = np.maximum(folds, fold)
         pos += rng.uniform(*cfg.fold_spacing_mm)
     # Small irregular bumps: a few random low-order modes in (s, theta).
     bumps = np.zeros_like(S_)
@@ -151,7 +173,20 @@ def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np
         wl = rng.uniform(15.0, 60.0)
         bumps += np.sin(m * TH + rng.uniform(0, 2 * np.pi)) * np.sin(2 * np.pi * S_ / wl + rng.uniform(0, 2 * np.pi))
     bumps *= cfg.irregularity / 8.0 * 2.0
-    return base * lobes * (1.0 - folds) * (1.0 + bumps)
+    r = base * lobes * (1.0 - folds) * (1.0 + bumps)
+    if cfg.ovality > 0:
+        phase = np.pi * smooth_1d(extra, s, (150.0, 400.0))[:, None]
+        r = r * (1.0 + cfg.ovality * np.cos(2.0 * (TH - phase)))
+    if cfg.collapse > 0:
+        side = extra.uniform(0, 2 * np.pi) + 0.5 * smooth_1d(extra, s, (150.0, 400.0))[:, None]
+        r = r * (1.0 - cfg.collapse * np.clip(np.cos(TH - side), 0.0, 1.0) ** 2)
+    for _ in range(int(extra.poisson(cfg.diverticula_per_100mm * s[-1] / 100.0)) if cfg.diverticula_per_100mm > 0 else 0):
+        size = extra.uniform(5.0, 15.0)
+        s0, th0 = extra.uniform(s[0], s[-1]), extra.uniform(0, 2 * np.pi)
+        arc = np.angle(np.exp(1j * (TH - th0))) * mean_radius
+        pocket = np.exp(-0.5 * (((S_ - s0) ** 2 + arc**2) / (size / 3.0) ** 2) ** 2)  # flat-bottomed, steep-sided
+        r = r + 0.8 * size * pocket
+    return r, lean
 
 
 def build_colon(cfg: ColonConfig, seed: int, min_length_mm: float = 0.0) -> Colon:
@@ -162,10 +197,10 @@ def build_colon(cfg: ColonConfig, seed: int, min_length_mm: float = 0.0) -> Colo
     theta = np.arange(cfg.segments_around) * (2 * np.pi / cfg.segments_around)
     mean_radius = np.random.default_rng([seed, 0]).uniform(*cfg.diameter_mm) / 2.0
     centre, frames = _centreline(np.random.default_rng([seed, 1]), s, cfg.bend_radius_mm)
-    r = _radius(np.random.default_rng([seed, 2]), cfg, s, theta, mean_radius)
-    N, B = frames[:, :, 1], frames[:, :, 2]
+    r, lean = _radius(np.random.default_rng([seed, 2]), cfg, s, theta, mean_radius, np.random.default_rng([seed, 9]))
+    T, N, B = frames[:, :, 0], frames[:, :, 1], frames[:, :, 2]
     radial = np.cos(theta)[None, :, None] * N[:, None, :] + np.sin(theta)[None, :, None] * B[:, None, :]
-    vertices = (centre[:, None, :] + r[..., None] * radial).reshape(-1, 3)
+    vertices = (centre[:, None, :] + r[..., None] * radial + lean[..., None] * T[:, None, :]).reshape(-1, 3)
     triangles = _grid_triangles(rings, cfg.segments_around)
     normals = _vertex_normals(vertices, triangles)
     return Colon(vertices, triangles, normals, centre, frames, cfg.ring_spacing_mm, cfg.segments_around, mean_radius)

@@ -13,10 +13,11 @@ from tqdm import tqdm
 
 from colde_core.phantom.camera_path import PathConfig, build_path, travel_mm
 from colde_core.phantom.colon import ColonConfig, build_colon
-from colde_core.phantom.render import AppearanceConfig, Renderer
+from colde_core.phantom.render import AppearanceConfig, Renderer, border_circle
+from colde_core.phantom.style import Style, resolve_style
 from colde_core.phantom.texture import TextureConfig, build_texture
 from colde_core.seqio import SequenceWriter
-from colde_core.types import Frame, Intrinsics
+from colde_core.types import Distortion, Frame, Intrinsics
 
 
 @dataclass
@@ -36,6 +37,39 @@ class PhantomConfig:
     texture: TextureConfig = field(default_factory=TextureConfig)
     path: PathConfig = field(default_factory=PathConfig)
     appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
+    style: str = "classic"
+    """A named style of ``style.py`` or ``random`` (drawn from the seed); applied by :meth:`styled`."""
+    hold_out: str | None = None
+    """With ``random``: a mucosa family never drawn (leave-one-style-out)."""
+    overrides: dict = field(default_factory=dict)
+    """``{"part.key": value}`` applied after the style (``colde-sim --set``)."""
+
+    def styled(self) -> tuple[PhantomConfig, Style]:
+        """This config with its style's overrides applied (a new config), and the style."""
+        style = resolve_style(self.style, self.seed, self.hold_out)
+        cfg = PhantomConfig(**{k: getattr(self, k) for k in ("seed", "frames", "width", "height", "hfov_deg", "fps", "survey_max_depth_mm", "style", "hold_out", "overrides")})
+        for key, value in style.camera.items():
+            setattr(cfg, key, value)
+        sets: dict[str, dict] = {}
+        for key, value in self.overrides.items():
+            part, _, leaf = key.partition(".")
+            sets.setdefault(part, {})[leaf] = tuple(value) if isinstance(value, list) else value
+        unknown = set(sets) - {"colon", "texture", "path", "appearance", "camera"}
+        if unknown:
+            raise ValueError(f"unknown part(s) {sorted(unknown)} in overrides; choose from appearance, camera, colon, path, texture")
+        for key, value in sets.get("camera", {}).items():
+            if key not in ("width", "height", "hfov_deg", "fps", "survey_max_depth_mm"):
+                raise ValueError(f"camera.{key}: unknown; choose from width, height, hfov_deg, fps, survey_max_depth_mm")
+            setattr(cfg, key, value)
+        for part in ("colon", "texture", "path", "appearance"):
+            fields = dict(vars(getattr(self, part)))
+            fields.update(getattr(style, part))
+            bad = set(sets.get(part, {})) - set(fields)
+            if bad:
+                raise ValueError(f"{part}: unknown key(s) {sorted(bad)}; known: {sorted(fields)}")
+            fields.update(sets.get(part, {}))
+            setattr(cfg, part, type(getattr(self, part))(**fields))
+        return cfg, style
 
     def validate(self) -> None:
         if self.frames < 1:
@@ -81,12 +115,16 @@ class Phantom:
 
 
 def build_phantom(cfg: PhantomConfig) -> Phantom:
+    """The scene for an already styled config (see :meth:`PhantomConfig.styled`)."""
     cfg.validate()
     duration = cfg.frames / cfg.fps + cfg.appearance.exposure_time_s
     needed = travel_mm(cfg.path, duration) + cfg.path.ahead_mm + cfg.path.behind_mm
     colon = build_colon(cfg.colon, cfg.seed, min_length_mm=needed)
     texture = build_texture(cfg.texture, colon.length_mm, colon.mean_radius_mm, cfg.seed)
     intrinsics = Intrinsics.from_fov(cfg.width, cfg.height, cfg.hfov_deg)
+    if cfg.appearance.distortion is not None:
+        model, coeffs = cfg.appearance.distortion
+        intrinsics = Intrinsics(intrinsics.width, intrinsics.height, intrinsics.K, Distortion(model, tuple(coeffs)))
     renderer = Renderer(colon, texture, intrinsics, cfg.appearance, cfg.seed)
     path = build_path(cfg.path, colon, duration, cfg.seed)
     return Phantom(cfg, intrinsics, renderer, path)
@@ -105,12 +143,16 @@ def simulate(cfg: PhantomConfig, out: str | Path, progress: bool = True) -> dict
     if (out / "camera.json").exists() or (out.exists() and any(out.iterdir())):
         raise FileExistsError(f"{out} is not empty: choose a new folder for the sequence")
     t0 = time.perf_counter()
+    cfg, style = cfg.styled()
     phantom = build_phantom(cfg)
     t_build = time.perf_counter() - t0
     colon = phantom.renderer.colon
     surveyed = np.zeros(len(colon.triangles), dtype=bool)
     t1 = time.perf_counter()
-    with SequenceWriter(out, phantom.intrinsics, cfg.fps, survey_max_depth_mm=cfg.survey_max_depth_mm) as writer:
+    extra = {"survey_max_depth_mm": cfg.survey_max_depth_mm}
+    if cfg.appearance.border is not None:
+        extra["mask"] = {"circle": list(border_circle(cfg.width, cfg.height, cfg.appearance.border))}
+    with SequenceWriter(out, phantom.intrinsics, cfg.fps, **extra) as writer:
         for i in tqdm(range(cfg.frames), desc=f"colde-sim {out.name}", unit="frame", disable=not progress):
             frame, faces = phantom.render_frame(i)
             seen = faces[(faces >= 0) & (frame.depth_mm < cfg.survey_max_depth_mm)]
@@ -126,6 +168,7 @@ def simulate(cfg: PhantomConfig, out: str | Path, progress: bool = True) -> dict
         "mean_diameter_mm": 2 * colon.mean_radius_mm,
         "triangles": int(len(colon.triangles)),
         "surveyed_fraction": float(surveyed.mean()),
+        "style": style.to_json(),
         "build_s": t_build,
         "render_fps": cfg.frames / t_frames,
         "config": asdict(cfg),

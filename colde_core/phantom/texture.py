@@ -29,6 +29,12 @@ class TextureConfig:
     """Blood vessels started per 100 mm of colon."""
     vessel_contrast: float = 0.45
     """How much darker the vessels are (0 = invisible, 1 = black)."""
+    mottle_scale_mm: float = 0.6
+    """Size of the fine mottling."""
+    wet_scale_mm: float = 1.5
+    """Size of the wet patches that carry the specular highlights."""
+    mucus: float = 0.0
+    """Share of the wall under pale, glistening mucus (0 = none)."""
 
 
 @dataclass
@@ -55,7 +61,7 @@ def build_texture(cfg: TextureConfig, length_mm: float, mean_radius_mm: float, s
     shape = (rows, cfg.columns)
     mm = px_per_mm
     # Mottling at two scales, and a slow change of hue along the colon.
-    fine = periodic_noise_2d(rng, shape, 0.6 * mm)
+    fine = periodic_noise_2d(rng, shape, cfg.mottle_scale_mm * mm)
     coarse = periodic_noise_2d(rng, shape, 4.0 * mm)
     hue = periodic_noise_2d(rng, shape, 30.0 * mm)
     base = np.array(cfg.base_rgb, dtype=np.float64)
@@ -70,8 +76,13 @@ def build_texture(cfg: TextureConfig, length_mm: float, mean_radius_mm: float, s
     vessels = cv2.GaussianBlur(vessels.astype(np.float32) / 255.0, (0, 0), 0.6)
     tint = np.array([1.0 - 0.8 * cfg.vessel_contrast, 1.0 - cfg.vessel_contrast, 1.0 - 0.9 * cfg.vessel_contrast])
     albedo = albedo * (1.0 - vessels[..., None] * (1.0 - tint[None, None, :]))
-    wet = periodic_noise_2d(rng, shape, 1.5 * mm)
+    wet = periodic_noise_2d(rng, shape, cfg.wet_scale_mm * mm)
     wetness = np.clip(0.5 + 0.5 * wet, 0.0, 1.0) ** 4
+    if cfg.mucus > 0:  # its own stream, drawn last: a texture without mucus is unchanged
+        blobs = periodic_noise_2d(np.random.default_rng([seed, 8]), shape, 6.0 * mm)
+        cover = np.clip((blobs - np.quantile(blobs, 1.0 - cfg.mucus)) * 3.0, 0.0, 1.0)[..., None]
+        albedo = albedo * (1.0 - 0.6 * cover) + 0.6 * cover * np.array([0.85, 0.75, 0.55])
+        wetness = np.maximum(wetness, cover[..., 0])
     return Texture(np.clip(albedo, 0.0, 1.0).astype(np.float32), wetness.astype(np.float32), px_per_mm)
 
 
