@@ -76,9 +76,12 @@ class StageTimer:
 
 
 class Camera:
-    """The session's camera; frames with lens distortion are undistorted (K is kept)."""
+    """The session's camera; frames with lens distortion are undistorted (K is kept).
 
-    def __init__(self, intrinsics: Intrinsics) -> None:
+    ``mask``: the scope's field of view, (H, W) bool in the raw image (True = image), or None;
+    depth outside it is never tracked or fused."""
+
+    def __init__(self, intrinsics: Intrinsics, mask: np.ndarray | None = None) -> None:
         self.raw = intrinsics
         self.intrinsics = Intrinsics(intrinsics.width, intrinsics.height, intrinsics.K)
         self._maps = None
@@ -90,6 +93,14 @@ class Camera:
                 self._maps = cv2.fisheye.initUndistortRectifyMap(K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
             else:
                 self._maps = cv2.initUndistortRectifyMap(K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
+        self.mask = None
+        if mask is not None:
+            if mask.shape != (intrinsics.height, intrinsics.width):
+                raise ValueError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the camera {intrinsics.width}x{intrinsics.height}")
+            m = mask.astype(np.uint8)
+            if self._maps is not None:  # into the undistorted image; what maps from outside the raw image is outside too
+                m = cv2.remap(m, self._maps[0], self._maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            self.mask = m.astype(bool)
 
     def prepare(self, rgb: np.ndarray) -> np.ndarray:
         if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -137,14 +148,14 @@ class DepthWindow:
 class Reconstruction:
     """One session: frames in order through ``step``; mesh and holes at any time from ``latest``."""
 
-    def __init__(self, intrinsics: Intrinsics, config: ReconConfig | None = None, model=None, background: bool = True, on_update=None) -> None:
+    def __init__(self, intrinsics: Intrinsics, config: ReconConfig | None = None, model=None, background: bool = True, on_update=None, mask: np.ndarray | None = None) -> None:
         self.cfg = config or ReconConfig()
         self.cfg.validate()
         if self.cfg.depth_source == "gt":  # the view-angle limit is for the network's depth
             self.cfg = replace(self.cfg, volume=replace(self.cfg.volume, max_view_angle_deg=None))
         if self.cfg.depth_source == "model" and model is None:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
-        self.camera = Camera(intrinsics)
+        self.camera = Camera(intrinsics, mask)
         self.model = model
         self.depth_power, self._power_reference = self._depth_calibration()
         self.background, self.on_update = background, on_update
@@ -244,6 +255,8 @@ class Reconstruction:
                 depth = (m * (depth / m) ** self.depth_power).astype(np.float32)
             if self.cfg.pose_source == "gt":
                 depth = depth * self._to_mm(frame, depth)
+        if self.camera.mask is not None:
+            depth = np.where(self.camera.mask, depth, np.float32(0.0))  # outside the field of view: never used
         if not np.isfinite(depth).all():
             raise FrameError("depth has NaN or infinite values")
         if not (depth > 0).any():

@@ -33,7 +33,7 @@ from colde_core.inference import ModelFolder
 from exporters.mesh import MESH_FORMATS, mesh_bytes, trajectory_text
 from fusion.config import ReconConfig, config_from_dict, live_config
 from server.metrics import Metrics
-from server.session import Registry, Session, SessionError, camera_from_json
+from server.session import Registry, Session, SessionError, camera_from_json, mask_circle
 from server.settings import Settings
 
 log = logging.getLogger("colde.server")
@@ -63,7 +63,14 @@ def get_registry(request: Request) -> Registry:
     return request.app.state.registry
 
 
+def docs_token(request: Request) -> None:
+    """/docs, /openapi.json and /metrics: behind the token unless the server runs --open-docs."""
+    if not request.app.state.settings.open_docs:
+        require_token(request)
+
+
 Auth = Annotated[None, Depends(require_token)]
+Docs = Annotated[None, Depends(docs_token)]
 Reg = Annotated[Registry, Depends(get_registry)]
 
 
@@ -88,8 +95,38 @@ def create_app(settings: Settings) -> FastAPI:
             await asyncio.to_thread(registry.snapshot_all)
             await asyncio.to_thread(registry.close_all)
 
-    app = FastAPI(title="ColDE reconstruction service", version=str(API_VERSION), lifespan=lifespan)
+    # /docs and /openapi.json are served by routes of ours below, behind the token unless --open-docs
+    app = FastAPI(title="ColDE reconstruction service", version=str(API_VERSION), lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
     app.state.settings = settings
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["*"], allow_headers=["Authorization", "Content-Type"])
+
+    @app.middleware("http")
+    async def limit_body(request: Request, call_next):
+        """Refuse a request body over max_body_bytes before reading it (413)."""
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > settings.max_body_bytes):
+            return JSONResponse({"detail": f"request body over the {settings.max_body_bytes}-byte limit"}, status_code=413)
+        if length is None and request.method in ("POST", "PUT", "PATCH") and request.headers.get("transfer-encoding"):
+            body = b""
+            async for chunk in request.stream():
+                body += chunk
+                if len(body) > settings.max_body_bytes:
+                    return JSONResponse({"detail": f"request body over the {settings.max_body_bytes}-byte limit"}, status_code=413)
+            request._body = body
+        return await call_next(request)
+
+    @app.get("/openapi.json", include_in_schema=False)
+    async def openapi(_: Docs):
+        return JSONResponse(app.openapi())
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs(_: Docs):
+        from fastapi.openapi.docs import get_swagger_ui_html
+
+        return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
 
     @app.exception_handler(SessionError)
     async def session_error(_: Request, e: SessionError):
@@ -106,17 +143,19 @@ def create_app(settings: Settings) -> FastAPI:
     async def healthz(request: Request):
         reg = request.app.state.registry
         model = request.app.state.model
-        return {"status": "ok", "api_version": API_VERSION, "sessions": len(reg.sessions), "model": str(model.path), "providers": model.providers, "precision": model.precision, "inference_precision": model.runtime_precision, "fallbacks": model.fallbacks, "input": {"height": model.height, "width": model.width}}
+        # the model's folder name only: no file path leaves the server
+        return {"status": "ok", "api_version": API_VERSION, "sessions": len(reg.sessions), "model": Path(model.path).name, "providers": model.providers, "precision": model.precision, "inference_precision": model.runtime_precision, "fallbacks": model.fallbacks, "input": {"height": model.height, "width": model.width}}
 
     @app.post("/v1/sessions", status_code=201)
     async def create_session(_: Auth, reg: Reg, body: CreateSession | None = None):
-        camera = None
+        camera, mask = None, None
         if body is not None and body.camera is not None:
             try:
                 camera = camera_from_json(body.camera)
+                mask = mask_circle(body.camera.get("mask"), camera.width, camera.height)
             except ValueError as e:
                 raise HTTPException(422, str(e)) from None
-        s = await asyncio.to_thread(reg.create, camera)
+        s = await asyncio.to_thread(reg.create, camera, mask)
         return {"session_id": s.id, "stream": f"/v1/sessions/{s.id}/stream"}
 
     @app.get("/v1/sessions")
@@ -169,7 +208,7 @@ def create_app(settings: Settings) -> FastAPI:
         return _mesh(reg.get(session) if session else reg.latest(), format)
 
     @app.get("/metrics")
-    async def metrics(_: Auth, reg: Reg):
+    async def metrics(_: Docs, reg: Reg):
         return PlainTextResponse(reg.metrics.render(), media_type="text/plain; version=0.0.4")
 
     @app.websocket("/v1/sessions/{sid}/stream")
@@ -184,7 +223,7 @@ def create_app(settings: Settings) -> FastAPI:
             await ws.send_text(json.dumps({"type": "error", "error": f"no session {sid!r}"}))
             await ws.close(code=4404, reason="unknown session")
             return
-        await _stream(ws, session)
+        await _stream(ws, session, settings)
 
     return app
 
@@ -205,8 +244,9 @@ def _mesh(session: Session, fmt: str) -> Response:
     return Response(data, media_type=MESH_FORMATS[fmt], headers={"Content-Disposition": f'attachment; filename="colde-{session.id}.{fmt}"'})
 
 
-async def _stream(ws: WebSocket, session: Session) -> None:
-    """One client connection: frames in, the session's outbox out."""
+async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
+    """One client connection: frames in, the session's outbox out. The connection ends when the
+    client goes, sends ``end``, or the session is deleted or expires (close code 4404)."""
     session.connections += 1
 
     async def send(message: dict) -> None:
@@ -216,31 +256,60 @@ async def _stream(ws: WebSocket, session: Session) -> None:
     sender = asyncio.create_task(session.outbox.send_all(send))
     try:
         while True:
-            msg = await ws.receive()
+            receiver = asyncio.ensure_future(ws.receive())
+            await asyncio.wait({receiver, sender}, return_when=asyncio.FIRST_COMPLETED)
+            if not receiver.done():  # the outbox is done: the session ended while we waited
+                receiver.cancel()
+                code, reason = session.outbox.ended or (1011, "session closed")
+                await ws.close(code=code, reason=reason)
+                break
+            msg = receiver.result()
             if msg["type"] == "websocket.disconnect":
                 break
+            if session.outbox.ended is not None:
+                continue  # the sender closes the socket on the next turn
             if msg.get("bytes") is not None:
                 session.submit(msg["bytes"])
                 continue
             text = msg.get("text") or ""
-            try:
-                request = json.loads(text)
-            except json.JSONDecodeError as e:
-                reply({"type": "error", "error": f"text message is not JSON ({e.msg} at {e.pos}); frames go as binary messages"})
+            error = _text_error(text, settings.max_text_bytes)
+            if error:
+                reply({"type": "error", "error": error})
                 continue
-            kind = request.get("type") if isinstance(request, dict) else None
-            if kind == "end":
+            if json.loads(text).get("type") == "end":
                 update = await asyncio.to_thread(session.drain)
                 reply({"type": "end", "frames": session.counts["received"], "holes": len(update.report.holes), "coverage": update.report.coverage})
                 await _flush(session)
                 await ws.close(code=1000)
                 break
-            reply({"type": "error", "error": f"unknown message type {kind!r}: the only text message is {{\"type\": \"end\"}}"})
     except WebSocketDisconnect:
         pass
     finally:
         sender.cancel()
         session.connections -= 1
+
+
+MAX_JSON_DEPTH = 8
+
+
+def _text_error(text: str, limit: int) -> str:
+    """Why a text message is refused ("" if it is the ``end`` message): size, JSON, depth, type."""
+    if len(text) > limit:
+        return f"text message of {len(text)} characters is over the {limit}-character limit; frames go as binary messages"
+    depth = 0
+    for ch in text:  # bounded nesting, checked before json.loads (which recurses)
+        depth += ch in "[{"
+        depth -= ch in "]}"
+        if depth > MAX_JSON_DEPTH:
+            return f"text message nested deeper than {MAX_JSON_DEPTH} levels"
+    try:
+        request = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        return f"text message is not JSON ({getattr(e, 'msg', e)}); frames go as binary messages"
+    kind = request.get("type") if isinstance(request, dict) else None
+    if kind != "end":
+        return f"unknown message type {kind!r}: the only text message is {{\"type\": \"end\"}}"
+    return ""
 
 
 async def _flush(session: Session, timeout: float = 30.0) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import sys
 
 
@@ -24,6 +25,26 @@ class JsonLogFormatter(logging.Formatter):
         return json.dumps(entry)
 
 
+SECRET_QUERY = re.compile(r"((?:^|[?&])(?:token|access_token|api_key)=)[^&\s\"]*", re.IGNORECASE)
+
+
+def redact(text: str) -> str:
+    """Query parameters that carry a secret, with their values replaced by ***."""
+    return SECRET_QUERY.sub(r"\1***", text)
+
+
+class RedactSecrets(logging.Filter):
+    """No token in any log line: the access log's request line carries ``?token=...`` for
+    websocket clients that cannot set a header."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.args:
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in (record.args if isinstance(record.args, tuple) else (record.args,)))
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        return True
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="colde-serve", description="Run the ColDE reconstruction service (CONTRACTS.md section 3). Settings also come from COLDE_* environment variables.")
     p.add_argument("--host", help="bind address (default 127.0.0.1; COLDE_HOST)")
@@ -39,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
     p.add_argument("--provider", action="append", dest="providers", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")
     p.add_argument("--recon-config", help="JSON file of fusion/config.py settings for every session")
+    p.add_argument("--session-memory-mb", type=float, help="per-session memory budget checked when a session is created (default 1536)")
+    p.add_argument("--max-body-bytes", type=int, help="largest HTTP request body (default 65536)")
+    p.add_argument("--open-docs", action="store_true", default=None, help="serve /docs, /openapi.json and /metrics without the token")
+    p.add_argument("--cors-origin", action="append", dest="cors_origins", help="a browser origin allowed to call the API (repeat; default none)")
     p.add_argument("--log-level", help="debug, info, warning (default info)")
     return p
 
@@ -51,8 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     from server.settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if v is not None}
-    if "providers" in overrides:
-        overrides["providers"] = tuple(overrides["providers"])
+    for key in ("providers", "cors_origins"):
+        if key in overrides:
+            overrides[key] = tuple(overrides[key])
     try:
         settings = Settings.from_env(**overrides)
     except ValueError as e:
@@ -60,9 +86,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     handler = logging.StreamHandler()
     handler.setFormatter(JsonLogFormatter())
+    handler.addFilter(RedactSecrets())
     logging.basicConfig(level=settings.log_level.upper(), handlers=[handler], force=True)
     app = create_app(settings)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, ws_max_size=settings.max_frame_bytes * 2 + 1024)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level, ws_max_size=settings.max_frame_bytes * 2 + 1024)
+    for name in ("uvicorn", "uvicorn.access", "uvicorn.error"):  # uvicorn installs its own handlers
+        for h in logging.getLogger(name).handlers:
+            h.addFilter(RedactSecrets())
+    uvicorn.Server(config).run()
     return 0
 
 

@@ -33,6 +33,17 @@ class Metrics:
         self.stages: dict[str, Histogram] = defaultdict(Histogram)
         self.sessions_created = 0
         self.sessions_active = 0
+        self.frame_errors = 0
+        """Frames whose handling raised (each answered ``rejected``, logged with its traceback)."""
+        self.worker_restarts = 0
+        """Session worker loops that ended on an error and were started again."""
+
+    def error(self, restart: bool = False) -> None:
+        with self._lock:
+            if restart:
+                self.worker_restarts += 1
+            else:
+                self.frame_errors += 1
 
     def frame_received(self) -> None:
         with self._lock:
@@ -55,9 +66,15 @@ class Metrics:
                 "# HELP colde_frames_total Frames answered, by status (tracked, lost, dropped, rejected).",
                 "# TYPE colde_frames_total counter",
             ]
-            for status in ("tracked", "lost", "dropped", "rejected"):
+            for status in ("tracked", "lost", "dropped", "rejected", "skipped"):
                 lines.append(f'colde_frames_total{{status="{status}"}} {self.frames.get(status, 0)}')
             lines += [
+                "# HELP colde_frame_errors_total Frames whose handling raised an exception (answered rejected).",
+                "# TYPE colde_frame_errors_total counter",
+                f"colde_frame_errors_total {self.frame_errors}",
+                "# HELP colde_worker_restarts_total Session worker loops restarted after an error.",
+                "# TYPE colde_worker_restarts_total counter",
+                f"colde_worker_restarts_total {self.worker_restarts}",
                 "# HELP colde_sessions_active Sessions currently open.",
                 "# TYPE colde_sessions_active gauge",
                 f"colde_sessions_active {self.sessions_active}",

@@ -28,11 +28,16 @@ from colde_core.types import Distortion, Frame, Intrinsics
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.reconstruction import REJECTED, Reconstruction
+from server.imageheader import HeaderError, read_header
 from server.metrics import Metrics
 
 log = logging.getLogger("colde.server")
 
 OUTBOX_LIMIT = 10000
+MAX_CAMERA_SIDE = 4096
+"""Largest camera width or height a session accepts (and largest frame side decoded)."""
+ASPECT_TOLERANCE = 0.01
+"""A frame of another size is scaled to the camera's when its aspect ratio is within this."""
 
 
 class SessionError(Exception):
@@ -41,35 +46,105 @@ class SessionError(Exception):
         self.status = status
 
 
+def _size(value, key: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"camera.{key}: expected a whole number of pixels, got {json.dumps(value) if _jsonable(value) else type(value).__name__}")
+    if not 16 <= value <= MAX_CAMERA_SIDE:
+        raise ValueError(f"camera.{key}: must be within 16 and {MAX_CAMERA_SIDE} pixels, got {value}")
+    return value
+
+
+def _jsonable(value) -> bool:
+    try:
+        json.dumps(value, allow_nan=True)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{where}: expected a number, got {type(value).__name__}")
+    x = float(value)
+    if not np.isfinite(x):
+        raise ValueError(f"{where}: expected a finite number, got {x}")
+    return x
+
+
 def camera_from_json(value: dict) -> Intrinsics:
-    """The contract's camera object -> Intrinsics; errors name the field."""
+    """The contract's camera object -> Intrinsics; errors name the field.
+
+    Strict: sizes are whole numbers within 16..MAX_CAMERA_SIDE (not booleans or fractions), K is
+    3x3 of finite numbers with fx, fy giving a field of view between 1 and 179 degrees and the
+    principal point inside the image, and distortion coefficients are numbers of a valid count."""
     if not isinstance(value, dict):
-        raise ValueError("camera: expected an object {width, height, K, distortion?}")
+        raise ValueError("camera: expected an object {width, height, K, distortion?, mask?}")
+    unknown = sorted(set(value) - {"width", "height", "K", "distortion", "mask"})
+    if unknown:
+        raise ValueError(f"camera: unknown field(s) {unknown}; known: K, distortion, height, mask, width")
     for key in ("width", "height", "K"):
         if key not in value:
             raise ValueError(f"camera.{key}: missing")
+    width, height = _size(value["width"], "width"), _size(value["height"], "height")
+    rows = value["K"]
+    if not isinstance(rows, list) or len(rows) != 3 or not all(isinstance(r, list) and len(r) == 3 for r in rows):
+        raise ValueError("camera.K: expected a 3x3 list of numbers")
+    K = np.array([[_number(x, f"camera.K[{i}][{j}]") for j, x in enumerate(r)] for i, r in enumerate(rows)])
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    for name, f, side in (("fx", fx, width), ("fy", fy, height)):
+        if not side / (2 * np.tan(np.radians(89.5))) <= f <= side / (2 * np.tan(np.radians(0.5))):
+            raise ValueError(f"camera.K: {name} = {f:g} gives a field of view outside 1..179 degrees for {side} pixels")
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        raise ValueError(f"camera.K: principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image")
+    distortion = value.get("distortion")
+    if distortion is not None:
+        if not isinstance(distortion, dict) or not isinstance(distortion.get("coeffs"), list):
+            raise ValueError("camera.distortion: expected null or {\"model\": \"opencv\" | \"fisheye\", \"coeffs\": [numbers]}")
+        for i, c in enumerate(distortion["coeffs"]):
+            _number(c, f"camera.distortion.coeffs[{i}]")
     try:
-        width, height = int(value["width"]), int(value["height"])
-    except (TypeError, ValueError):
-        raise ValueError("camera.width / camera.height: expected integers") from None
-    try:
-        K = np.array(value["K"], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError("camera.K: expected a 3x3 list of numbers") from None
-    if K.shape != (3, 3):
-        raise ValueError(f"camera.K: expected 3x3, got shape {list(K.shape)}")
-    try:
-        distortion = Distortion.from_json(value.get("distortion"))
+        distortion = Distortion.from_json(distortion)
     except ValueError as e:
         raise ValueError(f"camera.distortion: {e}") from None
+    if "mask" in value:
+        mask_circle(value["mask"], width, height)  # validated here; the Reconstruction applies it
     try:
         return Intrinsics(width, height, K, distortion)
     except ValueError as e:
         raise ValueError(f"camera: {e}") from None
 
 
-def camera_to_json(cam: Intrinsics) -> dict:
-    return {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None}
+def mask_circle(mask, width: int, height: int) -> tuple[float, float, float] | None:
+    """camera.mask -> (cx, cy, r) in pixels; a session takes the circle form only."""
+    if mask is None:
+        return None
+    if not isinstance(mask, dict) or set(mask) != {"circle"} or not isinstance(mask["circle"], list) or len(mask["circle"]) != 3:
+        raise ValueError('camera.mask: a session takes {"circle": [cx, cy, r]} in pixels')
+    cx, cy, r = (_number(x, "camera.mask.circle") for x in mask["circle"])
+    if not (0 <= cx <= width and 0 <= cy <= height and 0 < r <= 2 * max(width, height)):
+        raise ValueError(f"camera.mask.circle: ({cx:g}, {cy:g}, {r:g}) does not fit a {width}x{height} image")
+    return cx, cy, r
+
+
+def circle_mask(circle: tuple[float, float, float], width: int, height: int) -> np.ndarray:
+    cx, cy, r = circle
+    v, u = np.mgrid[0:height, 0:width]
+    return (u - cx) ** 2 + (v - cy) ** 2 <= r * r
+
+
+def session_memory_mb(camera: Intrinsics, voxel_blocks: int) -> float:
+    """What a session's camera costs before any frame beyond the fixed per-session part: the
+    undistortion maps (CV_16SC2 + CV_16UC1: 6 bytes a pixel) and the TSDF's voxel budget
+    (8^3 voxels of tsdf, weight and colour floats, 20 bytes each)."""
+    maps = 6 * camera.width * camera.height if camera.distortion is not None else 0
+    return (maps + voxel_blocks * 512 * 20) / 2**20
+
+
+def camera_to_json(cam: Intrinsics, mask: tuple[float, float, float] | None = None) -> dict:
+    out = {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None}
+    if mask is not None:
+        out["mask"] = {"circle": list(mask)}
+    return out
 
 
 class Outbox:
@@ -82,6 +157,8 @@ class Outbox:
         self._lock = threading.Lock()
         self._ready: dict[int, dict] = {}
         self._next = 0
+        self.ended: tuple[int, str] | None = None
+        """(websocket close code, reason) once the session was deleted or expired."""
 
     def frame(self, index: int, message: dict) -> None:
         """Any thread: a frame's answer; released once every earlier frame's answer is out."""
@@ -100,8 +177,14 @@ class Outbox:
     def start_at(self, index: int) -> None:
         self._next = index
 
+    def end(self, code: int, reason: str) -> None:
+        """Any thread: the session is over; connected clients are closed with this code."""
+        self.ended = (code, reason)
+        self.loop.call_soon_threadsafe(self.event.set)
+
     async def send_all(self, send) -> None:
-        """Send until cancelled; a message leaves the box only after ``send`` returned."""
+        """Send until cancelled or the session ended; a message leaves the box only after
+        ``send`` returned."""
         while True:
             self.event.clear()
             while self.messages:
@@ -109,6 +192,8 @@ class Outbox:
                 with self._lock:
                     if self.messages:
                         self.messages.popleft()
+            if self.ended is not None:
+                return
             await self.event.wait()
 
 
@@ -120,11 +205,14 @@ class Item:
 
 
 class Session:
-    def __init__(self, sid: str, camera: Intrinsics, model, recon_cfg: ReconConfig, settings, metrics: Metrics, loop: asyncio.AbstractEventLoop, data_dir: Path | None) -> None:
+    def __init__(self, sid: str, camera: Intrinsics, model, recon_cfg: ReconConfig, settings, metrics: Metrics, loop: asyncio.AbstractEventLoop, data_dir: Path | None, mask: tuple[float, float, float] | None = None) -> None:
         self.id, self.camera, self.settings, self.metrics = sid, camera, settings, metrics
+        self.mask = mask
+        """The field of view as (cx, cy, r) pixels, or None (the whole frame)."""
         self.created = time.time()
         self.last_activity = time.time()
-        self.recon = Reconstruction(camera, recon_cfg, model=model, background=True, on_update=self._on_update)
+        pixels = circle_mask(mask, camera.width, camera.height) if mask else None
+        self.recon = Reconstruction(camera, recon_cfg, model=model, background=True, on_update=self._on_update, mask=pixels)
         self.outbox = Outbox(loop)
         self.counts = {"received": 0, "processed": 0, "tracked": 0, "lost": 0, "dropped": 0, "rejected": 0}
         self.state = "waiting"
@@ -148,8 +236,12 @@ class Session:
         # fusion; the one-slot hand-off keeps the order and the backpressure.
         self._fuse_queue: queue.Queue = queue.Queue(maxsize=1)
         self._in_flight = 0
-        self._worker = threading.Thread(target=self._run, name=f"colde-prepare-{sid}", daemon=True)
-        self._fuser = threading.Thread(target=self._run_fuse, name=f"colde-fuse-{sid}", daemon=True)
+        self.resized_from: list[int] | None = None
+        """The size of the latest frame that was scaled to the camera's (None: none was)."""
+        self.worker_restarts = 0
+        self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
+        self._worker = threading.Thread(target=self._supervise, args=("prepare", self._run), name=f"colde-prepare-{sid}", daemon=True)
+        self._fuser = threading.Thread(target=self._supervise, args=("fuse", self._run_fuse), name=f"colde-fuse-{sid}", daemon=True)
         self._worker.start()
         self._fuser.start()
 
@@ -184,6 +276,31 @@ class Session:
         return update
 
     # -- worker thread -----------------------------------------------------------------------
+    def _supervise(self, name: str, loop) -> None:
+        """Run a worker loop; if it ever ends on an error, the frame it held is answered, the
+        client is told, and the loop starts again (the session never stops answering)."""
+        while True:
+            try:
+                loop()
+                return  # closed
+            except Exception as e:
+                item = self._current.get(name)
+                log.error("session %s: %s worker failed; restarting it", self.id, name, exc_info=(type(e), e, e.__traceback__))
+                self.metrics.error(restart=True)
+                self.worker_restarts += 1
+                if item is not None:
+                    self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
+                self.outbox.other({"type": "error", "error": f"the session's {name} worker failed ({type(e).__name__}: {e}) and was restarted; the frames after it are processed as usual"})
+                with self._cond:
+                    if name == "prepare":
+                        self._busy = False
+                    elif item is not None:
+                        self._in_flight -= 1
+                    self._current[name] = None
+                    self._cond.notify_all()
+                if self._closed:
+                    return
+
     def _run(self) -> None:
         """First worker: decode and ``Reconstruction.prepare`` (networks), in arrival order."""
         while True:
@@ -194,8 +311,10 @@ class Session:
                     return
                 item = self._queue.popleft() if self._queue else None
                 self._busy = item is not None
+                self._current["prepare"] = item
             if item is not None:
                 prepared = self._prepare(item)
+                self._current["prepare"] = None
                 if prepared is not None:
                     with self._cond:
                         self._in_flight += 1
@@ -207,21 +326,47 @@ class Session:
                 self._maybe_snapshot()
 
     def _prepare(self, item: Item):
+        """Check the header, decode, scale to the camera, then the networks; None if answered here."""
         t0 = time.perf_counter()
-        bgr = cv2.imdecode(np.frombuffer(item.data, np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            self._answer(item.index, REJECTED, error="undecodable image: send one JPEG or PNG per binary message", received=item.received)
-            return None
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        decode_ms = 1000 * (time.perf_counter() - t0)
         try:
+            rgb, refusal = self._decode(item.data)
+            if refusal:
+                self._answer(item.index, REJECTED, error=refusal, received=item.received)
+                return None
+            decode_ms = 1000 * (time.perf_counter() - t0)
             prepared = self.recon.prepare(Frame(item.index, rgb))
         except Exception as e:  # a bug must not end the session: report it for this frame
-            log.exception("session %s frame %d failed", self.id, item.index)
-            self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
+            self._failed(item, e)
             return None
         prepared.timings_ms["decode"] = decode_ms
         return prepared
+
+    def _decode(self, data: bytes) -> tuple[np.ndarray | None, str]:
+        """(RGB at the camera's size, "") or (None, why it was refused): the header is read first,
+        so nothing too large or of the wrong shape is ever decoded."""
+        try:
+            header = read_header(data)
+        except HeaderError as e:
+            return None, str(e)
+        cam = self.camera
+        if max(header.width, header.height) > MAX_CAMERA_SIDE:
+            return None, f"frame is {header.width}x{header.height}: larger than {MAX_CAMERA_SIDE} pixels a side; nothing was decoded"
+        if abs(header.width / header.height - cam.width / cam.height) > ASPECT_TOLERANCE * cam.width / cam.height:
+            return None, f"frame is {header.width}x{header.height}, the session's camera is {cam.width}x{cam.height}: aspect ratios differ by more than 1%"
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # gray, 16-bit, alpha, CMYK -> 8-bit BGR
+        if bgr is None:
+            return None, f"undecodable {header.format.upper()} ({header.width}x{header.height}): the data is corrupt or truncated"
+        if bgr.shape[:2] != (cam.height, cam.width):
+            self.resized_from = [int(bgr.shape[1]), int(bgr.shape[0])]
+            interp = cv2.INTER_AREA if bgr.shape[1] > cam.width else cv2.INTER_LINEAR
+            bgr = cv2.resize(bgr, (cam.width, cam.height), interpolation=interp)
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), ""
+
+    def _failed(self, item: Item, e: BaseException) -> None:
+        """A frame whose handling raised: logged with its traceback, counted, answered rejected."""
+        log.error("session %s frame %d failed", self.id, item.index, exc_info=(type(e), e, e.__traceback__))
+        self.metrics.error()
+        self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
 
     def _run_fuse(self) -> None:
         """Second worker: ``Reconstruction.fuse`` (tracking, integration) and the answer, in order."""
@@ -230,12 +375,12 @@ class Session:
             if job is None:
                 return
             item, prepared = job
-            try:
-                self._fuse(item, prepared)
-            finally:
-                with self._cond:
-                    self._in_flight -= 1
-                    self._cond.notify_all()
+            self._current["fuse"] = item
+            self._fuse(item, prepared)
+            with self._cond:
+                self._current["fuse"] = None
+                self._in_flight -= 1
+                self._cond.notify_all()
             self._maybe_snapshot()
 
     def _fuse(self, item: Item, prepared) -> None:
@@ -243,8 +388,7 @@ class Session:
             with self._lock:
                 result = self.recon.fuse(prepared)
         except Exception as e:  # a bug must not end the session: report it for this frame
-            log.exception("session %s frame %d failed", self.id, item.index)
-            self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
+            self._failed(item, e)
             return
         self._dirty = True
         if result.status != REJECTED:
@@ -330,7 +474,7 @@ class Session:
         return {
             "live": self.live(),
             "session_id": self.id,
-            "camera": camera_to_json(self.camera),
+            "camera": camera_to_json(self.camera, self.mask),
             "frames": {k: v for k, v in self.counts.items()},
             "tracking": self.state,
             "segments": len(self.recon.volumes),
@@ -341,6 +485,8 @@ class Session:
             "created": self.created,
             "idle_s": round(time.time() - self.last_activity, 1),
             "depth_scale": self.recon.scale,
+            "resized_from": self.resized_from,
+            "worker_restarts": self.worker_restarts,
             "tracker": self.recon.cfg.tracker.method,
         }
 
@@ -367,7 +513,7 @@ class Session:
         folder.mkdir(parents=True, exist_ok=True)
         with self._lock:
             state = self.recon.state()
-            meta = {"session_id": self.id, "camera": camera_to_json(self.camera), "counts": dict(self.counts), "created": self.created, "saved": time.time()}
+            meta = {"session_id": self.id, "camera": camera_to_json(self.camera, self.mask), "counts": dict(self.counts), "created": self.created, "saved": time.time()}
             report = self.recon.latest.report.to_json()
         tmp = folder / "state.tmp.npz"
         np.savez(tmp, **state)
@@ -416,20 +562,24 @@ class Registry:
             return camera_from_json(cam)
         return Intrinsics.from_fov(self.model.width, self.model.height, 110.0)
 
-    def _new(self, sid: str, camera: Intrinsics) -> Session:
+    def _new(self, sid: str, camera: Intrinsics, mask=None) -> Session:
         import copy
 
-        s = Session(sid, camera, self.model, copy.deepcopy(self.recon_cfg), self.settings, self.metrics, self.loop, self.data_dir)
+        s = Session(sid, camera, self.model, copy.deepcopy(self.recon_cfg), self.settings, self.metrics, self.loop, self.data_dir, mask)
         self.sessions[sid] = s
         self.metrics.sessions_created += 1
         self.metrics.sessions_active = len(self.sessions)
         return s
 
-    def create(self, camera: Intrinsics | None) -> Session:
+    def create(self, camera: Intrinsics | None, mask: tuple[float, float, float] | None = None) -> Session:
+        camera = camera or self.default_camera()
+        need = session_memory_mb(camera, self.recon_cfg.volume.max_blocks)
+        if need > self.settings.session_memory_mb:
+            raise SessionError(422, f"camera: a {camera.width}x{camera.height} session would need about {need:.0f} MB (undistortion maps and voxel budget), over the {self.settings.session_memory_mb:.0f} MB per-session budget (--session-memory-mb)")
         with self._lock:
             if len(self.sessions) >= self.settings.max_sessions:
                 raise SessionError(503, f"server is at its limit of {self.settings.max_sessions} sessions: DELETE one or try later")
-            s = self._new(secrets.token_hex(8), camera or self.default_camera())
+            s = self._new(secrets.token_hex(8), camera, mask)
         log.info(json.dumps({"event": "session_created", "session": s.id, "camera": camera_to_json(s.camera)}))
         return s
 
@@ -450,6 +600,9 @@ class Registry:
             self.metrics.sessions_active = len(self.sessions)
         if s is None:
             raise SessionError(404, f"no session {sid!r}")
+        # a connected client hears why, then its websocket is closed with the contract's 4404
+        s.outbox.other({"type": "error", "error": f"session {sid} was {reason}"})
+        s.outbox.end(4404, f"session {reason}")
         s.close(remove=True)
         log.info(json.dumps({"event": "session_" + reason, "session": sid}))
 
@@ -462,7 +615,8 @@ class Registry:
                 continue
             try:
                 meta = json.loads((folder / "session.json").read_text())
-                s = self._new(folder.name, camera_from_json(meta["camera"]))
+                cam = camera_from_json(meta["camera"])
+                s = self._new(folder.name, cam, mask_circle(meta["camera"].get("mask"), cam.width, cam.height))
                 s.restore(folder)
                 restored.append(folder.name)
                 log.info(json.dumps({"event": "session_restored", "session": folder.name, "frames": s.counts["received"]}))

@@ -36,6 +36,17 @@ class Settings:
     providers: tuple[str, ...] = ()
     """Runtimes in order: ONNX Runtime execution providers or "OpenVINO" (default: the first of
     TensorRT, CUDA, OpenVINO, CPU installed here; see colde_core/inference.py)."""
+    session_memory_mb: float = 1536.0
+    """Per-session memory budget checked at POST /v1/sessions: undistortion maps plus the TSDF's
+    voxel budget (fusion volume.max_blocks, about 10 KiB a block); over it: 422 with the reason."""
+    max_body_bytes: int = 65536
+    """Largest HTTP request body (a session's camera is a few hundred bytes); over it: 413."""
+    max_text_bytes: int = 4096
+    """Largest websocket text message (the only one is {"type": "end"}); over it: an error message."""
+    open_docs: bool = False
+    """Serve /docs, /openapi.json and /metrics without the token (they need it by default)."""
+    cors_origins: tuple[str, ...] = ()
+    """Browser origins allowed to call the API from other pages (none by default: CORS closed)."""
     recon_config: str | None = None
     """Optional JSON file of fusion/config.py overrides for every session."""
     log_level: str = "info"
@@ -50,8 +61,10 @@ class Settings:
             raw = os.environ.get(env_names[f.name])
             if raw is None:
                 continue
-            if f.name == "providers":
+            if f.name in ("providers", "cors_origins"):
                 values[f.name] = tuple(p for p in raw.split(",") if p)
+            elif f.type == "bool":
+                values[f.name] = raw.lower() in ("1", "true", "yes")
             elif f.type in ("int", "int | None"):
                 values[f.name] = int(raw)
             elif f.type == "float":
@@ -70,5 +83,7 @@ class Settings:
             raise ValueError(f"queue_frames must be at least 1, got {self.queue_frames}")
         if self.max_frame_bytes < 1024:
             raise ValueError(f"max_frame_bytes must be at least 1024, got {self.max_frame_bytes}")
+        if self.session_memory_mb <= 0 or self.max_body_bytes < 1024 or self.max_text_bytes < 64:
+            raise ValueError("session_memory_mb must be positive, max_body_bytes at least 1024, max_text_bytes at least 64")
         if not (Path(self.model) / "depth_normal.onnx").is_file():
             raise ValueError(f"model {self.model}: no depth_normal.onnx there (not a ColDE model folder)")

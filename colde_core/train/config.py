@@ -63,6 +63,18 @@ class StageConfig:
     """Share of the stage's steps over which l1-l4 rise linearly from 0 to their values, so the
     photometric term shapes depth and pose first. From random weights, the feature and depth
     consistency terms are otherwise met by a flat depth map and little motion (see docs/ablation.md)."""
+    supervised: bool = False
+    """Train on the data's ground truth (depth, normals, pose; ``supervised.py``) instead of the
+    paper's self-supervised loss; ``lambdas`` are then unused and ``truth`` weighs the terms."""
+    truth: tuple[float, float, float, float] = (1.0, 0.5, 1.0, 1.0)
+    """Weights of a supervised stage: (scale-invariant depth, gradient matching, normal angle, pose)."""
+    augment: bool = False
+    """Colour jitter (the same for a sample's three frames): brightness, contrast, saturation, gains, gamma."""
+
+
+def pretrain_stage(epochs: float = 4.0) -> StageConfig:
+    """Supervised pre-training on the phantom's truth, every module, with colour jitter."""
+    return StageConfig("0-supervised", epochs, 2e-4, (0.0, 0.0, 0.0, 0.0, 0.0), ("encoder", "depth_decoder", "normal_decoder", "pose"), supervised=True, augment=True)
 
 
 def paper_stages() -> list[StageConfig]:

@@ -11,6 +11,7 @@ from torch.utils.data import Dataset
 
 from colde_core.readers import DatasetError, open_sequence
 from colde_core.train.objective import Batch
+from colde_core.train.supervised import Truth
 
 
 class TripletDataset(Dataset):
@@ -23,7 +24,13 @@ class TripletDataset(Dataset):
         # Resized frames are kept (up to cache_bytes) and read from disk once: each frame is a
         # target once and a source twice an epoch, and reading one took about 4 ms of a step.
         self.cache_bytes, self._cache, self._cached = cache_bytes, {}, 0
+        self.truth = False
+        """When True, each item also carries the target's depth and normals and the true T_s_t
+        (a supervised stage); set by the trainer."""
+        self._truth_cache: dict = {}
+        self._maps: dict[int, tuple] = {}
         self.sequences = []
+        self.paths = [str(p) for p in paths]
         self.index: list[tuple[int, int]] = []
         for path in paths:
             seq = open_sequence(path)
@@ -38,11 +45,23 @@ class TripletDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def _undistort(self, k: int, image: np.ndarray, nearest: bool) -> np.ndarray:
+        """A frame through its camera's lens distortion, to the pinhole of the same K (as fusion does)."""
+        cam = self.sequences[k].intrinsics
+        if cam.distortion is None:
+            return image
+        if k not in self._maps:
+            coeffs, size = np.asarray(cam.distortion.coeffs, dtype=np.float64), (cam.width, cam.height)
+            init = cv2.fisheye.initUndistortRectifyMap if cam.distortion.model == "fisheye" else cv2.initUndistortRectifyMap
+            self._maps[k] = init(cam.K, coeffs, np.eye(3), cam.K, size, cv2.CV_32FC1)
+        mx, my = self._maps[k]
+        return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
     def _image(self, k: int, i: int) -> np.ndarray:
         rgb = self._cache.get((k, i))
         if rgb is not None:
             return rgb
-        rgb = self.sequences[k].rgb(i)
+        rgb = self._undistort(k, self.sequences[k].rgb(i), nearest=False)
         if rgb.shape[:2] != (self.height, self.width):
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
         if self._cached + rgb.nbytes <= self.cache_bytes:
@@ -50,16 +69,44 @@ class TripletDataset(Dataset):
             self._cached += rgb.nbytes
         return rgb
 
+    def _truth(self, k: int, t: int) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        key = (k, t)
+        if key in self._truth_cache:
+            return self._truth_cache[key]
+        frame = self.sequences[k][t]
+        if frame.depth_mm is None or frame.T_world_cam is None:
+            raise DatasetError(f"{self.paths[k]}: frame {t} has no ground-truth depth or pose; a supervised stage needs both (phantom or C3VD/SimCol3D data)")
+        size = (self.width, self.height)
+        depth = cv2.resize(self._undistort(k, frame.depth_mm, nearest=True), size, interpolation=cv2.INTER_NEAREST)
+        normals = frame.normals if frame.normals is not None else np.zeros((*frame.depth_mm.shape, 3), np.float32)
+        normals = cv2.resize(self._undistort(k, normals, nearest=True), size, interpolation=cv2.INTER_NEAREST)
+        value = (torch.from_numpy(depth)[None].float(), torch.from_numpy(normals).permute(2, 0, 1).float(), frame.T_world_cam)
+        if len(self._truth_cache) < 6000:  # about 2 GB at 128 x 160
+            self._truth_cache[key] = value
+        return value
+
+    def check_truth(self) -> None:
+        """Raise DatasetError unless every sequence has ground-truth depth and poses (read its first frame)."""
+        for k, seq in enumerate(self.sequences):
+            self._truth(k, self.gap)
+
     def __getitem__(self, item: int):
         k, t = self.index[item]
         seq = self.sequences[k]
         frames = [self._image(k, i) for i in (t, t - self.gap, t + self.gap)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
         K = torch.from_numpy(seq.intrinsics.scaled(self.width, self.height).K).float()
-        return images, K
+        if not self.truth:
+            return images, K
+        depth, normals, T_wt = self._truth(k, t)
+        T_s_t = [np.linalg.inv(self._truth(k, i)[2]) @ T_wt for i in (t - self.gap, t + self.gap)]
+        return images, K, (depth, normals, torch.from_numpy(np.stack(T_s_t)).float())
 
 
 def collate(items) -> Batch:
-    images = torch.stack([i for i, _ in items])
-    K = torch.stack([k for _, k in items])
-    return Batch(images[:, 0], images[:, 1:], K, torch.linalg.inv(K))
+    images = torch.stack([i[0] for i in items])
+    K = torch.stack([i[1] for i in items])
+    truth = None
+    if len(items[0]) == 3:
+        truth = Truth(*(torch.stack([i[2][j] for i in items]) for j in range(3)))
+    return Batch(images[:, 0], images[:, 1:], K, torch.linalg.inv(K), truth)

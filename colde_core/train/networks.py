@@ -162,8 +162,17 @@ class DepthNormalNet(nn.Module):
         depths = {s: disp_to_depth(torch.sigmoid(d.float()), self.min_depth, self.max_depth) for s, d in self.depth_decoder(features).items()}
         normals = None
         if with_normals:
-            normals = {s: F.normalize(n.float(), dim=1, eps=1e-6) for s, n in self.normal_decoder(features).items()}
+            normals = {s: unit_normals(n.float()) for s, n in self.normal_decoder(features).items()}
         return depths, normals, features
+
+
+def unit_normals(raw: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) -> unit vectors; where the raw output is (nearly) zero, the normal facing
+    the camera (0, 0, -1), so that no pixel ever has a zero-length normal."""
+    norm = raw.norm(dim=1, keepdim=True)
+    facing = torch.zeros_like(raw)
+    facing[:, 2] = -1.0
+    return torch.where(norm > 1e-6, raw / norm.clamp_min(1e-6), facing)
 
 
 class PoseNet(nn.Module):

@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from colde_core.train import losses as L
 from colde_core.train.config import LossConfig
 from colde_core.train.geometry import backproject, project, to_grid, warp
+from colde_core.train.supervised import Truth
 
 
 @dataclass
@@ -20,9 +21,12 @@ class Batch:
     sources: torch.Tensor
     K: torch.Tensor
     K_inv: torch.Tensor
+    truth: Truth | None = None
+    """Ground truth, for a supervised stage."""
 
     def to(self, device) -> Batch:
-        return Batch(*(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)))
+        truth = self.truth.to(device) if self.truth is not None else None
+        return Batch(*(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)), truth)
 
 
 TERMS = ("photo", "feat", "depth", "norm", "orth", "smooth")
@@ -83,7 +87,8 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
         choose = photo_bs + (1.0 - valid.view(B, S, H, W)) * 1e3 if cfg.valid_mask else photo_bs
         idx = L.argmin_sources(choose)
         pick = {k: v.view(B, S, H, W).gather(1, idx) for k, v in terms.items()}
-        auto = L.auto_mask(photo_bs, identity) if cfg.auto_mask else None
+        # the same choice the loss made: a source that falls outside the view is not the best one
+        auto = L.auto_mask(choose, identity) if cfg.auto_mask else None
         val = valid.view(B, S, H, W).gather(1, idx) if cfg.valid_mask else None
         spec = None
         if cfg.specular_mask:

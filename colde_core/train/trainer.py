@@ -19,6 +19,7 @@ from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
 from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.objective import colde_loss
+from colde_core.train.supervised import SupervisedWeights, colour_jitter, supervised_loss
 
 
 @dataclass
@@ -58,6 +59,8 @@ class Trainer:
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.manual_seed(cfg.seed)
         self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap)  # errors before any training
+        if any(s.supervised for s in cfg.stages):
+            self.dataset.check_truth()
         self.data = data
         self.depth_net = DepthNormalNet(cfg.model.min_depth, cfg.model.max_depth, tuple(cfg.model.scales)).to(self.device)
         self.pose_net = PoseNet().to(self.device)
@@ -153,13 +156,23 @@ class Trainer:
     def _run_stage(self, k: int, log) -> bool:
         stage, depth_net, pose_net = self._enter_stage(k)
         count = self.stage_steps[k]
+        self.dataset.truth = stage.supervised
+        weights = SupervisedWeights(*stage.truth) if stage.supervised else None
         bar = tqdm(total=count, initial=self.position.step, desc=f"stage {stage.name}", unit="step", disable=self.rank != 0, dynamic_ncols=True)
         t_last = time.perf_counter()
+        shown = ("loss", "si_depth", "grad", "normal", "pose") if stage.supervised else ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")
         for step, batch in self._batches(k, self.position.step, count):
-            batch = batch.to(self.device)
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
-            loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, ramped_lambdas(stage, step, count), channel, bf16=self.cfg.precision == "bf16")
+            if stage.augment:
+                images = colour_jitter(torch.cat([batch.target[:, None], batch.sources], 1), g)
+                batch.target, batch.sources = images[:, 0], images[:, 1:]
+            batch = batch.to(self.device)
+            bf16 = self.cfg.precision == "bf16"
+            if stage.supervised:
+                loss, terms = supervised_loss(depth_net, pose_net, batch.target, batch.sources, batch.truth, weights, bf16=bf16)
+            else:
+                loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, ramped_lambdas(stage, step, count), channel, bf16=bf16)
             if not loss.requires_grad:  # e.g. stage 2 (normal decoder) with every normal term switched off
                 bar.close()
                 if self.rank == 0:
@@ -175,7 +188,7 @@ class Trainer:
                 log.write(json.dumps({"stage": stage.name, "step": step, "global_step": self.position.global_step, "s_per_step": now - t_last, **terms}) + "\n")
                 log.flush()
             t_last = now
-            bar.set_postfix({key: f"{terms[key]:.4f}" for key in ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")}, refresh=False)
+            bar.set_postfix({key: f"{terms[key]:.4f}" for key in shown}, refresh=False)
             bar.update(1)
             if self.position.global_step % self.cfg.checkpoint_every == 0:
                 self._save_checkpoint()
@@ -244,6 +257,7 @@ class Trainer:
             "frames": len(self.dataset),
             "losses": {k: v for k, v in config_to_json(self.cfg)["loss"].items()},
             "stages": [{**s, "steps": n} for s, n in zip(config_to_json(self.cfg)["stages"], self.stage_steps)],
+            "pretraining": next(({"supervised": True, "stage": s.name, "steps": n, "unit_mm": SupervisedWeights(*s.truth).unit_mm} for s, n in zip(self.cfg.stages, self.stage_steps) if s.supervised), {"supervised": False}),
             "steps": self.position.global_step,
             "batch_size": self.cfg.batch_size,
             "train_precision": self.cfg.precision,  # not "precision": that key is the weights' (fp32, int8)

@@ -109,7 +109,7 @@ def test_stream_with_bad_input_a_reconnect_and_a_restart(served, phantom_seq, tm
     n = len(frames) + 3
     assert [m["index"] for m in frame_msgs] == list(range(n))  # exactly one each, in order
     by_index = {m["index"]: m for m in frame_msgs}
-    assert by_index[10]["status"] == "rejected" and "undecodable" in by_index[10]["error"]
+    assert by_index[10]["status"] == "rejected" and "not a JPEG or PNG" in by_index[10]["error"]
     assert by_index[11]["status"] == "rejected" and "30x20" in by_index[11]["error"]
     assert by_index[12]["status"] == "rejected" and "200000-byte limit" in by_index[12]["error"]
     good = [m for m in frame_msgs if m["index"] not in (10, 11, 12)]

@@ -253,3 +253,55 @@ def test_warmup_ramps_the_consistency_weights_but_not_smoothness():
     assert ramped_lambdas(StageConfig("3", 1, 1e-5, stage.lambdas, ("encoder",)), 0, 100) == stage.lambdas
     with pytest.raises(ValueError, match="warmup is a share of the stage's steps"):
         load_config(overrides={"stages": [{"name": "1", "epochs": 1, "lr": 1e-4, "lambdas": [0.1] * 5, "train": ["encoder"], "warmup": 2}]})
+
+
+SUPERVISED = '[{"name": "0-supervised", "epochs": 10, "lr": 1e-3, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"], "supervised": true, "augment": true}]'
+
+
+def test_supervised_pretraining_learns_the_truth_and_is_recorded(tiny_seq, tmp_path):
+    out = tmp_path / "sup"
+    args = ["--data", str(tiny_seq), "--out", str(out), "--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "30", "--set", "checkpoint_every=100", "--set", f"stages={SUPERVISED}"]
+    assert train_main(args) == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert {"si_depth", "grad", "normal", "pose"} <= set(log[0])
+    first, last = np.mean([e["loss"] for e in log[:5]]), np.mean([e["loss"] for e in log[-5:]])
+    assert last < 0.8 * first
+    meta = json.loads((out / "model" / "model.json").read_text())
+    assert meta["pretraining"]["supervised"] and meta["pretraining"]["steps"] == 30 and meta["pretraining"]["unit_mm"] == 10.0
+
+
+def test_a_supervised_stage_on_video_without_truth_is_refused(tmp_path, capsys):
+    import cv2
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 20, (96, 64))
+    for i in range(8):
+        writer.write(np.full((64, 96, 3), 40 + 10 * i, np.uint8))
+    writer.release()
+    args = ["--data", str(video), "--out", str(tmp_path / "run"), "--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "2", "--set", f"stages={SUPERVISED}"]
+    assert train_main(args) == 2
+    err = capsys.readouterr().err
+    assert "clip.avi" in err and "no ground-truth depth" in err
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_the_normal_head_always_returns_unit_vectors():
+    from colde_core.train.networks import unit_normals
+
+    raw = torch.randn(2, 3, 4, 5)
+    raw[0, :, 1, 2] = 0.0
+    n = unit_normals(raw)
+    assert torch.allclose(n.norm(dim=1), torch.ones(2, 4, 5), atol=1e-5)
+    assert n[0, :, 1, 2].tolist() == [0.0, 0.0, -1.0]
+
+
+def test_auto_mask_sees_the_source_the_loss_chose():
+    """A pixel whose only better-than-identity source falls outside the view is masked out."""
+    from colde_core.train import losses as L
+
+    photo = torch.tensor([0.1, 0.5]).view(1, 2, 1, 1)  # source 0 matches best but is out of view
+    valid = torch.tensor([0.0, 1.0]).view(1, 2, 1, 1)
+    identity = torch.tensor([0.3, 0.3]).view(1, 2, 1, 1)
+    choose = photo + (1.0 - valid) * 1e3
+    assert L.auto_mask(choose, identity).item() == 0.0
+    assert L.auto_mask(photo, identity).item() == 1.0  # what the unpenalised minimum said
