@@ -31,8 +31,7 @@ class VolumeConfig:
     on the frame path); a larger backlog (after a slow update) goes over the next updates."""
     preallocate: bool = True
     """The first map segment allocates its whole block budget up front (about 600 MiB at 60 000
-    blocks, ~0.3 s): when the session starts if the depth scale is known then (the model's
-    ``depth_median``, or ``depth_scale``), else at its first frame. Open3D doubles a full hash map in one
+    blocks, ~0.3 s) at the session's first frame (not at its creation: an idle session stays small). Open3D doubles a full hash map in one
     go, and that stalls the frame that triggers it: 280 ms at 4096 -> 8192 blocks, 1.2 s at
     16 384 -> 32 768 and 2.4 s at 32 768 -> 65 536 on this 2-core machine, all within a few
     hundred frames of network depth. Later segments (after tracking was lost) start at 4096

@@ -166,13 +166,13 @@ class Reconstruction:
         self.mesher.full_state = self._full_handover
         # The depth scale (the unit of every length in the config) is the first frame's median
         # depth, or, for a model whose model.json gives its typical median depth, that value,
-        # checked against the first frame. Known now, the first map segment's memory (hundreds of
-        # MB, ~0.3 s holding the GIL) is allocated here, at session start, not on the first frame.
+        # checked against the first frame (kept when within a factor 2 of its median).
         typical = model.meta.get("depth_median") if model is not None and self.cfg.depth_source == "model" else None
         self._provisional = self.scale is None and bool(typical)
         if self._provisional:
             self.scale = float(typical)
-        self._spare = TSDFVolume(self.cfg.volume, self.scale, preallocate=self.cfg.volume.preallocate) if self.scale is not None else None
+        # The first segment's block budget (about 600 MiB at 60 000 blocks) is allocated with the
+        # first frame, not here: an idle session costs little (docs/reliability.md).
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
@@ -218,7 +218,7 @@ class Reconstruction:
         if self.scale is None or self._provisional:
             median = float(np.median(depth[depth > 0]))
             if self.scale is None or not 0.5 <= median / self.scale <= 2.0:
-                self.scale, self._spare = median, None  # not the model's usual range: the frame decides
+                self.scale = median  # not the model's usual range: the frame decides
             self._provisional = False
         guess = self._guess(p)
         with timer("track"):
@@ -331,10 +331,7 @@ class Reconstruction:
             if self.volumes and remaining < 0.05 * self.cfg.volume.max_blocks:
                 self._lost_run = 0  # the budget is spent: keep the map, start nothing new
                 return
-            if not self.volumes and self._spare is not None:
-                volume, self._spare = self._spare, None  # allocated at construction
-            else:
-                volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate)
+            volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate)
             self.volumes.append(volume)
             self._lost_run = 0
             self._segment_frames = 0
@@ -411,7 +408,7 @@ class Reconstruction:
         """Load a ``state()`` into this fresh Reconstruction (same camera and config)."""
         if self.volumes or self.poses:
             raise RuntimeError("restore() needs a fresh Reconstruction")
-        self._spare, self._provisional = None, False
+        self._provisional = False
         scale = float(state["scale"])
         if not np.isfinite(scale):
             return  # nothing had been integrated
@@ -434,7 +431,12 @@ class Reconstruction:
         self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:
+        """Stop the mesher and let the map's memory go now: the volumes (hundreds of MB) are
+        dropped here, not whenever the garbage collector breaks the session's reference cycles."""
         self.mesher.close()
+        self.volumes, self.tracker = [], None
+        self.window.history = []
+        self._last_rgb = None
 
     def __enter__(self) -> Reconstruction:
         return self

@@ -543,6 +543,7 @@ class Session:
         self._fuse_queue.put(None)
         self._fuser.join(timeout=30)
         self.recon.close()
+        self.latest_images = None
         if remove and self.data_dir is not None:
             shutil.rmtree(self.data_dir / "sessions" / self.id, ignore_errors=True)
 

@@ -177,7 +177,7 @@ def test_segments_share_one_block_budget(phantom_seq):
 
 
 @pytest.mark.parametrize("ratio, kept", [(1.2, True), (5.0, False)])
-def test_a_models_typical_depth_scale_allocates_the_map_before_the_first_frame(phantom_seq, tiny_model, ratio, kept):
+def test_a_models_typical_depth_scale_is_kept_and_the_map_is_allocated_at_the_first_frame(phantom_seq, tiny_model, ratio, kept):
     from colde_core.inference import ModelFolder
 
     path, _, _ = phantom_seq
@@ -188,13 +188,13 @@ def test_a_models_typical_depth_scale_allocates_the_map_before_the_first_frame(p
     cfg = ReconConfig()
     cfg.volume.max_blocks = 2000
     with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
-        spare = recon._spare
-        assert spare is not None and recon.scale == pytest.approx(first_median * ratio)  # before any frame
+        assert not recon.volumes and recon.scale == pytest.approx(first_median * ratio)  # an idle session holds no map
         assert recon.step(seq[0]).status == "tracked"
-        if kept:  # within a factor 2 of the first frame: that scale and that memory are used
-            assert recon.volumes[0] is spare and recon.scale == pytest.approx(first_median * ratio)
+        assert len(recon.volumes) == 1 and recon.volumes[0].voxel == pytest.approx(cfg.volume.voxel_rel * recon.scale)
+        if kept:  # within a factor 2 of the first frame: that scale is used
+            assert recon.scale == pytest.approx(first_median * ratio)
         else:  # far off: the first frame sets the scale, as without a typical depth
-            assert recon.volumes[0] is not spare and recon.scale == pytest.approx(first_median, rel=1e-4)
+            assert recon.scale == pytest.approx(first_median, rel=1e-4)
 
 
 def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phantom_seq, tiny_model):
