@@ -582,6 +582,7 @@ class Registry:
                 raise SessionError(503, f"server is at its limit of {self.settings.max_sessions} sessions: DELETE one or try later")
             s = self._new(secrets.token_hex(8), camera, mask)
         log.info(json.dumps({"event": "session_created", "session": s.id, "camera": camera_to_json(s.camera)}))
+        s.snapshot()  # with --data-dir the session survives a crash from its first second, not its first snapshot
         return s
 
     def get(self, sid: str) -> Session:
