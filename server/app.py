@@ -33,7 +33,7 @@ from colde_core.inference import ModelFolder
 from exporters.mesh import MESH_FORMATS, mesh_bytes, trajectory_text
 from fusion.config import ReconConfig, config_from_dict, live_config
 from server.metrics import Metrics
-from server.session import Registry, Session, SessionError, camera_from_json, mask_circle
+from server.session import Registry, Session, SessionError, camera_from_json, check_mask
 from server.settings import Settings
 
 log = logging.getLogger("colde.server")
@@ -152,7 +152,7 @@ def create_app(settings: Settings) -> FastAPI:
         if body is not None and body.camera is not None:
             try:
                 camera = camera_from_json(body.camera)
-                mask = mask_circle(body.camera.get("mask"), camera.width, camera.height)
+                mask = check_mask(body.camera.get("mask"), camera.width, camera.height)
             except ValueError as e:
                 raise HTTPException(422, str(e)) from None
         s = await asyncio.to_thread(reg.create, camera, mask)

@@ -107,29 +107,59 @@ def camera_from_json(value: dict) -> Intrinsics:
     except ValueError as e:
         raise ValueError(f"camera.distortion: {e}") from None
     if "mask" in value:
-        mask_circle(value["mask"], width, height)  # validated here; the Reconstruction applies it
+        check_mask(value["mask"], width, height)  # validated here; the Reconstruction applies it
     try:
         return Intrinsics(width, height, K, distortion)
     except ValueError as e:
         raise ValueError(f"camera: {e}") from None
 
 
-def mask_circle(mask, width: int, height: int) -> tuple[float, float, float] | None:
-    """camera.mask -> (cx, cy, r) in pixels; a session takes the circle form only."""
+def check_mask(mask, width: int, height: int) -> dict | None:
+    """camera.mask, checked: ``{"circle": [cx, cy, r]}`` in pixels, or ``{"png": "<base64 PNG>"}``
+    (8-bit, the camera's size, nonzero = image; over HTTP the PNG's bytes travel in the body)."""
     if mask is None:
         return None
+    if isinstance(mask, dict) and set(mask) == {"png"}:
+        mask_pixels(mask, width, height)
+        return mask
     if not isinstance(mask, dict) or set(mask) != {"circle"} or not isinstance(mask["circle"], list) or len(mask["circle"]) != 3:
-        raise ValueError('camera.mask: a session takes {"circle": [cx, cy, r]} in pixels')
+        raise ValueError('camera.mask: expected {"circle": [cx, cy, r]} in pixels or {"png": "<base64 PNG>"}')
     cx, cy, r = (_number(x, "camera.mask.circle") for x in mask["circle"])
     if not (0 <= cx <= width and 0 <= cy <= height and 0 < r <= 2 * max(width, height)):
         raise ValueError(f"camera.mask.circle: ({cx:g}, {cy:g}, {r:g}) does not fit a {width}x{height} image")
-    return cx, cy, r
+    return {"circle": [cx, cy, r]}
 
 
-def circle_mask(circle: tuple[float, float, float], width: int, height: int) -> np.ndarray:
-    cx, cy, r = circle
-    v, u = np.mgrid[0:height, 0:width]
-    return (u - cx) ** 2 + (v - cy) ** 2 <= r * r
+def mask_pixels(mask: dict | None, width: int, height: int) -> np.ndarray | None:
+    """A checked camera.mask -> (H, W) bool, True inside the field of view."""
+    if mask is None:
+        return None
+    if "circle" in mask:
+        cx, cy, r = mask["circle"]
+        v, u = np.mgrid[0:height, 0:width]
+        return (u - cx) ** 2 + (v - cy) ** 2 <= r * r
+    import base64
+    import binascii
+
+    data = mask["png"]
+    if not isinstance(data, str) or len(data) > 4 * MAX_CAMERA_SIDE * MAX_CAMERA_SIDE // 3 + 4:
+        raise ValueError("camera.mask.png: expected the mask PNG's bytes as base64 text")
+    try:
+        raw = base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError):
+        raise ValueError("camera.mask.png: not base64 text") from None
+    try:
+        header = read_header(raw)
+    except HeaderError as e:
+        raise ValueError(f"camera.mask.png: {e}") from None
+    if (header.format, header.width, header.height) != ("png", width, height):
+        raise ValueError(f"camera.mask.png: expected a {width}x{height} PNG, got a {header.width}x{header.height} {header.format.upper()}")
+    pixels = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if pixels is None:
+        raise ValueError("camera.mask.png: undecodable PNG")
+    if not (pixels > 0).any():
+        raise ValueError("camera.mask.png: every pixel is outside the field of view")
+    return pixels > 0
 
 
 def session_memory_mb(camera: Intrinsics, voxel_blocks: int) -> float:
@@ -140,10 +170,10 @@ def session_memory_mb(camera: Intrinsics, voxel_blocks: int) -> float:
     return (maps + voxel_blocks * 512 * 20) / 2**20
 
 
-def camera_to_json(cam: Intrinsics, mask: tuple[float, float, float] | None = None) -> dict:
+def camera_to_json(cam: Intrinsics, mask: dict | None = None) -> dict:
     out = {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None}
     if mask is not None:
-        out["mask"] = {"circle": list(mask)}
+        out["mask"] = mask
     return out
 
 
@@ -205,13 +235,13 @@ class Item:
 
 
 class Session:
-    def __init__(self, sid: str, camera: Intrinsics, model, recon_cfg: ReconConfig, settings, metrics: Metrics, loop: asyncio.AbstractEventLoop, data_dir: Path | None, mask: tuple[float, float, float] | None = None) -> None:
+    def __init__(self, sid: str, camera: Intrinsics, model, recon_cfg: ReconConfig, settings, metrics: Metrics, loop: asyncio.AbstractEventLoop, data_dir: Path | None, mask: dict | None = None) -> None:
         self.id, self.camera, self.settings, self.metrics = sid, camera, settings, metrics
         self.mask = mask
-        """The field of view as (cx, cy, r) pixels, or None (the whole frame)."""
+        """The field of view as camera.json writes it (circle or PNG), or None (the whole frame)."""
         self.created = time.time()
         self.last_activity = time.time()
-        pixels = circle_mask(mask, camera.width, camera.height) if mask else None
+        pixels = mask_pixels(mask, camera.width, camera.height)
         self.recon = Reconstruction(camera, recon_cfg, model=model, background=True, on_update=self._on_update, mask=pixels)
         self.outbox = Outbox(loop)
         self.counts = {"received": 0, "processed": 0, "tracked": 0, "lost": 0, "dropped": 0, "rejected": 0}
@@ -486,6 +516,7 @@ class Session:
             "idle_s": round(time.time() - self.last_activity, 1),
             "depth_scale": self.recon.scale,
             "resized_from": self.resized_from,
+            "resized_to": [self.camera.width, self.camera.height] if self.resized_from else None,
             "worker_restarts": self.worker_restarts,
             "tracker": self.recon.cfg.tracker.method,
         }
@@ -572,7 +603,7 @@ class Registry:
         self.metrics.sessions_active = len(self.sessions)
         return s
 
-    def create(self, camera: Intrinsics | None, mask: tuple[float, float, float] | None = None) -> Session:
+    def create(self, camera: Intrinsics | None, mask: dict | None = None) -> Session:
         camera = camera or self.default_camera()
         need = session_memory_mb(camera, self.recon_cfg.volume.max_blocks)
         if need > self.settings.session_memory_mb:
@@ -618,7 +649,7 @@ class Registry:
             try:
                 meta = json.loads((folder / "session.json").read_text())
                 cam = camera_from_json(meta["camera"])
-                s = self._new(folder.name, cam, mask_circle(meta["camera"].get("mask"), cam.width, cam.height))
+                s = self._new(folder.name, cam, check_mask(meta["camera"].get("mask"), cam.width, cam.height))
                 s.restore(folder)
                 restored.append(folder.name)
                 log.info(json.dumps({"event": "session_restored", "session": folder.name, "frames": s.counts["received"]}))

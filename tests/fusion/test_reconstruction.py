@@ -338,3 +338,27 @@ def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_mo
     for bad, message in (({"max_view_angle_deg": 120}, "in \\(0, 90\\]"), ({"voxel_rel": None}, "expected float, got None"), ({"slope_px": 0}, "at least 1")):
         with pytest.raises(ValueError, match=message):
             config_from_dict({"volume": bad})
+
+
+def test_nothing_outside_the_field_of_view_mask_is_used(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cam = seq.intrinsics
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    inside = (u - cam.cx) ** 2 + (v - cam.cy) ** 2 <= (0.4 * cam.width) ** 2
+    cfg = ReconConfig(depth_source="gt", pose_source="gt")
+    cfg.volume.max_blocks = 4000
+    with Reconstruction(cam, cfg, background=False, mask=inside) as recon:
+        results = [recon.step(seq[i]) for i in range(4)]
+        assert all(r.status == "tracked" for r in results)
+        for r in results:
+            assert (r.depth[~inside] == 0).all() and (r.depth[inside] > 0).mean() > 0.9
+        # every fused surface point lies on a ray through the mask
+        pts = recon.volumes[0].grid.extract_point_cloud().point.positions.numpy()
+        T = np.linalg.inv(seq[3].T_world_cam)
+        cam_pts = pts @ T[:3, :3].T + T[:3, 3]
+        front = cam_pts[:, 2] > 1.0
+        uv = cam_pts[front, :2] / cam_pts[front, 2:] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        ui, vi = uv[ok].astype(int).T
+        assert inside[vi, ui].mean() > 0.97  # (points fused from earlier frames may project a little outside)

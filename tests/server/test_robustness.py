@@ -152,7 +152,9 @@ BAD_CAMERAS = {
     "unknown distortion model": (camera(distortion={"model": "kb", "coeffs": [0, 0, 0, 0]}), "distortion"),
     "K not 3x3": (camera(K=[[1, 2], [3, 4]]), "camera.K"),
     "unknown field": (camera(fps=30), "unknown field"),
-    "mask as a file path": (camera(mask={"png": "/etc/passwd"}), "circle"),
+    "mask as a file path": (camera(mask={"png": "/etc/passwd"}), "mask.png"),
+    "mask PNG of another size": (camera(mask={"png": __import__("base64").b64encode(png(np.full((10, 10), 255, np.uint8))).decode()}), "expected a 96x64 PNG"),
+    "mask of two forms": (camera(mask={"circle": [40, 30, 20], "png": ""}), "mask"),
     "mask circle outside": (camera(mask={"circle": [1000, 10, 5]}), "does not fit"),
     "camera not an object": ([1, 2, 3], "camera"),
 }
@@ -165,6 +167,19 @@ def test_a_bad_camera_is_a_422_naming_the_field(server, name):
     r = httpx.post(server.url + "/v1/sessions", content=text, headers={**AUTH, "Content-Type": "application/json"})
     assert r.status_code == 422, (r.status_code, r.text)
     assert needle in r.json()["detail"], r.json()
+
+
+def test_a_field_of_view_mask_is_kept_by_the_session(server):
+    import base64
+
+    pixels = np.zeros((H, W), np.uint8)
+    cv2.circle(pixels, (W // 2, H // 2), 30, 255, -1)
+    for mask in ({"circle": [47.5, 31.5, 30.0]}, {"png": base64.b64encode(png(pixels)).decode()}):
+        r = httpx.post(server.url + "/v1/sessions", json={"camera": camera(mask=mask)}, headers=AUTH)
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+        assert httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()["camera"]["mask"] == mask
+        httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 def test_a_camera_over_the_memory_budget_is_refused(tiny_model, tmp_path):
