@@ -1,4 +1,4 @@
-"""The model folder (CONTRACTS.md section 2) through ONNX Runtime or OpenVINO: depth, normals, pose.
+"""The model folder (docs/api.md section 2) through ONNX Runtime or OpenVINO: depth, normals, pose.
 
 Frames of any size go in; they are resized to the model's input and the outputs resized
 back, so callers work at their camera's resolution.

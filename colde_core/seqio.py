@@ -1,4 +1,4 @@
-"""The ``colde-seq`` version 1 folder (CONTRACTS.md section 1): encoding and writing.
+"""The ``colde-seq`` version 1 folder (docs/api.md section 1): encoding and writing.
 
 Depth: 16-bit PNG, ``round(depth_mm / 100 * 65535)``, 0 = unknown or deeper than 100 mm.
 Normals: 16-bit RGB PNG, ``round((n + 1) / 2 * 65535)``, camera frame.

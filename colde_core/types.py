@@ -1,6 +1,6 @@
 """Typed values that cross component boundaries.
 
-Conventions (see shared CONTRACTS.md): OpenCV camera axes (x right, y down, z forward),
+Conventions (docs/api.md): OpenCV camera axes (x right, y down, z forward),
 the centre of pixel (u, v) at image coordinates (u, v), poses are camera-to-world
 ``T_world_cam`` 4x4 matrices, lengths in millimetres.
 """

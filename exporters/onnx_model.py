@@ -1,4 +1,4 @@
-"""torch networks -> the model folder of CONTRACTS.md section 2, checked against ONNX Runtime.
+"""torch networks -> the model folder of docs/api.md section 2, checked against ONNX Runtime.
 
 Takes plain torch modules (it does not import the training package):
 ``depth_net(image, with_normals=True) -> (depths {scale: (N,1,H,W)}, normals {scale: (N,3,H,W)}, features)``

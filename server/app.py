@@ -1,4 +1,4 @@
-"""The FastAPI app of CONTRACTS.md section 3. Routes are thin: they call the Registry/Session.
+"""The FastAPI app of docs/api.md section 3. Routes are thin: they call the Registry/Session.
 
 The model is loaded once in the lifespan and shared by every session; sessions live in a
 Registry built there too. Nothing heavy happens at import time.

@@ -46,7 +46,7 @@ class RedactSecrets(logging.Filter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="colde-serve", description="Run the ColDE reconstruction service (CONTRACTS.md section 3). Settings also come from COLDE_* environment variables.")
+    p = argparse.ArgumentParser(prog="colde-serve", description="Run the ColDE reconstruction service (docs/api.md section 3). Settings also come from COLDE_* environment variables.")
     p.add_argument("--host", help="bind address (default 127.0.0.1; COLDE_HOST)")
     p.add_argument("--port", type=int, help="port (default 8000; COLDE_PORT)")
     p.add_argument("--model", help="model folder (default: the shipped models/colde-phantom; COLDE_MODEL)")

@@ -16,7 +16,7 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     model: str = field(default_factory=shipped_model)
-    """Model folder (CONTRACTS section 2); the shipped phantom model by default."""
+    """Model folder (docs/api.md section 2); the shipped phantom model by default."""
     token: str | None = None
     """API token; every route but /healthz then needs ``Authorization: Bearer <token>``."""
     max_sessions: int = 4

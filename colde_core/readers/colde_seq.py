@@ -1,4 +1,4 @@
-"""Reader for the ``colde-seq`` version 1 folder (CONTRACTS.md section 1)."""
+"""Reader for the ``colde-seq`` version 1 folder (docs/api.md section 1)."""
 
 from __future__ import annotations
 

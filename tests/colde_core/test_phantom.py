@@ -1,4 +1,4 @@
-"""The phantom's ground truth agrees with itself and with the contract (CONTRACTS.md section 1)."""
+"""The phantom's ground truth agrees with itself and with the contract (docs/api.md section 1)."""
 
 import json
 

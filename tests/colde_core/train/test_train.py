@@ -1,5 +1,5 @@
 """colde-train end to end on a tiny phantom, on CPU: all three stages, the exported model
-folder (CONTRACTS.md section 2) through ONNX Runtime, resume, bad input, torchrun."""
+folder (docs/api.md section 2) through ONNX Runtime, resume, bad input, torchrun."""
 
 import json
 import os
@@ -33,7 +33,7 @@ def test_three_stages_write_a_contract_model_folder(trained):
     assert [s["name"] for s in info["stages"]] == ["1-depth-pose", "2-normal", "3-finetune"]
     assert all(s["steps"] >= 1 for s in info["stages"]) and info["steps"] == sum(s["steps"] for s in info["stages"])
     assert info["command"].startswith("colde-train --data")
-    assert info["train_precision"] == "fp32" and "precision" not in info  # "precision" names the weights' (CONTRACTS, quantize)
+    assert info["train_precision"] == "fp32" and "precision" not in info  # "precision" names the weights' (docs/api.md section 2, quantize)
     assert max(info["onnx_parity_relative_error"].values()) <= 1e-4
 
     sess = ort.InferenceSession(str(model / "depth_normal.onnx"), providers=["CPUExecutionProvider"])
