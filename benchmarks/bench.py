@@ -19,11 +19,8 @@ import copy
 import json
 import os
 import platform
-import queue
 import resource
-import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import cv2
@@ -34,7 +31,9 @@ from colde_core.readers import open_sequence
 from colde_core.types import Frame
 from fusion.cli import set_overrides
 from fusion.config import LIVE_TRACKER, ReconConfig, config_from_dict, live_config
+from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import Reconstruction
+from server.session import frame_message
 from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
 
@@ -49,72 +48,47 @@ def cpu_name() -> str:
 
 
 def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
-    """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on two workers."""
+    """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on the service's pipeline
+    (fusion/pipeline.py: two workers, a queue of 2, the oldest waiting frame dropped)."""
     n = len(jpegs)
     arrivals = np.zeros(n)
     answers = np.full(n, np.nan)
     status = [""] * n
     stages: list[dict] = [None] * n
-    waiting: deque[int] = deque()
-    cond = threading.Condition()
-    handoff: queue.Queue = queue.Queue(maxsize=1)
     updates = []
     recon = Reconstruction(seq.intrinsics, copy.deepcopy(cfg), model=model, on_update=lambda u: updates.append(u.timings_ms))
-    done_feeding = threading.Event()
 
-    def prepare_worker():
-        while True:
-            with cond:
-                while not waiting and not done_feeding.is_set():
-                    cond.wait(0.05)
-                if not waiting and done_feeding.is_set():
-                    handoff.put(None)
-                    return
-                i = waiting.popleft()
-            t0 = time.perf_counter()
-            rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpegs[i], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-            decode = 1000 * (time.perf_counter() - t0)
-            p = recon.prepare(Frame(i, rgb))
-            p.timings_ms["decode"] = decode
-            handoff.put((i, p))
+    def prepare(item: Item):
+        t0 = time.perf_counter()
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(item.data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        decode = 1000 * (time.perf_counter() - t0)
+        p = recon.prepare(Frame(item.index, rgb))
+        p.timings_ms["decode"] = decode
+        return p
 
-    def fuse_worker():
-        while True:
-            job = handoff.get()
-            if job is None:
-                return
-            i, p = job
-            r = recon.fuse(p)
-            t0 = time.perf_counter()
-            json.dumps({"type": "frame", "index": i, "status": r.status, "T_world_cam": None if r.T_world_cam is None else r.T_world_cam.reshape(-1).tolist(), "coverage": recon.latest.report.coverage})
-            r.timings_ms["encode"] = 1000 * (time.perf_counter() - t0)
-            answers[i] = time.perf_counter()
-            status[i] = r.status
-            stages[i] = r.timings_ms
+    def fuse(item: Item, p) -> None:
+        r = recon.fuse(p)
+        t0 = time.perf_counter()
+        json.dumps(frame_message(item.index, r.status, r.T_world_cam, 1000 * (t0 - item.received), recon.latest.report.coverage, r.error, r.timings_ms))
+        r.timings_ms["encode"] = 1000 * (time.perf_counter() - t0)
+        answers[item.index], arrivals[item.index] = time.perf_counter(), item.received
+        status[item.index] = r.status
+        stages[item.index] = r.timings_ms
 
-    workers = [threading.Thread(target=prepare_worker), threading.Thread(target=fuse_worker)]
-    for w in workers:
-        w.start()
+    def drop(item: Item) -> None:
+        status[item.index] = "dropped"
+        answers[item.index], arrivals[item.index] = time.perf_counter(), item.received
+
+    pipeline = FramePipeline(prepare, fuse, drop, queue_frames=2, name="bench")
     t_start = time.perf_counter()
     for i in range(n):
         if paced_fps:
             delay = t_start + i / paced_fps - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-        with cond:
-            if paced_fps is None:
-                while len(waiting) >= 2:  # as fast as possible: never drop, keep two waiting
-                    cond.wait(0.001)
-            elif len(waiting) >= 2:
-                j = waiting.popleft()
-                status[j] = "dropped"
-                answers[j] = time.perf_counter()
-            arrivals[i] = time.perf_counter()
-            waiting.append(i)
-            cond.notify_all()
-    done_feeding.set()
-    for w in workers:
-        w.join()
+        pipeline.submit(i, jpegs[i], block=paced_fps is None)  # as fast as possible: never drop, keep two waiting
+    pipeline.drain()
+    pipeline.close()
     wall = time.perf_counter() - t_start
     recon.finish()
     recon.close()

@@ -12,13 +12,11 @@ import asyncio
 import json
 import logging
 import os
-import queue
 import secrets
 import shutil
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,6 +25,7 @@ import numpy as np
 from colde_core.types import Distortion, Frame, Intrinsics
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
+from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import REJECTED, Reconstruction
 from server.imageheader import HeaderError, read_header
 from server.metrics import Metrics
@@ -177,6 +176,23 @@ def camera_to_json(cam: Intrinsics, mask: dict | None = None) -> dict:
     return out
 
 
+def frame_message(index: int, status: str, T=None, latency_ms: float | None = None, coverage: dict | None = None, error: str = "", stages: dict | None = None) -> dict:
+    """The ``frame`` message of docs/api.md section 3."""
+    msg = {
+        "type": "frame",
+        "index": index,
+        "status": status,
+        "T_world_cam": [float(x) for x in np.asarray(T).reshape(-1)] if T is not None else None,
+        "latency_ms": round(latency_ms, 2) if latency_ms is not None else None,
+        "coverage": coverage if coverage is not None else {},
+    }
+    if error:
+        msg["error" if status == REJECTED else "reason"] = error
+    if stages:
+        msg["stages_ms"] = {k: round(v, 2) for k, v in stages.items()}
+    return msg
+
+
 class Outbox:
     """Messages for the session's client, kept until sent; frame messages leave in index order."""
 
@@ -227,13 +243,6 @@ class Outbox:
             await self.event.wait()
 
 
-@dataclass
-class Item:
-    index: int
-    data: bytes
-    received: float
-
-
 class Session:
     def __init__(self, sid: str, camera: Intrinsics, model, recon_cfg: ReconConfig, settings, metrics: Metrics, loop: asyncio.AbstractEventLoop, data_dir: Path | None, mask: dict | None = None) -> None:
         self.id, self.camera, self.settings, self.metrics = sid, camera, settings, metrics
@@ -249,10 +258,6 @@ class Session:
         """Tracking state of the latest processed frame: waiting, tracked or lost."""
         self.connections = 0
         self.data_dir = data_dir
-        self._queue: deque[Item] = deque()
-        self._cond = threading.Condition()
-        self._busy = False
-        self._closed = False
         self._last_snapshot = time.monotonic()
         self._dirty = False
         self._holes_signature = None
@@ -262,98 +267,45 @@ class Session:
         self._count_lock = threading.Lock()
         self._snapshot_lock = threading.Lock()
         self._lock = threading.Lock()  # the Reconstruction is used by the worker and by snapshot/trajectory readers
-        # Two workers, so frame i + 1's decode and networks overlap frame i's tracking and
-        # fusion; the one-slot hand-off keeps the order and the backpressure.
-        self._fuse_queue: queue.Queue = queue.Queue(maxsize=1)
-        self._in_flight = 0
         self.resized_from: list[int] | None = None
         """The size of the latest frame that was scaled to the camera's (None: none was)."""
         self.worker_restarts = 0
-        self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
-        self._worker = threading.Thread(target=self._supervise, args=("prepare", self._run), name=f"colde-prepare-{sid}", daemon=True)
-        self._fuser = threading.Thread(target=self._supervise, args=("fuse", self._run_fuse), name=f"colde-fuse-{sid}", daemon=True)
-        self._worker.start()
-        self._fuser.start()
+        # decode + networks overlap the previous frame's tracking + fusion; newest frame wins
+        self.pipeline = FramePipeline(self._prepare, self._fuse, on_drop=lambda item: self._answer(item.index, "dropped", received=item.received),
+                                      queue_frames=settings.queue_frames, on_error=self._worker_failed, on_idle=lambda: self._maybe_snapshot(), name=f"colde-{sid}")
 
     # -- event-loop side ---------------------------------------------------------------------
     def submit(self, data: bytes) -> None:
         """Queue one encoded frame; when the queue is full the oldest waiting frame is dropped."""
         self.last_activity = time.time()
         self.metrics.frame_received()
-        now = time.perf_counter()
-        with self._cond:
+        with self._count_lock:
             index = self.counts["received"]
             self.counts["received"] += 1
-            if len(data) > self.settings.max_frame_bytes:
-                self._answer(index, REJECTED, error=f"message of {len(data)} bytes is over the {self.settings.max_frame_bytes}-byte limit", received=now)
-                return
-            if len(self._queue) >= self.settings.queue_frames:
-                old = self._queue.popleft()
-                self._answer(old.index, "dropped", received=old.received)
-            self._queue.append(Item(index, data, now))
-            self._cond.notify()
+        if len(data) > self.settings.max_frame_bytes:
+            self._answer(index, REJECTED, error=f"message of {len(data)} bytes is over the {self.settings.max_frame_bytes}-byte limit", received=time.perf_counter())
+            return
+        self.pipeline.submit(index, data)
 
     def drain(self, timeout: float = 300.0) -> MeshUpdate:
         """Block until every queued frame is processed; then a final, up-to-date mesh and report."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while (self._queue or self._busy or self._in_flight) and time.monotonic() < deadline:
-                self._cond.wait(0.1)
+        self.pipeline.drain(timeout)
         with self._lock:
             update = self.recon.finish()
         self._publish_holes(update, force=True)
         self.snapshot()
         return update
 
-    # -- worker thread -----------------------------------------------------------------------
-    def _supervise(self, name: str, loop) -> None:
-        """Run a worker loop; if it ever ends on an error, the frame it held is answered, the
-        client is told, and the loop starts again (the session never stops answering)."""
-        while True:
-            try:
-                loop()
-                return  # closed
-            except Exception as e:
-                item = self._current.get(name)
-                log.error("session %s: %s worker failed; restarting it", self.id, name, exc_info=(type(e), e, e.__traceback__))
-                self.metrics.error(restart=True)
-                self.worker_restarts += 1
-                if item is not None:
-                    self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
-                self.outbox.other({"type": "error", "error": f"the session's {name} worker failed ({type(e).__name__}: {e}) and was restarted; the frames after it are processed as usual"})
-                with self._cond:
-                    if name == "prepare":
-                        self._busy = False
-                    elif item is not None:
-                        self._in_flight -= 1
-                    self._current[name] = None
-                    self._cond.notify_all()
-                if self._closed:
-                    return
-
-    def _run(self) -> None:
-        """First worker: decode and ``Reconstruction.prepare`` (networks), in arrival order."""
-        while True:
-            with self._cond:
-                if not self._queue and not self._closed:
-                    self._cond.wait(1.0)
-                if self._closed:
-                    return
-                item = self._queue.popleft() if self._queue else None
-                self._busy = item is not None
-                self._current["prepare"] = item
-            if item is not None:
-                prepared = self._prepare(item)
-                self._current["prepare"] = None
-                if prepared is not None:
-                    with self._cond:
-                        self._in_flight += 1
-                    self._fuse_queue.put((item, prepared))
-                with self._cond:
-                    self._busy = False
-                    self._cond.notify_all()
-            else:
-                self._maybe_snapshot()
+    # -- the pipeline's callbacks (its two worker threads) -------------------------------------
+    def _worker_failed(self, stage: str, item: Item | None, e: Exception) -> None:
+        """A worker loop ended on an error (the pipeline starts it again): the frame it held is
+        answered, the client is told, and it is counted."""
+        log.error("session %s: %s worker failed; restarted", self.id, stage)
+        self.metrics.error(restart=True)
+        self.worker_restarts += 1
+        if item is not None:
+            self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
+        self.outbox.other({"type": "error", "error": f"the session's {stage} worker failed ({type(e).__name__}: {e}) and was restarted; the frames after it are processed as usual"})
 
     def _prepare(self, item: Item):
         """Check the header, decode, scale to the camera, then the networks; None if answered here."""
@@ -397,21 +349,6 @@ class Session:
         log.error("session %s frame %d failed", self.id, item.index, exc_info=(type(e), e, e.__traceback__))
         self.metrics.error()
         self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
-
-    def _run_fuse(self) -> None:
-        """Second worker: ``Reconstruction.fuse`` (tracking, integration) and the answer, in order."""
-        while True:
-            job = self._fuse_queue.get()
-            if job is None:
-                return
-            item, prepared = job
-            self._current["fuse"] = item
-            self._fuse(item, prepared)
-            with self._cond:
-                self._current["fuse"] = None
-                self._in_flight -= 1
-                self._cond.notify_all()
-            self._maybe_snapshot()
 
     def _fuse(self, item: Item, prepared) -> None:
         try:
@@ -458,18 +395,7 @@ class Session:
             if status in ("tracked", "lost"):
                 self.counts["processed"] += 1
             self.counts[status] += 1
-        msg = {
-            "type": "frame",
-            "index": index,
-            "status": status,
-            "T_world_cam": [float(x) for x in np.asarray(T).reshape(-1)] if T is not None else None,
-            "latency_ms": round(latency, 2) if latency is not None else None,
-            "coverage": self.recon.latest.report.coverage,
-        }
-        if error:
-            msg["error" if status == REJECTED else "reason"] = error
-        if stages:
-            msg["stages_ms"] = {k: round(v, 2) for k, v in stages.items()}
+        msg = frame_message(index, status, T, latency, self.recon.latest.report.coverage, error, stages)
         if status == REJECTED:
             log.info(json.dumps({"event": "frame_rejected", "session": self.id, "index": index, "error": error}))
         self.metrics.frame_done(status, latency if status in ("tracked", "lost") else None, stages)
@@ -567,12 +493,7 @@ class Session:
         self.state = "tracked" if self.recon.poses else "waiting"
 
     def close(self, remove: bool = False) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-        self._worker.join(timeout=10)
-        self._fuse_queue.put(None)
-        self._fuser.join(timeout=30)
+        self.pipeline.close()
         self.recon.close()
         self.latest_images = None
         if remove and self.data_dir is not None:

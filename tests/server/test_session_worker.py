@@ -85,7 +85,7 @@ def test_a_worker_killed_on_purpose_is_restarted_and_the_session_goes_on(session
     errors = [m for m in messages if m["type"] == "error"]
     assert any("restarted" in m["error"] for m in errors)
     assert session.worker_restarts >= 1 and session.metrics.worker_restarts >= 1 and session.metrics.frame_errors >= 1
-    assert session._worker.is_alive() and session._fuser.is_alive()
+    assert session.pipeline.alive and session.pipeline.restarts >= 1
     assert "colde_worker_restarts_total 1" in session.metrics.render()
 
 

@@ -1,0 +1,163 @@
+"""The live frame pipeline: two worker threads and newest-wins backpressure.
+
+    pipeline = FramePipeline(prepare, fuse, on_drop, queue_frames=2)
+    pipeline.submit(index, data)      # any thread; never blocks (block=True: waits instead of dropping)
+    pipeline.drain()                  # every submitted frame prepared and fused
+    pipeline.close()
+
+Frame i + 1's ``prepare`` (decode, networks) overlaps frame i's ``fuse`` (tracking, fusion);
+a one-slot hand-off between them keeps the order. When more than ``queue_frames`` frames wait
+to be prepared, the oldest waiting one is given to ``on_drop`` (the service answers it
+``dropped``): the newest frame wins, and latency stays bounded. ``prepare(item)`` returns what
+``fuse(item, prepared)`` needs, or None when it already answered the frame itself.
+
+Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
+item, exc)`` with the frame it held (or None), and the worker's loop starts again. The service
+(``server/session.py``) and the real-time benchmark (``benchmarks/bench.py``) both drive this
+one object.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+log = logging.getLogger("colde.pipeline")
+
+
+@dataclass
+class Item:
+    index: int
+    data: Any
+    received: float
+    """time.perf_counter() when the frame arrived (latency is measured from here)."""
+
+
+class FramePipeline:
+    def __init__(self, prepare: Callable[[Item], Any], fuse: Callable[[Item, Any], None], on_drop: Callable[[Item], None],
+                 queue_frames: int = 2, on_error: Callable[[str, Item | None, Exception], None] | None = None,
+                 on_idle: Callable[[], None] | None = None, name: str = "colde") -> None:
+        if queue_frames < 1:
+            raise ValueError(f"queue_frames must be at least 1, got {queue_frames}")
+        self._prepare, self._fuse, self._on_drop = prepare, fuse, on_drop
+        self._on_error = on_error or (lambda stage, item, e: None)
+        self._on_idle = on_idle or (lambda: None)
+        self.queue_frames = queue_frames
+        self.restarts = 0
+        """Worker loops started again after an error escaped a callback."""
+        self._waiting: deque[Item] = deque()
+        self._cond = threading.Condition()
+        self._handoff: queue.Queue = queue.Queue(maxsize=1)
+        self._busy = False  # the prepare worker holds a frame
+        self._in_flight = 0  # frames handed to the fuse worker and not yet fused
+        self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
+        self._closed = False
+        self._threads = [threading.Thread(target=self._supervise, args=(stage, loop), name=f"{name}-{stage}", daemon=True)
+                         for stage, loop in (("prepare", self._prepare_loop), ("fuse", self._fuse_loop))]
+        for t in self._threads:
+            t.start()
+
+    # -- the caller's side ---------------------------------------------------------------------
+    def submit(self, index: int, data: Any, block: bool = False) -> None:
+        """Queue a frame. Full queue: the oldest waiting frame goes to ``on_drop``, or, with
+        ``block``, wait until there is room (as fast as possible, nothing dropped)."""
+        with self._cond:
+            if block:
+                while len(self._waiting) >= self.queue_frames and not self._closed:
+                    self._cond.wait(0.001)
+            item = Item(index, data, time.perf_counter())  # latency counts from here, after any wait
+            dropped = self._waiting.popleft() if len(self._waiting) >= self.queue_frames else None
+            self._waiting.append(item)
+            self._cond.notify_all()
+        if dropped is not None:
+            self._on_drop(dropped)
+
+    def drain(self, timeout: float = 300.0) -> bool:
+        """Wait until every submitted frame is prepared and fused; False on time-out."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._waiting or self._busy or self._in_flight:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(0.1, left))
+        return True
+
+    @property
+    def alive(self) -> bool:
+        return all(t.is_alive() for t in self._threads)
+
+    def close(self, timeout: float = 30.0) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._threads[0].join(timeout=timeout)
+        self._handoff.put(None)
+        self._threads[1].join(timeout=timeout)
+
+    # -- the workers ---------------------------------------------------------------------------
+    def _supervise(self, stage: str, loop) -> None:
+        while True:
+            try:
+                loop()
+                return  # closed
+            except Exception as e:
+                item = self._current[stage]
+                log.error("%s worker failed; restarting it", stage, exc_info=(type(e), e, e.__traceback__))
+                self.restarts += 1
+                with self._cond:
+                    if stage == "prepare":
+                        self._busy = False
+                    elif item is not None:
+                        self._in_flight -= 1
+                    self._current[stage] = None
+                    self._cond.notify_all()
+                try:
+                    self._on_error(stage, item, e)
+                except Exception:
+                    log.exception("on_error failed")
+                if self._closed:
+                    return
+
+    def _prepare_loop(self) -> None:
+        while True:
+            with self._cond:
+                if not self._waiting and not self._closed:
+                    self._cond.wait(1.0)
+                if self._closed:
+                    return
+                item = self._waiting.popleft() if self._waiting else None
+                self._busy = item is not None
+                self._current["prepare"] = item
+            if item is None:
+                self._on_idle()
+                continue
+            prepared = self._prepare(item)
+            with self._cond:
+                self._current["prepare"] = None
+                if prepared is not None:
+                    self._in_flight += 1
+            if prepared is not None:
+                self._handoff.put((item, prepared))
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()
+
+    def _fuse_loop(self) -> None:
+        while True:
+            job = self._handoff.get()
+            if job is None:
+                return
+            item, prepared = job
+            self._current["fuse"] = item
+            self._fuse(item, prepared)
+            with self._cond:
+                self._current["fuse"] = None
+                self._in_flight -= 1
+                self._cond.notify_all()
+            self._on_idle()

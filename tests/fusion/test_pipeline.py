@@ -1,0 +1,51 @@
+"""fusion.pipeline: order, newest-wins backpressure, drain, and workers that cannot die."""
+
+import threading
+import time
+
+from fusion.pipeline import FramePipeline
+
+
+def test_frames_are_fused_in_order_and_the_oldest_waiting_is_dropped():
+    fused, dropped, gate = [], [], threading.Event()
+
+    def prepare(item):
+        gate.wait(5)  # hold the first frame so the queue fills
+        return item.index
+
+    p = FramePipeline(prepare, lambda item, x: fused.append(x), lambda item: dropped.append(item.index), queue_frames=2)
+    for i in range(6):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    gate.set()
+    assert p.drain(10)
+    p.close()
+    # frame 0 was being prepared; of 1..5 only the newest two waited: 1, 2, 3 were dropped
+    assert dropped == [1, 2, 3] and fused == [0, 4, 5]
+
+
+def test_block_waits_instead_of_dropping():
+    fused, dropped = [], []
+    p = FramePipeline(lambda item: (time.sleep(0.01), item.index)[1], lambda item, x: fused.append(x), lambda item: dropped.append(item.index))
+    for i in range(20):
+        p.submit(i, b"", block=True)
+    assert p.drain(10)
+    p.close()
+    assert fused == list(range(20)) and dropped == []
+
+
+def test_a_worker_that_raises_is_restarted_and_told_which_frame_it_held():
+    errors, fused = [], []
+
+    def fuse(item, x):
+        if item.index == 2:
+            raise RuntimeError("boom")
+        fused.append(x)
+
+    p = FramePipeline(lambda item: item.index, fuse, lambda item: None, on_error=lambda stage, item, e: errors.append((stage, item.index, str(e))))
+    for i in range(5):
+        p.submit(i, b"", block=True)
+    assert p.drain(10)
+    assert p.alive and p.restarts == 1
+    p.close()
+    assert errors == [("fuse", 2, "boom")] and fused == [0, 1, 3, 4]
