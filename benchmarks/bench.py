@@ -109,7 +109,7 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
 
 
 def time_net(model: ModelFolder, rgb: np.ndarray, runs: int = 40) -> float:
-    x = model._tensor(rgb)
+    x = model.input_tensor(rgb)
     for _ in range(5):
         model.depth_session(["depth", "normal"], {"image": x})
     t = []

@@ -22,16 +22,6 @@ from exporters.mesh import mesh_bytes
 from fusion.cli import set_overrides
 from fusion.config import config_from_dict
 from fusion.evaluate import evaluate_reconstruction
-from fusion.reconstruction import Reconstruction
-
-
-class OracleScale(Reconstruction):
-    """A Reconstruction whose network depth is put in mm frame by frame (``_to_mm`` re-fitted
-    to every frame's ground truth), not once for the session."""
-
-    def _to_mm(self, frame, depth):
-        self._mm_per_unit = None
-        return super()._to_mm(frame, depth)
 
 
 def main() -> None:
@@ -42,10 +32,10 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args()
     model = ModelFolder(args.model)
-    fusion.run.Reconstruction = OracleScale
     rows = []
     for path in [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]:
-        cfg = config_from_dict({**set_overrides(args.set), "depth_source": "model", "pose_source": "gt"})
+        # the oracle: each frame's network depth put in mm by its own truth (gt_scale "frame")
+        cfg = config_from_dict({**set_overrides(args.set), "depth_source": "model", "pose_source": "gt", "gt_scale": "frame"})
         out = Path(args.out) / path.name
         fusion.run.reconstruct_sequence(open_sequence(path), out, cfg, model=model, progress=False,
                                         write_mesh=lambda f, v, t, c: f.write_bytes(mesh_bytes(v, t, c, "ply")))

@@ -61,12 +61,12 @@ def main() -> None:
             t_render += time.perf_counter() - t0
             r = recon.step(frame)
             timings.append(r.timings_ms)
-            if recon.mesher is not None and recon.mesher._proc is not None and i % 100 == 0:
-                child_peak = max(child_peak, vm_hwm_mib(recon.mesher._proc.pid))
+            if recon.mesher.child_pid is not None and i % 100 == 0:
+                child_peak = max(child_peak, vm_hwm_mib(recon.mesher.child_pid))
             if (i + 1) % 500 == 0:
                 print(f"  frame {i + 1}: {recon.volumes[-1].blocks if recon.volumes else 0} blocks, {len(recon.latest.triangles)} triangles in the latest mesh", flush=True)
-        if recon.mesher is not None and recon.mesher._proc is not None:
-            child_peak = max(child_peak, vm_hwm_mib(recon.mesher._proc.pid))
+        if recon.mesher.child_pid is not None:
+            child_peak = max(child_peak, vm_hwm_mib(recon.mesher.child_pid))
         blocks = sum(v.blocks for v in recon.volumes)
     stages = sorted(set().union(*timings))
     rows = {}

@@ -28,9 +28,9 @@ from colde_core.train.trainer import Trainer
 def seconds_per_step(seq: Path, height: int, width: int, batch: int, stage_index: int, steps: int = 4) -> float:
     cfg = load_config(overrides={"height": height, "width": width, "batch_size": batch})
     trainer = Trainer(cfg, [str(seq)], Path("/tmp/colde-bench-timing"))
-    stage, dn, pn = trainer._enter_stage(stage_index)
+    stage, dn, pn = trainer.enter_stage(stage_index)
     times = []
-    for step, b in trainer._batches(stage_index, 0, steps + 1):
+    for step, b in trainer.batches(stage_index, 0, steps + 1):
         t0 = time.perf_counter()
         loss, _ = colde_loss(dn, pn, b, cfg.loss, stage.lambdas, 0)
         trainer.optimizer.zero_grad()

@@ -10,8 +10,13 @@ from colde_core.readers import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """``colde-eval depth`` alone (``fusion/cli.py`` builds the whole command with ``recon``)."""
     p = argparse.ArgumentParser(prog="colde-eval", description="Evaluate ColDE models against ground truth.")
-    sub = p.add_subparsers(dest="what", required=True)
+    add_depth_parser(p.add_subparsers(dest="what", required=True))
+    return p
+
+
+def add_depth_parser(sub) -> None:
     d = sub.add_parser("depth", help="depth metrics of a model folder on sequences with ground-truth depth")
     d.add_argument("sequences", nargs="+", help="colde-seq, C3VD or SimCol3D sequences with depth")
     d.add_argument("--model", required=True, help="model folder (depth_normal.onnx, model.json)")
@@ -20,7 +25,6 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", help="also write the results here")
     d.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
     d.add_argument("--provider", action="append", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

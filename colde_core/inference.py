@@ -150,7 +150,7 @@ class ModelFolder:
         if self.pose_session is not None:
             self.predict_pose(blank, blank)
 
-    def _tensor(self, rgb: np.ndarray) -> np.ndarray:
+    def input_tensor(self, rgb: np.ndarray) -> np.ndarray:
         if rgb.shape[:2] != (self.height, self.width):
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
         return (rgb.astype(np.float32) / np.float32(255.0)).transpose(2, 0, 1)[None]
@@ -161,7 +161,7 @@ class ModelFolder:
         ``timings``, when given, receives milliseconds for "resize" (both ways) and "net"."""
         _check_rgb(rgb)
         t0 = time.perf_counter()
-        x = self._tensor(rgb)
+        x = self.input_tensor(rgb)
         t1 = time.perf_counter()
         depth, normal = self.depth_session(["depth", "normal"], {"image": x})
         t2 = time.perf_counter()
@@ -182,5 +182,5 @@ class ModelFolder:
             raise FileNotFoundError(f"{self.path}: no pose.onnx")
         _check_rgb(rgb_a, "rgb_a")
         _check_rgb(rgb_b, "rgb_b")
-        (T,) = self.pose_session(["T_b_a"], {"image_a": self._tensor(rgb_a), "image_b": self._tensor(rgb_b)})
+        (T,) = self.pose_session(["T_b_a"], {"image_a": self.input_tensor(rgb_a), "image_b": self.input_tensor(rgb_b)})
         return T[0].astype(np.float64)

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from colde_core.geometry import format_tum_line
-from colde_core.types import Frame, Intrinsics
+from colde_core.types import Frame, Intrinsics, camera_to_json
 
 FORMAT = "colde-seq"
 VERSION = 1
@@ -57,16 +57,7 @@ def decode_normals(raw: np.ndarray) -> np.ndarray:
 
 
 def camera_json(intrinsics: Intrinsics, fps: float, **extra) -> dict:
-    return {
-        "format": FORMAT,
-        "version": VERSION,
-        "width": intrinsics.width,
-        "height": intrinsics.height,
-        "K": intrinsics.K.tolist(),
-        "distortion": intrinsics.distortion.to_json() if intrinsics.distortion else None,
-        "fps": fps,
-        **extra,
-    }
+    return {"format": FORMAT, "version": VERSION, **camera_to_json(intrinsics), "fps": fps, **extra}
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:

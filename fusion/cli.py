@@ -100,11 +100,12 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    from colde_core.eval_cli import build_parser
+    from colde_core.eval_cli import add_depth_parser
     from colde_core.eval_cli import main as depth_main
 
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    parser = argparse.ArgumentParser(prog="colde-eval", description="Evaluate ColDE models and reconstructions against ground truth.")
+    sub = parser.add_subparsers(dest="what", required=True)
+    add_depth_parser(sub)
     r = sub.add_parser("recon", help="score a colde-reconstruct output folder against a phantom sequence")
     r.add_argument("output", help="colde-reconstruct --out folder")
     r.add_argument("sequence", help="the phantom sequence it was made from (poses.txt, mesh.ply, surveyed.npy)")

@@ -156,6 +156,10 @@ class ReconConfig:
     predicted) without one. The shipped model's 1.07 was chosen on the six tuning colons' maps,
     with ``tracker.scale_anchor``: fitted to the training colons' true depth it would be 1.148,
     which holds the scale with the true poses but not with the frame tracker (docs/reconstruction.md)."""
+    gt_scale: str = "session"
+    """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
+    first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
+    an oracle, for benchmarks/depth_ceiling.py's bound on what the network's depth allows)."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
@@ -167,6 +171,8 @@ class ReconConfig:
             raise ValueError(f"depth_source must be 'model' or 'gt', got {self.depth_source!r}")
         if self.pose_source not in ("track", "gt"):
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
+        if self.gt_scale not in ("session", "frame"):
+            raise ValueError(f"gt_scale must be 'session' or 'frame', got {self.gt_scale!r}")
         if self.tracker.method not in TRACKERS:
             raise ValueError(f"tracker.method must be one of {TRACKERS}, got {self.tracker.method!r}")
         if self.depth_power is not None and not self.depth_power > 0:

@@ -124,7 +124,7 @@ def _score_holes(out, seq, gt_by, common, s, R, t, samples, sample_seen, min_hol
     labels = wrapped_components(unseen)
     dtheta = 2 * np.pi / grid.bins
     _, _, r_all, rows_all = grid.line.unroll(samples)
-    radius = finder._radius_by_row(grid, rows_all, r_all)
+    radius = finder.radius_by_row(grid, rows_all, r_all)
     true_holes = []
     for label in range(1, int(labels.max()) + 1):
         rr, cc = np.nonzero(labels == label)

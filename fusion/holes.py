@@ -242,7 +242,7 @@ class HoleFinder:
         cells = hole_grid(grid, vertices, self.cfg.closing, unrolled)
         labels = wrapped_components(cells == UNSEEN)
         _, _, radius_v, rows_v = unrolled
-        radius = self._radius_by_row(grid, rows_v, radius_v)
+        radius = self.radius_by_row(grid, rows_v, radius_v)
         self._used: set[int] = set()
         dtheta = 2 * np.pi / grid.bins
         holes, kept = [], []
@@ -267,7 +267,7 @@ class HoleFinder:
         holes.sort(key=lambda h: h.area, reverse=True)
         return HoleReport(holes, coverage, last, cells)
 
-    def _radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray) -> np.ndarray:
+    def radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray) -> np.ndarray:
         default = float(np.median(r)) if len(r) else self.scale
         sums = np.bincount(rows, weights=r, minlength=grid.rows)
         counts = np.bincount(rows, minlength=grid.rows)

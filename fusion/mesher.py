@@ -142,6 +142,11 @@ class Mesher:
     ``if __name__ == "__main__":``.
     """
 
+    @property
+    def child_pid(self) -> int | None:
+        """The mesher process's pid (None in the foreground or after it ended): for memory figures."""
+        return self._proc.pid if self._proc is not None else None
+
     def __init__(self, cfg: ReconConfig, background: bool = True, on_update=None) -> None:
         """Started before the session's first frame, so the child's start-up (importing Open3D,
         a second or two of one core) is not paid by the first frames."""

@@ -111,9 +111,14 @@ class Camera:
             raise FrameError(f"frame is {w}x{h}, the session's camera is {self.raw.width}x{self.raw.height}")
         if int(rgb.max()) < 8:
             raise FrameError("frame is blank (all pixels black): nothing to reconstruct")
+        return self.undistort(rgb)
+
+    def undistort(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        """An image of the raw camera through the lens model to the pinhole of the same K
+        (``nearest`` for depth and normals: no blending across edges)."""
         if self._maps is None:
-            return rgb
-        return cv2.remap(rgb, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+            return image
+        return cv2.remap(image, self._maps[0], self._maps[1], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
 
 
 class DepthWindow:
@@ -246,8 +251,7 @@ class Reconstruction:
             if frame.depth_mm is None:
                 raise FrameError("depth_source gt, but the frame has no ground-truth depth")
             depth = np.asarray(frame.depth_mm, np.float32)
-            if self.camera.raw.distortion is not None:
-                depth = cv2.remap(depth, self.camera._maps[0], self.camera._maps[1], cv2.INTER_NEAREST)
+            depth = self.camera.undistort(depth, nearest=True)
         else:
             depth, _ = self.model.predict(rgb, timings)
             if self.depth_power != 1.0:
@@ -283,7 +287,7 @@ class Reconstruction:
         one factor for the whole session puts the network's depth in mm (the first frame's
         median ratio to its ground truth, the single scale a Sim(3) alignment would fix), so
         what remains of the error is the depth network's own, frame to frame."""
-        if self._mm_per_unit is None:
+        if self._mm_per_unit is None or self.cfg.gt_scale == "frame":
             gt = None if frame.depth_mm is None else np.asarray(frame.depth_mm, np.float32)
             ok = None if gt is None or gt.shape != depth.shape else (gt > 0) & np.isfinite(gt) & (depth > 0) & np.isfinite(depth)
             if ok is None or not ok.any():

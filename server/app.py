@@ -109,13 +109,8 @@ def create_app(settings: Settings) -> FastAPI:
         length = request.headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > settings.max_body_bytes):
             return JSONResponse({"detail": f"request body over the {settings.max_body_bytes}-byte limit"}, status_code=413)
-        if length is None and request.method in ("POST", "PUT", "PATCH") and request.headers.get("transfer-encoding"):
-            body = b""
-            async for chunk in request.stream():
-                body += chunk
-                if len(body) > settings.max_body_bytes:
-                    return JSONResponse({"detail": f"request body over the {settings.max_body_bytes}-byte limit"}, status_code=413)
-            request._body = body
+        if length is None and request.headers.get("transfer-encoding"):  # a chunked body of unknown size
+            return JSONResponse({"detail": "send the request body with a Content-Length"}, status_code=411)
         return await call_next(request)
 
     @app.get("/openapi.json", include_in_schema=False)

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colde_core.types import Distortion, Frame, Intrinsics
+from colde_core.types import Distortion, Frame, Intrinsics, camera_to_json
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
@@ -167,13 +167,6 @@ def session_memory_mb(camera: Intrinsics, voxel_blocks: int) -> float:
     (8^3 voxels of tsdf, weight and colour floats, 20 bytes each)."""
     maps = 6 * camera.width * camera.height if camera.distortion is not None else 0
     return (maps + voxel_blocks * 512 * 20) / 2**20
-
-
-def camera_to_json(cam: Intrinsics, mask: dict | None = None) -> dict:
-    out = {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None}
-    if mask is not None:
-        out["mask"] = mask
-    return out
 
 
 def frame_message(index: int, status: str, T=None, latency_ms: float | None = None, coverage: dict | None = None, error: str = "", stages: dict | None = None) -> dict:
@@ -456,11 +449,12 @@ class Session:
         if self.data_dir is not None and self._dirty and time.monotonic() - self._last_snapshot >= self.settings.snapshot_interval_s:
             self.snapshot()
 
-    def snapshot(self) -> None:
+    def snapshot(self, only_if_changed: bool = False) -> None:
         """Write session.json, state.npz and holes.json atomically under data_dir/sessions/<id>/.
 
-        Any thread (the fuse worker at intervals, ``drain``, shutdown): one at a time."""
-        if self.data_dir is None:
+        Any thread (the fuse worker at intervals, ``drain``, shutdown): one at a time.
+        ``only_if_changed``: skip it when no frame was fused since the last one."""
+        if self.data_dir is None or (only_if_changed and not self._dirty):
             return
         with self._snapshot_lock:
             self._snapshot()
@@ -588,8 +582,7 @@ class Registry:
 
     def snapshot_all(self) -> None:
         for s in list(self.sessions.values()):
-            if s._dirty:
-                s.snapshot()
+            s.snapshot(only_if_changed=True)
 
     def close_all(self) -> None:
         for s in list(self.sessions.values()):

@@ -15,3 +15,34 @@ def test_no_file_refers_to_the_shared_contracts_file():
     needle_a, needle_b = "CONTRACTS" + ".md", "../" + "shared"
     found = [str(p.relative_to(ROOT)) for p in tracked_text_files() if p.is_file() and (needle_a in p.read_text(errors="ignore") or needle_b in p.read_text(errors="ignore"))]
     assert found == []
+
+
+def underscore_reaches(paths) -> list[str]:
+    """``x._name`` where x is not self or cls, and ``from m import _name``: reaching into another
+    object's or module's private state."""
+    import ast
+
+    found = []
+    for path in paths:
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+                if not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}: .{node.attr}")
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                found += [f"{path.relative_to(ROOT)}:{node.lineno}: import {a.name}" for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+    return found
+
+
+def test_no_module_reaches_into_another_modules_underscore_names():
+    paths = [p for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts") for p in (ROOT / d).rglob("*.py")]
+    assert underscore_reaches(paths) == []
+
+
+def test_the_underscore_check_catches_a_reach(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    bad = tmp_path / "bad.py"
+    bad.write_text("from m import _hidden\nx = obj._state\ny = self._fine\n")
+    assert underscore_reaches([bad]) == ["bad.py:1: import _hidden", "bad.py:2: ._state"]

@@ -93,7 +93,7 @@ class Trainer:
     def _modules(self) -> dict[str, torch.nn.Module]:
         return {"encoder": self.depth_net.encoder, "depth_decoder": self.depth_net.depth_decoder, "normal_decoder": self.depth_net.normal_decoder, "pose": self.pose_net}
 
-    def _enter_stage(self, k: int):
+    def enter_stage(self, k: int):
         stage = self.cfg.stages[k]
         params = []
         for name, module in self._modules().items():
@@ -113,7 +113,7 @@ class Trainer:
             depth_net, pose_net = wrap(self.depth_net), wrap(self.pose_net)
         return stage, depth_net, pose_net
 
-    def _batches(self, stage: int, start: int, count: int):
+    def batches(self, stage: int, start: int, count: int):
         """Deterministic batches for steps start..count-1 of a stage; each rank its share."""
         n, bs = len(self.dataset), self.cfg.batch_size
         per_epoch = math.ceil(n / (bs * self.world))
@@ -154,14 +154,14 @@ class Trainer:
         return True
 
     def _run_stage(self, k: int, log) -> bool:
-        stage, depth_net, pose_net = self._enter_stage(k)
+        stage, depth_net, pose_net = self.enter_stage(k)
         count = self.stage_steps[k]
         self.dataset.truth = stage.supervised
         weights = SupervisedWeights(*stage.truth) if stage.supervised else None
         bar = tqdm(total=count, initial=self.position.step, desc=f"stage {stage.name}", unit="step", disable=self.rank != 0, dynamic_ncols=True)
         t_last = time.perf_counter()
         shown = ("loss", "si_depth", "grad", "normal", "pose") if stage.supervised else ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")
-        for step, batch in self._batches(k, self.position.step, count):
+        for step, batch in self.batches(k, self.position.step, count):
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
             if stage.augment:
