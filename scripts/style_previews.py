@@ -1,0 +1,67 @@
+"""The pictures of docs/phantom.md: each rendering style, and each geometry knob, as frames.
+
+    .venv/bin/python scripts/style_previews.py [--out docs]
+
+styles.png: one row per named style and three random draws (frame 10, 40, 70 and frame 40's
+depth). geometry.png: one row per geometry knob at its strong end (frames through the colon,
+classic look), beside the classic colon of the same seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colde_core.phantom.preview import colorize_depth
+from colde_core.phantom.simulate import PhantomConfig, build_phantom
+from colde_core.phantom.style import NAMED
+
+
+def label(image: np.ndarray, text: str) -> np.ndarray:
+    out = image.copy()
+    cv2.putText(out, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def row(cfg: PhantomConfig, name: str, frames=(10, 40, 70), size=(192, 150)) -> np.ndarray:
+    styled, style = cfg.styled()
+    phantom = build_phantom(styled)
+    tiles = []
+    for k, i in enumerate(frames):
+        f, _ = phantom.render_frame(i)
+        tiles.append(cv2.resize(label(f.rgb, f"{name}: frame {i}" if k == 0 else f"frame {i}"), size, interpolation=cv2.INTER_AREA))
+        if i == frames[1]:
+            depth = cv2.resize(colorize_depth(f.depth_mm), size, interpolation=cv2.INTER_NEAREST)
+    tiles.append(label(depth, "depth, frame %d" % frames[1]))
+    return np.hstack(tiles)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="docs")
+    args = p.parse_args()
+    out = Path(args.out)
+    rows = [row(PhantomConfig(seed=3000, frames=80, style=name), name) for name in NAMED]
+    rows += [row(PhantomConfig(seed=s, frames=80, style="random", hold_out="orange"), f"random (seed {s})") for s in (4001, 4005, 4010)]
+    cv2.imwrite(str(out / "styles.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+    knobs = {
+        "classic": {},
+        "fold_lean 0.8 (overhang)": {"colon.fold_lean": 0.8, "colon.fold_height": [0.35, 0.42]},
+        "fold_extent 0.4-0.7": {"colon.fold_extent": [0.4, 0.7]},
+        "thin folds 1 mm, 15-20 mm apart": {"colon.fold_width_mm": 1.0, "colon.fold_spacing_mm": [15, 20]},
+        "ovality 0.3 + collapse 0.3": {"colon.ovality": 0.3, "colon.collapse": 0.3},
+        "diverticula 3 / 100 mm": {"colon.diverticula_per_100mm": 3.0},
+        "bend radius 30 mm": {"colon.bend_radius_mm": 30.0},
+        "lumen 25-30 mm": {"colon.diameter_mm": [25, 30]},
+    }
+    rows = [row(PhantomConfig(seed=3000, frames=80, overrides=o), name) for name, o in knobs.items()]
+    cv2.imwrite(str(out / "geometry.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+    print(f"wrote {out / 'styles.png'} and {out / 'geometry.png'}")
+
+
+if __name__ == "__main__":
+    main()
