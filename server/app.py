@@ -267,7 +267,7 @@ async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
                 session.submit(msg["bytes"])
                 continue
             text = msg.get("text") or ""
-            error = _text_error(text, settings.max_text_bytes)
+            error = text_message_error(text, settings.max_text_bytes)
             if error:
                 reply({"type": "error", "error": error})
                 continue
@@ -287,7 +287,7 @@ async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
 MAX_JSON_DEPTH = 8
 
 
-def _text_error(text: str, limit: int) -> str:
+def text_message_error(text: str, limit: int) -> str:
     """Why a text message is refused ("" if it is the ``end`` message): size, JSON, depth, type."""
     if len(text) > limit:
         return f"text message of {len(text)} characters is over the {limit}-character limit; frames go as binary messages"

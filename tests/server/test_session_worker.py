@@ -111,3 +111,34 @@ def test_mutated_images_are_decoded_or_refused_never_raised(session, data):
     assert (rgb is None) == bool(refusal)
     if rgb is not None:
         assert rgb.shape == (64, 96, 3) and rgb.dtype == np.uint8
+
+
+json_values = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=8),
+                           lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4), max_leaves=20)
+camera_like = st.fixed_dictionaries({}, optional={"width": json_values | st.integers(0, 5000), "height": json_values | st.integers(0, 5000),
+                                                  "K": json_values | st.lists(st.lists(st.floats(-1e4, 1e4) | json_values, min_size=3, max_size=3), min_size=3, max_size=3),
+                                                  "distortion": json_values, "mask": json_values})
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.one_of(json_values, camera_like))
+def test_random_camera_bodies_give_a_camera_or_a_value_error(body):
+    from server.session import camera_from_json
+
+    try:
+        cam = camera_from_json(body)
+    except ValueError as e:
+        assert str(e).startswith("camera")
+        return
+    assert 16 <= cam.width <= 4096 and 16 <= cam.height <= 4096 and np.isfinite(cam.K).all()
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.one_of(st.text(max_size=300), json_values.map(lambda v: __import__("json").dumps(v))))
+def test_random_text_messages_are_refused_with_a_reason_or_are_end(text):
+    from server.app import text_message_error
+
+    why = text_message_error(text, 4096)
+    assert isinstance(why, str)
+    if not why:
+        assert __import__("json").loads(text)["type"] == "end"
