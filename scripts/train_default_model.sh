@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Train the shipped default model (models/colde-phantom/, v5) from the phantom dataset recipe, as
-# it was trained: two runs on this CPU, each resumable (run the script again after an interruption
-# and it continues from the run's checkpoints/last.pt).
-#   1. runs/colde-v5-sup: supervised pre-training on the phantom's truth (depth, normals, pose;
-#      colde_core/train/supervised.py) with colour jitter, on the randomised-style colons (the
-#      orange family held out) and the classic training colons, from random weights;
-#   2. runs/colde-v5: the paper's three self-supervised stages, short, from run 1's weights (--init).
-#   bash scripts/train_default_model.sh            # then: see docs/model-card.md for evaluation
+# it was trained on this CPU, resumable (run the script again after an interruption and it
+# continues from the run's checkpoints/last.pt):
+#   runs/colde-v5-sup: supervised pre-training on the phantom's truth (depth, normals, pose;
+#   colde_core/train/supervised.py) with colour jitter, on the randomised-style colons (the
+#   orange family held out) and the classic training colons, from random weights. This is v5.
+# COLDE_SELF_SUPERVISED=1 also runs the paper's three self-supervised stages from its weights
+# (runs/colde-v5, --init), as one adapts it to video without ground truth; on the phantom's
+# validation colons that run was worse (docs/model-card.md), so v5 ships run 1.
+#   bash scripts/train_default_model.sh && .venv/bin/python scripts/ship_model.py --run runs/colde-v5-sup
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
@@ -21,6 +23,7 @@ sup='[{"name": "0-supervised", "epochs": 2, "lr": 2e-4, "lambdas": [0, 0, 0, 0, 
       {"name": "0-supervised-low-lr", "epochs": 0.5, "lr": 5e-5, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"], "supervised": true, "augment": true}]'
 .venv/bin/colde-train "${common[@]}" --out "$SUP" --set "stages=$sup" --max-steps "${COLDE_SUP_STEPS:-1700}" "${resume[@]}"
 
+[ "${COLDE_SELF_SUPERVISED:-0}" = 1 ] || exit 0
 stages='[{"name": "1-depth-pose", "epochs": 0.25, "lr": 2e-5, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", "depth_decoder", "pose"]},
          {"name": "2-normal", "epochs": 0.1, "lr": 2e-5, "lambdas": [0.1, 0.1, 0.1, 0.5, 0.01], "train": ["normal_decoder"]},
          {"name": "3-finetune", "epochs": 0.1, "lr": 1e-5, "lambdas": [0.1, 0.1, 0.005, 0.001, 0.01], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"]}]'
