@@ -17,7 +17,7 @@ class VolumeConfig:
     """Voxel edge / depth scale (0.5 mm at a 20 mm median depth)."""
     trunc_voxels: float = 2.5
     """TSDF truncation, in voxels. Wider bands smear surface past occluding edges (fold
-    crests) and hide small holes; 2.5 was best on the phantom test colons (docs/reconstruction.md)."""
+    crests) and hide small holes; 2.5 was best on the phantom test colons (docs/experiments/2026-11-reconstruction-tuning.md)."""
     depth_min_rel: float = 0.05
     """Depth nearer than this (x depth scale) is not integrated."""
     depth_max_rel: float = 2.5
@@ -43,7 +43,7 @@ class VolumeConfig:
     the view ray meets more obliquely than this is not fused. The network draws a smooth slope
     from a fold's crest to the wall behind it, over the pocket the fold hides, and that slope
     would mark the pocket as seen: on the 6 tuning colons hole recall 0.32 -> 0.75, accuracy
-    2.12 -> 1.92 mm, completeness 49.0 -> 42.6% (docs/reconstruction.md). Ground-truth depth is
+    2.12 -> 1.92 mm, completeness 49.0 -> 42.6% (docs/experiments/2026-11-reconstruction-tuning.md). Ground-truth depth is
     fused whole. None: every pixel is fused."""
     slope_px: int = 8
     """Pixel spacing of the slope ``max_view_angle_deg`` reads (8 at 288 x 224: about 4 pixels of
@@ -63,7 +63,7 @@ class TrackerConfig:
     the previous frame's depth, this frame's depth first scaled to it), model_icp (against the
     TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none
     (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, frame
-    on network depth (whose scale wobbles from frame to frame; docs/reconstruction.md)."""
+    on network depth (whose scale wobbles from frame to frame; docs/experiments/2026-11-reconstruction-tuning.md)."""
     icp_every: int = 1
     """frame method: ICP on every n-th frame only; the frames between take PoseNet's guess, with
     their depth still rescaled to the last ICP frame (a cheaper frame tracker for live use)."""
@@ -73,7 +73,7 @@ class TrackerConfig:
     with the chain of ratios. With the shipped model's ``depth_power`` (1.07), six tuning colons:
     1.915 -> 1.772 mm, completeness 42.6 -> 48.8% against 0 (0.03: 1.857 mm / 46.4%, 0.08:
     1.786 / 49.1%). Without the depth power it was a trade (2.128 mm / 47.6%; on the test colons,
-    before the view-angle limit, 2.11 -> 2.80 mm); docs/reconstruction.md."""
+    before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
     stride: int = 4
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
     max_correspondence_rel: float = 0.08
@@ -155,7 +155,7 @@ class ReconConfig:
     too far, far wall too near). None: the model's own ``depth_power`` from its model.json, 1 (as
     predicted) without one. The shipped model's 1.07 was chosen on the six tuning colons' maps,
     with ``tracker.scale_anchor``: fitted to the training colons' true depth it would be 1.148,
-    which holds the scale with the true poses but not with the frame tracker (docs/reconstruction.md)."""
+    which holds the scale with the true poses but not with the frame tracker (docs/experiments/2026-11-reconstruction-tuning.md)."""
     gt_scale: str = "session"
     """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
     first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
