@@ -25,6 +25,14 @@ if [ "$mode" = dev ] && ! command -v chromium >/dev/null 2>&1; then
     || echo "   (could not install chromium: the viewer test will be skipped)"
 fi
 
+# The two-server test puts Debian's nginx in front of two colde-serve processes.
+if [ "$mode" = dev ] && ! command -v nginx >/dev/null 2>&1 && [ ! -x /usr/sbin/nginx ]; then
+  echo "== installing nginx-light (for the two-server test)"
+  sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
+  $sudo apt-get install -y -q nginx-light >/dev/null 2>&1 || { $sudo apt-get update -q >/dev/null && $sudo apt-get install -y -q nginx-light >/dev/null; } \
+    || echo "   (could not install nginx: the two-server test will be skipped)"
+fi
+
 PY="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || { echo "== creating .venv"; "$PY" -m venv .venv; }
 pip=(.venv/bin/python -m pip install -q --disable-pip-version-check)

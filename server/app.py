@@ -213,7 +213,7 @@ def create_app(settings: Settings) -> FastAPI:
             await ws.close(code=1008, reason="missing or wrong API token")
             return
         reg: Registry = ws.app.state.registry
-        session = reg.sessions.get(sid)
+        session = reg.sessions.get(sid) or await asyncio.to_thread(reg.take_over, sid)
         if session is None:
             await ws.send_text(json.dumps({"type": "error", "error": f"no session {sid!r}"}))
             await ws.close(code=4404, reason="unknown session")

@@ -64,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-body-bytes", type=int, help="largest HTTP request body (default 65536)")
     p.add_argument("--open-docs", action="store_true", default=None, help="serve /docs, /openapi.json and /metrics without the token")
     p.add_argument("--cors-origin", action="append", dest="cors_origins", help="a browser origin allowed to call the API (repeat; default none)")
+    p.add_argument("--server-name", help="this server's name when several share --data-dir behind a load balancer (prefixes its session ids; docs/service.md)")
     p.add_argument("--log-level", help="debug, info, warning (default info)")
     return p
 

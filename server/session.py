@@ -12,6 +12,7 @@ import asyncio
 import json
 import logging
 import os
+import re
 import secrets
 import shutil
 import threading
@@ -33,6 +34,8 @@ from server.metrics import Metrics
 log = logging.getLogger("colde.server")
 
 OUTBOX_LIMIT = 10000
+SESSION_ID = re.compile(r"(?:[a-z0-9]{1,16}-)?[0-9a-f]{16}")
+"""A session id: 16 hex digits, after the server's name and a dash when it has one."""
 MAX_CAMERA_SIDE = 4096
 """Largest camera width or height a session accepts (and largest frame side decoded)."""
 ASPECT_TOLERANCE = 0.01
@@ -464,7 +467,8 @@ class Session:
         folder.mkdir(parents=True, exist_ok=True)
         with self._lock:
             state = self.recon.state()
-            meta = {"session_id": self.id, "camera": camera_to_json(self.camera, self.mask), "counts": dict(self.counts), "created": self.created, "saved": time.time()}
+            meta = {"session_id": self.id, "camera": camera_to_json(self.camera, self.mask), "counts": dict(self.counts), "created": self.created, "saved": time.time(),
+                    "owner": self.settings.server_name}
             report = self.recon.latest.report.to_json()
         tmp = folder / "state.tmp.npz"
         np.savez(tmp, **state)
@@ -490,8 +494,17 @@ class Session:
         self.pipeline.close()
         self.recon.close()
         self.latest_images = None
-        if remove and self.data_dir is not None:
+        if remove and self.data_dir is not None and snapshot_owner(self.data_dir / "sessions" / self.id) in (None, self.settings.server_name):
+            # with a shared --data-dir, a session another server took over keeps its snapshot
             shutil.rmtree(self.data_dir / "sessions" / self.id, ignore_errors=True)
+
+
+def snapshot_owner(folder: Path) -> str | None:
+    """The server name recorded in a session's snapshot ("" for a single server), None if none."""
+    try:
+        return json.loads((folder / "session.json").read_text()).get("owner", "")
+    except (OSError, ValueError):
+        return None
 
 
 class Registry:
@@ -526,7 +539,8 @@ class Registry:
         with self._lock:
             if len(self.sessions) >= self.settings.max_sessions:
                 raise SessionError(503, f"server is at its limit of {self.settings.max_sessions} sessions: DELETE one or try later")
-            s = self._new(secrets.token_hex(8), camera, mask)
+            prefix = f"{self.settings.server_name}-" if self.settings.server_name else ""
+            s = self._new(prefix + secrets.token_hex(8), camera, mask)  # the prefix routes it (docs/service.md)
         log.info(json.dumps({"event": "session_created", "session": s.id, "camera": camera_to_json(s.camera)}))
         s.snapshot()  # with --data-dir the session survives a crash from its first second, not its first snapshot
         return s
@@ -534,8 +548,39 @@ class Registry:
     def get(self, sid: str) -> Session:
         s = self.sessions.get(sid)
         if s is None:
+            s = self.take_over(sid)
+        if s is None:
             raise SessionError(404, f"no session {sid!r}")
         return s
+
+    def take_over(self, sid: str) -> Session | None:
+        """A session this server does not hold but whose snapshot lies in the shared --data-dir
+        (its server died, and the load balancer sent its client here): restore it and own it."""
+        if self.data_dir is None or not SESSION_ID.fullmatch(sid):
+            return None
+        folder = self.data_dir / "sessions" / sid
+        if not (folder / "session.json").is_file() or not (folder / "state.npz").is_file():
+            return None
+        with self._lock:
+            if sid in self.sessions:
+                return self.sessions[sid]
+            s = self._restore(folder)
+        if s is not None:
+            s.snapshot()  # now ours: the owner field says so
+            log.info(json.dumps({"event": "session_taken_over", "session": sid, "frames": s.counts["received"]}))
+        return s
+
+    def _restore(self, folder: Path) -> Session | None:
+        try:
+            meta = json.loads((folder / "session.json").read_text())
+            cam = camera_from_json(meta["camera"])
+            s = self._new(folder.name, cam, check_mask(meta["camera"].get("mask"), cam.width, cam.height))
+            s.restore(folder)
+            return s
+        except Exception as e:  # one broken snapshot must not stop the server
+            log.error(json.dumps({"event": "restore_failed", "session": folder.name, "error": f"{type(e).__name__}: {e}"}))
+            self.sessions.pop(folder.name, None)
+            return None
 
     def latest(self) -> Session:
         if not self.sessions:
@@ -561,16 +606,12 @@ class Registry:
         for folder in sorted((self.data_dir / "sessions").iterdir()):
             if not (folder / "session.json").is_file() or not (folder / "state.npz").is_file():
                 continue
-            try:
-                meta = json.loads((folder / "session.json").read_text())
-                cam = camera_from_json(meta["camera"])
-                s = self._new(folder.name, cam, check_mask(meta["camera"].get("mask"), cam.width, cam.height))
-                s.restore(folder)
+            if snapshot_owner(folder) != self.settings.server_name:
+                continue  # another server's (a shared --data-dir): it restores its own, or takes it over on demand
+            s = self._restore(folder)
+            if s is not None:
                 restored.append(folder.name)
                 log.info(json.dumps({"event": "session_restored", "session": folder.name, "frames": s.counts["received"]}))
-            except Exception as e:  # one broken snapshot must not stop the server
-                log.error(json.dumps({"event": "restore_failed", "session": folder.name, "error": f"{type(e).__name__}: {e}"}))
-                self.sessions.pop(folder.name, None)
         return restored
 
     def expire_idle(self) -> list[str]:

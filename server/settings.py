@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -47,6 +48,10 @@ class Settings:
     """Serve /docs, /openapi.json and /metrics without the token (they need it by default)."""
     cors_origins: tuple[str, ...] = ()
     """Browser origins allowed to call the API from other pages (none by default: CORS closed)."""
+    server_name: str = ""
+    """This server's name when several share one --data-dir behind a load balancer: it prefixes
+    the session ids it creates (the balancer routes on it) and marks the snapshots it owns;
+    lowercase letters and digits, up to 16. Empty: a single server."""
     recon_config: str | None = None
     """Optional JSON file of fusion/config.py overrides for every session."""
     log_level: str = "info"
@@ -83,6 +88,8 @@ class Settings:
             raise ValueError(f"queue_frames must be at least 1, got {self.queue_frames}")
         if self.max_frame_bytes < 1024:
             raise ValueError(f"max_frame_bytes must be at least 1024, got {self.max_frame_bytes}")
+        if self.server_name and not re.fullmatch(r"[a-z0-9]{1,16}", self.server_name):
+            raise ValueError(f"server_name must be up to 16 lowercase letters and digits, got {self.server_name!r}")
         if self.session_memory_mb <= 0 or self.max_body_bytes < 1024 or self.max_text_bytes < 64:
             raise ValueError("session_memory_mb must be positive, max_body_bytes at least 1024, max_text_bytes at least 64")
         if not (Path(self.model) / "depth_normal.onnx").is_file():
