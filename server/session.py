@@ -554,13 +554,16 @@ class Registry:
         return s
 
     def take_over(self, sid: str) -> Session | None:
-        """A session this server does not hold but whose snapshot lies in the shared --data-dir
-        (its server died, and the load balancer sent its client here): restore it and own it."""
+        """A session this server does not hold, whose snapshot in the shared --data-dir another
+        server owns (that server died, and the load balancer sent its client here): restore it
+        and own it."""
         if self.data_dir is None or not SESSION_ID.fullmatch(sid):
             return None
         folder = self.data_dir / "sessions" / sid
         if not (folder / "session.json").is_file() or not (folder / "state.npz").is_file():
             return None
+        if snapshot_owner(folder) in (None, self.settings.server_name):
+            return None  # ours and not held: deleted or expired here (a restart restores what it owns)
         with self._lock:
             if sid in self.sessions:
                 return self.sessions[sid]
