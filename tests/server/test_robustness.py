@@ -99,12 +99,30 @@ def test_a_bad_frame_is_rejected_with_a_reason_and_the_session_goes_on(server, n
     httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
+def pillow_bytes(kind: str) -> bytes:
+    """A CMYK JPEG or an animated PNG (two frames): formats OpenCV does not write."""
+    import io
+
+    from PIL import Image
+
+    img = Image.fromarray(cv2.cvtColor(frame(), cv2.COLOR_BGR2RGB))
+    out = io.BytesIO()
+    if kind == "cmyk":
+        img.convert("CMYK").save(out, "JPEG")
+    else:
+        img.save(out, "PNG", save_all=True, append_images=[Image.fromarray(cv2.cvtColor(frame(9), cv2.COLOR_BGR2RGB))])
+        assert b"acTL" in out.getvalue()
+    return out.getvalue()
+
+
 GOOD_FORMATS = {
     "gray PNG": png(cv2.cvtColor(frame(), cv2.COLOR_BGR2GRAY)),
     "16-bit PNG": png(frame().astype(np.uint16) * 257),
     "PNG with alpha": png(cv2.cvtColor(frame(), cv2.COLOR_BGR2BGRA)),
     "progressive JPEG": jpeg(frame(), cv2.IMWRITE_JPEG_PROGRESSIVE, 1),
     "gray JPEG": jpeg(cv2.cvtColor(frame(), cv2.COLOR_BGR2GRAY)),
+    "CMYK JPEG": pillow_bytes("cmyk"),
+    "animated PNG (its first frame)": pillow_bytes("apng"),
     "twice the camera's size": jpeg(frame(size=(2 * W, 2 * H))),
     "half the camera's size": jpeg(frame(size=(W // 2, H // 2))),
 }
@@ -121,6 +139,19 @@ def test_every_decodable_format_is_processed(server, name):
     if "size" in name:
         assert state["resized_from"] is not None and state["resized_from"] != [W, H]
     httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
+
+
+def test_bad_frames_to_one_session_leave_another_unaffected(server):
+    victim, bystander = open_session(server), open_session(server)
+    with stream(server, victim) as bad, stream(server, bystander) as good:
+        for k, (data, _) in enumerate(BAD_FRAMES.values()):
+            bad.send(data)
+            good.send(jpeg(frame(20 + k)))
+            assert next_message(bad)["status"] == "rejected"
+            m = next_message(good)
+            assert m["index"] == k and m["status"] in ("tracked", "lost"), m
+    for sid in (victim, bystander):
+        httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 K = [[60.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]]
