@@ -122,41 +122,6 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.stack([u, v], axis=-1), z
 
 
-def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM trajectory ``index tx ty tz qx qy qz qw``: (indices (N,), poses (N, 4, 4))."""
-    indices, poses = [], []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.split()
-            if len(parts) != 8:
-                raise ValueError(f"{path}:{lineno}: expected 8 values 'index tx ty tz qx qy qz qw', got {len(parts)}")
-            try:
-                values = [float(p) for p in parts]
-            except ValueError as e:
-                raise ValueError(f"{path}:{lineno}: not a number ({e})") from None
-            indices.append(values[0])
-            poses.append(make_pose(quat_to_matrix(np.array(values[4:8])), np.array(values[1:4])))
-    return np.array(indices), np.array(poses).reshape(-1, 4, 4)
-
-
-def format_tum_line(index: float, T_world_cam: np.ndarray) -> str:
-    """One TUM line for a pose; integer indices are written without decimals."""
-    t = T_world_cam[:3, 3]
-    q = matrix_to_quat(T_world_cam[:3, :3])
-    idx = str(int(index)) if float(index).is_integer() else f"{index:.6f}"
-    return idx + " " + " ".join(f"{x:.6f}" for x in t) + " " + " ".join(f"{x:.9f}" for x in q)
-
-
-def write_tum(path, indices, poses) -> None:
-    """Write a TUM trajectory file, one ``index tx ty tz qx qy qz qw`` line per pose."""
-    with open(path, "w") as f:
-        for i, T in zip(indices, poses):
-            f.write(format_tum_line(i, T) + "\n")
-
-
 def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Similarity (s, R, t) minimising |dst - (s R src + t)|^2 over matched points (N, 3) (Umeyama 1991)."""
     src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)

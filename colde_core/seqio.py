@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colde_core.geometry import format_tum_line
+from colde_core import tum
 from colde_core.types import Frame, Intrinsics, camera_to_json
 
 FORMAT = "colde-seq"
@@ -92,7 +92,7 @@ class SequenceWriter:
             self._pending.pop(0).result()
         self._pending.append(self._pool.submit(self._write_images, frame))
         if frame.T_world_cam is not None:
-            self._poses.write(format_tum_line(frame.index, frame.T_world_cam) + "\n")
+            self._poses.write(tum.line(frame.index, frame.T_world_cam) + "\n")
         self._count += 1
 
     def _write_images(self, frame: Frame) -> None:

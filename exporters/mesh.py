@@ -1,13 +1,10 @@
-"""Artifacts out: mesh -> PLY / OBJ / GLB bytes, hole report -> JSON, trajectory -> TUM text."""
+"""Meshes out: PLY / OBJ / GLB bytes. (Trajectories: ``colde_core.tum``; hole reports:
+``HoleReport.to_json``.)"""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import trimesh
-
-from colde_core.geometry import format_tum_line
 
 MESH_FORMATS = {"ply": "application/octet-stream", "obj": "text/plain", "glb": "model/gltf-binary"}
 
@@ -26,12 +23,3 @@ def mesh_bytes(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray |
         text = mesh.export(file_type="obj")
         return text.encode() if isinstance(text, str) else text
     return trimesh.Scene(mesh).export(file_type="glb")
-
-
-def trajectory_text(frames, poses) -> str:
-    """TUM lines ``index tx ty tz qx qy qz qw`` (T_world_cam), readable by evo."""
-    return "".join(format_tum_line(i, T) + "\n" for i, T in zip(frames, poses))
-
-
-def holes_json(report) -> str:
-    return json.dumps(report.to_json(), indent=2)

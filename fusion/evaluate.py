@@ -21,7 +21,8 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from colde_core.geometry import read_tum, umeyama_sim3
+from colde_core import tum
+from colde_core.geometry import umeyama_sim3
 from colde_core.readers import DatasetError, open_sequence
 from fusion.config import HoleConfig
 from fusion.holes import HoleFinder, close_wrapped, wrapped_components
@@ -59,8 +60,8 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
         if not (seq_path / name).is_file():
             raise DatasetError(f"{seq_path}: no {name}: recon evaluation needs a phantom sequence")
     seq = open_sequence(seq_path)
-    gt_idx, gt_poses = read_tum(seq_path / "poses.txt")
-    est_idx, est_poses = read_tum(out / "trajectory.txt")
+    gt_idx, gt_poses = tum.read(seq_path / "poses.txt")
+    est_idx, est_poses = tum.read(out / "trajectory.txt")
     gt_by = {int(i): T for i, T in zip(gt_idx, gt_poses)}
     common = [int(i) for i in est_idx if int(i) in gt_by]
     if len(common) < 3:

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from colde_core.geometry import write_tum
+from colde_core import tum
 from fusion.config import ReconConfig
 from fusion.picture import picture
 from fusion.reconstruction import REJECTED, Reconstruction
@@ -49,7 +49,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
 
 
-    write_tum(out / "trajectory.txt", frames, poses)
+    tum.write(out / "trajectory.txt", frames, poses)
     img = picture(update.vertices, update.triangles, update.colors, np.array(poses) if poses else None, update.report, title=seq.name)
     cv2.imwrite(str(out / "picture.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     summary = {

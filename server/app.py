@@ -30,7 +30,8 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from colde_core.inference import ModelFolder
-from exporters.mesh import MESH_FORMATS, mesh_bytes, trajectory_text
+from colde_core import tum
+from exporters.mesh import MESH_FORMATS, mesh_bytes
 from fusion.config import ReconConfig, config_from_dict, live_config
 from server.metrics import Metrics
 from server.session import Registry, Session, SessionError, camera_from_json, check_mask
@@ -190,7 +191,7 @@ def create_app(settings: Settings) -> FastAPI:
     @app.get("/v1/sessions/{sid}/trajectory")
     async def session_trajectory(sid: str, _: Auth, reg: Reg):
         frames, poses = reg.get(sid).trajectory()
-        return PlainTextResponse(trajectory_text(frames, poses))
+        return PlainTextResponse(tum.text(frames, poses))
 
     @app.delete("/v1/sessions/{sid}", status_code=204)
     async def delete_session(sid: str, _: Auth, reg: Reg):

@@ -136,7 +136,7 @@ def write_picture(out: Path, title: str = "") -> Path:
     import numpy as np
     import trimesh
 
-    from colde_core.geometry import read_tum
+    from colde_core import tum
     from fusion.holes import HoleReport
     from fusion.picture import picture
 
@@ -146,7 +146,7 @@ def write_picture(out: Path, title: str = "") -> Path:
     colors = getattr(getattr(mesh, "visual", None), "vertex_colors", None)
     c = np.asarray(colors[:, :3], np.float32) / 255 if colors is not None and len(colors) == len(v) else np.full((len(v), 3), 0.7, np.float32)
     text = (out / "trajectory.txt").read_text().strip()
-    poses = read_tum(out / "trajectory.txt")[1] if text else None
+    poses = tum.read(out / "trajectory.txt")[1] if text else None
     report = HoleReport.from_json(json.loads((out / "holes.json").read_text()))
     path = out / "picture.png"
     cv2.imwrite(str(path), cv2.cvtColor(picture(v, t, c, poses, report, title=title), cv2.COLOR_RGB2BGR))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colde_core.geometry import read_tum
+from colde_core import tum
 from colde_core.readers.base import (
     DatasetError,
     Sequence,
@@ -73,7 +73,7 @@ class ColdeSequence(Sequence):
         poses_path = self.root / "poses.txt"
         if poses_path.is_file():
             try:
-                indices, poses = read_tum(poses_path)
+                indices, poses = tum.read(poses_path)
             except ValueError as e:
                 raise DatasetError(str(e)) from None
             if len(poses) != len(self) or not np.array_equal(indices, np.arange(len(self))):

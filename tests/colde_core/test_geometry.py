@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from colde_core import tum
 from colde_core.geometry import (
     axis_angle_to_matrix,
     backproject,
@@ -10,9 +11,7 @@ from colde_core.geometry import (
     matrix_to_quat,
     project,
     quat_to_matrix,
-    read_tum,
     transform_points,
-    write_tum,
 )
 from colde_core.types import Distortion, Intrinsics
 
@@ -40,11 +39,11 @@ def test_quaternion_convention_is_xyzw():
 def test_tum_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     poses = np.array([random_pose(rng) for _ in range(5)])
-    write_tum(tmp_path / "t.txt", range(5), poses)
+    tum.write(tmp_path / "t.txt", range(5), poses)
     lines = (tmp_path / "t.txt").read_text().splitlines()
     assert len(lines) == 5 and all(len(line.split()) == 8 for line in lines)
     assert lines[0].split()[0] == "0"
-    idx, back = read_tum(tmp_path / "t.txt")
+    idx, back = tum.read(tmp_path / "t.txt")
     assert np.array_equal(idx, np.arange(5))
     assert np.abs(back - poses).max() < 1e-5
 
@@ -53,7 +52,7 @@ def test_tum_bad_line_names_file_and_line(tmp_path):
     p = tmp_path / "bad.txt"
     p.write_text("0 1 2 3 0 0 0 1\n1 2 3\n")
     with pytest.raises(ValueError, match=r"bad.txt:2: expected 8 values"):
-        read_tum(p)
+        tum.read(p)
 
 
 def test_backproject_project_inverse_and_pixel_centres():
