@@ -29,7 +29,7 @@ import numpy as np
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
 from colde_core.types import Frame
-from fusion.cli import set_overrides
+from colde_core import overrides
 from fusion.config import LIVE_TRACKER, ReconConfig, config_from_dict, live_config
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import Reconstruction
@@ -157,7 +157,7 @@ def main() -> None:
     model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.runtime_precision}, input {model.height} x {model.width}); providers {model.providers}")
     print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
-    cfg = live_config(config_from_dict(set_overrides(args.set)))  # as the service runs it
+    cfg = live_config(config_from_dict(overrides.nested(overrides.parse(args.set))))  # as the service runs it
     print(f"tracker: {cfg.tracker.method}" + (f" ({', '.join(args.set)})" if args.set else ""))
     out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers, "tracker": cfg.tracker.method, "set": args.set}
     for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):

@@ -12,28 +12,15 @@ import json
 import sys
 
 from colde_core.readers import DatasetError
+from colde_core import overrides
 from fusion.config import TRACKERS
 
 DEFAULT_MODEL = "models/colde-phantom"
 
 
-def set_overrides(cfg_overrides: list[str]) -> dict:
-    """``--set a.b=VALUE`` items (VALUE parsed as JSON when it is JSON) as a nested dict for config_from_dict."""
-    out: dict = {}
-    for item in cfg_overrides:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            parsed = json.loads(value)
-        except json.JSONDecodeError:
-            parsed = value
-        node = out
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = parsed
-    return out
+def set_overrides(items: list[str]) -> dict:
+    """``--set a.b=VALUE`` items as the nested dict config_from_dict takes."""
+    return overrides.nested(overrides.parse(items))
 
 
 def default_model_path() -> str:

@@ -49,3 +49,13 @@ def test_colde_sim_refuses_a_non_empty_folder(tmp_path):
     r = run("colde-sim", str(tmp_path), "--frames", "2", "--quiet")
     assert r.returncode == 2 and "is not empty" in r.stderr
     assert (tmp_path / "keep.txt").read_text() == "precious"
+
+
+def test_set_overrides_are_parsed_in_one_place():
+    from colde_core import overrides
+
+    flat = overrides.parse(["loss.alpha=0.5", "tracker.method=frame", "volume.max_view_angle_deg=null", "stages=[1, 2]"])
+    assert flat == {"loss.alpha": 0.5, "tracker.method": "frame", "volume.max_view_angle_deg": None, "stages": [1, 2]}
+    assert overrides.nested(flat)["loss"] == {"alpha": 0.5}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        overrides.parse(["novalue"])

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
+from colde_core import overrides
 from colde_core.phantom.preview import write_preview
 from colde_core.phantom.simulate import PhantomConfig, simulate
 from colde_core.phantom.style import FAMILIES, STYLES
@@ -33,20 +33,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_sets(items: list[str]) -> dict[str, object]:
-    """``PART.KEY=VALUE`` strings -> {"part.key": value}; values are JSON where they parse."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key.count(".") != 1:
-            raise ValueError(f"--set {item!r}: expected PART.KEY=VALUE, e.g. appearance.gamma=2.0")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height, hfov_deg=args.fov, fps=args.fps, survey_max_depth_mm=args.survey_max_depth, style=args.style, hold_out=args.hold_out)
@@ -56,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.hold_out and args.style != "random":
             raise ValueError("--hold-out only applies to --style random")
-        cfg.overrides = parse_sets(args.set)
+        cfg.overrides = overrides.parse(args.set)
         summary = simulate(cfg, args.out, progress=not args.quiet)
     except (ValueError, FileExistsError) as e:
         print(f"colde-sim: error: {e}", file=sys.stderr)

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import sys
 
+from colde_core import overrides
 from colde_core.readers import DatasetError
 
 
@@ -34,14 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(args) -> dict:
     out = {"height": args.height, "width": args.width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "precision": args.precision, "model.encoder_weights": args.encoder_weights}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
+    out.update(overrides.parse(args.set))
     return out
 
 
