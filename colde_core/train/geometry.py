@@ -27,8 +27,8 @@ def pose_from_axis_angle(axis_angle: torch.Tensor, translation: torch.Tensor) ->
     return T
 
 
-def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """(3, H * W) homogeneous pixel coordinates (u, v, 1)."""
+def homogeneous_pixels(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """(3, H * W) homogeneous pixel coordinates (u, v, 1), torch (the numpy (u, v) grid is colde_core.geometry.pixel_grid)."""
     v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij")
     return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)], 0)
 
@@ -36,7 +36,7 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tor
 def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     """Camera-frame points (B, 3, H, W) = D(p) K^-1 p."""
     b, _, h, w = depth.shape
-    rays = K_inv.expand(b, 3, 3) @ pixel_grid(h, w, depth.device, depth.dtype)
+    rays = K_inv.expand(b, 3, 3) @ homogeneous_pixels(h, w, depth.device, depth.dtype)
     return rays.view(b, 3, h, w) * depth
 
 
