@@ -35,7 +35,7 @@ echo "== streaming $out/clip at its real frame rate"
 echo "== scoring against the phantom's ground truth"
 .venv/bin/colde-eval recon "$out/result" "$out/clip" --json "$out/result/eval.json" || true
 echo
-echo "Service:  $url   (API docs: $url/docs, metrics: $url/metrics); it keeps running."
+echo "Service:  $url   (API docs: $url/docs, metrics: $url/metrics; with --token they need it too); it keeps running."
 echo "Result:   $out/result/picture.png  (mesh with the unsurveyed wall marked), mesh.ply, holes.json, trajectory.txt"
 echo "Better map, offline (ICP against the previous frame, which the live service skips to keep 20 fps on 2 cores):"
 echo "          .venv/bin/colde-reconstruct $out/clip --out $out/offline && .venv/bin/colde-eval recon $out/offline $out/clip"
