@@ -102,21 +102,25 @@ class ColdeClient:
                 done.set()
 
             reader = asyncio.create_task(receive())
-            t0 = time.perf_counter()
-            for data in frames:
-                if fps:
-                    delay = t0 + sent / fps - time.perf_counter()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                await ws.send(data)
-                sent += 1
-            if end:
-                await ws.send(json.dumps({"type": "end"}))
-                await reader
-            else:
-                while sum(answers.values()) < sent and not done.is_set():
-                    await asyncio.sleep(0.02)
-                reader.cancel()
+            try:
+                t0 = time.perf_counter()
+                for data in frames:
+                    if fps:
+                        delay = t0 + sent / fps - time.perf_counter()
+                        if delay > 0:
+                            await asyncio.sleep(delay)
+                    await ws.send(data)
+                    sent += 1
+                if end:
+                    await ws.send(json.dumps({"type": "end"}))
+                    await reader
+                else:
+                    while sum(answers.values()) < sent and not done.is_set():
+                        await asyncio.sleep(0.02)
+            finally:  # the connection may have died under the sender: the reader's error is collected, not left unretrieved
+                if not reader.done():
+                    reader.cancel()
+                await asyncio.gather(reader, return_exceptions=True)
         return last or {"type": "summary", "frames": sent, "answers": answers}
 
 
