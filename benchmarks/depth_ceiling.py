@@ -18,7 +18,6 @@ import numpy as np
 import fusion.run
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
-from exporters.mesh import mesh_bytes
 from colde_core import overrides
 from fusion.config import config_from_dict
 from fusion.evaluate import evaluate_reconstruction
@@ -37,8 +36,7 @@ def main() -> None:
         # the oracle: each frame's network depth put in mm by its own truth (gt_scale "frame")
         cfg = config_from_dict({**overrides.nested(overrides.parse(args.set)), "depth_source": "model", "pose_source": "gt", "gt_scale": "frame"})
         out = Path(args.out) / path.name
-        fusion.run.reconstruct_sequence(open_sequence(path), out, cfg, model=model, progress=False,
-                                        write_mesh=lambda f, v, t, c: f.write_bytes(mesh_bytes(v, t, c, "ply")))
+        fusion.run.reconstruct_sequence(open_sequence(path), out, cfg, model=model, progress=False)
         e = evaluate_reconstruction(out, path)["surface"]
         rows.append((e["accuracy_median_mm"], e["completeness"]))
         print(f"{path.name}: accuracy {e['accuracy_median_mm']:.3f} mm, completeness {100 * e['completeness']:.1f}%")

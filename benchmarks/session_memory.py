@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT / "tests" / "server"))
 from serving import AUTH, Server  # noqa: E402  (the tests' real-subprocess server)
 
 from colde_core.readers import open_sequence  # noqa: E402
-from colde_core.types import camera_to_json  # noqa: E402
+from colde_core.camera import camera_to_json  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:

@@ -33,7 +33,7 @@ import numpy as np
 
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 from stream_load import BIN, free_port, pingpong, tree_rss_mib  # benchmarks/ (the scripts run from this folder)
 
 

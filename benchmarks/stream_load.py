@@ -25,7 +25,7 @@ import numpy as np
 
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
 BIN = Path(sys.executable).parent

@@ -15,10 +15,9 @@ import cv2
 import numpy as np
 
 from colde_core import tum
-from colde_core.types import Frame, Intrinsics, camera_to_json
+from colde_core.camera import FORMAT, VERSION, camera_file_json
+from colde_core.types import Frame, Intrinsics
 
-FORMAT = "colde-seq"
-VERSION = 1
 DEPTH_MAX_MM = 100.0
 FRAME_NAME = "{:06d}.png"
 # Huffman-only PNG at level 1: measured on phantom frames, 1.7x faster to encode than
@@ -56,10 +55,6 @@ def decode_normals(raw: np.ndarray) -> np.ndarray:
     return n
 
 
-def camera_json(intrinsics: Intrinsics, fps: float, **extra) -> dict:
-    return {"format": FORMAT, "version": VERSION, **camera_to_json(intrinsics), "fps": fps, **extra}
-
-
 def _imwrite(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(path), image, _PNG_FAST):
         raise OSError(f"could not write {path}")
@@ -75,7 +70,7 @@ class SequenceWriter:
         for sub in ("rgb", "depth", "normals"):
             (self.root / sub).mkdir(exist_ok=True)
         with open(self.root / "camera.json", "w") as f:
-            json.dump(camera_json(intrinsics, fps, **camera_extra), f, indent=2)
+            json.dump(camera_file_json(intrinsics, fps, **camera_extra), f, indent=2)
         self._poses = open(self.root / "poses.txt", "w")
         self._count = 0
         # PNG encoding releases the GIL: encode on worker threads while the caller renders on.

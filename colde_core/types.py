@@ -113,12 +113,3 @@ class Frame:
     T_world_cam: np.ndarray | None = field(default=None, repr=False)
     """(4, 4) float64 camera-to-world pose, mm."""
     timestamp_s: float | None = None
-
-
-def camera_to_json(cam: Intrinsics, mask: dict | None = None) -> dict:
-    """The camera object of docs/api.md (a session's body, camera.json's camera fields): the one
-    writer of that format; ``mask``, when given, is written as it came (circle or PNG)."""
-    out = {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None}
-    if mask is not None:
-        out["mask"] = mask
-    return out

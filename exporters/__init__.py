@@ -1,2 +1,1 @@
-"""Artifacts out: torch networks to ONNX (with a parity check), meshes to PLY/OBJ/GLB,
-trajectories to TUM, hole reports to JSON. Builds on colde_core."""
+"""A model folder to its int8 copy (``quantize``). Builds on colde_core; imports no torch."""

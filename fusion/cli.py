@@ -1,8 +1,7 @@
 """Entry points on top of the reconstruction stack: ``colde-reconstruct`` and ``colde-eval``.
 
 Parse, build, run: the work lives in ``fusion.run``, ``fusion.evaluate`` and
-``colde_core.evaluate``. Like ``colde_core/train/cli.py``, this top-of-stack module writes its
-artifacts through ``exporters``.
+``colde_core.evaluate``.
 """
 
 from __future__ import annotations
@@ -55,12 +54,8 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
     args = reconstruct_parser().parse_args(argv)
     from colde_core.inference import ModelFolder
     from colde_core.readers import open_sequence
-    from exporters.mesh import mesh_bytes
     from fusion.config import config_from_dict
     from fusion.run import reconstruct_sequence
-
-    def write_mesh(path, v, t, c):
-        path.write_bytes(mesh_bytes(v, t, c, "ply"))
 
     try:
         values = set_overrides(args.set)
@@ -74,7 +69,7 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
         model = None
         if args.depth_source == "model" or args.pose_source == "track" and args.model is not None:
             model = ModelFolder(args.model or default_model_path(), providers=args.provider, threads=args.threads)
-        summary = reconstruct_sequence(seq, args.out, cfg, model=model, progress=not args.quiet, write_mesh=write_mesh)
+        summary = reconstruct_sequence(seq, args.out, cfg, model=model, progress=not args.quiet)
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"colde-reconstruct: error: {e}", file=sys.stderr)
         return 2

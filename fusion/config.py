@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from colde_core import configio
 
 
 @dataclass
@@ -192,47 +195,30 @@ class ReconConfig:
             raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
 
 
+def resolve_tracker(cfg: ReconConfig, live: bool = False) -> ReconConfig:
+    """``cfg`` with ``tracker.method`` made concrete, the one place ``auto`` is decided: the live
+    service takes ``LIVE_TRACKER``; offline, ``keyframe`` on ground-truth depth and ``frame`` on
+    the network's. A concrete method is kept as it is."""
+    if cfg.tracker.method != "auto":
+        return cfg
+    method = LIVE_TRACKER if live else ("keyframe" if cfg.depth_source == "gt" else "frame")
+    return dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, method=method))
+
+
 def live_config(cfg: ReconConfig) -> ReconConfig:
-    """``cfg`` as the live service runs it: a tracker left at ``auto`` becomes ``LIVE_TRACKER``."""
-    if cfg.tracker.method == "auto":
-        cfg.tracker.method = LIVE_TRACKER
-    return cfg
+    """``cfg`` as the live service runs it (``resolve_tracker(cfg, live=True)``)."""
+    return resolve_tracker(cfg, live=True)
 
 
 def config_from_dict(data: dict) -> ReconConfig:
-    """A ReconConfig from nested JSON-like values; an unknown key is an error naming it."""
-    parts = {"volume": VolumeConfig, "tracker": TrackerConfig, "holes": HoleConfig}
-
-    def build(cls, values, where):
-        if not isinstance(values, dict):
-            raise ValueError(f"{where}: expected an object")
-        names = {f.name for f in dataclasses.fields(cls)}
-        optional = {f.name for f in dataclasses.fields(cls) if "None" in str(f.type)}
-        numeric = {f.name: float if str(f.type).startswith("float") else int for f in dataclasses.fields(cls) if str(f.type).split(" ")[0] in ("float", "int")}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
-        defaults = cls()
-        kwargs = {}
-        for k, v in values.items():
-            if k in parts and cls is ReconConfig:
-                kwargs[k] = build(parts[k], v, f"{where}.{k}")
-                continue
-            expected = type(getattr(defaults, k))
-            if v is None and k in optional:
-                pass  # null for an optional setting (e.g. volume.max_view_angle_deg: off)
-            elif expected is float and isinstance(v, int) and not isinstance(v, bool):
-                v = float(v)  # JSON "4" for a float field
-            elif getattr(defaults, k) is None and k in numeric:
-                # an optional number whose default is None (depth_power, depth_scale): still a number
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or (numeric[k] is int and isinstance(v, float)):
-                    raise ValueError(f"{where}.{k}: expected {numeric[k].__name__} or null, got {v!r}")
-                v = numeric[k](v)
-            elif getattr(defaults, k) is not None and not isinstance(v, expected):
-                raise ValueError(f"{where}.{k}: expected {expected.__name__}, got {v!r}")
-            kwargs[k] = v
-        return cls(**kwargs)
-
-    cfg = build(ReconConfig, data, "config")
+    """A ReconConfig from nested JSON-like values (``colde_core.configio``); an unknown key or
+    a value of the wrong type is an error naming it."""
+    cfg = configio.from_dict(ReconConfig, data, "config")
     cfg.validate()
     return cfg
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> ReconConfig:
+    """Defaults, then the JSON file at ``path``, then ``overrides`` (nested, as ``--set`` gives)."""
+    data = configio.read_json(path) if path else {}
+    return config_from_dict(configio.merged(data, overrides or {}))

@@ -19,9 +19,10 @@ import numpy as np
 
 from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.types import Frame, Intrinsics
-from fusion.config import ReconConfig
+from fusion.config import ReconConfig, resolve_tracker
+from fusion.depthscale import DepthScale, DepthScaleError
 from fusion.mesher import Handover, Mesher, MeshUpdate
-from fusion.tracking import LOST, TRACKED, Tracker, TrackResult
+from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, make_tracker
 from fusion.volume import TSDFVolume
 
 REJECTED = "rejected"
@@ -154,7 +155,7 @@ class Reconstruction:
     """One session: frames in order through ``step``; mesh and holes at any time from ``latest``."""
 
     def __init__(self, intrinsics: Intrinsics, config: ReconConfig | None = None, model=None, background: bool = True, on_update=None, mask: np.ndarray | None = None) -> None:
-        self.cfg = config or ReconConfig()
+        self.cfg = resolve_tracker(config or ReconConfig())  # 'auto' decided here, once
         self.cfg.validate()
         if self.cfg.depth_source == "gt":  # the view-angle limit is for the network's depth
             self.cfg = replace(self.cfg, volume=replace(self.cfg.volume, max_view_angle_deg=None))
@@ -162,20 +163,12 @@ class Reconstruction:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
         self.camera = Camera(intrinsics, mask)
         self.model = model
-        self.depth_power, self._power_reference = self._depth_calibration()
+        self.depth_scale = DepthScale(self.cfg, model)
         self.background, self.on_update = background, on_update
-        self.scale: float | None = self.cfg.depth_scale
         self.volumes: list[TSDFVolume] = []
         self.tracker: Tracker | None = None
         self.mesher = Mesher(self.cfg, background, on_update)
         self.mesher.full_state = self._full_handover
-        # The depth scale (the unit of every length in the config) is the first frame's median
-        # depth, or, for a model whose model.json gives its typical median depth, that value,
-        # checked against the first frame (kept when within a factor 2 of its median).
-        typical = model.meta.get("depth_median") if model is not None and self.cfg.depth_source == "model" else None
-        self._provisional = self.scale is None and bool(typical)
-        if self._provisional:
-            self.scale = float(typical)
         # The first segment's block budget (about 600 MiB at 60 000 blocks) is allocated with the
         # first frame, not here: an idle session costs little (docs/reliability.md).
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
@@ -186,10 +179,14 @@ class Reconstruction:
         self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
         self._lost_run = 0
         self._segment_frames = 0
-        self._mm_per_unit: float | None = None  # network depth to mm, with ground-truth poses only
         self._last_update = 0.0
         self._version = 0
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0}
+
+    @property
+    def scale(self) -> float | None:
+        """The map's unit (``depth_scale.scale``): every ``*_rel`` setting is a multiple of it."""
+        return self.depth_scale.scale
 
     # -- the per-frame step -------------------------------------------------------------------
     def step(self, frame: Frame) -> FrameResult:
@@ -220,11 +217,7 @@ class Reconstruction:
             self.counts[REJECTED] += 1
             return FrameResult(p.frame.index, REJECTED, None, p.error, timer.ms, max(0, len(self.volumes) - 1))
         depth, rgb = p.depth, p.rgb
-        if self.scale is None or self._provisional:
-            median = float(np.median(depth[depth > 0]))
-            if self.scale is None or not 0.5 <= median / self.scale <= 2.0:
-                self.scale = median  # not the model's usual range: the frame decides
-            self._provisional = False
+        self.depth_scale.settle(depth)
         guess = self._guess(p)
         with timer("track"):
             track = self._track(depth, rgb, guess, p)
@@ -254,11 +247,10 @@ class Reconstruction:
             depth = self.camera.undistort(depth, nearest=True)
         else:
             depth, _ = self.model.predict(rgb, timings)
-            if self.depth_power != 1.0:
-                m = self._power_reference
-                depth = (m * (depth / m) ** self.depth_power).astype(np.float32)
-            if self.cfg.pose_source == "gt":
-                depth = depth * self._to_mm(frame, depth)
+            try:
+                depth = self.depth_scale.network(depth, frame)
+            except DepthScaleError as e:
+                raise FrameError(str(e)) from None
         if self.camera.mask is not None:
             depth = np.where(self.camera.mask, depth, np.float32(0.0))  # outside the field of view: never used
         if not np.isfinite(depth).all():
@@ -266,34 +258,6 @@ class Reconstruction:
         if not (depth > 0).any():
             raise FrameError("depth is empty (no positive value)")
         return depth
-
-    def _depth_calibration(self) -> tuple[float, float]:
-        """(power, reference): network depth d becomes reference (d / reference) ^ power; the power
-        from the config, else the model's model.json, else 1; the reference is the model's
-        ``depth_median`` (its usual depth stays where it was)."""
-        if self.cfg.depth_source != "model":
-            return 1.0, 1.0
-        meta = self.model.meta
-        reference = float(meta.get("depth_median") or 1.0)
-        if self.cfg.depth_power is not None:
-            return float(self.cfg.depth_power), reference
-        power = meta.get("depth_power", 1.0)
-        if isinstance(power, bool) or not isinstance(power, (int, float)) or not power > 0:
-            raise ValueError(f"{self.model.path}/model.json: depth_power must be a positive number, got {power!r}")
-        return float(power), reference
-
-    def _to_mm(self, frame: Frame, depth: np.ndarray) -> float:
-        """Network depth is relative and the phantom's poses are in mm: with ground-truth poses,
-        one factor for the whole session puts the network's depth in mm (the first frame's
-        median ratio to its ground truth, the single scale a Sim(3) alignment would fix), so
-        what remains of the error is the depth network's own, frame to frame."""
-        if self._mm_per_unit is None or self.cfg.gt_scale == "frame":
-            gt = None if frame.depth_mm is None else np.asarray(frame.depth_mm, np.float32)
-            ok = None if gt is None or gt.shape != depth.shape else (gt > 0) & np.isfinite(gt) & (depth > 0) & np.isfinite(depth)
-            if ok is None or not ok.any():
-                raise FrameError("pose_source gt with network depth: the first frame needs ground-truth depth to put the network's relative depth in mm")
-            self._mm_per_unit = float(np.median(gt[ok]) / np.median(depth[ok]))
-        return self._mm_per_unit
 
     def _relative_motion(self, frame: Frame, rgb: np.ndarray) -> np.ndarray | None:
         """PoseNet's T_cur_prev against the previous usable frame (None: no PoseNet or no previous)."""
@@ -348,10 +312,7 @@ class Reconstruction:
         self.frames.append(index)
 
     def _new_tracker(self) -> Tracker:
-        tracker = Tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
-        if tracker.method == "auto":
-            tracker.method = "keyframe" if self.cfg.depth_source == "gt" else "frame"
-        return tracker
+        return make_tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
 
     # -- mesh and holes ------------------------------------------------------------------------
     def _handover(self, limit: int | None = None) -> Handover:
@@ -412,11 +373,10 @@ class Reconstruction:
         """Load a ``state()`` into this fresh Reconstruction (same camera and config)."""
         if self.volumes or self.poses:
             raise RuntimeError("restore() needs a fresh Reconstruction")
-        self._provisional = False
         scale = float(state["scale"])
         if not np.isfinite(scale):
             return  # nothing had been integrated
-        self.scale = scale
+        self.depth_scale.restore(scale)
         self.poses = [p for p in np.asarray(state["poses"])]
         self.frames = [int(i) for i in state["frames"]]
         self.counts = dict(zip(("tracked", "lost", "rejected"), (int(c) for c in state["counts"])))

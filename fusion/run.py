@@ -12,6 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from colde_core import tum
+from colde_core.meshio import write_mesh
 from fusion.config import ReconConfig
 from fusion.picture import picture
 from fusion.reconstruction import REJECTED, Reconstruction
@@ -26,7 +27,7 @@ def percentile_table(results) -> dict[str, dict[str, float]]:
     return out
 
 
-def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, progress: bool = True, write_mesh=None) -> dict:
+def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, progress: bool = True) -> dict:
     """Run every frame of ``seq`` through a Reconstruction; write the outputs; return the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -93,6 +93,13 @@ def depth_gain(points: np.ndarray, T_cam_key: np.ndarray, depth: np.ndarray, K: 
 
 
 class Tracker:
+    """What every tracking method shares: the decimated camera, the plausibility and
+    alignment checks, the photometric residual and the aligners. One subclass a method
+    (``TRACKER_CLASSES``, built by ``make_tracker``); the Reconstruction calls ``track`` for each
+    frame, ``accept`` after integrating it and ``reset`` at a new map segment."""
+
+    method = ""
+
     def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
         self.cfg, self.scale = cfg, scale
         n = cfg.stride
@@ -103,91 +110,43 @@ class Tracker:
         h, w = len(range(0, intrinsics.height, n)), len(range(0, intrinsics.width, n))
         self.small = Intrinsics(w, h, K)
         self.keyframe: Keyframe | None = None
-        self.method = cfg.method
-        self._skipped = 0  # frame method: frames since the last ICP (icp_every)
 
-    def _small(self, image: np.ndarray) -> np.ndarray:
+    def small_image(self, image: np.ndarray) -> np.ndarray:
         n = self.cfg.stride
         return np.ascontiguousarray(image[::n, ::n])
 
-    def _points(self, depth: np.ndarray, volume: TSDFVolume) -> tuple[np.ndarray, np.ndarray]:
-        small = self._small(depth)
+    def points(self, depth: np.ndarray, volume: TSDFVolume) -> tuple[np.ndarray, np.ndarray]:
+        """The decimated depth back-projected (h, w, 3) and where it lies in the volume's range."""
+        small = self.small_image(depth)
         valid = (small > volume.depth_min) & (small < volume.depth_max)
         return backproject(small, self.small.K).astype(np.float32), valid
 
-    # -- the entry point -------------------------------------------------------------------------
+    # -- the interface ---------------------------------------------------------------------------
     def track(self, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume, young: bool = False,
               T_prev: np.ndarray | None = None, prev_rgb: np.ndarray | None = None, T_cur_prev: np.ndarray | None = None) -> TrackResult:
         """Refine ``T_guess`` (T_world_cam) for a frame (depth (H, W), rgb (H, W, 3) uint8).
 
         ``young``: the segment has only just started, so a view the model does not cover yet
         is expected and the guess is taken; later, it means the camera left the map (lost)."""
-        if self.method == "none":
-            result = self._plausible(T_guess, T_prev)
-            if result.state == TRACKED and prev_rgb is not None and T_cur_prev is not None:
-                residual = self.photometric_residual(depth, rgb, prev_rgb, T_cur_prev)
-                result.residual = residual
-                if residual > self.cfg.max_photometric:
-                    return TrackResult(T_guess, LOST, False, 0.0, residual, f"the motion does not explain the image (photometric error {residual:.3f} > {self.cfg.max_photometric})")
-            return result
-        points, valid = self._points(depth, volume)
+        points, valid = self.points(depth, volume)
         if valid.sum() < 50:
             return TrackResult(T_guess, LOST, False, 0.0, 0.0, "too few valid depth pixels")
-        if self.method in ("keyframe", "frame"):
-            if self.keyframe is None:
-                return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
-            return self._to_keyframe(depth, rgb, points, valid, T_guess, T_prev)
-        else:
-            blocks = volume.frustum_blocks(self._small(depth), self.small.K, T_guess)
-            model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
-            have = model.depth > 0
-            if have.mean() < self.cfg.min_model_pixels:
-                if young:
-                    return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
-                return TrackResult(T_guess, LOST, False, float(have.mean()), 0.0, "the view is off the map")
-            if self.method == "model_icp":
-                ok = have & np.isfinite(model.normals_world).all(-1)
-                target = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(model.points_world[ok])))
-                target.point.normals = o3c.Tensor(np.ascontiguousarray(model.normals_world[ok]))
-                T, overlap, residual = self._icp(points[valid], target, T_guess)
-            else:
-                T, overlap, residual = self._odometry(self._small(depth), self._small(rgb), model, T_guess)
-        return self._judge(T, T_guess, overlap, residual)
+        return self.refine(depth, rgb, points, valid, T_guess, volume, young, T_prev)
 
-    def _to_keyframe(self, depth, rgb, points, valid, T_guess, T_prev) -> TrackResult:
-        """keyframe and frame methods: coloured ICP against the keyframe (for ``frame``, the
-        previous ICP frame, with this frame's depth first scaled to it)."""
-        T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
-        frame = self.method == "frame"
-        gain = self._depth_gain(self._small(depth), T_key_cam) ** (1 - self.cfg.scale_anchor) if frame else 1.0
-        if frame and self._skipped + 1 < self.cfg.icp_every:
-            # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
-            self._skipped += 1
-            result = self._plausible(T_guess, T_prev)
-        else:
-            self._skipped = 0
-            colors = self._small(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
-            T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
-            result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
-        if frame and result.state == TRACKED:
-            # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too
-            result = self._image_agrees(result, gain * depth, rgb, T_guess)
-            result.depth_gain = gain if result.state == TRACKED else 1.0
-        return result
+    def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
+        raise NotImplementedError
 
-    def _image_agrees(self, result: TrackResult, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray) -> TrackResult:
-        """``result``, or lost (at the guess) when the keyframe's image, warped into this frame by
-        its (scaled) depth and the result's pose, differs from it by more than ``max_photometric``."""
-        photometric = self.photometric_residual(depth, rgb, self.keyframe.rgb, invert_pose(result.T_world_cam) @ self.keyframe.T_world_cam)
-        if photometric <= self.cfg.max_photometric:
-            return result
-        reason = f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})"
-        return TrackResult(T_guess, LOST, result.refined, result.overlap, result.residual, reason)
+    def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
+        """After a frame was tracked (and integrated); methods with keyframes take one here."""
 
+    def reset(self) -> None:
+        self.keyframe = None
+
+    # -- checks shared by the methods ------------------------------------------------------------
     def photometric_residual(self, depth: np.ndarray, rgb: np.ndarray, prev_rgb: np.ndarray, T_cur_prev: np.ndarray) -> float:
         """Mean |grey difference| (0..1) between this frame and the previous one warped into it
         by this frame's depth and the motion (the self-supervised signal, every n-th pixel)."""
-        d = self._small(depth)
+        d = self.small_image(depth)
         P = backproject(d, self.small.K).reshape(-1, 3)
         T_prev_cur = invert_pose(T_cur_prev)
         Q = P @ T_prev_cur[:3, :3].T + T_prev_cur[:3, 3]
@@ -195,21 +154,13 @@ class Tracker:
         with np.errstate(divide="ignore", invalid="ignore"):
             u = (self.small.K[0, 0] * Q[:, 0] / z + self.small.K[0, 2]).astype(np.float32).reshape(d.shape)
             v = (self.small.K[1, 1] * Q[:, 1] / z + self.small.K[1, 2]).astype(np.float32).reshape(d.shape)
-        grey_prev = cv2.cvtColor(self._small(prev_rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
-        grey = cv2.cvtColor(self._small(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
+        grey_prev = cv2.cvtColor(self.small_image(prev_rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
+        grey = cv2.cvtColor(self.small_image(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
         warped = cv2.remap(grey_prev, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
         ok = (warped >= 0) & (z.reshape(d.shape) > 0) & (d > 0)
         if ok.mean() < 0.2:
             return 1.0
         return float(np.mean(np.abs(warped[ok] - grey[ok])))
-
-    def _depth_gain(self, small_depth: np.ndarray, T_key_cam: np.ndarray) -> float:
-        """The factor that brings this frame's depth to the keyframe's (``frame`` method): the
-        keyframe's points seen from the guessed pose, their depth against this frame's depth at
-        the same pixels (median ratio). A network's depth scale wobbles by 5-8% (std) from frame
-        to frame on the phantom validation colons, more than rigid ICP can absorb. 1 when too
-        few pixels overlap."""
-        return depth_gain(self.keyframe.cloud.point.positions.numpy(), invert_pose(T_key_cam), small_depth, self.small.K)
 
     def _plausible(self, T_guess: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
         """No refinement: the guess stands unless the motion from the last pose is implausible."""
@@ -234,18 +185,8 @@ class Tracker:
             reason = f"implausible correction ({moved / self.scale:.2f} x scale, {turned:.1f} deg)"
         return TrackResult(T if not reason else T_guess, LOST if reason else TRACKED, True, overlap, residual, reason)
 
-    # -- keyframes --------------------------------------------------------------------------------
-    def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
-        """After a frame was tracked (and integrated): make it the keyframe when the view moved on."""
-        if self.method not in ("keyframe", "frame"):
-            return
-        if self.method == "frame" and self.keyframe is not None and not result.refined:
-            return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
-        if self.method == "keyframe" and self.keyframe is not None and result.refined:
-            moved = np.linalg.norm((invert_pose(self.keyframe.T_world_cam) @ T_world_cam)[:3, 3])
-            if result.overlap >= self.cfg.keyframe_overlap and moved < self.cfg.keyframe_distance_rel * self.scale:
-                return
-        points, valid = self._points(depth, volume)
+    def _make_keyframe(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, volume: TSDFVolume) -> None:
+        points, valid = self.points(depth, volume)
         ok = valid
         cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
         if self.cfg.pca_normals:
@@ -256,13 +197,9 @@ class Tracker:
             cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
             cloud.point.normals = o3c.Tensor(np.ascontiguousarray(normals[ok]))
         if self.cfg.photometric:
-            cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self._small(rgb)[ok].astype(np.float32) / 255))
+            cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self.small_image(rgb)[ok].astype(np.float32) / 255))
             cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
         self.keyframe = Keyframe(T_world_cam, cloud, rgb)
-
-    def reset(self) -> None:
-        self.keyframe = None
-        self._skipped = 0
 
     # -- aligners ---------------------------------------------------------------------------------
     def _icp(self, points: np.ndarray, target: o3d.t.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None):
@@ -295,3 +232,139 @@ class Tracker:
         )
         T_guess_cam = result.transformation.numpy().astype(np.float64)  # this frame -> the view rendered at the guess
         return T_guess @ T_guess_cam, float(result.fitness), float(result.inlier_rmse)
+
+
+class GuessTracker(Tracker):
+    """``none``: the guess as it is, unless the motion is implausible or (with PoseNet's motion
+    and the previous frame) the image does not agree with it."""
+
+    method = "none"
+
+    def track(self, depth, rgb, T_guess, volume, young=False, T_prev=None, prev_rgb=None, T_cur_prev=None) -> TrackResult:
+        result = self._plausible(T_guess, T_prev)
+        if result.state == TRACKED and prev_rgb is not None and T_cur_prev is not None:
+            residual = self.photometric_residual(depth, rgb, prev_rgb, T_cur_prev)
+            result.residual = residual
+            if residual > self.cfg.max_photometric:
+                return TrackResult(T_guess, LOST, False, 0.0, residual, f"the motion does not explain the image (photometric error {residual:.3f} > {self.cfg.max_photometric})")
+        return result
+
+
+class KeyframeTracker(Tracker):
+    """``keyframe``: coloured ICP against the last keyframe's own depth; a new keyframe when the
+    overlap or the distance from it says the view has moved on."""
+
+    method = "keyframe"
+
+    def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
+        if self.keyframe is None:
+            return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
+        T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
+        colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+        T_key_cam, overlap, residual = self._icp(points[valid], self.keyframe.cloud, T_key_cam, colors)
+        return self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
+
+    def accept(self, depth, rgb, T_world_cam, result, volume) -> None:
+        if self.keyframe is not None and result.refined:
+            moved = np.linalg.norm((invert_pose(self.keyframe.T_world_cam) @ T_world_cam)[:3, 3])
+            if result.overlap >= self.cfg.keyframe_overlap and moved < self.cfg.keyframe_distance_rel * self.scale:
+                return
+        self._make_keyframe(depth, rgb, T_world_cam, volume)
+
+
+class FrameTracker(Tracker):
+    """``frame`` (network depth): ICP against the previous ICP frame after this frame's depth is
+    scaled to it (``depth_gain``, pulled ``scale_anchor`` toward the first frame's scale); every
+    ``icp_every``-th frame only, PoseNet's guess between; the image must agree with the result."""
+
+    method = "frame"
+
+    def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
+        super().__init__(cfg, intrinsics, scale)
+        self.skipped = 0  # frames since the last ICP (icp_every)
+
+    def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
+        if self.keyframe is None:
+            return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
+        T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
+        gain = self.depth_gain(self.small_image(depth), T_key_cam) ** (1 - self.cfg.scale_anchor)
+        if self.skipped + 1 < self.cfg.icp_every:
+            # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
+            self.skipped += 1
+            result = self._plausible(T_guess, T_prev)
+        else:
+            self.skipped = 0
+            colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+            T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+            result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
+        if result.state == TRACKED:
+            # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too
+            result = self._image_agrees(result, gain * depth, rgb, T_guess)
+            result.depth_gain = gain if result.state == TRACKED else 1.0
+        return result
+
+    def depth_gain(self, small_depth: np.ndarray, T_key_cam: np.ndarray) -> float:
+        """The factor that brings this frame's depth to the keyframe's: the keyframe's points seen
+        from the guessed pose, their depth against this frame's depth at the same pixels (median
+        ratio). A network's depth scale wobbles by 5-8% (std) from frame to frame on the phantom
+        validation colons, more than rigid ICP can absorb. 1 when too few pixels overlap."""
+        return depth_gain(self.keyframe.cloud.point.positions.numpy(), invert_pose(T_key_cam), small_depth, self.small.K)
+
+    def _image_agrees(self, result: TrackResult, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray) -> TrackResult:
+        """``result``, or lost (at the guess) when the keyframe's image, warped into this frame by
+        its (scaled) depth and the result's pose, differs from it by more than ``max_photometric``."""
+        photometric = self.photometric_residual(depth, rgb, self.keyframe.rgb, invert_pose(result.T_world_cam) @ self.keyframe.T_world_cam)
+        if photometric <= self.cfg.max_photometric:
+            return result
+        reason = f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})"
+        return TrackResult(T_guess, LOST, result.refined, result.overlap, result.residual, reason)
+
+    def accept(self, depth, rgb, T_world_cam, result, volume) -> None:
+        if self.keyframe is not None and not result.refined:
+            return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
+        self._make_keyframe(depth, rgb, T_world_cam, volume)
+
+    def reset(self) -> None:
+        super().reset()
+        self.skipped = 0
+
+
+class ModelTracker(Tracker):
+    """``model_icp`` / ``model_odometry``: the TSDF ray-cast at the guessed pose, aligned to by
+    ICP or by Open3D's projective RGB-D odometry."""
+
+    method = "model_icp"
+
+    def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
+        blocks = volume.frustum_blocks(self.small_image(depth), self.small.K, T_guess)
+        model = volume.render(self.small.K, self.small.width, self.small.height, T_guess, blocks)
+        have = model.depth > 0
+        if have.mean() < self.cfg.min_model_pixels:
+            if young:
+                return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "model does not cover the view yet")
+            return TrackResult(T_guess, LOST, False, float(have.mean()), 0.0, "the view is off the map")
+        T, overlap, residual = self.align(depth, rgb, points, valid, model, have, T_guess)
+        return self._judge(T, T_guess, overlap, residual)
+
+    def align(self, depth, rgb, points, valid, model, have, T_guess):
+        ok = have & np.isfinite(model.normals_world).all(-1)
+        target = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(model.points_world[ok])))
+        target.point.normals = o3c.Tensor(np.ascontiguousarray(model.normals_world[ok]))
+        return self._icp(points[valid], target, T_guess)
+
+
+class OdometryTracker(ModelTracker):
+    method = "model_odometry"
+
+    def align(self, depth, rgb, points, valid, model, have, T_guess):
+        return self._odometry(self.small_image(depth), self.small_image(rgb), model, T_guess)
+
+
+TRACKER_CLASSES: dict[str, type[Tracker]] = {c.method: c for c in (FrameTracker, KeyframeTracker, ModelTracker, OdometryTracker, GuessTracker)}
+
+
+def make_tracker(cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> Tracker:
+    """The tracker of ``cfg.method`` (already resolved: ``fusion.config.resolve_tracker``)."""
+    if cfg.method not in TRACKER_CLASSES:
+        raise ValueError(f"tracker.method {cfg.method!r} is not one of {sorted(TRACKER_CLASSES)} (resolve 'auto' first)")
+    return TRACKER_CLASSES[cfg.method](cfg, intrinsics, scale)

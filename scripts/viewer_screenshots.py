@@ -22,7 +22,7 @@ from pathlib import Path
 
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 
 BIN = Path(sys.executable).parent
 

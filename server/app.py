@@ -31,10 +31,11 @@ from pydantic import BaseModel
 
 from colde_core.inference import ModelFolder
 from colde_core import tum
-from exporters.mesh import MESH_FORMATS, mesh_bytes
-from fusion.config import ReconConfig, config_from_dict, live_config
+from colde_core.meshio import MESH_FORMATS, mesh_bytes
+from fusion.config import ReconConfig, live_config, load_config
 from server.metrics import Metrics
-from server.session import Registry, Session, SessionError, camera_from_json, check_mask
+from colde_core.camera import camera_from_json, check_mask
+from server.session import Registry, Session, SessionError
 from server.settings import Settings
 
 log = logging.getLogger("colde.server")
@@ -79,11 +80,7 @@ def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         model = ModelFolder(settings.model, providers=list(settings.providers) or None, threads=settings.threads)
-        cfg = ReconConfig()
-        if settings.recon_config:
-            with open(settings.recon_config) as f:
-                cfg = config_from_dict(json.load(f))
-        cfg = live_config(cfg)  # PoseNet alone unless --recon-config names a tracker (fusion.config.LIVE_TRACKER)
+        cfg = live_config(load_config(settings.recon_config))  # PoseNet alone unless --recon-config names a tracker (fusion.config.LIVE_TRACKER)
         registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
         restored = registry.restore_all()
         app.state.registry, app.state.model = registry, model

@@ -173,7 +173,7 @@ def stream_main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from colde_core.readers import DatasetError, open_sequence
-    from colde_core.types import camera_to_json
+    from colde_core.camera import camera_to_json
 
     token = args.token or os.environ.get("COLDE_API_TOKEN")
     try:

@@ -1,6 +1,5 @@
 """Imports point down the stack only: server -> fusion -> colde_core; exporters -> colde_core.
-torch lives only in colde_core.train (and the exporters that convert its networks); no web
-framework below server/."""
+torch lives only in colde_core.train; no web framework below server/. No exceptions are listed."""
 
 import ast
 import sys
@@ -14,13 +13,10 @@ PACKAGES = ("colde_core", "fusion", "exporters", "server")
 FORBIDDEN = {
     "colde_core": {"fusion", "exporters", "server", "fastapi", "uvicorn", "starlette", "torch"},
     "fusion": {"server", "exporters", "fastapi", "uvicorn", "starlette", "torch"},
-    "exporters": {"fusion", "server", "fastapi", "uvicorn", "starlette"},
+    "exporters": {"fusion", "server", "fastapi", "uvicorn", "starlette", "torch"},
     "server": {"torch"},
 }
-TORCH_ALLOWED = ("colde_core/train/", "exporters/")
-# The colde-train entry point sits on top of the training stack: it trains, then writes the
-# model folder through the exporter. It is the one module of colde_core that may import exporters.
-EXPORTER_USERS = ("colde_core/train/cli.py", "fusion/cli.py")
+TORCH_ALLOWED = ("colde_core/train/",)
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -41,8 +37,6 @@ def violations(package: str) -> list[str]:
         forbidden = set(FORBIDDEN[package])
         if rel.startswith(TORCH_ALLOWED):
             forbidden.discard("torch")
-        if rel in EXPORTER_USERS:
-            forbidden.discard("exporters")
         for name in sorted(imported_modules(path) & forbidden):
             found.append(f"{rel} imports {name}")
     # nothing outside training imports the training subpackage

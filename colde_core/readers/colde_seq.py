@@ -15,8 +15,9 @@ from colde_core.readers.base import (
     read_rgb,
     read_uint16,
 )
-from colde_core.seqio import FORMAT, VERSION, decode_depth, decode_normals
-from colde_core.types import Distortion, Frame, Intrinsics
+from colde_core import camera
+from colde_core.seqio import decode_depth, decode_normals
+from colde_core.types import Frame, Intrinsics
 
 
 def _frame_number(path: Path) -> int:
@@ -27,25 +28,11 @@ def _frame_number(path: Path) -> int:
 
 
 def read_camera_json(path: Path) -> tuple[Intrinsics, dict]:
-    """Intrinsics and the raw dict from a ``camera.json``; errors name the file and field."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing (every colde-seq folder needs camera.json)")
+    """Intrinsics and the raw dict from a ``camera.json`` (``colde_core.camera``); errors name the file and field."""
     try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(meta, dict):
-        raise DatasetError(f"{path}: expected a JSON object")
-    if meta.get("format", FORMAT) != FORMAT or int(meta.get("version", VERSION)) != VERSION:
-        raise DatasetError(f"{path}: format {meta.get('format')!r} version {meta.get('version')!r} is not {FORMAT!r} version {VERSION}")
-    for key in ("width", "height", "K"):
-        if key not in meta:
-            raise DatasetError(f"{path}: missing field {key!r}")
-    try:
-        intrinsics = Intrinsics(int(meta["width"]), int(meta["height"]), np.asarray(meta["K"], dtype=np.float64), Distortion.from_json(meta.get("distortion")))
-    except (ValueError, TypeError) as e:
-        raise DatasetError(f"{path}: {e}") from None
-    return intrinsics, meta
+        return camera.read_camera_json(path)
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
 
 
 class ColdeSequence(Sequence):

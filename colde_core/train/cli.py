@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from colde_core.train.config import load_config
     from colde_core.train.trainer import Trainer
-    from exporters.onnx_model import export_model
+    from colde_core.train.export import export_model
 
     command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:

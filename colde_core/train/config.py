@@ -7,9 +7,11 @@ an unknown key is an error naming it. Defaults are the paper's (Implementation D
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from colde_core import configio
+from colde_core.overrides import nested
 
 
 @dataclass
@@ -131,46 +133,13 @@ class TrainConfig:
                 raise ValueError(f"stage {s.name}: warmup is a share of the stage's steps, in [0, 1], got {s.warmup}")
 
 
-def _build(cls, data: dict, where: str):
-    if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected an object")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(fields)}")
-    kwargs = {}
-    for key, value in data.items():
-        if key in ("model", "loss"):
-            kwargs[key] = _build(ModelConfig if key == "model" else LossConfig, value, f"{where}.{key}")
-        elif key == "stages":
-            kwargs[key] = [_build(StageConfig, s, f"{where}.stages[{i}]") for i, s in enumerate(value)]
-        elif isinstance(value, list):
-            kwargs[key] = tuple(value)
-        else:
-            kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ValueError(f"{where}: {e}") from None
-
-
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
-    """Defaults, then the file, then command-line overrides (dotted keys allowed: ``loss.alpha``)."""
-    data: dict = {}
-    if path is not None:
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path}: cannot read config ({e})") from None
-    for key, value in (overrides or {}).items():
-        if value is None:
-            continue
-        node = data
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    cfg = _build(TrainConfig, data, str(path) if path else "config")
+    """Defaults, then the file, then command-line overrides (dotted keys allowed: ``loss.alpha``;
+    a None value is left out), through the settings loader shared with the reconstruction
+    (``colde_core.configio``)."""
+    data = configio.read_json(path) if path is not None else {}
+    data = configio.merged(data, nested({k: v for k, v in (overrides or {}).items() if v is not None}))
+    cfg = configio.from_dict(TrainConfig, data, str(path) if path else "config")
     cfg.validate()
     return cfg
 

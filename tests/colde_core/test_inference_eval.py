@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 from colde_core.eval_cli import main as eval_main
 from colde_core.inference import ModelFolder
 from colde_core.train.networks import DepthNormalNet, PoseNet
-from exporters.onnx_model import export_model
+from colde_core.train.export import export_model
 
 
 @pytest.fixture(scope="module")

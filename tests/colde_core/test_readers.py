@@ -69,7 +69,7 @@ def test_bad_camera_json_names_the_field(seq_copy):
     meta = json.loads((seq_copy / "camera.json").read_text())
     del meta["K"]
     (seq_copy / "camera.json").write_text(json.dumps(meta))
-    with pytest.raises(DatasetError, match=r"camera.json: missing field 'K'"):
+    with pytest.raises(DatasetError, match=r"camera.json: camera.K: missing"):
         ColdeSequence(seq_copy)
     (seq_copy / "camera.json").write_text("{not json")
     with pytest.raises(DatasetError, match=r"camera.json: not valid JSON"):

@@ -209,10 +209,10 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     cfg.volume.max_blocks = 2000
     with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
         results = [recon.step(seq[i]) for i in range(3)]
-        assert recon._mm_per_unit == pytest.approx(factor, rel=0.05)
+        assert recon.depth_scale.mm_per_unit == pytest.approx(factor, rel=0.05)
         # one factor for the session, fixed by the first frame, not re-fitted per frame
         for r, d in zip(results, raw):
-            assert r.status == "tracked" and np.allclose(r.depth, d * recon._mm_per_unit, rtol=1e-5)
+            assert r.status == "tracked" and np.allclose(r.depth, d * recon.depth_scale.mm_per_unit, rtol=1e-5)
         assert recon.scale == pytest.approx(np.median(results[0].depth), rel=1e-3)
     no_truth = replace(seq[0], depth_mm=None)
     with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
@@ -253,7 +253,7 @@ def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_mod
 
     assert config_from_dict({"depth_power": 1}).depth_power == 1.0 and config_from_dict({"depth_power": None}).depth_power is None
     for bad in ("1.07", True):  # e.g. --set depth_power=abc, or JSON true: a number or null only
-        with pytest.raises(ValueError, match="config.depth_power: expected float or null"):
+        with pytest.raises(ValueError, match="config.depth_power: expected a number or null"):
             config_from_dict({"depth_power": bad})
 
 
@@ -335,7 +335,7 @@ def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_mo
 
     assert config_from_dict({"volume": {"max_view_angle_deg": None}}).volume.max_view_angle_deg is None  # JSON null: off
     assert config_from_dict({"volume": {"max_view_angle_deg": 60}}).volume.max_view_angle_deg == 60.0
-    for bad, message in (({"max_view_angle_deg": 120}, "in \\(0, 90\\]"), ({"voxel_rel": None}, "expected float, got None"), ({"slope_px": 0}, "at least 1")):
+    for bad, message in (({"max_view_angle_deg": 120}, "in \\(0, 90\\]"), ({"voxel_rel": None}, "expected a number, got None"), ({"slope_px": 0}, "at least 1")):
         with pytest.raises(ValueError, match=message):
             config_from_dict({"volume": bad})
 

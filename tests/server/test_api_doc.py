@@ -12,7 +12,7 @@ from serving import AUTH, Server
 from websockets.sync.client import connect
 
 from colde_core.readers import open_sequence
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "api.md"
 

@@ -14,7 +14,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from colde_core.readers import open_sequence
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 
 
 @pytest.fixture

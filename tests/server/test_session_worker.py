@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from colde_core.inference import ModelFolder
 from fusion.config import ReconConfig
-from server.imageheader import HeaderError, read_header
+from colde_core.imageheader import HeaderError, read_header
 from server.metrics import Metrics
 from server.session import Session
 from server.settings import Settings
@@ -123,7 +123,7 @@ camera_like = st.fixed_dictionaries({}, optional={"width": json_values | st.inte
 @settings(max_examples=400, deadline=None)
 @given(st.one_of(json_values, camera_like))
 def test_random_camera_bodies_give_a_camera_or_a_value_error(body):
-    from server.session import camera_from_json
+    from colde_core.camera import camera_from_json
 
     try:
         cam = camera_from_json(body)

@@ -15,7 +15,7 @@ from serving import AUTH, Server, free_port
 from websockets.sync.client import connect
 
 from colde_core.readers import open_sequence
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (scripts/install.sh dev installs it)")

@@ -14,7 +14,7 @@ from serving import AUTH, TOKEN, Server
 from colde_core.phantom import PhantomConfig, simulate
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.types import camera_to_json
+from colde_core.camera import camera_to_json
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (scripts/install.sh dev installs it)")
