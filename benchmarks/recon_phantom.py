@@ -44,27 +44,27 @@ def main() -> None:
         subprocess.run([str(BIN / "colde-eval"), "recon", str(out), str(seq), "--json", str(out / "eval.json")], check=True, stdout=subprocess.DEVNULL)
         e = json.loads((out / "eval.json").read_text())
         s = json.loads((out / "summary.json").read_text())
-        h = e["holes"]
-        correct = sum(d["correct"] for d in h.get("reported_detail", []))
-        recalled = sum(t["recalled"] for t in h.get("true", []) if t["area_mm2"] >= h.get("min_hole_area_mm2", 0))
-        rows.append((seq.name, e, s, correct, recalled))
-    print(f"depth {args.depth_source}, pose {args.pose_source}, tracker {args.tracker or 'default'}, model {args.model}")
-    print("| sequence | tracked | ATE % of path | accuracy median mm | completeness | hole recall | hole precision | fps |")
-    print("|---|---|---|---|---|---|---|---|")
-    tot = {"true": 0, "recalled": 0, "reported": 0, "correct": 0}
-    for name, e, s, correct, recalled in rows:
-        h = e["holes"]
-        tot["true"] += h.get("true_holes", 0)
-        tot["recalled"] += recalled
-        tot["reported"] += h.get("reported_in_range", 0)
-        tot["correct"] += correct
-        print(f"| {name} | {e['frames_tracked']}/{e['frames_total']} | {100 * e['trajectory']['ate_fraction_of_path']:.2f} | {e['surface']['accuracy_median_mm']:.3f} | {100 * e['surface']['completeness']:.1f}% | {h.get('recall', float('nan')):.2f} ({recalled}/{h.get('true_holes', 0)}) | {h.get('precision', float('nan')):.2f} ({correct}/{h.get('reported_in_range', 0)}) | {s['fps']:.1f} |")
+        rows.append((seq.name, e, s))
+    print(f"depth {args.depth_source}, pose {args.pose_source}, tracker {args.tracker or 'default'}, model {args.model}" + (f", set {' '.join(args.set)}" if args.set else ""))
+    print("| sequence | tracked | ATE % of path | accuracy median mm | completeness | holes >= 20 mm^2: recall | precision | holes >= 1 cm^2: recall | precision | coverage reported / true | fps |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    tot = {k: [0, 0, 0, 0] for k in ("holes", "holes_1cm2")}  # recalled, true, correct, reported
+
+    def holes(h, t):
+        t[0] += h["recalled"]; t[1] += h["true_holes"]; t[2] += h["correct"]; t[3] += h["reported_in_range"]
+        return f"{h['recall']:.2f} ({h['recalled']}/{h['true_holes']}) | {h['precision']:.2f} ({h['correct']}/{h['reported_in_range']})"
+
+    for name, e, s in rows:
+        c = e["coverage"]
+        print(f"| {name} | {e['frames_tracked']}/{e['frames_total']} | {100 * e['trajectory']['ate_fraction_of_path']:.2f} | {e['surface']['accuracy_median_mm']:.3f} | {100 * e['surface']['completeness']:.1f}% | "
+              f"{holes(e['holes'], tot['holes'])} | {holes(e['holes_1cm2'], tot['holes_1cm2'])} | {100 * c['reported']:.1f}% / {100 * c['true']:.1f}% ({c['error_points']:+.1f}) | {s['fps']:.1f} |")
     n = len(rows)
     mean = lambda f: sum(f(r) for r in rows) / n
+    pooled = lambda t: f"{t[0] / max(1, t[1]):.2f} ({t[0]}/{t[1]}) | {t[2] / max(1, t[3]):.2f} ({t[2]}/{t[3]})"
     print(
         f"| **all {n}** | {sum(r[1]['frames_tracked'] for r in rows)}/{sum(r[1]['frames_total'] for r in rows)} | {100 * mean(lambda r: r[1]['trajectory']['ate_fraction_of_path']):.2f} | "
         f"{mean(lambda r: r[1]['surface']['accuracy_median_mm']):.3f} | {100 * mean(lambda r: r[1]['surface']['completeness']):.1f}% | "
-        f"{tot['recalled'] / max(1, tot['true']):.2f} ({tot['recalled']}/{tot['true']}) | {tot['correct'] / max(1, tot['reported']):.2f} ({tot['correct']}/{tot['reported']}) | {mean(lambda r: r[2]['fps']):.1f} |"
+        f"{pooled(tot['holes'])} | {pooled(tot['holes_1cm2'])} | mean abs error {mean(lambda r: abs(r[1]['coverage']['error_points'])):.1f} points | {mean(lambda r: r[2]['fps']):.1f} |"
     )
 
 

@@ -93,6 +93,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     r.add_argument("sequence", help="the phantom sequence it was made from (poses.txt, mesh.ply, surveyed.npy)")
     r.add_argument("--tolerance", type=float, default=2.0, help="completeness distance, mm (default %(default)s)")
     r.add_argument("--min-hole-area", type=float, default=20.0, help="smallest true hole that counts for recall, mm^2 (default %(default)s)")
+    r.add_argument("--match-mm", type=float, default=5.0, help="a reported hole's point this close to unsurveyed true wall lands on it, mm (default %(default)s)")
     r.add_argument("--json", help="also write the results here")
     args = parser.parse_args(argv)
     if args.what == "depth":
@@ -100,17 +101,18 @@ def eval_main(argv: list[str] | None = None) -> int:
     from fusion.evaluate import evaluate_reconstruction
 
     try:
-        result = evaluate_reconstruction(args.output, args.sequence, args.tolerance, args.min_hole_area)
+        result = evaluate_reconstruction(args.output, args.sequence, args.tolerance, args.min_hole_area, match_mm=args.match_mm)
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"colde-eval: error: {e}", file=sys.stderr)
         return 2
     t, s, h = result["trajectory"], result["surface"], result["holes"]
     print(f"trajectory: ATE {t['ate_rmse_mm']:.2f} mm = {100 * t['ate_fraction_of_path']:.2f}% of the {t['path_length_mm']:.0f} mm path (Sim(3) scale {result['sim3_scale']:.4g}); {result['frames_tracked']}/{result['frames_total']} frames tracked")
     print(f"surface: accuracy median {s['accuracy_median_mm']:.3f} mm (p90 {s['accuracy_p90_mm']:.3f}); completeness {100 * s['completeness']:.1f}% within {s['tolerance_mm']} mm")
-    if "recall" in h:
-        print(f"holes (true >= {h['min_hole_area_mm2']} mm^2): recall {h['recall']:.2f} of {h['true_holes']}, precision {h['precision']:.2f} of {h['reported_in_range']} reported")
-    else:
-        print(f"holes: {h.get('note')}")
+    for h in (result["holes"], result["holes_1cm2"]):
+        print(f"holes >= {h['min_hole_area_mm2']:g} mm^2: recall {h['recall']:.2f} ({h['recalled']} of {h['true_holes']} true), precision {h['precision']:.2f} ({h['correct']} of {h['reported_in_range']} reported), within {h['match_mm']:g} mm")
+    c = result["coverage"]
+    if c["reported"] is not None:
+        print(f"coverage of the travelled wall: reported {100 * c['reported']:.1f}%, true {100 * c['true']:.1f}% (error {c['error_points']:+.1f} points)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

@@ -138,6 +138,24 @@ class HoleConfig:
     scope wobbles, and a wobbly centreline leaves cells that no wall maps to."""
     closing: int = 1
     """Morphological closing radius, cells, before hole components are taken."""
+    method: str = "frontier"
+    """frontier: holes are where unknown space meets the free space the rays carved
+    (``fusion.freespace``, 3D; finds pockets behind overhanging folds); unrolled: unseen cells of
+    the (path, angle) map of the wall (folds that do not overhang only). The unrolled map is the
+    picture either way."""
+    space_cell_rel: float = 0.05
+    """Free-space grid cell (x depth scale; 1 mm at a 20 mm scale). At 0.1 the cells at a hole's
+    rim held seen wall and sealed narrow pockets (two hard-tune colons: recall 0.38 at 20 mm^2)."""
+    ray_stride: int = 4
+    """Every n-th pixel's ray is carved into the free-space grid."""
+    radial_min: float = 0.5
+    """Frontier cells nearer the centreline than this share of the wall's radius are open lumen
+    (the tube's far end, gaps between rays), not unseen wall."""
+    shadow_rel: float = 0.2
+    """From the frontier, the unseen space is followed this far (x depth scale, through unknown
+    cells) toward the wall it hides: about the deepest fold. 0: the frontier alone."""
+    frontier_link: float = 1.8
+    """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
     sample_rel: float | None = 0.025
     """The hole finder reads one mesh vertex per cube of this edge (x depth scale; one voxel),
     not every vertex: 26% fewer points on a test colon, the same hole recall and precision on
@@ -174,6 +192,10 @@ class ReconConfig:
             raise ValueError(f"depth_source must be 'model' or 'gt', got {self.depth_source!r}")
         if self.pose_source not in ("track", "gt"):
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
+        if self.holes.method not in ("frontier", "unrolled"):
+            raise ValueError(f"holes.method must be 'frontier' or 'unrolled', got {self.holes.method!r}")
+        if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
+            raise ValueError(f"holes.ray_stride must be at least 1 and holes.space_cell_rel positive, got {self.holes.ray_stride}, {self.holes.space_cell_rel}")
         if self.gt_scale not in ("session", "frame"):
             raise ValueError(f"gt_scale must be 'session' or 'frame', got {self.gt_scale!r}")
         if self.tracker.method not in TRACKERS:

@@ -5,10 +5,16 @@
 - surface: accuracy = distance of every reconstructed vertex (aligned) to the true mesh;
   completeness = area share of the *surveyed* true wall within ``tolerance`` mm of the
   reconstruction;
-- holes: the true unsurveyed regions (``surveyed.npy``) inside the travelled path are found
-  with the same unrolled-wall grid (built on the true trajectory); a true hole of at least
-  ``min_hole_area`` mm^2 is recalled when a reported hole's points land on it, and a reported
-  hole is correct when its points land on unsurveyed true wall (one cell of slack both ways).
+- holes, in 3D on the true mesh: the travelled segment is the true wall whose nearest point
+  of the true camera path lies at least the finder's end margin from either end (the tube is
+  open there); its unsurveyed triangles (``surveyed.npy``) joined by shared edges are the true
+  holes, with their area in mm^2. A true hole of at least ``min_hole_area`` mm^2 (and,
+  separately, of 1 cm^2) is recalled when a reported hole has a point within ``match_mm`` of
+  it; a reported hole is correct when one of its points lies within ``match_mm`` of unsurveyed
+  wall of the segment. Nothing here unrolls the wall: a pocket behind an overhanging fold is
+  its own hole even where its fold's front face was seen.
+- coverage: the surveyed share of the travelled segment's area, against the report's
+  ``coverage.fraction`` (the error in percentage points).
 """
 
 from __future__ import annotations
@@ -16,16 +22,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
 from colde_core import tum
 from colde_core.geometry import umeyama_sim3
+from colde_core.meshio import read_mesh
 from colde_core.readers import DatasetError, open_sequence
 from fusion.config import HoleConfig
-from fusion.holes import HoleFinder, close_wrapped, wrapped_components
+from fusion.holes import Centreline
 
 
 def _scene(vertices: np.ndarray, triangles: np.ndarray) -> o3d.t.geometry.RaycastingScene:
@@ -51,7 +57,13 @@ def _surface_samples(vertices: np.ndarray, triangles: np.ndarray, per_mm2: float
     return pts, tri
 
 
-def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: float = 2.0, min_hole_area: float = 20.0, seed: int = 0) -> dict:
+CLINICAL_HOLE_MM2 = 100.0
+"""1 cm^2: the hole size the clinic cares about, always scored beside ``min_hole_area``."""
+MATCH_MM = 5.0
+"""A reported hole's point within this of true unsurveyed wall lands on it."""
+
+
+def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: float = 2.0, min_hole_area: float = 20.0, seed: int = 0, match_mm: float = MATCH_MM) -> dict:
     out, seq_path = Path(out), Path(sequence)
     for name in ("mesh.ply", "trajectory.txt", "holes.json"):
         if not (out / name).is_file():
@@ -76,19 +88,22 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
     path_len = float(np.linalg.norm(np.diff(all_gt[[i for i in range(len(all_gt))]], axis=0), axis=1).sum())
     ate = float(np.sqrt((err**2).mean()))
 
-    gt_mesh = o3d.io.read_triangle_mesh(str(seq_path / "mesh.ply"))
-    gv, gtri = np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.triangles)
+    gv, gtri = read_mesh(seq_path / "mesh.ply")
     surveyed = np.load(seq_path / "surveyed.npy")
-    rec = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
-    rv = (s * (R @ np.asarray(rec.vertices).T)).T + t if len(rec.vertices) else np.zeros((0, 3))
-    rtri = np.asarray(rec.triangles)
+    rec_v, rtri = read_mesh(out / "mesh.ply")
+    rv = (s * (R @ rec_v.T)).T + t if len(rec_v) else np.zeros((0, 3))
     acc = _distance(_scene(gv, gtri), rv)
     rng = np.random.default_rng(seed)
     samples, tri = _surface_samples(gv, gtri, per_mm2=8.0, rng=rng)
     seen_samples = samples[surveyed[tri]]
     complete = _distance(_scene(rv, rtri), seen_samples) <= tolerance if len(rtri) else np.zeros(len(seen_samples), bool)
 
-    holes = _score_holes(out, seq, gt_by, common, s, R, t, samples, surveyed[tri], min_hole_area)
+    truth = true_holes(gv, gtri, surveyed, np.array([gt_by[i] for i in sorted(gt_by)]), _hole_config(out), seq)
+    report = json.loads((out / "holes.json").read_text())
+    holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
+    holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
+    reported_cov = report.get("coverage", {}).get("fraction")
+    coverage = {"reported": reported_cov, "true": truth["coverage"], "error_points": None if reported_cov is None else 100 * (reported_cov - truth["coverage"])}
     return {
         "output": str(out),
         "sequence": str(seq_path),
@@ -104,68 +119,77 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
             "tolerance_mm": tolerance,
         },
         "holes": holes,
+        "holes_1cm2": holes_1cm2,
+        "coverage": coverage,
     }
 
 
-def _score_holes(out, seq, gt_by, common, s, R, t, samples, sample_seen, min_hole_area) -> dict:
-    report = json.loads((out / "holes.json").read_text())
+def _hole_config(out: Path) -> HoleConfig:
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    cfg = HoleConfig(**summary.get("config", {}).get("holes", {})) if summary.get("config") else HoleConfig()
-    gt_poses = np.array([gt_by[i] for i in common])
-    d0 = seq[common[0]].depth_mm
+    return HoleConfig(**summary.get("config", {}).get("holes", {})) if summary.get("config") else HoleConfig()
+
+
+def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray, poses: np.ndarray, cfg: HoleConfig, seq) -> dict:
+    """The phantom's unsurveyed regions of the travelled segment, in 3D (see the module's text)."""
+    d0 = seq[0].depth_mm
     scale = float(np.median(d0[d0 > 0])) if d0 is not None and (d0 > 0).any() else 20.0
-    finder = HoleFinder(cfg, scale)
-    grid = finder.grid_for(gt_poses[:, :3, 3], -gt_poses[:, :3, 1])
-    if grid is None:
-        return {"note": "path too short to judge holes", "true_holes": 0, "reported": len(report["holes"])}
-    wall = close_wrapped(grid.mark(samples), cfg.closing)
-    seen = close_wrapped(grid.mark(samples[sample_seen]), cfg.closing)
-    judged = grid.judged_rows()[:, None] & wall
-    unseen = judged & ~seen
-    labels = wrapped_components(unseen)
-    dtheta = 2 * np.pi / grid.bins
-    _, _, r_all, rows_all = grid.line.unroll(samples)
-    radius = finder.radius_by_row(grid, rows_all, r_all)
-    true_holes = []
-    for label in range(1, int(labels.max()) + 1):
-        rr, cc = np.nonzero(labels == label)
-        area = float(np.sum(grid.cell * radius[rr] * dtheta))
-        true_holes.append((label, area))
-    big = [(lab, a) for lab, a in true_holes if a >= min_hole_area]
-    kernel = np.ones((3, 3), np.uint8)
-    unseen_dilated = cv2.dilate(unseen.astype(np.uint8), kernel).astype(bool)
-    hit_labels: set[int] = set()
-    correct = 0
-    judged_reported = 0
-    details = []
+    margin = cfg.end_margin_rel * scale
+    line = Centreline(poses[:, :3, 3], -poses[:, :3, 1], cfg.cell_rel * scale, smooth=cfg.centreline_smooth_rel * scale)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    s_tri, _, _, _ = line.unroll((a + b + c) / 3)
+    judged = (s_tri >= margin) & (s_tri <= line.length - margin)
+    unseen = judged & ~surveyed
+    labels = np.full(len(triangles), -1)
+    if unseen.any():
+        sub = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles[unseen]))
+        cluster, _, _ = sub.cluster_connected_triangles()
+        labels[unseen] = np.asarray(cluster)
+    n = int(labels.max()) + 1
+    hole_area = np.bincount(labels[unseen], weights=area[unseen], minlength=n) if n else np.zeros(0)
+    centroids = ((a + b + c) / 3)[unseen]
+    return {
+        "labels": labels[unseen], "centroids": centroids, "area_mm2": hole_area,
+        "coverage": float(area[judged & surveyed].sum() / max(area[judged].sum(), 1e-9)),
+        "segment_mm2": float(area[judged].sum()), "path_mm": line.length, "end_margin_mm": margin,
+    }
+
+
+def score_holes(report: dict, truth: dict, s: float, R: np.ndarray, t: np.ndarray, min_area: float, match_mm: float = MATCH_MM) -> dict:
+    """Recall of the true holes of at least ``min_area`` mm^2, precision of the reported holes of
+    at least that area (its own, in mm^2 after the Sim(3) scale), both within ``match_mm``."""
+    areas = truth["area_mm2"]
+    big = {int(k) for k in np.nonzero(areas >= min_area)[0]}
+    if len(truth["centroids"]):
+        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(truth["centroids"].astype(np.float32)))
+        nns.fixed_radius_index(match_mm)
+    hit: set[int] = set()
+    correct, judged_reported, details = 0, 0, []
     for h in report["holes"]:
+        area_mm2 = h["area"] * s**2
         pts = np.array(h.get("points") or [h["center"]], np.float64)
         pts = (s * (R @ pts.T)).T + t
-        rows, cols, inside = grid.cells(pts)
-        rows, cols = rows[inside], cols[inside]
-        if len(rows) == 0:
-            continue
-        judged_reported += 1
-        ok = bool(unseen_dilated[rows, cols].any())
-        correct += ok
-        hits = set()
-        for r, c in zip(rows, cols):
-            window = labels[max(0, r - 1) : r + 2, [(c - 1) % grid.bins, c, (c + 1) % grid.bins]]
-            hits.update(int(x) for x in np.unique(window) if x)
-        hit_labels |= hits
-        details.append({"id": h["id"], "area": h["area"] * s**2, "correct": ok, "true_holes_hit": sorted(hits)})
-    recalled = sum(1 for lab, _ in big if lab in hit_labels)
+        labels: set[int] = set()
+        if len(truth["centroids"]):
+            idx, _, counts = nns.fixed_radius_search(o3c.Tensor(pts.astype(np.float32)), match_mm)
+            labels = {int(x) for x in np.unique(truth["labels"][idx.numpy()])} if int(counts.numpy().sum()) else set()
+        hit |= labels
+        if area_mm2 >= min_area:
+            judged_reported += 1
+            correct += bool(labels)
+        details.append({"id": h["id"], "area_mm2": area_mm2, "correct": bool(labels), "true_holes_hit": sorted(labels & big)})
+    recalled = len(big & hit)
     return {
-        "min_hole_area_mm2": min_hole_area,
+        "min_hole_area_mm2": min_area,
+        "match_mm": match_mm,
         "true_holes": len(big),
-        "true_holes_any_size": len(true_holes),
-        "true_unsurveyed_fraction": float(unseen.sum() / max(1, judged.sum())),
+        "true_holes_any_size": int(len(areas)),
         "reported": len(report["holes"]),
         "reported_in_range": judged_reported,
+        "recalled": recalled,
+        "correct": correct,
         "recall": recalled / len(big) if big else float("nan"),
         "precision": correct / judged_reported if judged_reported else float("nan"),
-        "reported_coverage": report.get("coverage", {}).get("fraction"),
-        "true": [{"label": lab, "area_mm2": a, "recalled": lab in hit_labels} for lab, a in true_holes],
+        "true": [{"label": int(k), "area_mm2": float(areas[k]), "recalled": int(k) in hit} for k in sorted(big)],
         "reported_detail": details,
-        "grid": {"cell_mm": grid.cell, "angle_bins": grid.bins, "end_margin_mm": grid.margin},
     }

@@ -15,11 +15,13 @@ from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
+import open3d as o3d
 import open3d.core as o3c
 
 from fusion.config import HoleConfig
 
 OUT_OF_RANGE, SEEN, UNSEEN = 0, 1, 2
+
 
 
 @dataclass
@@ -227,8 +229,9 @@ class HoleFinder:
             return None
         return UnrolledGrid(line, cell, self.cfg.angle_bins, self.cfg.end_margin_rel * self.scale)
 
-    def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray) -> HoleReport:
-        """``poses`` (N, 4, 4) T_world_cam of tracked frames with their ``frames`` indices."""
+    def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray, space=None) -> HoleReport:
+        """``poses`` (N, 4, 4) T_world_cam of tracked frames with their ``frames`` indices;
+        ``space``: the session's ``fusion.freespace.FreeSpace`` (``holes.method`` frontier)."""
         last = int(frames[-1]) if len(frames) else -1
         if len(poses) < 2:
             return HoleReport([], HoleReport.empty().coverage, last)
@@ -244,6 +247,8 @@ class HoleFinder:
         _, _, radius_v, rows_v = unrolled
         radius = self.radius_by_row(grid, rows_v, radius_v)
         self._used: set[int] = set()
+        if self.cfg.method == "frontier" and space is not None:
+            return self._frontier_report(grid, cells, unrolled, radius, space, wall_area, poses, frames, last)
         dtheta = 2 * np.pi / grid.bins
         holes, kept = [], []
         for label in range(1, int(labels.max()) + 1):
@@ -266,6 +271,76 @@ class HoleFinder:
         }
         holes.sort(key=lambda h: h.area, reverse=True)
         return HoleReport(holes, coverage, last, cells)
+
+    def _frontier_report(self, grid, cells, unrolled, radius, space, wall_area, poses, frames, last) -> HoleReport:
+        """Holes as clusters of frontier cells (``fusion.freespace``) inside the travelled segment
+        and toward the wall (radius at least ``radial_min`` of the wall's there).
+
+        A frontier lies where the unseen space opens into the lumen, up to a fold's height off the
+        unseen wall itself; each hole is therefore drawn on the wall (its cells' path distance and
+        angle at the wall's outer radius there) and sized by that footprint on the unrolled
+        wall, the area the unseen wall covers whichever way it folds. Coverage is the travelled
+        wall's area in the map against it plus the holes' footprints (every cluster, however small);
+        the unrolled ``cells`` stay the report's picture."""
+        outer = self.outer_radius_by_row(grid, unrolled[3], unrolled[2])
+        steps = int(np.ceil(self.cfg.shadow_rel * self.scale / space.cell))
+        pts = space.shadow(steps) if steps > 0 else space.frontier()
+        s, theta, r, rows = grid.line.unroll(pts)
+        judged_s = (s >= grid.margin) & (s <= grid.line.length - grid.margin)
+        keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
+        pts, s, theta, r, rows = pts[keep], s[keep], theta[keep], r[keep], rows[keep]
+        at_wall = r >= outer[rows] - 2 * space.cell  # the unseen space where it meets the wall's outer radius
+        dtheta = 2 * np.pi / grid.bins
+        cols = np.clip((theta / dtheta).astype(np.int64), 0, grid.bins - 1)
+        unseen = np.zeros((grid.rows, grid.bins), bool)
+        holes, kept = [], []
+        if len(pts):
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+            labels = np.asarray(cloud.cluster_dbscan(eps=self.cfg.frontier_link * space.cell, min_points=1))
+            unseen[rows[at_wall], cols[at_wall]] = True
+            for label in range(int(labels.max()) + 1):
+                member = np.nonzero(labels == label)[0]
+                foot = np.unique(rows[member] * grid.bins + cols[member])
+                fr, fc = foot // grid.bins, foot % grid.bins
+                area = float(np.sum(grid.cell * outer[fr] * dtheta))
+                if area < self.cfg.min_area_rel * self.scale**2:
+                    continue
+                holes.append(self._frontier_hole(grid, fr, fc, outer, area, wall_area, poses, frames, set(foot.tolist()), last))
+                kept.append(set(foot.tolist()))
+        self._previous = list(zip(holes, kept))
+        # coverage by area, the way the phantom's truth counts it: the seen wall of the travelled
+        # segment (the map's area there) against it plus the unseen wall's footprint
+        judged = grid.judged_rows()
+        seen_area = wall_area * (float(judged[unrolled[3]].mean()) if len(unrolled[3]) else 0.0)
+        unseen_area = float(np.sum((unseen & judged[:, None]) * (grid.cell * outer * dtheta)[:, None]))
+        coverage = {
+            "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
+            "holes": len(holes),
+            "hole_area": float(sum(h.area for h in holes)),
+            "wall_area": float(wall_area),
+            "path_length": grid.line.length,
+        }
+        holes.sort(key=lambda h: h.area, reverse=True)
+        return HoleReport(holes, coverage, last, cells)
+
+    def _frontier_hole(self, grid, rr, cc, outer, area, wall_area, poses, frames, keys, last) -> Hole:
+        hole = self._hole(grid, rr, cc, outer, area, wall_area, poses, frames, keys, last)
+        return hole
+
+    def outer_radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray, q: float = 0.9) -> np.ndarray:
+        """The wall's outer radius along the path: the ``q`` quantile of the wall points' radius
+        in each row (folds stand inside it), filled in along the path where a row has none."""
+        if len(r) == 0:
+            return np.full(grid.rows, self.scale)
+        order = np.lexsort((r, rows))
+        rows_s, r_s = rows[order], r[order]
+        starts = np.searchsorted(rows_s, np.arange(grid.rows))
+        ends = np.searchsorted(rows_s, np.arange(grid.rows), side="right")
+        have = ends > starts
+        pick = np.where(have, starts + (q * np.maximum(ends - starts - 1, 0)).astype(np.int64), 0)
+        values = np.where(have, r_s[np.minimum(pick, len(r_s) - 1)], np.nan)
+        idx = np.arange(grid.rows)
+        return np.interp(idx, idx[have], values[have])
 
     def radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray) -> np.ndarray:
         default = float(np.median(r)) if len(r) else self.scale

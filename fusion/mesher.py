@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusion.config import ReconConfig
+from fusion.freespace import FreeSpace
 from fusion.holes import HoleFinder, HoleReport
 from fusion.volume import BlockMirror
 
@@ -49,6 +50,11 @@ class Handover:
     frames: np.ndarray  # (N,) their indices
     version: int
     scale: float  # the session's depth scale (known from its first frame)
+    views: list = field(default_factory=list)
+    """(T_world_cam, decimated depth (h, w) float16) of the frames fused since the last hand-over
+    (all of them in a full one): carved into the free-space grid."""
+    K_views: np.ndarray | None = None
+    """The decimated depth's camera matrix."""
 
 
 def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
@@ -66,12 +72,18 @@ class MeshState:
         self.scale: float | None = None
         self.mirrors: dict[int, BlockMirror] = {}
         self.finder: HoleFinder | None = None
+        self.space: FreeSpace | None = None
 
     def update(self, h: Handover) -> MeshUpdate:
         t0 = time.perf_counter()
         if self.finder is None:  # the first hand-over brings the depth scale
             self.scale = h.scale
             self.finder = HoleFinder(self.cfg.holes, h.scale)
+            if self.cfg.holes.method == "frontier":
+                self.space = FreeSpace(self.cfg.holes.space_cell_rel * h.scale, self.cfg.volume.depth_max_rel * h.scale)
+        if self.space is not None:
+            for T, depth in h.views:
+                self.space.carve(T, depth, h.K_views)
         for segment, keys, values in h.blocks:
             if segment not in self.mirrors:
                 spacing = None if self.cfg.holes.sample_rel is None else self.cfg.holes.sample_rel * self.scale
@@ -88,7 +100,9 @@ class MeshState:
         t1 = time.perf_counter()
         samples = [m.samples() for _, m in sorted(self.mirrors.items())]
         samples = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
-        report = self.finder.find(samples, triangle_area(vertices, triangles), h.poses, h.frames)
+        if self.space is not None:
+            self.space.mark_occupied(samples)
+        report = self.finder.find(samples, triangle_area(vertices, triangles), h.poses, h.frames, self.space)
         t2 = time.perf_counter()
         return MeshUpdate(vertices, triangles, colors, report, h.version, {"mesh": 1000 * (t1 - t0), "holes": 1000 * (t2 - t1)})
 
@@ -102,7 +116,7 @@ def send_handover(conn, h: Handover) -> None:
         layout.append((segment, len(values)))
         arrays += [keys, *values]
     specs = [(a.dtype.str, a.shape) for a in arrays]
-    conn.send((layout, specs, h.poses, h.frames, h.version, h.scale))
+    conn.send((layout, specs, h.poses, h.frames, h.version, h.scale, h.views, h.K_views))
     for a in arrays:
         conn.send_bytes(memoryview(np.ascontiguousarray(a)).cast("B"))
 
@@ -111,10 +125,10 @@ def recv_handover(conn) -> Handover | None:
     head = conn.recv()
     if head is None:
         return None
-    layout, specs, poses, frames, version, scale = head
+    layout, specs, poses, frames, version, scale, views, K_views = head
     arrays = iter([np.frombuffer(bytearray(conn.recv_bytes()), np.dtype(d)).reshape(shape) for d, shape in specs])
     blocks = [(segment, next(arrays), [next(arrays) for _ in range(n)]) for segment, n in layout]
-    return Handover(blocks, poses, frames, version, scale)
+    return Handover(blocks, poses, frames, version, scale, views, K_views)
 
 
 def _child(conn, cfg: ReconConfig) -> None:

@@ -174,6 +174,12 @@ class Reconstruction:
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
+        # every fused frame's decimated depth and pose, for the mesher's free-space grid
+        n = self.cfg.holes.ray_stride
+        self.views_K = self.camera.intrinsics.K.copy()
+        self.views_K[:2] /= n
+        self.views: list[tuple[np.ndarray, np.ndarray]] = []
+        self._views_sent = 0
         self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet (prepare side)
         self._last_good: np.ndarray | None = None  # the last tracked T_world_cam (fuse side)
         self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
@@ -307,6 +313,9 @@ class Reconstruction:
                 self.tracker = self._new_tracker()
             self.tracker.reset()
         self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
+        if self.cfg.holes.method == "frontier":
+            n = self.cfg.holes.ray_stride
+            self.views.append((T_world_cam, np.ascontiguousarray(depth[::n, ::n]).astype(np.float16)))
         self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)
@@ -323,11 +332,12 @@ class Reconstruction:
                 blocks.append((k, keys, values))
         self._version += 1
         poses = np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
-        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale)
+        views, self._views_sent = self.views[self._views_sent:], len(self.views)
+        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale, views, self.views_K)
 
     def _full_handover(self, latest: Handover) -> Handover:
         blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
-        return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale)
+        return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale, list(self.views), self.views_K)
 
     def _maybe_update(self) -> None:
         now = time.monotonic()
@@ -361,6 +371,8 @@ class Reconstruction:
             "frames": np.array(self.frames, np.int64),
             "counts": np.array([self.counts["tracked"], self.counts["lost"], self.counts["rejected"]], np.int64),
             "segments": np.array(len(self.volumes)),
+            "view_poses": np.array([T for T, _ in self.views]).reshape(-1, 4, 4),
+            "view_depths": np.array([d for _, d in self.views], np.float16) if self.views else np.zeros((0, 1, 1), np.float16),
         }
         for k, vol in enumerate(self.volumes):
             keys, values = vol.all_blocks()
@@ -380,6 +392,8 @@ class Reconstruction:
         self.poses = [p for p in np.asarray(state["poses"])]
         self.frames = [int(i) for i in state["frames"]]
         self.counts = dict(zip(("tracked", "lost", "rejected"), (int(c) for c in state["counts"])))
+        if "view_poses" in state:  # snapshots from before the free-space grid have none
+            self.views = list(zip(np.asarray(state["view_poses"]), np.asarray(state["view_depths"])))
         count = int(state["segments"])
         used = sum(len(state[f"seg{k}_keys"]) for k in range(count))
         for k in range(count):
@@ -400,6 +414,7 @@ class Reconstruction:
         self.mesher.close()
         self.volumes, self.tracker = [], None
         self.window.history = []
+        self.views = []
         self._last_rgb = None
 
     def __enter__(self) -> Reconstruction:

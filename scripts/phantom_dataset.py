@@ -32,6 +32,10 @@ RECIPE = {
         # leave-one-style-out: the held-out orange look, on colons of their own
         "style-val": {"seeds": [2100, 2101], "frames": 100, "style": "orange"},
         "style-test": {"seeds": [3100, 3101, 3102], "frames": 150, "style": "orange"},
+        # the hard split: colons of the harder geometry (deep, thin, leaning, incomplete folds, tight
+        # bends, diverticula, turns back), classic look; never used to choose any setting
+        "hard": {"seeds": [5000, 5001, 5002, 5003], "frames": 200, "geometry": "hard"},
+        "hard-tune": {"seeds": [5100, 5101], "frames": 200, "geometry": "hard"},
     },
 }
 
@@ -58,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             if out.exists():
                 shutil.rmtree(out)  # an interrupted clip: render it again
             cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"],
-                                style=spec.get("style", "classic"), hold_out=spec.get("hold_out"))
+                                style=spec.get("style", "classic"), hold_out=spec.get("hold_out"), geometry=spec.get("geometry", "style"))
             summary = simulate(cfg, out, progress=not args.quiet)
             print(f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% of the wall surveyed")
     return 0

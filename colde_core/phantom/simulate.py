@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 from tqdm import tqdm
 
 from colde_core.phantom.camera_path import PathConfig, build_path, travel_mm
 from colde_core.phantom.colon import ColonConfig, build_colon
 from colde_core.phantom.render import AppearanceConfig, Renderer, border_circle
-from colde_core.phantom.style import Style, resolve_style
+from colde_core.phantom.style import Style, draw_geometry, resolve_style
 from colde_core.phantom.texture import TextureConfig, build_texture
+from colde_core.meshio import write_mesh
 from colde_core.seqio import SequenceWriter
 from colde_core.types import Distortion, Frame, Intrinsics
 
@@ -41,13 +41,19 @@ class PhantomConfig:
     """A named style of ``style.py`` or ``random`` (drawn from the seed); applied by :meth:`styled`."""
     hold_out: str | None = None
     """With ``random``: a mucosa family never drawn (leave-one-style-out)."""
+    geometry: str = "style"
+    """The colon's shape and the withdrawal: as the style gives (``style``), or drawn from the
+    seed, ``random`` (the training range) or ``hard`` (its harder half); ``style.GEOMETRIES``."""
     overrides: dict = field(default_factory=dict)
     """``{"part.key": value}`` applied after the style (``colde-sim --set``)."""
 
     def styled(self) -> tuple[PhantomConfig, Style]:
         """This config with its style's overrides applied (a new config), and the style."""
         style = resolve_style(self.style, self.seed, self.hold_out)
-        cfg = PhantomConfig(**{k: getattr(self, k) for k in ("seed", "frames", "width", "height", "hfov_deg", "fps", "survey_max_depth_mm", "style", "hold_out", "overrides")})
+        colon, path = draw_geometry(self.geometry, self.seed)
+        if colon or path:
+            style = replace(style, colon={**style.colon, **colon}, path={**style.path, **path})
+        cfg = PhantomConfig(**{k: getattr(self, k) for k in ("seed", "frames", "width", "height", "hfov_deg", "fps", "survey_max_depth_mm", "style", "hold_out", "geometry", "overrides")})
         for key, value in style.camera.items():
             setattr(cfg, key, value)
         sets: dict[str, dict] = {}
@@ -130,13 +136,6 @@ def build_phantom(cfg: PhantomConfig) -> Phantom:
     return Phantom(cfg, intrinsics, renderer, path)
 
 
-def write_mesh(path: Path, vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray) -> None:
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
-    mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
-    if not o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False):
-        raise OSError(f"could not write {path}")
-
-
 def simulate(cfg: PhantomConfig, out: str | Path, progress: bool = True) -> dict:
     """Render the clip into ``out`` and return a summary (also written as ``phantom.json``)."""
     out = Path(out)
@@ -159,7 +158,7 @@ def simulate(cfg: PhantomConfig, out: str | Path, progress: bool = True) -> dict
             surveyed[seen] = True
             writer.write(frame)
     t_frames = time.perf_counter() - t1
-    write_mesh(out / "mesh.ply", colon.vertices, colon.triangles, colon.vertex_normals)
+    write_mesh(out / "mesh.ply", colon.vertices, colon.triangles, normals=colon.vertex_normals)
     np.save(out / "surveyed.npy", surveyed)
     summary = {
         "seed": cfg.seed,

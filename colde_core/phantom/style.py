@@ -151,6 +151,43 @@ def random_geometry(rng: np.random.Generator) -> dict:
     }
 
 
+def hard_geometry(rng: np.random.Generator) -> dict:
+    """The harder half of ``random_geometry``: folds deep (30-42% of the radius), thin, leaning
+    over, close together and often incomplete; bends down to 30 mm; oval or partly collapsed
+    lumen; diverticula; a withdrawal that turns back (the hard split: never tuned on)."""
+    d_lo = float(rng.uniform(25.0, 55.0))
+    return {
+        "diameter_mm": (d_lo, min(70.0, d_lo + rng.uniform(5.0, 20.0))),
+        "fold_spacing_mm": (float(rng.uniform(15.0, 18.0)), float(rng.uniform(20.0, 30.0))),
+        "fold_height": (float(rng.uniform(0.25, 0.32)), float(rng.uniform(0.36, 0.42))),
+        "fold_width_mm": float(rng.uniform(1.0, 2.5)),
+        "fold_lean": float(rng.uniform(0.4, 0.8)),
+        "fold_extent": (float(rng.uniform(0.4, 0.7)), 1.0),
+        "bend_radius_mm": float(rng.uniform(30.0, 60.0)),
+        "ovality": float(rng.uniform(0.1, 0.3)),
+        "collapse": float(rng.uniform(0.0, 0.3)),
+        "diverticula_per_100mm": float(rng.uniform(1.0, 3.0)),
+    }
+
+
+GEOMETRIES = ("style", "random", "hard")
+"""``style``: the colon and path the style gives; ``random`` / ``hard``: drawn from the seed."""
+
+
+def draw_geometry(name: str, seed: int) -> tuple[dict, dict]:
+    """(colon overrides, path overrides) for a geometry name, from the seed's own stream."""
+    if name not in GEOMETRIES:
+        raise ValueError(f"unknown geometry {name!r}; choose from {', '.join(GEOMETRIES)}")
+    if name == "style":
+        return {}, {}
+    rng = np.random.default_rng([seed, 11])
+    colon = random_geometry(rng) if name == "random" else hard_geometry(rng)
+    path = random_path(rng)
+    if name == "hard":
+        path["reversals"] = int(rng.choice([0, 1]))
+    return colon, path
+
+
 def random_path(rng: np.random.Generator) -> dict:
     return {"speed_mm_s": float(rng.uniform(5.0, 11.0)), "reversals": int(rng.choice([0, 0, 1]))}
 

@@ -1,0 +1,160 @@
+"""What the camera's rays crossed: a coarse grid of free, occupied and unknown space.
+
+Every fused frame's depth (every ``ray_stride``-th pixel) is carved into the grid: the cells a
+ray crosses before it meets the wall are free, the cell where it meets the wall is occupied;
+the reconstructed wall (the mesher's wall samples) is occupied too. Cells no ray reached are
+unknown. Unsurveyed wall is where unknown space touches free space (a frontier, as exploration
+planners find it in voxblox- or nvblox-style maps): behind a seen wall the occupied shell keeps
+the two apart, but where wall was never seen (a pocket behind an overhanging fold, a patch off to
+one side, a diverticulum) the free lumen runs straight into unknown space. Nothing here unrolls
+the wall, so a pocket behind a fold is found even where the fold's front face was seen.
+
+The grid is dense over the box the carved cells span, grown as the camera moves on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FREE, OCCUPIED = np.uint8(1), np.uint8(2)
+MARGIN = 4  # cells kept around the carved box, so a frontier at its edge has a neighbour to test
+
+
+class FreeSpace:
+    def __init__(self, cell: float, max_range: float, max_cells: int = 2**27) -> None:
+        """``cell``: edge of a grid cell (map units); ``max_range``: rays are carved no further
+        (the fusion's own depth limit); ``max_cells``: the grid's size limit (bytes, one a cell)."""
+        self.cell, self.max_range, self.max_cells = float(cell), float(max_range), int(max_cells)
+        self.lo = np.zeros(3, np.int64)
+        self.grid = np.zeros((0, 0, 0), np.uint8)
+        self.views = 0
+
+    # -- filling ------------------------------------------------------------------------------
+    def carve(self, T_world_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
+        """One view: ``depth`` (h, w) along z, 0 where unknown (no ray), with its camera ``K``."""
+        h, w = depth.shape
+        v, u = np.mgrid[0:h, 0:w]
+        d = depth.astype(np.float32).ravel()
+        ray = d > 0
+        if not ray.any():
+            return
+        x = ((u.ravel()[ray] - K[0, 2]) / K[0, 0]).astype(np.float32)
+        y = ((v.ravel()[ray] - K[1, 2]) / K[1, 1]).astype(np.float32)
+        d = d[ray]
+        end = np.minimum(d, self.max_range) - self.cell  # free up to a cell short of the wall
+        step = 0.5 * self.cell
+        z = ((np.arange(int(np.ceil(self.max_range / step))) + 0.5) * step).astype(np.float32)
+        r, k = np.nonzero(z[None, :] < end[:, None])
+        zk = z[k]
+        free_cam = np.stack([x[r] * zk, y[r] * zk, zk], axis=1)
+        hit = d <= self.max_range
+        occ_cam = np.stack([x[hit] * d[hit], y[hit] * d[hit], d[hit]], axis=1)
+        R, t = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
+        free = self._index(free_cam @ R.T + t)
+        occ = self._index(occ_cam @ R.T + t)
+        both = np.concatenate([free, occ, self._index(t[None])])
+        self._fit(both.min(axis=0), both.max(axis=0))
+        self._set(free, FREE)
+        self._set(occ, OCCUPIED)
+        self.views += 1
+
+    def mark_occupied(self, points: np.ndarray) -> None:
+        """Wall points (n, 3) seen by the map: their cells hold wall."""
+        if len(points) and self.grid.size:
+            self._set(self._index(np.asarray(points, np.float32)), OCCUPIED)
+
+    # -- reading -------------------------------------------------------------------------------
+    def frontier(self) -> np.ndarray:
+        """Centres (n, 3) of the unknown cells that touch a free cell (6-neighbours) and lie at
+        least a cell from any occupied one (26-neighbours): the openings into unseen space."""
+        g = self.grid
+        if g.size == 0:
+            return np.zeros((0, 3), np.float32)
+        free = g == FREE
+        near_free = _shifted_any(free, diagonal=False)
+        near_occ = _shifted_any((g & OCCUPIED) > 0, diagonal=True)
+        front = (g == 0) & near_free & ~near_occ
+        idx = np.argwhere(front)
+        return ((idx + self.lo + 0.5) * self.cell).astype(np.float32)
+
+    def shadow(self, steps: int) -> np.ndarray:
+        """Centres (n, 3) of the unknown space within ``steps`` cells (6-connected, through
+        unknown cells only) of the frontier: the unseen pockets the frontier opens into, as far
+        as a fold is deep. Behind a seen wall the occupied shell stops it."""
+        g = self.grid
+        if g.size == 0:
+            return np.zeros((0, 3), np.float32)
+        unknown = g == 0
+        region = unknown & _shifted_any(g == FREE, diagonal=False) & ~_shifted_any((g & OCCUPIED) > 0, diagonal=True)
+        for _ in range(steps):
+            grown = region.copy()
+            _or_shift_all(grown, region)
+            grown &= unknown
+            if grown.sum() == region.sum():
+                break
+            region = grown
+        idx = np.argwhere(region)
+        return ((idx + self.lo + 0.5) * self.cell).astype(np.float32)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.grid.nbytes)
+
+    # -- the grid ------------------------------------------------------------------------------
+    def _index(self, points: np.ndarray) -> np.ndarray:
+        return np.floor(points / self.cell).astype(np.int64)
+
+    def _fit(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Grow the grid to hold cells lo..hi (inclusive), keeping what it holds; beyond
+        ``max_cells`` it stops growing (cells outside are dropped by ``_set``)."""
+        lo, hi = lo - MARGIN, hi + MARGIN
+        if self.grid.size:
+            old_hi = self.lo + np.array(self.grid.shape) - 1
+            if (lo >= self.lo).all() and (hi <= old_hi).all():
+                return
+            lo, hi = np.minimum(lo, self.lo), np.maximum(hi, old_hi)
+        shape = hi - lo + 1
+        if int(np.prod(shape)) > self.max_cells:
+            return
+        grid = np.zeros(tuple(int(s) for s in shape), np.uint8)
+        if self.grid.size:
+            o = self.lo - lo
+            grid[o[0]:o[0] + self.grid.shape[0], o[1]:o[1] + self.grid.shape[1], o[2]:o[2] + self.grid.shape[2]] = self.grid
+        self.grid, self.lo = grid, lo
+
+    def _set(self, idx: np.ndarray, bit: np.uint8) -> None:
+        i = idx - self.lo
+        inside = ((i >= 0) & (i < np.array(self.grid.shape))).all(axis=1)
+        i = i[inside]
+        self.grid[i[:, 0], i[:, 1], i[:, 2]] |= bit
+
+
+def _shifted_any(mask: np.ndarray, diagonal: bool) -> np.ndarray:
+    """Cells with a True neighbour: the 6 face neighbours, or all 26 (and itself) when ``diagonal``."""
+    out = mask.copy() if diagonal else np.zeros_like(mask)
+    if diagonal:  # separable: dilate along each axis in turn (a 3x3x3 cube)
+        for axis in range(3):
+            grown = out.copy()
+            _or_shift(grown, out, axis)
+            out = grown
+        return out
+    for axis in range(3):
+        _or_shift(out, mask, axis)
+    return out
+
+
+def _or_shift(target: np.ndarray, source: np.ndarray, axis: int) -> None:
+    """target |= source shifted by +1 and by -1 along ``axis``."""
+    n = source.shape[axis]
+    if n < 2:
+        return
+    a = [slice(None)] * 3
+    b = [slice(None)] * 3
+    a[axis], b[axis] = slice(1, None), slice(None, n - 1)
+    target[tuple(a)] |= source[tuple(b)]
+    target[tuple(b)] |= source[tuple(a)]
+
+
+def _or_shift_all(target: np.ndarray, source: np.ndarray) -> None:
+    for axis in range(3):
+        _or_shift(target, source, axis)

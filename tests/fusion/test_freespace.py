@@ -1,0 +1,114 @@
+"""The free-space grid and the frontier hole finder on a tube with a pocket behind a leaning fold."""
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import pytest
+
+from colde_core.geometry import backproject
+from fusion.config import HoleConfig
+from fusion.freespace import FREE, OCCUPIED, FreeSpace
+from fusion.holes import HoleFinder
+
+W, H, F = 96, 72, 33.6  # a 110-degree camera, small
+
+
+def surface_of_revolution(profile: np.ndarray, segments: int = 180) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of the profile (n, 2) of (s, r) turned about the tube's axis (world -z)."""
+    a = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    s, r = profile[:, 0], profile[:, 1]
+    v = np.stack([r[:, None] * np.cos(a), r[:, None] * np.sin(a), -s[:, None] * np.ones_like(a)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(len(profile) - 1), np.arange(segments), indexing="ij")
+    p, q = i * segments + j, i * segments + (j + 1) % segments
+    tris = np.concatenate([np.stack([p, q, p + segments], -1), np.stack([q, q + segments, p + segments], -1)]).reshape(-1, 3)
+    return v, tris
+
+
+def tube_with_pocket(fold: bool):
+    """A 20 mm tube 150 mm long; with ``fold``, a thin fold rises at s = 60 mm and leans forward
+    to r = 12 mm at s = 70 mm, so the wall behind it (s 60..70) faces no camera looking down +s."""
+    wall = surface_of_revolution(np.stack([np.linspace(0, 150, 151), np.full(151, 20.0)], 1))
+    parts = [wall]
+    if fold:
+        parts.append(surface_of_revolution(np.stack([np.linspace(60, 70, 11), np.linspace(20, 12, 11)], 1)))
+    scene = o3d.t.geometry.RaycastingScene()
+    for v, t in parts:
+        scene.add_triangles(o3c.Tensor(v.astype(np.float32)), o3c.Tensor(t.astype(np.uint32)))
+    return scene
+
+
+def poses_along(n=50, start=0.0, end=120.0):
+    poses = np.repeat(np.eye(4)[None], n, 0)
+    poses[:, :3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down world -z, image up = world +y
+    poses[:, 2, 3] = -np.linspace(start, end, n)
+    return poses
+
+
+def render(scene, T):
+    K = np.array([[F, 0, W / 2 - 0.5], [0, F, H / 2 - 0.5], [0, 0, 1.0]])
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3c.Tensor(K), o3c.Tensor(np.linalg.inv(T)), W, H)
+    t_hit = scene.cast_rays(rays)["t_hit"].numpy()
+    dirs = rays.numpy()[..., 3:]
+    z_axis = T[:3, 2]
+    depth = np.where(np.isfinite(t_hit), t_hit * (dirs @ z_axis), 0).astype(np.float32)  # hit = origin + t dir
+    return depth, K
+
+
+def fused(fold: bool, cfg: HoleConfig):
+    scene, poses = tube_with_pocket(fold), poses_along()
+    space = FreeSpace(cfg.space_cell_rel * 20.0, max_range=60.0)
+    walls = []
+    for T in poses:
+        depth, K = render(scene, T)
+        space.carve(T, depth, K)
+        P = backproject(depth, K)[depth > 0]
+        walls.append(P @ T[:3, :3].T + T[:3, 3])
+    wall = np.concatenate(walls)[::3]
+    space.mark_occupied(wall)
+    return space, wall, poses
+
+
+def test_carving_marks_the_lumen_free_and_the_wall_occupied():
+    space, _, _ = fused(False, HoleConfig())
+    assert space.views == 50
+    def cell(p):
+        return tuple(np.floor(np.array(p) / space.cell).astype(np.int64) - space.lo)
+
+    centre, on_wall, behind = cell([0.0, 0.0, -80.5]), cell([19.9, 0.1, -80.5]), cell([22.5, 0.1, -80.5])
+    assert space.grid[centre] == FREE
+    assert space.grid[on_wall] & OCCUPIED
+    assert space.grid[behind] == 0
+
+
+def test_the_pocket_behind_a_leaning_fold_is_found_in_3d():
+    cfg = HoleConfig()
+    space, wall, poses = fused(True, cfg)
+    frames = np.arange(len(poses))
+    frontier = HoleFinder(cfg, scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, frames, space)
+    near = [h for h in frontier.holes if 55 <= h.distance <= 80]
+    assert near and len(near) == len(frontier.holes), [(h.distance, h.area) for h in frontier.holes]  # nothing else along the seen tube
+    for hole in near:
+        assert np.hypot(*hole.center[:2]) > 12.0  # out toward the wall, behind the fold's tip
+    assert sum(h.area for h in near) > 40.0
+    assert frontier.coverage["fraction"] < 0.99
+
+
+def test_a_seen_tube_has_no_frontier_holes():
+    cfg = HoleConfig()
+    space, wall, poses = fused(False, cfg)
+    report = HoleFinder(cfg, scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, np.arange(len(poses)), space)
+    assert report.holes == []
+    assert report.coverage["fraction"] == pytest.approx(1.0)
+
+
+def test_the_grid_grows_and_keeps_what_it_held():
+    space = FreeSpace(2.0, 40.0)
+    depth = np.full((H, W), 30.0, np.float32)
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    T = np.eye(4)
+    space.carve(T, depth, K)
+    before = int((space.grid == FREE).sum())
+    T2 = np.eye(4)
+    T2[2, 3] = 200.0
+    space.carve(T2, depth, K)
+    assert int((space.grid == FREE).sum()) == pytest.approx(2 * before, rel=0.02)
