@@ -109,9 +109,15 @@ def eval_main(argv: list[str] | None = None) -> int:
     print(f"trajectory: ATE {t['ate_rmse_mm']:.2f} mm = {100 * t['ate_fraction_of_path']:.2f}% of the {t['path_length_mm']:.0f} mm path (Sim(3) scale {result['sim3_scale']:.4g}); {result['frames_tracked']}/{result['frames_total']} frames tracked")
     print(f"surface: accuracy median {s['accuracy_median_mm']:.3f} mm (p90 {s['accuracy_p90_mm']:.3f}); completeness {100 * s['completeness']:.1f}% within {s['tolerance_mm']} mm")
     for h in (result["holes"], result["holes_1cm2"]):
+        if "note" in h:
+            print(f"holes: {h['note']}")
+            break
         print(f"holes >= {h['min_hole_area_mm2']:g} mm^2: recall {h['recall']:.2f} ({h['recalled']} of {h['true_holes']} true), precision {h['precision']:.2f} ({h['correct']} of {h['reported_in_range']} reported), within {h['match_mm']:g} mm")
+    u = result["units"]
+    if u["reported_mm_per_unit"] is not None:
+        print(f"sizes: {u['reported_mm_per_unit']:.4g} mm per map unit ({u['source']}); true {u['true_mm_per_unit']:.4g}: error {100 * u['error']:+.1f}%")
     c = result["coverage"]
-    if c["reported"] is not None:
+    if c["reported"] is not None and c["true"] is not None:
         print(f"coverage of the travelled wall: reported {100 * c['reported']:.1f}%, true {100 * c['true']:.1f}% (error {c['error_points']:+.1f} points)")
     if args.json:
         with open(args.json, "w") as f:

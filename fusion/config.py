@@ -154,6 +154,11 @@ class HoleConfig:
     shadow_rel: float = 0.2
     """From the frontier, the unseen space is followed this far (x depth scale, through unknown
     cells) toward the wall it hides: about the deepest fold. 0: the frontier alone."""
+    lumen_diameter_mm: float = 50.0
+    """The prior that gives sizes in cm when the map's metric scale is unknown (network depth, no
+    calibration): the lumen measured on the map is taken to be this wide. Adult colons run from
+    about 25 mm (sigmoid, collapsed) to 70 mm (caecum); the phantom spans the same range, so a
+    single prior is off by up to about +-40% on any one colon (docs/reconstruction.md)."""
     frontier_link: float = 1.8
     """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
     sample_rel: float | None = 0.025
@@ -170,6 +175,10 @@ class ReconConfig:
     """track (PoseNet guess refined against the map) or gt."""
     depth_scale: float | None = None
     """Fix the depth scale instead of taking the first frame's median depth."""
+    mm_per_unit: float | None = None
+    """The map's metric scale when known (a calibration: a ruler, a known instrument width, a
+    stereo scope), for hole sizes in cm; None: ground truth on a phantom, else the lumen prior
+    (``holes.lumen_diameter_mm``)."""
     depth_power: float | None = None
     """Network depth only: each frame's depth d becomes m (d / m) ^ this before anything else (m:
     the model's ``depth_median``, else 1), undoing the network's compression of depth (near wall

@@ -13,6 +13,8 @@
   it; a reported hole is correct when one of its points lies within ``match_mm`` of unsurveyed
   wall of the segment. Nothing here unrolls the wall: a pocket behind an overhanging fold is
   its own hole even where its fold's front face was seen.
+- units: the report's mm per map unit (ground truth, a calibration or the lumen prior) against
+  the Sim(3) scale, which is the true one;
 - coverage: the surveyed share of the travelled segment's area, against the report's
   ``coverage.fraction`` (the error in percentage points).
 """
@@ -31,7 +33,7 @@ from colde_core.geometry import umeyama_sim3
 from colde_core.meshio import read_mesh
 from colde_core.readers import DatasetError, open_sequence
 from fusion.config import HoleConfig
-from fusion.holes import Centreline
+from fusion.holes import HoleFinder
 
 
 def _scene(vertices: np.ndarray, triangles: np.ndarray) -> o3d.t.geometry.RaycastingScene:
@@ -100,10 +102,17 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
 
     truth = true_holes(gv, gtri, surveyed, np.array([gt_by[i] for i in sorted(gt_by)]), _hole_config(out), seq)
     report = json.loads((out / "holes.json").read_text())
-    holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
-    holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
     reported_cov = report.get("coverage", {}).get("fraction")
-    coverage = {"reported": reported_cov, "true": truth["coverage"], "error_points": None if reported_cov is None else 100 * (reported_cov - truth["coverage"])}
+    if truth is None:
+        note = {"note": "the camera path is too short to judge holes", "reported": len(report["holes"])}
+        holes, holes_1cm2, coverage = note, note, {"reported": reported_cov, "true": None, "error_points": None}
+    else:
+        holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
+        holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
+        coverage = {"reported": reported_cov, "true": truth["coverage"], "error_points": None if reported_cov is None else 100 * (reported_cov - truth["coverage"])}
+    mm = report.get("units", {}).get("mm_per_unit")
+    units = {"reported_mm_per_unit": mm, "source": report.get("units", {}).get("source"), "true_mm_per_unit": s,
+             "error": None if mm is None else mm / s - 1}
     return {
         "output": str(out),
         "sequence": str(seq_path),
@@ -121,6 +130,7 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
         "holes": holes,
         "holes_1cm2": holes_1cm2,
         "coverage": coverage,
+        "units": units,
     }
 
 
@@ -129,16 +139,21 @@ def _hole_config(out: Path) -> HoleConfig:
     return HoleConfig(**summary.get("config", {}).get("holes", {})) if summary.get("config") else HoleConfig()
 
 
-def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray, poses: np.ndarray, cfg: HoleConfig, seq) -> dict:
-    """The phantom's unsurveyed regions of the travelled segment, in 3D (see the module's text)."""
+def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray, poses: np.ndarray, cfg: HoleConfig, seq) -> dict | None:
+    """The phantom's unsurveyed regions of the travelled segment, in 3D (see the module's text);
+    None when the path is too short to have a segment."""
     d0 = seq[0].depth_mm
     scale = float(np.median(d0[d0 > 0])) if d0 is not None and (d0 > 0).any() else 20.0
-    margin = cfg.end_margin_rel * scale
-    line = Centreline(poses[:, :3, 3], -poses[:, :3, 1], cfg.cell_rel * scale, smooth=cfg.centreline_smooth_rel * scale)
+    grid = HoleFinder(cfg, scale).grid_for(poses[:, :3, 3], -poses[:, :3, 1])  # the finder's travelled path, on the truth
+    if grid is None:
+        return None
+    line, margin = grid.line, grid.margin
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    s_tri, _, _, _ = line.unroll((a + b + c) / 3)
-    judged = (s_tri >= margin) & (s_tri <= line.length - margin)
+    s_tri, _, _, k = line.unroll((a + b + c) / 3)
+    # beside the path: within the travelled range and in the slice of its nearest path sample
+    # (a withdrawal that turns back ends mid-colon; the wall beyond the turn is not travelled)
+    judged = (s_tri >= margin) & (s_tri <= line.length - margin) & (np.abs(s_tri - line.s[k]) <= line.step)
     unseen = judged & ~surveyed
     labels = np.full(len(triangles), -1)
     if unseen.any():

@@ -47,6 +47,10 @@ class Hole:
     """The frame at which the hole was first reported."""
     points: list[list[float]] = field(default_factory=list)
     """Up to 64 world points on the hole (for drawing and scoring)."""
+    area_cm2: float | None = None
+    """``area`` in cm^2, by the report's ``units`` (its source named there)."""
+    distance_cm: float | None = None
+    length_cm: float | None = None
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -60,20 +64,48 @@ class HoleReport:
     """Latest frame the report includes (-1 before any)."""
     grid: np.ndarray | None = None
     """(rows = s cells, cols = angle cells) uint8: OUT_OF_RANGE, SEEN, UNSEEN."""
+    units: dict = field(default_factory=dict)
+    """How map units become mm: ``mm_per_unit`` and its ``source`` (ground truth, a calibration,
+    or the lumen prior), with ``lumen_diameter`` measured on the map (map units)."""
 
     def to_json(self) -> dict:
-        return {"holes": [h.to_json() for h in self.holes], "coverage": self.coverage, "frame": self.frame}
+        return {"holes": [h.to_json() for h in self.holes], "coverage": self.coverage, "frame": self.frame, "units": self.units}
 
     @classmethod
     def from_json(cls, value: dict) -> HoleReport:
         """A report as sent on the wire (no grid)."""
         names = set(Hole.__dataclass_fields__)
         holes = [Hole(**{k: v for k, v in h.items() if k in names}) for h in value.get("holes", [])]
-        return cls(holes, value.get("coverage", {}), int(value.get("frame", -1)))
+        return cls(holes, value.get("coverage", {}), int(value.get("frame", -1)), units=value.get("units", {}))
 
     @classmethod
     def empty(cls) -> HoleReport:
         return cls([], {"fraction": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
+
+
+def travelled(positions: np.ndarray, back: int = 5) -> np.ndarray:
+    """Indices of the poses that reach new ground, in order along the colon.
+
+    A withdrawal that goes back over wall it has passed (and on again) would lay the camera path
+    over itself, and a path-distance ``s`` would then count the same wall twice and judge wall
+    beyond the turn as travelled. A pose is kept when the kept path's nearest point to it is one of
+    its ends and it lies beyond that end (past the point ``back`` poses before it): the path's
+    extent along the colon, each place once."""
+    positions = np.asarray(positions, np.float64)
+    if len(positions) < 3:
+        return np.arange(len(positions))
+    kept = [0]
+    for i in range(1, len(positions)):
+        p = positions[i]
+        pts = positions[kept]
+        j = int(np.argmin(np.linalg.norm(pts - p, axis=1)))
+        if len(kept) == 1:
+            kept.append(i)
+        elif j == len(kept) - 1 and np.dot(p - pts[-1], pts[-1] - pts[max(0, len(kept) - 1 - back)]) > 0:
+            kept.append(i)
+        elif j == 0 and np.dot(p - pts[0], pts[0] - pts[min(len(kept) - 1, back)]) > 0:
+            kept.insert(0, i)
+    return np.array(kept, np.int64)
 
 
 class Centreline:
@@ -85,6 +117,8 @@ class Centreline:
         along = np.concatenate([[0.0], np.cumsum(seg)])
         self.frame_s = along
         """Path distance of every input pose (unsmoothed)."""
+        self.poses = np.arange(len(positions))
+        """Which of the caller's poses each input was (``HoleFinder.grid_for`` passes a subset)."""
         self.length = float(along[-1])
         self.step = step
         n = max(2, int(np.ceil(self.length / step)) + 1)
@@ -217,14 +251,22 @@ def hole_grid(grid: UnrolledGrid, seen_points: np.ndarray, closing: int, unrolle
 class HoleFinder:
     """Turns (mesh vertices, trajectory) into a HoleReport; keeps hole ids stable over updates."""
 
-    def __init__(self, cfg: HoleConfig, scale: float) -> None:
+    def __init__(self, cfg: HoleConfig, scale: float, mm_per_unit: float | None = None, units_source: str = "") -> None:
+        """``mm_per_unit``: the map's metric scale when known (ground truth or a calibration,
+        named by ``units_source``); None: the lumen prior (``cfg.lumen_diameter_mm`` over the
+        lumen's diameter measured on the map)."""
         self.cfg, self.scale = cfg, scale
+        self.mm_per_unit, self.units_source = mm_per_unit, units_source
         self._previous: list[tuple[Hole, set[int]]] = []
         self._next_id = 1
 
     def grid_for(self, positions: np.ndarray, ups: np.ndarray) -> UnrolledGrid | None:
+        """The unrolled grid along the travelled path (``travelled``: each place once);
+        ``grid.line.poses`` are the indices of the poses it was built from."""
         cell = self.cfg.cell_rel * self.scale
-        line = Centreline(positions, ups, cell, smooth=self.cfg.centreline_smooth_rel * self.scale)
+        keep = travelled(positions)
+        line = Centreline(positions[keep], ups[keep], cell, smooth=self.cfg.centreline_smooth_rel * self.scale)
+        line.poses = keep
         if line.length < 2 * self.cfg.end_margin_rel * self.scale + 2 * cell:
             return None
         return UnrolledGrid(line, cell, self.cfg.angle_bins, self.cfg.end_margin_rel * self.scale)
@@ -247,8 +289,9 @@ class HoleFinder:
         _, _, radius_v, rows_v = unrolled
         radius = self.radius_by_row(grid, rows_v, radius_v)
         self._used: set[int] = set()
+        outer = self.outer_radius_by_row(grid, rows_v, radius_v)
         if self.cfg.method == "frontier" and space is not None:
-            return self._frontier_report(grid, cells, unrolled, radius, space, wall_area, poses, frames, last)
+            return self._in_cm(self._frontier_report(grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last), grid, outer)
         dtheta = 2 * np.pi / grid.bins
         holes, kept = [], []
         for label in range(1, int(labels.max()) + 1):
@@ -270,9 +313,9 @@ class HoleFinder:
             "path_length": grid.line.length,
         }
         holes.sort(key=lambda h: h.area, reverse=True)
-        return HoleReport(holes, coverage, last, cells)
+        return self._in_cm(HoleReport(holes, coverage, last, cells), grid, outer)
 
-    def _frontier_report(self, grid, cells, unrolled, radius, space, wall_area, poses, frames, last) -> HoleReport:
+    def _frontier_report(self, grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last) -> HoleReport:
         """Holes as clusters of frontier cells (``fusion.freespace``) inside the travelled segment
         and toward the wall (radius at least ``radial_min`` of the wall's there).
 
@@ -282,11 +325,10 @@ class HoleFinder:
         wall, the area the unseen wall covers whichever way it folds. Coverage is the travelled
         wall's area in the map against it plus the holes' footprints (every cluster, however small);
         the unrolled ``cells`` stay the report's picture."""
-        outer = self.outer_radius_by_row(grid, unrolled[3], unrolled[2])
         steps = int(np.ceil(self.cfg.shadow_rel * self.scale / space.cell))
         pts = space.shadow(steps) if steps > 0 else space.frontier()
         s, theta, r, rows = grid.line.unroll(pts)
-        judged_s = (s >= grid.margin) & (s <= grid.line.length - grid.margin)
+        judged_s = (s >= grid.margin) & (s <= grid.line.length - grid.margin) & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
         keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
         pts, s, theta, r, rows = pts[keep], s[keep], theta[keep], r[keep], rows[keep]
         at_wall = r >= outer[rows] - 2 * space.cell  # the unseen space where it meets the wall's outer radius
@@ -311,7 +353,9 @@ class HoleFinder:
         # coverage by area, the way the phantom's truth counts it: the seen wall of the travelled
         # segment (the map's area there) against it plus the unseen wall's footprint
         judged = grid.judged_rows()
-        seen_area = wall_area * (float(judged[unrolled[3]].mean()) if len(unrolled[3]) else 0.0)
+        s_v, rows_v = unrolled[0], unrolled[3]
+        beside = judged[rows_v] & (np.abs(s_v - grid.line.s[rows_v]) <= grid.line.step)
+        seen_area = wall_area * (float(beside.mean()) if len(rows_v) else 0.0)
         unseen_area = float(np.sum((unseen & judged[:, None]) * (grid.cell * outer * dtheta)[:, None]))
         coverage = {
             "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
@@ -342,6 +386,20 @@ class HoleFinder:
         idx = np.arange(grid.rows)
         return np.interp(idx, idx[have], values[have])
 
+    def _in_cm(self, report: HoleReport, grid: UnrolledGrid, outer: np.ndarray) -> HoleReport:
+        """Every hole's size and distance in cm, and the scale's source in ``report.units``."""
+        judged = grid.judged_rows()
+        diameter = 2 * float(np.median(outer[judged] if judged.any() else outer))
+        if self.mm_per_unit is not None:
+            mm, source = float(self.mm_per_unit), self.units_source or "calibration"
+        else:
+            mm = self.cfg.lumen_diameter_mm / diameter if diameter > 0 else float("nan")
+            source = f"lumen prior: the lumen measured {diameter:.4g} units across on the map, taken as {self.cfg.lumen_diameter_mm:g} mm"
+        for h in report.holes:
+            h.area_cm2, h.distance_cm, h.length_cm = h.area * mm**2 / 100, h.distance * mm / 10, h.length * mm / 10
+        report.units = {"mm_per_unit": mm, "source": source, "lumen_diameter": diameter}
+        return report
+
     def radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray) -> np.ndarray:
         default = float(np.median(r)) if len(r) else self.scale
         sums = np.bincount(rows, weights=r, minlength=grid.rows)
@@ -360,7 +418,7 @@ class HoleFinder:
         s_mid = float(grid.line.s[rr].mean())
         r_mid = float(radius[rr].mean())
         center = grid.line.wall_point(s_mid, mean_theta, r_mid)
-        k = int(np.argmin(np.abs(grid.line.frame_s - s_mid)))
+        k = int(grid.line.poses[int(np.argmin(np.abs(grid.line.frame_s - s_mid)))])
         T = poses[k]
         d_cam = T[:3, :3].T @ (center - T[:3, 3])
         phi = np.degrees(np.arctan2(d_cam[0], -d_cam[1])) % 360.0

@@ -55,6 +55,9 @@ class Handover:
     (all of them in a full one): carved into the free-space grid."""
     K_views: np.ndarray | None = None
     """The decimated depth's camera matrix."""
+    mm_per_unit: float | None = None
+    """The map's metric scale when known (None: the hole finder's lumen prior), and its source."""
+    units_source: str = ""
 
 
 def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
@@ -78,7 +81,7 @@ class MeshState:
         t0 = time.perf_counter()
         if self.finder is None:  # the first hand-over brings the depth scale
             self.scale = h.scale
-            self.finder = HoleFinder(self.cfg.holes, h.scale)
+            self.finder = HoleFinder(self.cfg.holes, h.scale, h.mm_per_unit, h.units_source)
             if self.cfg.holes.method == "frontier":
                 self.space = FreeSpace(self.cfg.holes.space_cell_rel * h.scale, self.cfg.volume.depth_max_rel * h.scale)
         if self.space is not None:
@@ -116,7 +119,7 @@ def send_handover(conn, h: Handover) -> None:
         layout.append((segment, len(values)))
         arrays += [keys, *values]
     specs = [(a.dtype.str, a.shape) for a in arrays]
-    conn.send((layout, specs, h.poses, h.frames, h.version, h.scale, h.views, h.K_views))
+    conn.send((layout, specs, h.poses, h.frames, h.version, h.scale, h.views, h.K_views, h.mm_per_unit, h.units_source))
     for a in arrays:
         conn.send_bytes(memoryview(np.ascontiguousarray(a)).cast("B"))
 
@@ -125,10 +128,10 @@ def recv_handover(conn) -> Handover | None:
     head = conn.recv()
     if head is None:
         return None
-    layout, specs, poses, frames, version, scale, views, K_views = head
+    layout, specs, poses, frames, version, scale, views, K_views, mm_per_unit, units_source = head
     arrays = iter([np.frombuffer(bytearray(conn.recv_bytes()), np.dtype(d)).reshape(shape) for d, shape in specs])
     blocks = [(segment, next(arrays), [next(arrays) for _ in range(n)]) for segment, n in layout]
-    return Handover(blocks, poses, frames, version, scale, views, K_views)
+    return Handover(blocks, poses, frames, version, scale, views, K_views, mm_per_unit, units_source)
 
 
 def _child(conn, cfg: ReconConfig) -> None:

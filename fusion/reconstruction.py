@@ -315,7 +315,8 @@ class Reconstruction:
         self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
         if self.cfg.holes.method == "frontier":
             n = self.cfg.holes.ray_stride
-            self.views.append((T_world_cam, np.ascontiguousarray(depth[::n, ::n]).astype(np.float16)))
+            fused = self.volumes[-1].last_fused  # only the rays whose wall was fused carve free space
+            self.views.append((T_world_cam, np.ascontiguousarray(fused[::n, ::n]).astype(np.float16)))
         self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)
@@ -333,11 +334,20 @@ class Reconstruction:
         self._version += 1
         poses = np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
         views, self._views_sent = self.views[self._views_sent:], len(self.views)
-        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale, views, self.views_K)
+        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale, views, self.views_K, *self.units())
 
     def _full_handover(self, latest: Handover) -> Handover:
         blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
-        return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale, list(self.views), self.views_K)
+        return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale, list(self.views), self.views_K, *self.units())
+
+    def units(self) -> tuple[float | None, str]:
+        """The map's metric scale and its source: mm itself on ground-truth depth or poses, the
+        config's calibration, or None (the hole finder then uses its lumen prior)."""
+        if self.cfg.depth_source == "gt" or self.cfg.pose_source == "gt":
+            return 1.0, "ground truth (the map is in mm)"
+        if self.cfg.mm_per_unit is not None:
+            return float(self.cfg.mm_per_unit), "calibration (mm_per_unit)"
+        return None, ""
 
     def _maybe_update(self) -> None:
         now = time.monotonic()

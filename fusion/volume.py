@@ -48,6 +48,7 @@ class TSDFVolume:
 
     def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None, preallocate: bool = False) -> None:
         self.cfg, self.scale = cfg, float(scale)
+        self.last_fused: np.ndarray | None = None
         self.budget = cfg.max_blocks if budget is None else int(budget)
         """Blocks this segment may hold (the session's budget less its other segments')."""
         self.voxel = cfg.voxel_rel * self.scale
@@ -81,6 +82,7 @@ class TSDFVolume:
     def integrate(self, depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> int:
         """Fuse one frame; returns how many blocks the map holds. Depth outside range is skipped."""
         depth = np.where(self.integrable(depth, K), depth, 0).astype(np.float32)
+        self.last_fused = depth  # what this frame fused (out of range, too oblique: 0), for the free-space grid
         d, c = self._images(depth, rgb)
         K64, T_cam_world = _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam))
         blocks = self.grid.compute_unique_block_coordinates(d, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)

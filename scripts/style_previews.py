@@ -4,7 +4,8 @@
 
 styles.png: one row per named style and three random draws (frame 10, 40, 70 and frame 40's
 depth). geometry.png: one row per geometry knob at its strong end (frames through the colon,
-classic look), beside the classic colon of the same seed.
+classic look), beside the classic colon of the same seed. hard.png: three colons of the hard
+geometry (``--geometry hard``; the hard-tune seeds and one more, not the hard split's).
 """
 
 from __future__ import annotations
@@ -60,7 +61,9 @@ def main() -> None:
     }
     rows = [row(PhantomConfig(seed=3000, frames=80, overrides=o), name) for name, o in knobs.items()]
     cv2.imwrite(str(out / "geometry.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
-    print(f"wrote {out / 'styles.png'} and {out / 'geometry.png'}")
+    rows = [row(PhantomConfig(seed=s, frames=200, geometry="hard"), f"hard (seed {s})", frames=(20, 90, 160)) for s in (5100, 5101, 5102)]
+    cv2.imwrite(str(out / "hard.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+    print(f"wrote {out / 'styles.png'}, {out / 'geometry.png'} and {out / 'hard.png'}")
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ function resize() {
   }
 }
 
-const state = { lostCount: 0, lostUntil: 0, sid: null, meshVersion: -1, lastFrame: null, holes: [], firstSeen: new Map(), poses: [], fitted: false, lastHolesFetch: 0, loadingMesh: false, scale: 1 };
+const state = { lostCount: 0, lostUntil: 0, sid: null, meshVersion: -1, lastFrame: null, holes: [], firstSeen: new Map(), poses: [], fitted: false, lastHolesFetch: 0, loadingMesh: false, scale: 1, units: {} };
 
 function fitView() {
   if (!meshObject) return;
@@ -135,6 +135,7 @@ function showHoles(report) {
   const now = Date.now();
   for (const h of report.holes) if (!state.firstSeen.has(h.id)) state.firstSeen.set(h.id, now);
   state.holes = report.holes;
+  state.units = report.units || {};
   holeGroup.clear();
   const red = new THREE.Color(0xff3b3b);
   for (const h of report.holes) {
@@ -188,8 +189,11 @@ function renderHoleList() {
     const meta = document.createElement('div');
     meta.className = 'meta';
     const since = state.firstSeen.has(h.id) ? ago(Date.now() - state.firstSeen.get(h.id)) : '';
-    meta.textContent = `${num(h.distance)} along the path · size ${num(h.area)} (${(100 * h.area_fraction).toFixed(1)}% of wall) · appeared ${since} (frame ${h.first_seen_frame})`;
-    li.title = 'distance and size are in the reconstruction\'s units (the depth network\'s scale)';
+    const cm = h.area_cm2 != null;
+    meta.textContent = cm
+      ? `${h.distance_cm.toFixed(1)} cm along the path · ${h.area_cm2.toFixed(1)} cm² (${(100 * h.area_fraction).toFixed(1)}% of wall) · appeared ${since} (frame ${h.first_seen_frame})`
+      : `${num(h.distance)} along the path · size ${num(h.area)} (${(100 * h.area_fraction).toFixed(1)}% of wall) · appeared ${since} (frame ${h.first_seen_frame})`;
+    li.title = cm ? `centimetres by ${state.units.source || 'the map\'s scale'}` : 'distance and size are in the reconstruction\'s units (the depth network\'s scale)';
     li.append(where, meta);
     return li;
   }));

@@ -112,3 +112,14 @@ def test_the_grid_grows_and_keeps_what_it_held():
     T2[2, 3] = 200.0
     space.carve(T2, depth, K)
     assert int((space.grid == FREE).sum()) == pytest.approx(2 * before, rel=0.02)
+
+
+def test_a_withdrawal_that_turns_back_is_travelled_once():
+    from fusion.holes import travelled
+
+    s = np.concatenate([np.linspace(0, 60, 61), np.linspace(59, 30, 30), np.linspace(31, 100, 70)])  # on, back 30 mm, on
+    positions = np.stack([np.zeros_like(s), np.zeros_like(s), -s], 1)
+    kept = travelled(positions)
+    assert np.all(np.diff(-positions[kept, 2]) > 0)  # monotone along the colon
+    assert -positions[kept[0], 2] == 0 and -positions[kept[-1], 2] == 100
+    assert len(kept) == 101  # 0..60 once, then 61..100 on the way on

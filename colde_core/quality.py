@@ -1,0 +1,93 @@
+"""Frames that carry no geometry, said to be so: a cheap check before the network runs.
+
+    verdict = check_frame(rgb, mask, cfg)       # rgb (H, W, 3) uint8, mask (H, W) bool or None
+    verdict.ok, verdict.reason, verdict.measures
+
+What it looks at, inside the field of view, on a frame shrunk to about 160 pixels across:
+
+- too dark (under-exposed, the light off or pointing into the lumen's void): mean brightness;
+- blown out (a specular flood, the auto-gain swinging up): share of saturated pixels;
+- red-out (the tip against the wall): nearly every pixel saturated red with no texture;
+- blur (motion, out of focus, water on the lens): how much of the image's edge energy is fine
+  detail, the Laplacian's mean magnitude over the gradient's;
+- covered (bubbles, an instrument, water jet): the usable share of the field of view.
+
+Frames that fail are kept out of tracking and fusion and answered ``skipped`` with the reason;
+tracking picks up again from the next good frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class QualityConfig:
+    enabled: bool = True
+    min_brightness: float = 0.06
+    """Mean brightness (0..1) inside the view below this: too dark."""
+    max_saturated: float = 0.45
+    """Share of the view's pixels at full scale (any channel >= 250) above this: blown out."""
+    max_red: float = 0.85
+    """Share of the view's pixels that are saturated red without texture above this: red-out."""
+    min_sharpness: float = 0.0
+    """Laplacian over gradient magnitude below this: blurred (0: not checked; the phantom's
+    threshold is measured in docs/reconstruction.md before it is turned on)."""
+    min_usable: float = 0.25
+    """Share of the view neither too dark, blown out nor red below this: covered."""
+
+
+@dataclass
+class Verdict:
+    ok: bool
+    reason: str = ""
+    measures: dict[str, float] = field(default_factory=dict)
+
+
+def measure(rgb: np.ndarray, mask: np.ndarray | None = None) -> dict[str, float]:
+    """The check's numbers for one frame (see the module's text)."""
+    h, w = rgb.shape[:2]
+    f = max(1, int(round(w / 160)))
+    small = np.ascontiguousarray(rgb[::f, ::f]).astype(np.float32) / 255
+    view = np.ones(small.shape[:2], bool) if mask is None else np.ascontiguousarray(mask[::f, ::f]).astype(bool)
+    if view.sum() < 16:
+        return {"brightness": 0.0, "saturated": 0.0, "red": 0.0, "sharpness": 0.0, "usable": 0.0}
+    grey = small.mean(axis=2)
+    r, g, b = small[..., 0], small[..., 1], small[..., 2]
+    saturated = small.max(axis=2) >= 250 / 255
+    dark = grey < 0.04
+    smooth = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3)) < 0.01
+    red = (r > 0.5) & (g < 0.35 * r) & (b < 0.35 * r) & smooth
+    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    lap = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3))
+    inner = cv2.erode(view.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # not the view's edge
+    grad = np.hypot(gx, gy)[inner]
+    sharp = float(lap[inner].mean() / max(grad.mean(), 1e-6)) if inner.any() else 0.0
+    return {
+        "brightness": float(grey[view].mean()),
+        "saturated": float(saturated[view].mean()),
+        "red": float(red[view].mean()),
+        "sharpness": sharp,
+        "usable": float((~(dark | saturated | red))[view].mean()),
+    }
+
+
+def check_frame(rgb: np.ndarray, mask: np.ndarray | None, cfg: QualityConfig) -> Verdict:
+    """Whether the frame can be used for tracking and fusion, and if not, why."""
+    if not cfg.enabled:
+        return Verdict(True)
+    m = measure(rgb, mask)
+    if m["brightness"] < cfg.min_brightness:
+        return Verdict(False, f"too dark (mean brightness {m['brightness']:.3f} < {cfg.min_brightness})", m)
+    if m["red"] > cfg.max_red:
+        return Verdict(False, f"red-out: the tip is against the wall ({100 * m['red']:.0f}% of the view saturated red, no texture)", m)
+    if m["saturated"] > cfg.max_saturated:
+        return Verdict(False, f"blown out ({100 * m['saturated']:.0f}% of the view saturated > {100 * cfg.max_saturated:.0f}%)", m)
+    if m["usable"] < cfg.min_usable:
+        return Verdict(False, f"covered: {100 * m['usable']:.0f}% of the view usable < {100 * cfg.min_usable:.0f}%", m)
+    if cfg.min_sharpness > 0 and m["sharpness"] < cfg.min_sharpness:
+        return Verdict(False, f"blurred (sharpness {m['sharpness']:.3f} < {cfg.min_sharpness})", m)
+    return Verdict(True, "", m)
