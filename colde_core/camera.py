@@ -7,6 +7,7 @@ optional field-of-view ``mask``. Reading is strict and every error names the fie
 
 from __future__ import annotations
 
+import base64
 import json
 from pathlib import Path
 
@@ -167,8 +168,22 @@ def read_camera_json(path: str | Path) -> tuple[Intrinsics, dict]:
         raise ValueError(f"{path}: expected a JSON object")
     if meta.get("format", FORMAT) != FORMAT or meta.get("version", VERSION) != VERSION:
         raise ValueError(f"{path}: format {meta.get('format')!r} version {meta.get('version')!r} is not {FORMAT!r} version {VERSION}")
+    fields = {k: meta[k] for k in CAMERA_FIELDS if k in meta}
+    mask = fields.get("mask")
+    if isinstance(mask, dict) and isinstance(mask.get("png"), str) and mask["png"].lower().endswith(".png"):
+        file = path.parent / mask["png"]  # in a sequence folder the PNG is a file beside camera.json
+        if not file.is_file():
+            raise ValueError(f"{path}: camera.mask.png: {file} not found")
+        fields["mask"] = {"png": base64.b64encode(file.read_bytes()).decode()}
+        meta = {**meta, "mask": fields["mask"]}
     try:
-        intrinsics = camera_from_json({k: meta[k] for k in CAMERA_FIELDS if k in meta})
+        intrinsics = camera_from_json(fields)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
     return intrinsics, meta
+
+
+def read_camera_mask(path: str | Path) -> np.ndarray | None:
+    """The field of view a camera.json gives, (H, W) bool, or None."""
+    intrinsics, meta = read_camera_json(path)
+    return mask_pixels(meta.get("mask"), intrinsics.width, intrinsics.height)

@@ -74,8 +74,10 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
         print(f"colde-reconstruct: error: {e}", file=sys.stderr)
         return 2
     c = summary["counts"]
+    for why, s in summary.get("skipped", {}).items():
+        print(f"skipped {s['frames']} frames: {why} (frames {', '.join(map(str, s['first']))}{', ...' if s['frames'] > len(s['first']) else ''})")
     print(
-        f"{args.out}: {summary['frames']} frames ({c['tracked']} tracked, {c['lost']} lost, {c['rejected']} rejected) at {summary['fps']:.1f} fps; "
+        f"{args.out}: {summary['frames']} frames ({c['tracked']} tracked, {c['lost']} lost, {c['rejected']} rejected, {c.get('skipped', 0)} skipped) at {summary['fps']:.1f} fps; "
         f"coverage {100 * summary['coverage']['fraction']:.1f}%, {summary['holes']} holes; picture {args.out}/picture.png"
     )
     return 0

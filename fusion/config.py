@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from colde_core import configio
+from colde_core.quality import QualityConfig
 
 
 @dataclass
@@ -146,8 +147,9 @@ class HoleConfig:
     space_cell_rel: float = 0.05
     """Free-space grid cell (x depth scale; 1 mm at a 20 mm scale). At 0.1 the cells at a hole's
     rim held seen wall and sealed narrow pockets (two hard-tune colons: recall 0.38 at 20 mm^2)."""
-    ray_stride: int = 4
-    """Every n-th pixel's ray is carved into the free-space grid."""
+    ray_stride: int = 8
+    """Every n-th pixel's ray is carved into the free-space grid (two hard-tune colons, true depth:
+    the same holes and coverage at 4 and 8; 8 costs a quarter)."""
     radial_min: float = 0.5
     """Frontier cells nearer the centreline than this share of the wall's radius are open lumen
     (the tube's far end, gaps between rays), not unseen wall."""
@@ -195,6 +197,8 @@ class ReconConfig:
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     holes: HoleConfig = field(default_factory=HoleConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    """The per-frame check that keeps frames without geometry out (``colde_core.quality``)."""
 
     def validate(self) -> None:
         if self.depth_source not in ("model", "gt"):

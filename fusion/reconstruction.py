@@ -19,6 +19,7 @@ import numpy as np
 
 from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.types import Frame, Intrinsics
+from colde_core.quality import check_frame
 from fusion.config import ReconConfig, resolve_tracker
 from fusion.depthscale import DepthScale, DepthScaleError
 from fusion.mesher import Handover, Mesher, MeshUpdate
@@ -26,6 +27,8 @@ from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, make_tracker
 from fusion.volume import TSDFVolume
 
 REJECTED = "rejected"
+SKIPPED = "skipped"
+"""A frame that decodes but carries no geometry (``colde_core.quality``): kept out, with its reason."""
 
 
 class FrameError(ValueError):
@@ -36,7 +39,7 @@ class FrameError(ValueError):
 class FrameResult:
     index: int
     status: str
-    """tracked, lost or rejected."""
+    """tracked, lost, rejected or skipped."""
     T_world_cam: np.ndarray | None
     """Camera-to-world pose (depth units), None unless tracked."""
     error: str = ""
@@ -61,6 +64,8 @@ class Prepared:
     """That previous usable frame (for the photometric check)."""
     error: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
+    skip: str = ""
+    """Why the frame carries no geometry (the quality check), or empty."""
 
 
 class StageTimer:
@@ -187,7 +192,7 @@ class Reconstruction:
         self._segment_frames = 0
         self._last_update = 0.0
         self._version = 0
-        self.counts = {"tracked": 0, "lost": 0, "rejected": 0}
+        self.counts = {"tracked": 0, "lost": 0, "rejected": 0, "skipped": 0}
 
     @property
     def scale(self) -> float | None:
@@ -206,6 +211,10 @@ class Reconstruction:
         try:
             with timer("undistort"):
                 rgb = self.camera.prepare(frame.rgb)
+            with timer("quality"):
+                verdict = check_frame(rgb, self.camera.mask, self.cfg.quality)
+            if not verdict.ok:  # no network, no PoseNet pair: the next good frame pairs with the last good one
+                return Prepared(frame, rgb, None, None, None, "", timer.ms, skip=verdict.reason)
             with timer("depth"):
                 depth = self._depth(frame, rgb, timer.ms)
             with timer("pose"):
@@ -222,6 +231,9 @@ class Reconstruction:
         if p.error:
             self.counts[REJECTED] += 1
             return FrameResult(p.frame.index, REJECTED, None, p.error, timer.ms, max(0, len(self.volumes) - 1))
+        if p.skip:
+            self.counts[SKIPPED] += 1
+            return FrameResult(p.frame.index, SKIPPED, None, p.skip, timer.ms, max(0, len(self.volumes) - 1))
         depth, rgb = p.depth, p.rgb
         self.depth_scale.settle(depth)
         guess = self._guess(p)
@@ -379,7 +391,7 @@ class Reconstruction:
             "scale": np.array(self.scale if self.scale is not None else np.nan),
             "poses": np.array(self.poses).reshape(-1, 4, 4),
             "frames": np.array(self.frames, np.int64),
-            "counts": np.array([self.counts["tracked"], self.counts["lost"], self.counts["rejected"]], np.int64),
+            "counts": np.array([self.counts["tracked"], self.counts["lost"], self.counts["rejected"], self.counts["skipped"]], np.int64),
             "segments": np.array(len(self.volumes)),
             "view_poses": np.array([T for T, _ in self.views]).reshape(-1, 4, 4),
             "view_depths": np.array([d for _, d in self.views], np.float16) if self.views else np.zeros((0, 1, 1), np.float16),
@@ -401,7 +413,7 @@ class Reconstruction:
         self.depth_scale.restore(scale)
         self.poses = [p for p in np.asarray(state["poses"])]
         self.frames = [int(i) for i in state["frames"]]
-        self.counts = dict(zip(("tracked", "lost", "rejected"), (int(c) for c in state["counts"])))
+        self.counts.update(zip(("tracked", "lost", "rejected", "skipped"), (int(c) for c in state["counts"])))
         if "view_poses" in state:  # snapshots from before the free-space grid have none
             self.views = list(zip(np.asarray(state["view_poses"]), np.asarray(state["view_depths"])))
         count = int(state["segments"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -12,10 +13,11 @@ import numpy as np
 from tqdm import tqdm
 
 from colde_core import tum
+from colde_core.fovmask import detect_fov
 from colde_core.meshio import write_mesh
 from fusion.config import ReconConfig
 from fusion.picture import picture
-from fusion.reconstruction import REJECTED, Reconstruction
+from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
 
 
 def percentile_table(results) -> dict[str, dict[str, float]]:
@@ -27,19 +29,40 @@ def percentile_table(results) -> dict[str, dict[str, float]]:
     return out
 
 
+def field_of_view(seq, frames: int = 40) -> tuple[np.ndarray | None, str]:
+    """The sequence's field-of-view mask and where it came from: its camera.json, or (a video or
+    image folder whose camera gives none) found from ``frames`` frames spread over the clip."""
+    if seq.mask is not None:
+        return seq.mask, "camera.json"
+    if not hasattr(seq, "intrinsics_guessed"):  # a dataset folder: its camera is the whole truth
+        return None, "whole frame"
+    picks = np.unique(np.linspace(0, len(seq) - 1, min(frames, len(seq))).round().astype(int))
+    fov = detect_fov([seq[int(i)].rgb for i in picks])
+    if fov.mask is None:
+        return None, "whole frame (no border found)"
+    circle = "" if fov.circle is None else " circle ({:.0f}, {:.0f}) r {:.0f} px".format(*fov.circle)
+    return fov.mask, f"found from the video:{circle}, {100 * fov.mask.mean():.0f}% of the frame" + (f", overlays {100 * fov.overlay_fraction:.1f}%" if fov.overlay_fraction else "")
+
+
 def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, progress: bool = True) -> dict:
     """Run every frame of ``seq`` through a Reconstruction; write the outputs; return the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.perf_counter()
-    with Reconstruction(seq.intrinsics, cfg, model=model) as recon:
+    mask, mask_source = field_of_view(seq)
+    if mask_source.startswith("found"):
+        tqdm.write(f"{seq.name}: {mask_source}", file=sys.stderr)
+    skipped: dict[str, list[int]] = {}
+    with Reconstruction(seq.intrinsics, cfg, model=model, mask=mask) as recon:
         bar = tqdm(range(len(seq)), desc="colde-reconstruct", unit="frame", disable=not progress)
         for i in bar:
             r = recon.step(seq[i])
             results.append(r)
             if r.status == REJECTED:
                 tqdm.write(f"frame {r.index}: rejected: {r.error}")
+            elif r.status == SKIPPED:
+                skipped.setdefault(r.error.split(" (")[0].split(":")[0], []).append(r.index)
             cov = recon.latest.report.coverage
             bar.set_postfix(state=r.status, coverage=f"{100 * cov['fraction']:.0f}%", holes=cov["holes"], refresh=False)
         elapsed = time.perf_counter() - t0
@@ -63,6 +86,8 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         "mesh": {"vertices": len(update.vertices), "triangles": len(update.triangles), **update.timings_ms},
         "coverage": update.report.coverage,
         "holes": len(update.report.holes),
+        "skipped": {why: {"frames": len(ix), "first": ix[:20]} for why, ix in skipped.items()},
+        "field_of_view": mask_source,
         "config": dataclasses.asdict(cfg),
         "model": str(model.path) if model is not None else None,
     }

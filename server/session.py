@@ -28,7 +28,7 @@ from colde_core.types import Frame, Intrinsics
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
-from fusion.reconstruction import REJECTED, Reconstruction
+from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
 from colde_core.imageheader import HeaderError, read_header
 from server.metrics import Metrics
 
@@ -132,7 +132,8 @@ class Session:
         pixels = mask_pixels(mask, camera.width, camera.height)
         self.recon = Reconstruction(camera, recon_cfg, model=model, background=True, on_update=self._on_update, mask=pixels)
         self.outbox = Outbox(loop)
-        self.counts = {"received": 0, "processed": 0, "tracked": 0, "lost": 0, "dropped": 0, "rejected": 0}
+        self.counts = {"received": 0, "processed": 0, "tracked": 0, "lost": 0, "dropped": 0, "rejected": 0, "skipped": 0}
+        self.skip_reason = ""
         self.state = "waiting"
         """Tracking state of the latest processed frame: waiting, tracked or lost."""
         self.connections = 0
@@ -240,6 +241,8 @@ class Session:
         if result.status != REJECTED:
             self.state = result.status
             self.latest_images = (item.index, prepared.rgb, result.depth)
+        if result.status == SKIPPED:
+            self.skip_reason = result.error
         self._answer(item.index, result.status, result.T_world_cam, result.error, item.received, result.timings_ms)
 
     def preview(self, part: str) -> tuple[int, bytes] | None:
@@ -312,6 +315,7 @@ class Session:
             "camera": camera_to_json(self.camera, self.mask),
             "frames": {k: v for k, v in self.counts.items()},
             "tracking": self.state,
+            "skip_reason": self.skip_reason if self.state == SKIPPED else None,
             "segments": len(self.recon.volumes),
             "coverage": latest.report.coverage,
             "holes": len(latest.report.holes),

@@ -27,6 +27,8 @@ class Sequence:
     has_depth: bool = False
     has_normals: bool = False
     has_poses: bool = False
+    mask: np.ndarray | None = None
+    """The scope's field of view, (H, W) bool (True = image), when the camera gives one."""
 
     def __len__(self) -> int:
         raise NotImplementedError

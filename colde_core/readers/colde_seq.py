@@ -44,6 +44,7 @@ class ColdeSequence(Sequence):
             raise DatasetError(f"{self.root}: not a folder")
         self.name = self.root.name
         self.intrinsics, self.meta = read_camera_json(self.root / "camera.json")
+        self.mask = camera.mask_pixels(self.meta.get("mask"), self.intrinsics.width, self.intrinsics.height)
         self.fps = float(self.meta.get("fps", 20.0))
         self.survey_max_depth_mm = self.meta.get("survey_max_depth_mm")
         rgb_dir = self.root / "rgb"

@@ -12,7 +12,9 @@ from pathlib import Path
 from typing import Iterator
 
 import cv2
+import numpy as np
 
+from colde_core.camera import mask_pixels
 from colde_core.readers.base import IMAGE_SUFFIXES, DatasetError, Sequence, read_rgb
 from colde_core.types import Frame, Intrinsics
 
@@ -20,18 +22,21 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".web
 DEFAULT_HFOV_DEG = 110.0
 
 
-def _camera(camera: str | Path | Intrinsics | None, width: int, height: int, source: Path) -> tuple[Intrinsics, bool]:
+def _camera(camera: str | Path | Intrinsics | None, width: int, height: int, source: Path) -> tuple[Intrinsics, bool, np.ndarray | None]:
+    """(intrinsics, guessed, field-of-view mask or None)."""
     if camera is None:
-        return Intrinsics.from_fov(width, height, DEFAULT_HFOV_DEG), True
+        return Intrinsics.from_fov(width, height, DEFAULT_HFOV_DEG), True, None
+    mask = None
     if isinstance(camera, Intrinsics):
         intrinsics = camera
     else:
         from colde_core.readers.colde_seq import read_camera_json
 
-        intrinsics, _ = read_camera_json(Path(camera))
+        intrinsics, meta = read_camera_json(Path(camera))
+        mask = mask_pixels(meta.get("mask"), intrinsics.width, intrinsics.height)
     if (intrinsics.width, intrinsics.height) != (width, height):
         raise DatasetError(f"{source}: frames are {width} x {height} but the camera says {intrinsics.width} x {intrinsics.height}")
-    return intrinsics, False
+    return intrinsics, False, mask
 
 
 class VideoSequence(Sequence):
@@ -52,7 +57,7 @@ class VideoSequence(Sequence):
         finally:
             cap.release()
         self._count = count if count > 0 else sum(1 for _ in self._frames())
-        self.intrinsics, self.intrinsics_guessed = _camera(camera, first.shape[1], first.shape[0], self.path)
+        self.intrinsics, self.intrinsics_guessed, self.mask = _camera(camera, first.shape[1], first.shape[0], self.path)
 
     def _open(self) -> cv2.VideoCapture:
         cap = cv2.VideoCapture(str(self.path))
@@ -107,7 +112,7 @@ class ImageFolderSequence(Sequence):
             raise DatasetError(f"{self.root}: no images ({', '.join(IMAGE_SUFFIXES)})")
         first = read_rgb(self.files[0])
         self.size = (first.shape[1], first.shape[0])
-        self.intrinsics, self.intrinsics_guessed = _camera(camera, *self.size, self.root)
+        self.intrinsics, self.intrinsics_guessed, self.mask = _camera(camera, *self.size, self.root)
 
     def __len__(self) -> int:
         return len(self.files)

@@ -207,12 +207,14 @@ function showStatus(s) {
   const pill = $('tracking');
   const t = s.tracking;
   pill.className = `pill ${t}`;
-  pill.textContent = t === 'tracked' ? '✓ TRACKING' : t === 'lost' ? '⚠ LOST' : 'WAITING';
+  pill.textContent = t === 'tracked' ? '✓ TRACKING' : t === 'lost' ? '⚠ LOST' : t === 'skipped' ? '⏸ NO GEOMETRY' : 'WAITING';
+  pill.title = t === 'skipped' ? `frames kept out of the map: ${s.skip_reason}` : '';
   $('fps').textContent = s.live.fps ? s.live.fps.toFixed(1) : '-';
   $('latency').textContent = s.live.latency_ms ? `${Math.round(s.live.latency_ms.p50)} / ${Math.round(s.live.latency_ms.p95)} ms` : '-';
   const f = s.frames;
   $('dropped').textContent = f.received ? `${f.dropped} (${((100 * f.dropped) / f.received).toFixed(0)}%)` : '0';
   $('frames').textContent = String(f.received);
+  $('skipped').textContent = String(f.skipped || 0);
   const pct = Math.round(100 * (s.coverage.fraction || 0));
   $('coverage-text').textContent = `${pct}%`;
   $('coverage-fill').style.width = `${pct}%`;

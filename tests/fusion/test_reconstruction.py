@@ -57,7 +57,28 @@ def test_bad_frames_are_rejected_and_the_session_goes_on(phantom_seq):
     assert wrong_size.status == black.status == nan.status == "rejected"
     assert "the session's camera is 160x128" in wrong_size.error
     assert "blank" in black.error and "NaN" in nan.error
-    assert recon.counts == {"tracked": 2, "lost": 0, "rejected": 3}
+    assert recon.counts == {"tracked": 2, "lost": 0, "rejected": 3, "skipped": 0}
+
+
+def test_frames_without_geometry_are_skipped_with_a_reason_and_nothing_is_fused(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    red = np.zeros_like(seq[2].rgb)
+    red[..., 0] = 200  # the tip against the wall: saturated red, no texture
+    flood = np.full_like(seq[3].rgb, 255)
+    flood[:4] = 0  # not blank: a flood of glare
+    with Reconstruction(seq.intrinsics, gt_config(), background=False) as recon:
+        first = recon.step(seq[0])
+        dark = recon.step(replace(seq[1], rgb=(seq[1].rgb // 16)))
+        redout = recon.step(replace(seq[2], rgb=red))
+        glare = recon.step(replace(seq[3], rgb=flood))
+        fused = len(recon.poses)
+        after = recon.step(seq[4])
+    assert first.status == "tracked" and after.status == "tracked"
+    assert (dark.status, redout.status, glare.status) == ("skipped", "skipped", "skipped")
+    assert "too dark" in dark.error and "red-out" in redout.error and "blown out" in glare.error
+    assert fused == 1 and len(recon.poses) == 2  # the skipped frames added nothing to the map
+    assert recon.counts == {"tracked": 2, "lost": 0, "rejected": 0, "skipped": 3}
 
 
 def test_model_depth_needs_a_model(phantom_seq):
