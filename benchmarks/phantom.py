@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-import trimesh
 
 from colde_core.geometry import backproject, camera_rays, transform_points
+from colde_core.meshio import read_mesh
 from colde_core.phantom import PhantomConfig, simulate
 from colde_core.phantom.colon import face_normals
 from colde_core.phantom.simulate import build_phantom
@@ -56,10 +56,10 @@ def main() -> None:
 
 def consistency(root: Path) -> None:
     seq = ColdeSequence(root)
-    mesh = trimesh.load(root / "mesh.ply", process=False)
+    vertices, faces = read_mesh(root / "mesh.ply")
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-    fn = face_normals(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    fn = face_normals(vertices, faces)
     dists, angles = [], []
     for i in np.linspace(0, len(seq) - 1, 10).astype(int):
         f = seq[int(i)]

@@ -81,7 +81,11 @@ def main() -> None:
     if updates:
         mesh_ms = [u[2].get("mesh", 0) for u in updates]
         holes_ms = [u[2].get("holes", 0) for u in updates]
-        print(f"mesher: {len(updates)} updates; first/last mesh extraction {mesh_ms[0]:.0f} / {mesh_ms[-1]:.0f} ms, hole finding {holes_ms[0]:.0f} / {holes_ms[-1]:.0f} ms; last mesh {updates[-1][1]} triangles; {blocks} blocks")
+        carve_ms = [u[2].get("carve", 0) for u in updates]
+        print(f"mesher: {len(updates)} updates; first/last mesh extraction {mesh_ms[0]:.0f} / {mesh_ms[-1]:.0f} ms, hole finding {holes_ms[0]:.0f} / {holes_ms[-1]:.0f} ms, "
+              f"ray carving {carve_ms[0]:.0f} / {carve_ms[-1]:.0f} ms; last mesh {updates[-1][1]} triangles; {blocks} blocks")
+        tail = updates[-10:]
+        print("last 10 updates, median ms: " + ", ".join(f"{k} {np.median([u[2].get(k, 0) for u in tail]):.0f}" for k in ("carve", "mesh", "holes")))
     parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak memory: frame process {parent:.0f} MiB, mesher process {child_peak:.0f} MiB")
     if args.json:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 BLACK = 20
-"""Brightest a border pixel gets in any frame (0-255)."""
+"""Brightest a border pixel gets in nine frames of ten (0-255)."""
 STATIC_STD = 1.5
 """An overlay pixel's brightness varies less than this (std over the frames) while the wall moves."""
 MIN_FRAMES = 8
@@ -54,8 +54,10 @@ def detect_fov(frames: list[np.ndarray]) -> FieldOfView:
     if not frames:
         raise ValueError("detect_fov needs at least one frame")
     h, w = frames[0].shape[:2]
-    grey = np.stack([f.max(axis=2) for f in frames]).astype(np.float32)
-    lit = grey.max(axis=0) > BLACK
+    grey8 = np.stack([f.max(axis=2) for f in frames])
+    k = int(0.9 * (len(frames) - 1))  # the 90th percentile over frames: a compressed video's border rings now and then
+    lit = np.partition(grey8, k, axis=0)[k] > BLACK
+    grey = grey8.astype(np.float32)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(lit.astype(np.uint8), connectivity=8)
     if n <= 1:
         return FieldOfView(None, None, 0.0)
@@ -87,3 +89,35 @@ def detect_fov(frames: list[np.ndarray]) -> FieldOfView:
         v, u = np.mgrid[0:h, 0:w]
         mask &= (u - circle[0]) ** 2 + (v - circle[1]) ** 2 <= (circle[2] - 1.5) ** 2  # a pixel and a half of slack for the fit
     return FieldOfView(mask, circle, float(overlay.mean()))
+
+
+def field_of_view(seq, frames: int = 40) -> tuple[np.ndarray | None, str, tuple[float, float, float] | None]:
+    """The sequence's field-of-view mask, where it came from, and its circle when round: its
+    camera.json's, or (a video or image folder whose camera gives none) found from ``frames``
+    frames spread over the clip."""
+    if seq.mask is not None:
+        return seq.mask, "camera.json", None
+    if not hasattr(seq, "intrinsics_guessed"):  # a dataset folder: its camera is the whole truth
+        return None, "whole frame", None
+    picks = np.unique(np.linspace(0, len(seq) - 1, min(frames, len(seq))).round().astype(int))
+    fov = detect_fov([seq[int(i)].rgb for i in picks])
+    if fov.mask is None:
+        return None, "whole frame (no border found)", None
+    circle = "" if fov.circle is None else " circle ({:.0f}, {:.0f}) r {:.0f} px".format(*fov.circle)
+    overlays = f", overlays {100 * fov.overlay_fraction:.1f}%" if fov.overlay_fraction else ""
+    return fov.mask, f"found from the video:{circle}, {100 * fov.mask.mean():.0f}% of the frame{overlays}", fov.circle
+
+
+def mask_json(mask: np.ndarray, circle: tuple[float, float, float] | None = None) -> dict:
+    """camera.json's / a session body's ``mask`` for a found field of view: the circle when the
+    mask is just that disc, else the mask as a base64 PNG."""
+    import base64
+
+    if circle is not None:
+        h, w = mask.shape
+        v, u = np.mgrid[0:h, 0:w]
+        disc = (u - circle[0]) ** 2 + (v - circle[1]) ** 2 <= (circle[2] - 1.5) ** 2
+        if np.array_equal(disc, mask):
+            return {"circle": [float(c) for c in circle]}
+    ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+    return {"png": base64.b64encode(png.tobytes()).decode()}

@@ -37,10 +37,18 @@ def write_mesh(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, co
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (n, 3) float64, triangles (m, 3) int64) of a PLY/OBJ file, in the file's order
     (the phantom's surveyed.npy is indexed by triangle); a ValueError names the file."""
+    v, t, _ = read_coloured_mesh(path)
+    return v, t
+
+
+def read_coloured_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``read_mesh`` and the vertex colours (n, 3) in 0..1, None when the file has none."""
     try:
         mesh = trimesh.load(str(path), process=False, force="mesh")
     except Exception as e:  # trimesh raises many kinds for a bad file
         raise ValueError(f"{path}: not a readable mesh ({e})") from None
-    if len(mesh.vertices) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    if len(getattr(mesh, "vertices", ())) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
+    colors = getattr(getattr(mesh, "visual", None), "vertex_colors", None)
+    c = np.asarray(colors[:, :3], np.float32) / 255 if colors is not None and len(colors) == len(mesh.vertices) else None
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), c

@@ -10,10 +10,12 @@ What it looks at, inside the field of view, on a frame shrunk to about 160 pixel
 - red-out (the tip against the wall): nearly every pixel saturated red with no texture;
 - blur (motion, out of focus, water on the lens): how much of the image's edge energy is fine
   detail, the Laplacian's mean magnitude over the gradient's;
-- covered (bubbles, an instrument, water jet): the usable share of the field of view.
+- covered (bubbles, an instrument, water jet): the usable share of the field of view, less the
+  washed-white (water, bubbles: bright, colourless, flat) and red-out pixels.
 
 Frames that fail are kept out of tracking and fusion and answered ``skipped`` with the reason;
-tracking picks up again from the next good frame.
+tracking picks up again from the next good frame. In a frame that passes, the washed-white and
+red-out pixels are left out of tracking and fusion (``Verdict.unusable``).
 """
 
 from __future__ import annotations
@@ -37,7 +39,10 @@ class QualityConfig:
     """Laplacian over gradient magnitude below this: blurred (0: not checked; the phantom's
     threshold is measured in docs/reconstruction.md before it is turned on)."""
     min_usable: float = 0.25
-    """Share of the view neither too dark, blown out nor red below this: covered."""
+    """Share of the view neither too dark, blown out, red nor washed white below this: covered."""
+    mask_pixels: bool = True
+    """In a frame that passes, leave out the pixels that show no wall: washed white (water,
+    bubbles) and red-out; highlights stay (the network reads depth through them)."""
 
 
 @dataclass
@@ -45,41 +50,54 @@ class Verdict:
     ok: bool
     reason: str = ""
     measures: dict[str, float] = field(default_factory=dict)
+    unusable: np.ndarray | None = None
+    """(H, W) bool of the pixels to leave out of a frame that passes (``mask_pixels``), or None."""
 
 
 def measure(rgb: np.ndarray, mask: np.ndarray | None = None) -> dict[str, float]:
     """The check's numbers for one frame (see the module's text)."""
+    return _measure(rgb, mask)[0]
+
+
+def _measure(rgb: np.ndarray, mask: np.ndarray | None) -> tuple[dict[str, float], np.ndarray | None]:
     h, w = rgb.shape[:2]
     f = max(1, int(round(w / 160)))
     small = np.ascontiguousarray(rgb[::f, ::f]).astype(np.float32) / 255
     view = np.ones(small.shape[:2], bool) if mask is None else np.ascontiguousarray(mask[::f, ::f]).astype(bool)
     if view.sum() < 16:
-        return {"brightness": 0.0, "saturated": 0.0, "red": 0.0, "sharpness": 0.0, "usable": 0.0}
+        return {"brightness": 0.0, "saturated": 0.0, "red": 0.0, "washed": 0.0, "sharpness": 0.0, "usable": 0.0}, None
     grey = small.mean(axis=2)
     r, g, b = small[..., 0], small[..., 1], small[..., 2]
     saturated = small.max(axis=2) >= 250 / 255
     dark = grey < 0.04
     smooth = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3)) < 0.01
     red = (r > 0.5) & (g < 0.35 * r) & (b < 0.35 * r) & smooth
+    washed = (grey > 0.75) & (small.max(axis=2) - small.min(axis=2) < 0.12) & smooth  # water, bubbles: white, flat
     gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     lap = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3))
     inner = cv2.erode(view.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # not the view's edge
     grad = np.hypot(gx, gy)[inner]
     sharp = float(lap[inner].mean() / max(grad.mean(), 1e-6)) if inner.any() else 0.0
-    return {
+    out = {
         "brightness": float(grey[view].mean()),
         "saturated": float(saturated[view].mean()),
         "red": float(red[view].mean()),
+        "washed": float(washed[view].mean()),
         "sharpness": sharp,
-        "usable": float((~(dark | saturated | red))[view].mean()),
+        "usable": float((~(dark | saturated | red | washed))[view].mean()),
     }
+    bad = (red | washed) & view
+    if bad.any():  # grown by a small pixel, back at the frame's size
+        bad = cv2.dilate(bad.astype(np.uint8), np.ones((3, 3), np.uint8))
+        bad = cv2.resize(bad, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    return out, (bad if bad.any() else None)
 
 
 def check_frame(rgb: np.ndarray, mask: np.ndarray | None, cfg: QualityConfig) -> Verdict:
     """Whether the frame can be used for tracking and fusion, and if not, why."""
     if not cfg.enabled:
         return Verdict(True)
-    m = measure(rgb, mask)
+    m, bad = _measure(rgb, mask)
     if m["brightness"] < cfg.min_brightness:
         return Verdict(False, f"too dark (mean brightness {m['brightness']:.3f} < {cfg.min_brightness})", m)
     if m["red"] > cfg.max_red:
@@ -90,4 +108,4 @@ def check_frame(rgb: np.ndarray, mask: np.ndarray | None, cfg: QualityConfig) ->
         return Verdict(False, f"covered: {100 * m['usable']:.0f}% of the view usable < {100 * cfg.min_usable:.0f}%", m)
     if cfg.min_sharpness > 0 and m["sharpness"] < cfg.min_sharpness:
         return Verdict(False, f"blurred (sharpness {m['sharpness']:.3f} < {cfg.min_sharpness})", m)
-    return Verdict(True, "", m)
+    return Verdict(True, "", m, bad if cfg.mask_pixels else None)

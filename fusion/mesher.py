@@ -87,6 +87,7 @@ class MeshState:
         if self.space is not None:
             for T, depth in h.views:
                 self.space.carve(T, depth, h.K_views)
+        t_carve = time.perf_counter()
         for segment, keys, values in h.blocks:
             if segment not in self.mirrors:
                 spacing = None if self.cfg.holes.sample_rel is None else self.cfg.holes.sample_rel * self.scale
@@ -107,7 +108,7 @@ class MeshState:
             self.space.mark_occupied(samples)
         report = self.finder.find(samples, triangle_area(vertices, triangles), h.poses, h.frames, self.space)
         t2 = time.perf_counter()
-        return MeshUpdate(vertices, triangles, colors, report, h.version, {"mesh": 1000 * (t1 - t0), "holes": 1000 * (t2 - t1)})
+        return MeshUpdate(vertices, triangles, colors, report, h.version, {"carve": 1000 * (t_carve - t0), "mesh": 1000 * (t1 - t_carve), "holes": 1000 * (t2 - t1)})
 
 
 def send_handover(conn, h: Handover) -> None:

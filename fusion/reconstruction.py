@@ -217,6 +217,8 @@ class Reconstruction:
                 return Prepared(frame, rgb, None, None, None, "", timer.ms, skip=verdict.reason)
             with timer("depth"):
                 depth = self._depth(frame, rgb, timer.ms)
+                if verdict.unusable is not None:  # water, bubbles, red: no wall shows there
+                    depth = np.where(verdict.unusable, np.float32(0.0), depth)
             with timer("pose"):
                 T_cur_prev = self._relative_motion(frame, rgb)
         except FrameError as e:

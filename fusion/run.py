@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from colde_core import tum
-from colde_core.fovmask import detect_fov
+from colde_core.fovmask import field_of_view
 from colde_core.meshio import write_mesh
 from fusion.config import ReconConfig
 from fusion.picture import picture
@@ -29,28 +29,13 @@ def percentile_table(results) -> dict[str, dict[str, float]]:
     return out
 
 
-def field_of_view(seq, frames: int = 40) -> tuple[np.ndarray | None, str]:
-    """The sequence's field-of-view mask and where it came from: its camera.json, or (a video or
-    image folder whose camera gives none) found from ``frames`` frames spread over the clip."""
-    if seq.mask is not None:
-        return seq.mask, "camera.json"
-    if not hasattr(seq, "intrinsics_guessed"):  # a dataset folder: its camera is the whole truth
-        return None, "whole frame"
-    picks = np.unique(np.linspace(0, len(seq) - 1, min(frames, len(seq))).round().astype(int))
-    fov = detect_fov([seq[int(i)].rgb for i in picks])
-    if fov.mask is None:
-        return None, "whole frame (no border found)"
-    circle = "" if fov.circle is None else " circle ({:.0f}, {:.0f}) r {:.0f} px".format(*fov.circle)
-    return fov.mask, f"found from the video:{circle}, {100 * fov.mask.mean():.0f}% of the frame" + (f", overlays {100 * fov.overlay_fraction:.1f}%" if fov.overlay_fraction else "")
-
-
 def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, progress: bool = True) -> dict:
     """Run every frame of ``seq`` through a Reconstruction; write the outputs; return the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.perf_counter()
-    mask, mask_source = field_of_view(seq)
+    mask, mask_source, _ = field_of_view(seq)
     if mask_source.startswith("found"):
         tqdm.write(f"{seq.name}: {mask_source}", file=sys.stderr)
     skipped: dict[str, list[int]] = {}

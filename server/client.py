@@ -138,17 +138,15 @@ def write_picture(out: Path, title: str = "") -> Path:
     """picture.png from a folder's mesh.ply, holes.json and trajectory.txt (mesh, holes, path)."""
     import cv2
     import numpy as np
-    import trimesh
 
     from colde_core import tum
+    from colde_core.meshio import read_coloured_mesh
     from fusion.holes import HoleReport
     from fusion.picture import picture
 
-    mesh = trimesh.load(out / "mesh.ply", process=False)
-    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), np.float32)
-    t = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), np.int32)
-    colors = getattr(getattr(mesh, "visual", None), "vertex_colors", None)
-    c = np.asarray(colors[:, :3], np.float32) / 255 if colors is not None and len(colors) == len(v) else np.full((len(v), 3), 0.7, np.float32)
+    v, t, c = read_coloured_mesh(out / "mesh.ply")
+    v, t = v.astype(np.float32), t.astype(np.int32)
+    c = c if c is not None else np.full((len(v), 3), 0.7, np.float32)
     text = (out / "trajectory.txt").read_text().strip()
     poses = tum.read(out / "trajectory.txt")[1] if text else None
     report = HoleReport.from_json(json.loads((out / "holes.json").read_text()))
@@ -172,21 +170,28 @@ def stream_main(argv: list[str] | None = None) -> int:
 
     from tqdm import tqdm
 
-    from colde_core.readers import DatasetError, open_sequence
     from colde_core.camera import camera_to_json
+    from colde_core.fovmask import field_of_view, mask_json
+    from colde_core.readers import DatasetError, open_sequence
 
     token = args.token or os.environ.get("COLDE_API_TOKEN")
     try:
         seq = open_sequence(args.input, camera=args.camera)
+        mask, source, circle = field_of_view(seq)
+        mask_body = None
+        if mask is not None:  # the field of view travels with the session's camera (contract 1.1)
+            mask_body = mask_json(mask, circle)
+            print(f"field of view: {source}")
         client = ColdeClient(args.server, token)
         client.health()
-        sid = args.session or client.create_session(camera_to_json(seq.intrinsics))["session_id"]
+        sid = args.session or client.create_session(camera_to_json(seq.intrinsics, mask_body))["session_id"]
     except (DatasetError, ValueError, FileNotFoundError, ServiceError, httpx.HTTPError) as e:
         print(f"colde-stream: error: {e}", file=sys.stderr)
         return 2
     fps = seq.fps if args.fps is None else (args.fps or None)
     bar = tqdm(total=len(seq), desc=f"colde-stream {sid}", unit="frame", disable=args.quiet)
-    status = {"tracked": 0, "lost": 0, "dropped": 0, "rejected": 0}
+    status = {"tracked": 0, "lost": 0, "dropped": 0, "rejected": 0, "skipped": 0}
+    skipped: dict[str, list[int]] = {}
 
     def on_message(msg: dict) -> None:
         if msg["type"] == "frame":
@@ -194,6 +199,8 @@ def stream_main(argv: list[str] | None = None) -> int:
             bar.update(1)
             if msg["status"] == "rejected":
                 tqdm.write(f"frame {msg['index']}: rejected: {msg.get('error')}")
+            elif msg["status"] == "skipped":
+                skipped.setdefault(str(msg.get("reason", "")).split(" (")[0].split(":")[0], []).append(msg["index"])
         cov = msg.get("coverage") or {}
         bar.set_postfix(coverage=f"{100 * cov.get('fraction', 0):.0f}%", holes=cov.get("holes", 0), lost=status["lost"], dropped=status["dropped"], refresh=False)
 
@@ -205,7 +212,9 @@ def stream_main(argv: list[str] | None = None) -> int:
     finally:
         bar.close()
     cov = end.get("coverage", {})
-    print(f"session {sid}: {end.get('frames')} frames ({status['tracked']} tracked, {status['lost']} lost, {status['dropped']} dropped, {status['rejected']} rejected); coverage {100 * cov.get('fraction', 0):.1f}%, {end.get('holes')} holes")
+    for why, ix in skipped.items():
+        print(f"skipped {len(ix)} frames: {why} (frames {', '.join(map(str, ix[:20]))}{', ...' if len(ix) > 20 else ''})")
+    print(f"session {sid}: {end.get('frames')} frames ({status['tracked']} tracked, {status['lost']} lost, {status['dropped']} dropped, {status['rejected']} rejected, {status['skipped']} skipped); coverage {100 * cov.get('fraction', 0):.1f}%, {end.get('holes')} holes")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -60,6 +60,17 @@ class AppearanceConfig:
     border: float | None = None
     """The scope's round field of view: radius as a share of half the image width (None = none).
     Pixels outside are black, and have no depth or normal."""
+    overlay: bool = False
+    """A burnt-in label (a clock and a patient line) in the top left, the same in every frame; no
+    depth under it."""
+    contact_every: int = 0
+    """Every n-th frame (0 = never) starts ``contact_frames`` frames of red-out, the tip against
+    the wall: a saturated red, textureless picture, no depth."""
+    contact_frames: int = 3
+    water_every: int = 0
+    """Every n-th frame (0 = never) starts ``water_frames`` frames of water and bubbles over most of
+    the view; no depth under them."""
+    water_frames: int = 3
 
 
 @dataclass
@@ -176,6 +187,35 @@ class Renderer:
         if self.inside is not None:
             rgb[~self.inside] = 0
         return rgb
+
+
+def artefacts(rgb: np.ndarray, index: int, cfg: AppearanceConfig, rng: np.random.Generator) -> np.ndarray | None:
+    """Apply the frame's artefacts to ``rgb`` in place; the (H, W) bool of pixels that no longer
+    show the wall (their depth and faces are dropped by the caller), or None."""
+    h, w = rgb.shape[:2]
+    covered = np.zeros((h, w), bool)
+    if cfg.contact_every and index >= cfg.contact_every and index % cfg.contact_every < cfg.contact_frames:
+        red = np.zeros_like(rgb)
+        red[..., 0] = 205 + rng.integers(-4, 5, (h, w))
+        red[..., 1] = 28
+        red[..., 2] = 24
+        rgb[...] = cv2.GaussianBlur(red, (0, 0), 6)
+        covered[:] = True
+    elif cfg.water_every and index >= cfg.water_every and index % cfg.water_every < cfg.water_frames:
+        layer = rgb.astype(np.float32)
+        for _ in range(int(0.02 * w * h / 40)):  # bubbles: bright rims, milky insides
+            cx, cy, r = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.03, 0.09) * w
+            cv2.circle(layer, (int(cx), int(cy)), int(r), (235, 225, 225), -1, cv2.LINE_AA)
+            cv2.circle(covered.view(np.uint8), (int(cx), int(cy)), int(r), 1, -1)
+        rgb[...] = np.clip(cv2.GaussianBlur(layer, (0, 0), 1.5), 0, 255).astype(np.uint8)
+    if cfg.overlay:
+        box = np.zeros((h, w), np.uint8)
+        for k, text in enumerate(("12:04:33", "ID 0042  F 3.2")):
+            y = int(0.09 * h) + k * int(0.08 * h)
+            cv2.putText(rgb, text, (int(0.04 * w), y), cv2.FONT_HERSHEY_SIMPLEX, 0.0016 * w, (245, 245, 245), 1, cv2.LINE_AA)
+            cv2.putText(box, text, (int(0.04 * w), y), cv2.FONT_HERSHEY_SIMPLEX, 0.0016 * w, 1, 1, cv2.LINE_AA)
+        covered |= cv2.dilate(box, np.ones((3, 3), np.uint8)).astype(bool)
+    return covered if covered.any() else None
 
 
 def fov_mask(width: int, height: int, border: float | None) -> np.ndarray | None:

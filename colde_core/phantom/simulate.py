@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from colde_core.phantom.camera_path import PathConfig, build_path, travel_mm
 from colde_core.phantom.colon import ColonConfig, build_colon
-from colde_core.phantom.render import AppearanceConfig, Renderer, border_circle
+from colde_core.phantom.render import AppearanceConfig, Renderer, artefacts, border_circle
 from colde_core.phantom.style import Style, draw_geometry, resolve_style
 from colde_core.phantom.texture import TextureConfig, build_texture
 from colde_core.meshio import write_mesh
@@ -116,8 +116,14 @@ class Phantom:
                 radiance = radiance + self.renderer.shade(sub)
             radiance = radiance / k
         rgb = self.renderer.expose(radiance)
-        frame = Frame(index, rgb, hits.depth_mm, hits.normals_cam, T_world_cam, timestamp_s=self.frame_time(index))
-        return frame, hits.face_ids
+        depth, normals, faces = hits.depth_mm, hits.normals_cam, hits.face_ids
+        covered = artefacts(rgb, index, cfg.appearance, self.renderer.rng)
+        if self.renderer.inside is not None:  # the scope's border is optical: black whatever the lens sees
+            rgb[~self.renderer.inside] = 0
+        if covered is not None:  # what the artefact hides was not seen
+            depth, normals, faces = np.where(covered, 0, depth), np.where(covered[..., None], 0, normals), np.where(covered, -1, faces)
+        frame = Frame(index, rgb, depth, normals, T_world_cam, timestamp_s=self.frame_time(index))
+        return frame, faces
 
 
 def build_phantom(cfg: PhantomConfig) -> Phantom:

@@ -383,3 +383,43 @@ def test_nothing_outside_the_field_of_view_mask_is_used(phantom_seq):
         ok = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
         ui, vi = uv[ok].astype(int).T
         assert inside[vi, ui].mean() > 0.97  # (points fused from earlier frames may project a little outside)
+
+
+def test_pixels_under_water_are_not_fused(phantom_seq):
+    """Bubbles over part of a frame that still passes: their pixels' depth is dropped before
+    tracking and fusion."""
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    frame = seq[1]
+    rgb = frame.rgb.copy()
+    rgb[:, :40] = 235  # a white, flat sheet over the left quarter
+    with Reconstruction(seq.intrinsics, gt_config(), background=False) as recon:
+        recon.step(seq[0])
+        r = recon.step(replace(frame, rgb=rgb))
+    assert r.status == "tracked"
+    assert (r.depth[:, :38] == 0).all() and (r.depth[:, 45:] > 0).mean() > 0.9
+
+
+def test_a_plain_mp4_with_a_border_an_overlay_and_red_outs_runs_and_says_what_it_skipped(tmp_path, tiny_model):
+    """An ordinary recording: an MP4, a round black border, a burnt-in clock, the tip against the
+    wall for three frames, no camera.json. The field of view and the overlay are found from the
+    video, nothing outside them is fused, and the red-out frames are listed with their reason."""
+    import cv2
+
+    from colde_core.phantom.simulate import PhantomConfig, build_phantom
+
+    cfg, _ = PhantomConfig(seed=5, frames=24, width=160, height=128, overrides={
+        "appearance.border": 0.9, "appearance.overlay": True, "appearance.contact_every": 12, "appearance.contact_frames": 3}).styled()
+    phantom = build_phantom(cfg)
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (160, 128))
+    for i in range(24):
+        writer.write(cv2.cvtColor(phantom.render_frame(i)[0].rgb, cv2.COLOR_RGB2BGR))
+    writer.release()
+    out = tmp_path / "recon"
+    run = subprocess.run([BIN / "colde-reconstruct", str(video), "--out", str(out), "--model", str(tiny_model), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "found from the video: circle" in run.stderr
+    assert "skipped 3 frames: red-out" in run.stdout and "frames 12, 13, 14" in run.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counts"]["skipped"] == 3 and summary["field_of_view"].startswith("found from the video")

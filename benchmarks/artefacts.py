@@ -1,0 +1,86 @@
+"""The offline map on phantom clips with each artefact of real video, against the clean clip.
+
+    .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200]
+
+Renders the same colon and withdrawal clean and with one artefact each (colde-sim --set ...):
+the round border with a burnt-in overlay, wall contact (red-out), motion blur, water and bubbles,
+flicker of the light, a 140-degree lens with strong barrel distortion; reconstructs each with
+colde-reconstruct (no camera.json mask is passed for the border clip: the field of view is in
+its camera.json as the phantom writes it) and scores it with colde-eval recon. The border and
+overlay clip goes in as an ordinary MP4 with no camera.json, as a user's first recording would:
+the field of view and the overlay are found from the video, the camera is the readers' guess.
+Prints one row each, and the ratio of accuracy and hole recall to the clean clip's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+VARIANTS = {
+    "clean": [],
+    "border + overlay, MP4": ["appearance.border=0.95", "appearance.overlay=true"],
+    "wall contact": ["appearance.contact_every=25", "appearance.contact_frames=3"],
+    "motion blur": ["appearance.motion_blur=8", "appearance.exposure_time_s=0.06"],
+    "water": ["appearance.water_every=30", "appearance.water_frames=3"],
+    "flicker": ["appearance.flicker=0.35"],
+    "140 deg, barrel": ["camera.hfov_deg=140", 'appearance.distortion=["opencv", [-0.3, 0.08, 0.0, 0.0, 0.0]]'],
+}
+
+
+def write_mp4(seq: Path, path: Path) -> None:
+    """The clip's frames as an MP4 (OpenCV's mp4v), nothing else."""
+    import cv2
+
+    files = sorted((seq / "rgb").glob("*.png"))
+    first = cv2.imread(str(files[0]))
+    fps = json.loads((seq / "camera.json").read_text()).get("fps", 20.0)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (first.shape[1], first.shape[0]))
+    for f in files:
+        writer.write(cv2.imread(str(f)))
+    writer.release()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seed", type=int, default=2002, help="the colon (default: tuning colon 2002)")
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--model", default="models/colde-phantom")
+    p.add_argument("--out", default="out/artefacts")
+    args = p.parse_args()
+    out = Path(args.out)
+    rows = {}
+    for name, sets in VARIANTS.items():
+        tag = name.replace(" ", "").replace("+", "-").replace(",", "")
+        seq, rec = out / "clips" / tag, out / "recon" / tag
+        if not (seq / "phantom.json").exists():
+            cmd = [str(BIN / "colde-sim"), str(seq), "--seed", str(args.seed), "--frames", str(args.frames), "--quiet"]
+            subprocess.run(cmd + [a for s in sets for a in ("--set", s)], check=True, stdout=subprocess.DEVNULL)
+        source = seq
+        if name.endswith("MP4"):
+            source = out / "clips" / f"{tag}.mp4"
+            if not source.exists():
+                write_mp4(seq, source)
+        subprocess.run([str(BIN / "colde-reconstruct"), str(source), "--out", str(rec), "--model", args.model, "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([str(BIN / "colde-eval"), "recon", str(rec), str(seq), "--json", str(rec / "eval.json")], check=True, stdout=subprocess.DEVNULL)
+        rows[name] = (json.loads((rec / "eval.json").read_text()), json.loads((rec / "summary.json").read_text()))
+    clean = rows["clean"][0]
+    print(f"colon {args.seed}, {args.frames} frames, model {args.model}")
+    print("| clip | tracked | skipped | accuracy mm | completeness | recall >= 20 mm^2 | recall >= 1 cm^2 | accuracy / clean | recall 1 cm^2 / clean |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, (e, s) in rows.items():
+        h, h1 = e["holes"], e["holes_1cm2"]
+        acc = e["surface"]["accuracy_median_mm"]
+        ratio = acc / clean["surface"]["accuracy_median_mm"]
+        rr = h1["recall"] / clean["holes_1cm2"]["recall"] if clean["holes_1cm2"]["recall"] else float("nan")
+        skipped = sum(v["frames"] for v in s.get("skipped", {}).values())
+        print(f"| {name} | {s['counts']['tracked']}/{s['frames']} | {skipped} | {acc:.3f} | {100 * e['surface']['completeness']:.1f}% | "
+              f"{h['recall']:.2f} ({h['recalled']}/{h['true_holes']}) | {h1['recall']:.2f} ({h1['recalled']}/{h1['true_holes']}) | {ratio:.2f} | {rr:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
