@@ -17,7 +17,10 @@ from __future__ import annotations
 import numpy as np
 
 FREE, OCCUPIED = np.uint8(1), np.uint8(2)
-MARGIN = 4  # cells kept around the carved box, so a frontier at its edge has a neighbour to test
+MARGIN = 12
+"""Unknown cells kept around everything carved. More than a shadow's reach (``steps`` + 2), so
+growing the grid changes no answer outside the cells a carving changed."""
+GROW = 64  # cells added beyond the carved box when the grid grows (a copy of the grid each time)
 
 
 class FreeSpace:
@@ -28,6 +31,12 @@ class FreeSpace:
         self.lo = np.zeros(3, np.int64)
         self.grid = np.zeros((0, 0, 0), np.uint8)
         self.views = 0
+        # what changed since the last read (cell box), and the last read's shadow: a read redoes
+        # only the changed box (grown by the shadow's reach), so its cost follows the new wall,
+        # not the whole map
+        self._dirty: tuple[np.ndarray, np.ndarray] | None = None
+        self._shadow = np.zeros((0, 3), np.int64)
+        self._shadow_steps = -1
 
     # -- filling ------------------------------------------------------------------------------
     def carve(self, T_world_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
@@ -56,12 +65,20 @@ class FreeSpace:
         self._fit(both.min(axis=0), both.max(axis=0))
         self._set(free, FREE)
         self._set(occ, OCCUPIED)
+        self._touch(both)
         self.views += 1
 
     def mark_occupied(self, points: np.ndarray) -> None:
         """Wall points (n, 3) seen by the map: their cells hold wall."""
         if len(points) and self.grid.size:
-            self._set(self._index(np.asarray(points, np.float32)), OCCUPIED)
+            idx = self._index(np.asarray(points, np.float32))
+            i = idx - self.lo
+            inside = ((i >= 0) & (i < np.array(self.grid.shape))).all(axis=1)
+            new = inside.copy()
+            new[inside] = (self.grid[i[inside, 0], i[inside, 1], i[inside, 2]] & OCCUPIED) == 0
+            if new.any():
+                self._set(idx[new], OCCUPIED)
+                self._touch(idx[new])
 
     # -- reading -------------------------------------------------------------------------------
     def frontier(self) -> np.ndarray:
@@ -80,21 +97,36 @@ class FreeSpace:
     def shadow(self, steps: int) -> np.ndarray:
         """Centres (n, 3) of the unknown space within ``steps`` cells (6-connected, through
         unknown cells only) of the frontier: the unseen pockets the frontier opens into, as far
-        as a fold is deep. Behind a seen wall the occupied shell stops it."""
-        g = self.grid
-        if g.size == 0:
+        as a fold is deep. Behind a seen wall the occupied shell stops it.
+
+        Only what changed since the last call is computed again: a cell's answer depends on cells
+        at most ``steps`` + 2 away, so the answers within that of a changed cell are redone, from a
+        box twice that wide around the changed cells; the rest is the last call's answer."""
+        if self.grid.size == 0:
             return np.zeros((0, 3), np.float32)
-        unknown = g == 0
-        region = unknown & _shifted_any(g == FREE, diagonal=False) & ~_shifted_any((g & OCCUPIED) > 0, diagonal=True)
-        for _ in range(steps):
-            grown = region.copy()
-            _or_shift_all(grown, region)
-            grown &= unknown
-            if grown.sum() == region.sum():
-                break
-            region = grown
-        idx = np.argwhere(region)
-        return ((idx + self.lo + 0.5) * self.cell).astype(np.float32)
+        shape = np.array(self.grid.shape)
+        if steps != self._shadow_steps or steps + 3 > MARGIN:  # the first read, or growth could change answers
+            box0, box1, previous = np.zeros(3, np.int64), shape.copy(), np.zeros((0, 3), np.int64)
+        elif self._dirty is None:
+            return ((self._shadow + 0.5) * self.cell).astype(np.float32)
+        else:
+            pad = 2 * (steps + 2) + 1
+            box0 = np.maximum(self._dirty[0] - self.lo - pad, 0)
+            box1 = np.minimum(self._dirty[1] - self.lo + pad + 1, shape)
+            previous = self._shadow
+        g = self.grid[box0[0]:box1[0], box0[1]:box1[1], box0[2]:box1[2]]
+        region = _shadow_in(g, steps)
+        trust0 = box0 + np.where(box0 > 0, steps + 2, 0)  # a face inside the grid has unseen neighbours
+        trust1 = box1 - np.where(box1 < shape, steps + 2, 0)
+        inner = np.zeros(g.shape, bool)
+        a, b = trust0 - box0, trust1 - box0
+        inner[a[0]:b[0], a[1]:b[1], a[2]:b[2]] = True
+        rel = previous - self.lo
+        redone = ((rel >= trust0) & (rel < trust1)).all(axis=1)
+        found = np.argwhere(region & inner) + box0 + self.lo
+        self._shadow = np.concatenate([previous[~redone], found])
+        self._shadow_steps, self._dirty = steps, None
+        return ((self._shadow + 0.5) * self.cell).astype(np.float32)
 
     @property
     def nbytes(self) -> int:
@@ -104,15 +136,21 @@ class FreeSpace:
     def _index(self, points: np.ndarray) -> np.ndarray:
         return np.floor(points / self.cell).astype(np.int64)
 
+    def _touch(self, idx: np.ndarray) -> None:
+        lo, hi = idx.min(axis=0), idx.max(axis=0)
+        self._dirty = (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
+
     def _fit(self, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Grow the grid to hold cells lo..hi (inclusive), keeping what it holds; beyond
-        ``max_cells`` it stops growing (cells outside are dropped by ``_set``)."""
+        """Grow the grid to hold cells lo..hi (inclusive), keeping what it holds, by ``GROW``
+        cells more where it grows (one copy now and then, not one a frame); beyond ``max_cells``
+        it stops growing (cells outside are dropped by ``_set``)."""
         lo, hi = lo - MARGIN, hi + MARGIN
         if self.grid.size:
             old_hi = self.lo + np.array(self.grid.shape) - 1
             if (lo >= self.lo).all() and (hi <= old_hi).all():
                 return
-            lo, hi = np.minimum(lo, self.lo), np.maximum(hi, old_hi)
+            lo = np.where(lo < self.lo, lo - GROW, self.lo)
+            hi = np.where(hi > old_hi, hi + GROW, old_hi)
         shape = hi - lo + 1
         if int(np.prod(shape)) > self.max_cells:
             return
@@ -127,6 +165,20 @@ class FreeSpace:
         inside = ((i >= 0) & (i < np.array(self.grid.shape))).all(axis=1)
         i = i[inside]
         self.grid[i[:, 0], i[:, 1], i[:, 2]] |= bit
+
+
+def _shadow_in(g: np.ndarray, steps: int) -> np.ndarray:
+    """The shadow (see ``FreeSpace.shadow``) of a block of the grid, as a bool array."""
+    unknown = g == 0
+    region = unknown & _shifted_any(g == FREE, diagonal=False) & ~_shifted_any((g & OCCUPIED) > 0, diagonal=True)
+    for _ in range(steps):
+        grown = region.copy()
+        _or_shift_all(grown, region)
+        grown &= unknown
+        if grown.sum() == region.sum():
+            break
+        region = grown
+    return region
 
 
 def _shifted_any(mask: np.ndarray, diagonal: bool) -> np.ndarray:

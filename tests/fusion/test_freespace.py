@@ -123,3 +123,22 @@ def test_a_withdrawal_that_turns_back_is_travelled_once():
     assert np.all(np.diff(-positions[kept, 2]) > 0)  # monotone along the colon
     assert -positions[kept[0], 2] == 0 and -positions[kept[-1], 2] == 100
     assert len(kept) == 101  # 0..60 once, then 61..100 on the way on
+
+
+def test_the_shadow_redone_where_it_changed_equals_the_whole_grid_redone():
+    """Reads between carvings recompute only the changed box; the answer is the full one."""
+    cfg = HoleConfig()
+    scene, poses = tube_with_pocket(True), poses_along()
+    steps = 5
+    inc = FreeSpace(cfg.space_cell_rel * 20.0, max_range=60.0)
+    for k, T in enumerate(poses):
+        depth, K = render(scene, T)
+        inc.carve(T, depth, K)
+        if k % 7 == 6:
+            inc.shadow(steps)  # read now and then, as the mesher does
+    got = inc.shadow(steps)
+    full = FreeSpace(inc.cell, 60.0)
+    full.grid, full.lo = inc.grid.copy(), inc.lo.copy()
+    want = full.shadow(steps)
+    assert len(want) > 50
+    assert set(map(tuple, np.round(got / inc.cell).astype(int))) == set(map(tuple, np.round(want / inc.cell).astype(int)))
