@@ -233,7 +233,9 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
         assert recon.depth_scale.mm_per_unit == pytest.approx(factor, rel=0.05)
         # one factor for the session, fixed by the first frame, not re-fitted per frame
         for r, d in zip(results, raw):
-            assert r.status == "tracked" and np.allclose(r.depth, d * recon.depth_scale.mm_per_unit, rtol=1e-5)
+            kept = r.depth > 0  # less the odd washed-white pixel the frame check leaves out
+            assert r.status == "tracked" and kept.mean() > 0.99
+            assert np.allclose(r.depth[kept], d[kept] * recon.depth_scale.mm_per_unit, rtol=1e-5)
         assert recon.scale == pytest.approx(np.median(results[0].depth), rel=1e-3)
     no_truth = replace(seq[0], depth_mm=None)
     with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
@@ -256,6 +258,7 @@ def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_mod
     def first_depth(**settings):
         cfg = replace(ReconConfig(), **settings)
         cfg.volume = replace(cfg.volume, max_blocks=2000)
+        cfg.quality = replace(cfg.quality, mask_pixels=False)  # the depth as computed, every pixel
         with Reconstruction(seq.intrinsics, cfg, model=model if cfg.depth_source == "model" else None, background=False) as recon:
             return recon.step(seq[0]).depth
 
