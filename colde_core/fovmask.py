@@ -121,3 +121,17 @@ def mask_json(mask: np.ndarray, circle: tuple[float, float, float] | None = None
             return {"circle": [float(c) for c in circle]}
     ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
     return {"png": base64.b64encode(png.tobytes()).decode()}
+
+
+def fill_outside(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``rgb`` with the pixels outside the field of view filled from the view's own colours
+    (inpainted at a quarter of the size), so a network trained on full frames does not read the
+    black corners as geometry. The pixels inside are untouched."""
+    h, w = mask.shape
+    f = 4
+    small = cv2.resize(rgb, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    hole = cv2.resize((~mask).astype(np.uint8), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+    hole = cv2.dilate(hole, np.ones((3, 3), np.uint8))  # the rim's dark, blended pixels too
+    filled = cv2.inpaint(small, hole, 3, cv2.INPAINT_TELEA)
+    up = cv2.resize(filled, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.where(mask[..., None], rgb, up)

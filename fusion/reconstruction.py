@@ -19,6 +19,7 @@ import numpy as np
 
 from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.types import Frame, Intrinsics
+from colde_core.fovmask import fill_outside
 from colde_core.quality import check_frame
 from fusion.config import ReconConfig, resolve_tracker
 from fusion.depthscale import DepthScale, DepthScaleError
@@ -266,7 +267,8 @@ class Reconstruction:
             depth = np.asarray(frame.depth_mm, np.float32)
             depth = self.camera.undistort(depth, nearest=True)
         else:
-            depth, _ = self.model.predict(rgb, timings)
+            image = rgb if self.camera.mask is None else fill_outside(rgb, self.camera.mask)  # no black corners for the network
+            depth, _ = self.model.predict(image, timings)
             try:
                 depth = self.depth_scale.network(depth, frame)
             except DepthScaleError as e:
