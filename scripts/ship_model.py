@@ -95,7 +95,7 @@ def main() -> int:
     chosen, result = (int8, b) if gate["pass"] else (fp32, a)
     if dest.exists():
         shutil.rmtree(dest)
-    shutil.copytree(chosen, dest)
+    shutil.copytree(chosen, dest, ignore=shutil.ignore_patterns("weights.pt"))  # the shipped folder: ONNX and model.json only
     meta = json.loads((dest / "model.json").read_text())
     log = run / "train_log.jsonl"
     if log.is_file():

@@ -26,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-weights", help="local torchvision resnet18 state dict (e.g. ImageNet) for both encoders")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key, e.g. loss.specular_mask=false (JSON values)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
-    p.add_argument("--init", metavar="CKPT", help="start the schedule from another run's checkpoint (its weights, not its position), e.g. to fine-tune on your own video; with --resume, a checkpoint in OUT wins")
+    p.add_argument("--init", metavar="CKPT|MODEL", help="start the schedule from another run's weights, not its position: a checkpoint (OUT/checkpoints/last.pt) or a model folder colde-train wrote (it carries weights.pt), e.g. to fine-tune on your own video; with --resume, a checkpoint in OUT wins")
+    p.add_argument("--camera", help="camera.json for the videos and image folders in --data (their lens, and the field of view the losses keep to)")
     p.add_argument("--export-only", action="store_true", help="export OUT/checkpoints/last.pt as it is (no training), e.g. to look at a run midway")
     p.add_argument("--export-to", help="model folder to write (default OUT/model)")
     return p
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, _overrides(args))
         if cfg.model.encoder_weights and not os.path.isfile(cfg.model.encoder_weights):
             raise ValueError(f"--encoder-weights {cfg.model.encoder_weights}: no such file")
-        trainer = Trainer(cfg, args.data, args.out, command=command, resume=args.resume or args.export_only, init=args.init)
+        trainer = Trainer(cfg, args.data, args.out, command=command, resume=args.resume or args.export_only, init=args.init, camera=args.camera)
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"colde-train: error: {e}", file=sys.stderr)
         return 2
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     elif not trainer.run():
         return 130
     if trainer.rank == 0:
-        model = export_model(trainer.depth_net, trainer.pose_net, args.export_to or trainer.out / "model", cfg.height, cfg.width, trainer.metadata())
+        model = export_model(trainer.depth_net, trainer.pose_net, args.export_to or trainer.out / "model", cfg.height, cfg.width, trainer.metadata(), weights=True)
         print(f"model folder: {model}")
     return 0
 

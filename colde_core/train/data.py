@@ -17,7 +17,7 @@ from colde_core.train.supervised import Truth
 class TripletDataset(Dataset):
     """Every (t - gap, t, t + gap) triplet of every sequence (any reader's input)."""
 
-    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1, cache_bytes: int = 1 << 30) -> None:
+    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1, cache_bytes: int = 1 << 30, camera: str | Path | None = None) -> None:
         if not paths:
             raise DatasetError("no training data given")
         self.height, self.width, self.gap = height, width, gap
@@ -33,7 +33,7 @@ class TripletDataset(Dataset):
         self.paths = [str(p) for p in paths]
         self.index: list[tuple[int, int]] = []
         for path in paths:
-            seq = open_sequence(path)
+            seq = open_sequence(path, camera=camera)
             if len(seq) < 2 * gap + 1:
                 raise DatasetError(f"{path}: {len(seq)} frames is too short for frame gap {gap} (needs {2 * gap + 1})")
             k = len(self.sequences)

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 
 PARITY_RTOL = 1e-4
+WEIGHTS = "weights.pt"
+"""The torch weights a model folder may carry (fp16), for fine-tuning; serving never reads them."""
 
 
 class DepthNormalExport(torch.nn.Module):
@@ -55,7 +57,7 @@ def _export(module, inputs, path: Path, input_names, output_names) -> None:
         torch.onnx.export(module, inputs, str(path), input_names=list(input_names), output_names=list(output_names), dynamic_axes=dynamic, opset_version=17, dynamo=False)
 
 
-def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, metadata: dict, seed: int = 0) -> Path:
+def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, metadata: dict, seed: int = 0, weights: bool = False) -> Path:
     """Write depth_normal.onnx, pose.onnx and model.json into ``out``; refuse (and remove the
     folder) if ONNX Runtime's outputs differ from torch's by more than 1e-4 relative."""
     import onnxruntime as ort
@@ -88,4 +90,7 @@ def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, 
         **metadata,
     }
     (out / "model.json").write_text(json.dumps(info, indent=2))
+    if weights:  # fp16 copies of the networks, so colde-train --init DIR can fine-tune from this folder
+        half = lambda net: {k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu() for k, v in net.state_dict().items()}
+        torch.save({"depth_net": half(depth_net), "pose_net": half(pose_net), "format": "colde-weights"}, out / WEIGHTS)
     return out

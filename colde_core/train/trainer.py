@@ -46,7 +46,7 @@ def ramped_lambdas(stage: StageConfig, step: int, count: int) -> tuple[float, ..
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False, init: str | Path | None = None) -> None:
+    def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False, init: str | Path | None = None, camera: str | Path | None = None) -> None:
         self.cfg, self.out, self.command = cfg, Path(out), command
         self.init = None
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -58,7 +58,7 @@ class Trainer:
         if self.device.type == "cuda" and self.distributed:
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.manual_seed(cfg.seed)
-        self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap)  # errors before any training
+        self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap, camera=camera)  # errors before any training
         if any(s.supervised for s in cfg.stages):
             self.dataset.check_truth()
         self.data = data
@@ -224,7 +224,13 @@ class Trainer:
         os.replace(tmp, self.ckpt_path)
 
     def _load_init(self, path: Path) -> None:
-        """Start the schedule from another run's weights (its checkpoint), not from scratch."""
+        """Start the schedule from another run's weights (its checkpoint, or the weights.pt of a
+        model folder colde-train wrote), not from scratch."""
+        if path.is_dir():
+            if not (path / "weights.pt").is_file():
+                raise FileNotFoundError(f"--init {path}: this model folder carries no torch weights (weights.pt), only the ONNX model; "
+                                        "folders colde-train writes carry them: pass one of those, or a run's checkpoints/last.pt")
+            path = path / "weights.pt"
         if not path.is_file():
             raise FileNotFoundError(f"--init {path}: no such file")
         try:
@@ -234,7 +240,7 @@ class Trainer:
         if not isinstance(state, dict) or not {"depth_net", "pose_net"} <= set(state):
             raise ValueError(f"--init {path}: not a colde-train checkpoint (needs depth_net and pose_net weights)")
         try:
-            self.depth_net.load_state_dict(state["depth_net"])
+            self.depth_net.load_state_dict(state["depth_net"])  # fp16 weights are cast to the networks' fp32
             self.pose_net.load_state_dict(state["pose_net"])
         except RuntimeError as e:
             raise ValueError(f"--init {path}: weights do not fit these networks ({str(e).splitlines()[0]})") from None

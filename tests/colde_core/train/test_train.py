@@ -305,3 +305,40 @@ def test_auto_mask_sees_the_source_the_loss_chose():
     choose = photo + (1.0 - valid) * 1e3
     assert L.auto_mask(choose, identity).item() == 0.0
     assert L.auto_mask(photo, identity).item() == 1.0  # what the unpenalised minimum said
+
+
+def test_fine_tune_a_model_folder_on_a_plain_video_and_serve_it(trained, tiny_seq, tmp_path):
+    """Your own clip, end to end: an MP4 and its camera.json, colde-train --init MODEL_FOLDER
+    (the weights it carries), self-supervised, then the new folder loads for serving."""
+    import cv2
+
+    from colde_core.inference import ModelFolder
+    from colde_core.readers import open_sequence
+
+    seq = open_sequence(tiny_seq)
+    video = tmp_path / "my_clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (seq.intrinsics.width, seq.intrinsics.height))
+    for i in range(len(seq)):
+        writer.write(cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR))
+    writer.release()
+    camera = tmp_path / "camera.json"
+    camera.write_text((tiny_seq / "camera.json").read_text())
+    assert (trained / "model" / "weights.pt").is_file()
+    out = tmp_path / "tuned"
+    assert train_main(["--init", str(trained / "model"), "--data", str(video), "--camera", str(camera), "--out", str(out), *TINY]) == 0
+    info = json.loads((out / "model" / "model.json").read_text())
+    assert info["init"] == str(trained / "model" / "weights.pt")
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in log if "loss" in r]
+    assert len(losses) >= 5 and all(np.isfinite(losses))  # self-supervised steps on the video alone
+    model = ModelFolder(out / "model")
+    depth, normals = model.predict(seq[3].rgb)
+    assert depth.shape == (seq.intrinsics.height, seq.intrinsics.width) and (depth > 0).all()
+
+
+def test_init_from_a_folder_without_weights_says_so(tmp_path, tiny_seq, capsys):
+    folder = tmp_path / "onnx-only"
+    folder.mkdir()
+    (folder / "model.json").write_text("{}")
+    assert train_main(["--data", str(tiny_seq), "--out", str(tmp_path / "o"), *TINY, "--init", str(folder)]) == 2
+    assert "carries no torch weights (weights.pt)" in capsys.readouterr().err
