@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from colde_core.train.config import load_config
     from colde_core.train.trainer import Trainer
-    from colde_core.train.export import export_model
+    from colde_core.train.export import ParityError, export_model
 
     command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:
@@ -65,7 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     elif not trainer.run():
         return 130
     if trainer.rank == 0:
-        model = export_model(trainer.depth_net, trainer.pose_net, args.export_to or trainer.out / "model", cfg.height, cfg.width, trainer.metadata(), weights=True)
+        try:
+            model = export_model(trainer.depth_net, trainer.pose_net, args.export_to or trainer.out / "model", cfg.height, cfg.width, trainer.metadata(), weights=True)
+        except ParityError as e:
+            print(f"colde-train: error: {e} (the checkpoint is kept: {trainer.ckpt_path})", file=sys.stderr)
+            return 1
         print(f"model folder: {model}")
     return 0
 

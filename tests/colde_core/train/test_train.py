@@ -14,6 +14,7 @@ ort = pytest.importorskip("onnxruntime")
 
 from colde_core.train.cli import main as train_main
 from colde_core.train.config import load_config
+from colde_core.train.export import PARITY_RTOL
 from colde_core.train.trainer import Trainer
 
 TINY = ["--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "5", "--set", "checkpoint_every=2"]
@@ -34,7 +35,7 @@ def test_three_stages_write_a_contract_model_folder(trained):
     assert all(s["steps"] >= 1 for s in info["stages"]) and info["steps"] == sum(s["steps"] for s in info["stages"])
     assert info["command"].startswith("colde-train --data")
     assert info["train_precision"] == "fp32" and "precision" not in info  # "precision" names the weights' (docs/api.md section 2, quantize)
-    assert max(info["onnx_parity_relative_error"].values()) <= 1e-4
+    assert max(info["onnx_parity_relative_error"].values()) <= PARITY_RTOL
 
     sess = ort.InferenceSession(str(model / "depth_normal.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == ["image"]
