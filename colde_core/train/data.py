@@ -30,6 +30,8 @@ class TripletDataset(Dataset):
         self._truth_cache: dict = {}
         self._maps: dict[int, tuple] = {}
         self.sequences = []
+        self.views: list[torch.Tensor | None] = []
+        """Each sequence's field of view at the training size (1, H, W), undistorted, or None."""
         self.paths = [str(p) for p in paths]
         self.index: list[tuple[int, int]] = []
         for path in paths:
@@ -38,9 +40,15 @@ class TripletDataset(Dataset):
                 raise DatasetError(f"{path}: {len(seq)} frames is too short for frame gap {gap} (needs {2 * gap + 1})")
             k = len(self.sequences)
             self.sequences.append(seq)
+            self.views.append(None)
             self.index.extend((k, t) for t in range(gap, len(seq) - gap))
         if not self.index:
             raise DatasetError("no training frames found in " + ", ".join(map(str, paths)))
+        for k, seq in enumerate(self.sequences):
+            if seq.mask is not None:
+                m = self._undistort(k, seq.mask.astype(np.uint8), nearest=True)
+                m = cv2.resize(m, (self.width, self.height), interpolation=cv2.INTER_NEAREST)
+                self.views[k] = torch.from_numpy(m > 0).float()[None]
 
     def __len__(self) -> int:
         return len(self.index)
@@ -96,17 +104,21 @@ class TripletDataset(Dataset):
         frames = [self._image(k, i) for i in (t, t - self.gap, t + self.gap)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
         K = torch.from_numpy(seq.intrinsics.scaled(self.width, self.height).K).float()
+        view = self.views[k]
         if not self.truth:
-            return images, K
+            return images, K, None, view
         depth, normals, T_wt = self._truth(k, t)
         T_s_t = [np.linalg.inv(self._truth(k, i)[2]) @ T_wt for i in (t - self.gap, t + self.gap)]
-        return images, K, (depth, normals, torch.from_numpy(np.stack(T_s_t)).float())
+        return images, K, (depth, normals, torch.from_numpy(np.stack(T_s_t)).float()), view
 
 
 def collate(items) -> Batch:
     images = torch.stack([i[0] for i in items])
     K = torch.stack([i[1] for i in items])
     truth = None
-    if len(items[0]) == 3:
+    if items[0][2] is not None:
         truth = Truth(*(torch.stack([i[2][j] for i in items]) for j in range(3)))
-    return Batch(images[:, 0], images[:, 1:], K, torch.linalg.inv(K), truth)
+    view = None
+    if any(i[3] is not None for i in items):  # a sequence without a mask sees its whole frame
+        view = torch.stack([i[3] if i[3] is not None else torch.ones(1, *images.shape[-2:]) for i in items])
+    return Batch(images[:, 0], images[:, 1:], K, torch.linalg.inv(K), truth, view)

@@ -23,10 +23,14 @@ class Batch:
     K_inv: torch.Tensor
     truth: Truth | None = None
     """Ground truth, for a supervised stage."""
+    view: torch.Tensor | None = None
+    """(B, 1, H, W) 1 inside the camera's field of view (its mask), or None: the whole frame.
+    Target pixels outside it are in no loss, and a source pixel outside it is not a valid match."""
 
     def to(self, device) -> Batch:
         truth = self.truth.to(device) if self.truth is not None else None
-        return Batch(*(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)), truth)
+        view = self.view.to(device, non_blocking=True) if self.view is not None else None
+        return Batch(*(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)), truth, view)
 
 
 TERMS = ("photo", "feat", "depth", "norm", "orth", "smooth")
@@ -71,6 +75,8 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
         warped = warp(src_flat, grid)
         photo = L.photometric_loss(warped, tgt_rep, cfg.alpha)
         valid = L.valid_mask(pix, z, H, W)
+        if batch.view is not None:  # a match in a source's black border is no match
+            valid = valid * (warp(batch.view.repeat_interleave(S, 0), grid) > 0.5).float()
         terms = {"photo": photo}
         if use_feat:
             terms["feat"] = L.feature_similarity_loss(warp(feat_s, grid), feat_t, cfg.alpha)
@@ -96,6 +102,8 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
             spec = spec_t * L.specular_mask(warped_pick, cfg.specular_value_min, cfg.specular_saturation_max)
         masks = [m for m in (auto, spec, val) if m is not None]
         mask = L.combined_mask(*masks) if masks else torch.ones_like(pick["photo"])
+        if batch.view is not None:  # the field of view applies whichever masks are switched on
+            mask = mask * batch.view
         orth = None
         if use_orth:
             orth = L.orthogonality_loss(N, D, torch.cat([batch.K_inv, K_inv_rep], 0))

@@ -1,6 +1,7 @@
 """colde-train end to end on a tiny phantom, on CPU: all three stages, the exported model
 folder (docs/api.md section 2) through ONNX Runtime, resume, bad input, torchrun."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -343,3 +344,32 @@ def test_init_from_a_folder_without_weights_says_so(tmp_path, tiny_seq, capsys):
     (folder / "model.json").write_text("{}")
     assert train_main(["--data", str(tiny_seq), "--out", str(tmp_path / "o"), *TINY, "--init", str(folder)]) == 2
     assert "carries no torch weights (weights.pt)" in capsys.readouterr().err
+
+
+def test_the_field_of_view_keeps_the_losses_inside_it(tmp_path):
+    """A clip with the scope's round border (camera.json's mask): the dataset carries the view at
+    the training size, and no loss reads a pixel outside it."""
+    from colde_core.phantom import PhantomConfig, simulate
+    from colde_core.train.data import TripletDataset, collate
+    from colde_core.train.networks import DepthNormalNet, PoseNet
+    from colde_core.train.objective import colde_loss
+
+    seq = tmp_path / "round"
+    simulate(PhantomConfig(seed=7, frames=6, width=96, height=64, overrides={"appearance.border": 0.8}), seq, progress=False)
+    data = TripletDataset([str(seq)], 64, 96, 1)
+    view = data.views[0]
+    assert view is not None and view.shape == (1, 64, 96) and 0.3 < float(view.mean()) < 0.7
+    batch = collate([data[i] for i in range(2)])
+    assert batch.view.shape == (2, 1, 64, 96)
+    cfg = load_config(overrides={"height": 64, "width": 96})
+    torch.manual_seed(0)
+    depth_net, pose_net = DepthNormalNet(), PoseNet()
+    lambdas = cfg.stages[0].lambdas
+    # the auto-mask already drops most of a static black border (it matches itself); without it
+    # the view is what keeps the border out
+    loss_cfg = dataclasses.replace(cfg.loss, auto_mask=False)
+    _, terms = colde_loss(depth_net, pose_net, batch, loss_cfg, lambdas, 3)
+    assert terms["mask"] <= float(view.mean()) + 1e-6  # nothing outside the view counts
+    batch.view = None
+    _, whole = colde_loss(depth_net, pose_net, batch, loss_cfg, lambdas, 3)
+    assert whole["mask"] > terms["mask"] + 0.1  # without it, the border's pixels would
