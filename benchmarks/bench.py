@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 import platform
@@ -29,8 +30,9 @@ import numpy as np
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
 from colde_core.types import Frame
-from colde_core import overrides
-from fusion.config import LIVE_TRACKER, ReconConfig, config_from_dict, live_config
+from colde_core import overrides, tum
+from colde_core.meshio import write_mesh
+from fusion.config import ReconConfig, config_from_dict, live_config
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import Reconstruction
 from server.session import frame_message
@@ -47,13 +49,24 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
+def save_map(out: Path, update, recon: Reconstruction) -> None:
+    """The map as colde-reconstruct writes it (mesh.ply, holes.json, trajectory.txt, summary.json
+    with the config), for colde-eval recon."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
+    (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
+    tum.write(out / "trajectory.txt", *recon.trajectory())
+    (out / "summary.json").write_text(json.dumps({"config": dataclasses.asdict(recon.cfg), "counts": recon.counts}, indent=2))
+
+
+def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path | None = None) -> dict:
     """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on the service's pipeline
     (fusion/pipeline.py: two workers, a queue of 2, the oldest waiting frame dropped)."""
     n = len(jpegs)
     arrivals = np.zeros(n)
     answers = np.full(n, np.nan)
     status = [""] * n
+    why = [""] * n
     stages: list[dict] = [None] * n
     updates = []
     recon = Reconstruction(seq.intrinsics, copy.deepcopy(cfg), model=model, on_update=lambda u: updates.append(u.timings_ms))
@@ -73,6 +86,7 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
         r.timings_ms["encode"] = 1000 * (time.perf_counter() - t0)
         answers[item.index], arrivals[item.index] = time.perf_counter(), item.received
         status[item.index] = r.status
+        why[item.index] = r.error
         stages[item.index] = r.timings_ms
 
     def drop(item: Item) -> None:
@@ -90,8 +104,16 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
     pipeline.drain()
     pipeline.close()
     wall = time.perf_counter() - t_start
-    recon.finish()
+    update = recon.finish()
+    if out is not None:
+        save_map(out, update, recon)
+    refiner = {"refined": recon.refiner.refined, "passed_over": recon.refiner.passed_over, "errors": recon.refiner.errors} if recon.refiner else None
+    map_counts = dict(recon.counts)
     recon.close()
+    reasons: dict[str, int] = {}
+    for i in range(n):
+        if status[i] == "lost":
+            reasons[why[i].split(" (")[0]] = reasons.get(why[i].split(" (")[0], 0) + 1
     processed = [i for i in range(n) if status[i] in ("tracked", "lost")]
     lat = 1000 * (answers[processed] - arrivals[processed])
     names = ["decode", "undistort", "resize", "net", "pose", "track", "integrate", "handover", "encode"]
@@ -104,7 +126,7 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig) -> dict:
     return {
         "fps": len(processed) / wall, "frames": n, "processed": len(processed), "dropped": status.count("dropped"), "lost": status.count("lost"),
         "latency_ms": {k: float(np.percentile(lat, q)) for k, q in (("p50", 50), ("p95", 95), ("p99", 99))},
-        "stages_ms": table, "mesher_updates": len(updates), "dropped_at": ranges([i for i in range(n) if status[i] == "dropped"]),
+        "stages_ms": table, "mesher_updates": len(updates), "refiner": refiner, "map_counts": map_counts, "lost_reasons": reasons, "dropped_at": ranges([i for i in range(n) if status[i] == "dropped"]),
     }
 
 
@@ -149,9 +171,14 @@ def main() -> None:
     p.add_argument("--fp32-model", help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate")
     p.add_argument("--provider", action="append")
     p.add_argument("--threads", type=int)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fusion/config.py setting, e.g. tracker.method=frame (default: the live service's config, tracker %s)" % LIVE_TRACKER)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fusion/config.py setting, e.g. deferred=false (default: the live service's config)")
+    p.add_argument("--out", help="write the paced run's map here (mesh.ply, holes.json, trajectory.txt) for colde-eval recon")
+    p.add_argument("--fusion-threads", type=int, default=1, help="Open3D's threads, as colde-serve --fusion-threads (default 1, the server's; 0: Open3D's choice)")
     p.add_argument("--json")
     args = p.parse_args()
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(args.fusion_threads)  # as the server sets it
     seq = open_sequence(args.clip)
     jpegs = [cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in range(min(args.frames, len(seq)))]
     model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
@@ -161,12 +188,17 @@ def main() -> None:
     print(f"tracker: {cfg.tracker.method}" + (f" ({', '.join(args.set)})" if args.set else ""))
     out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers, "tracker": cfg.tracker.method, "set": args.set}
     for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
-        r = run(model, seq, jpegs, fps, cfg)
+        r = run(model, seq, jpegs, fps, cfg, Path(args.out) if args.out and fps else None)
         out[label] = r
         lat = r["latency_ms"]
         print(f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} / p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, lost {r['lost']}")
         if r["dropped"]:
             print(f"   dropped frames: {r['dropped_at']}")
+        if r["lost_reasons"]:
+            print(f"   lost: {r['lost_reasons']}")
+        if r["refiner"]:
+            f = r["refiner"]
+            print(f"   refined behind the answers: {f['refined']} frames, {f['passed_over']} passed over, {f['errors']} errors; in the map {r['map_counts']['tracked']} tracked, {r['map_counts']['lost']} lost")
         print("   stage                                   p50 ms    p95 ms")
         for name, v in r["stages_ms"].items():
             print(f"   {name:<38}{v['p50']:8.2f}  {v['p95']:8.2f}")

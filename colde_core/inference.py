@@ -155,8 +155,9 @@ class ModelFolder:
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
         return (rgb.astype(np.float32) / np.float32(255.0)).transpose(2, 0, 1)[None]
 
-    def predict(self, rgb: np.ndarray, timings: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 RGB -> depth (H, W) float32 (relative units) and normals (H, W, 3).
+    def predict(self, rgb: np.ndarray, timings: dict[str, float] | None = None, normals: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """(H, W, 3) uint8 RGB -> depth (H, W) float32 (relative units) and normals (H, W, 3)
+        (None with ``normals=False``: the depth alone, without resizing the normals; fusion's case).
 
         ``timings``, when given, receives milliseconds for "resize" (both ways) and "net"."""
         _check_rgb(rgb)
@@ -169,12 +170,13 @@ class ModelFolder:
         depth, normal = depth[0, 0], normal[0].transpose(1, 2, 0)
         if (h, w) != (self.height, self.width):
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
-            normal = cv2.resize(normal, (w, h), interpolation=cv2.INTER_LINEAR)
-            normal /= np.maximum(np.linalg.norm(normal, axis=2, keepdims=True), 1e-6)
+            if normals:
+                normal = cv2.resize(normal, (w, h), interpolation=cv2.INTER_LINEAR)
+                normal /= np.maximum(np.linalg.norm(normal, axis=2, keepdims=True), 1e-6)
         if timings is not None:
             timings["resize"] = timings.get("resize", 0.0) + 1000 * (t1 - t0 + time.perf_counter() - t2)
             timings["net"] = timings.get("net", 0.0) + 1000 * (t2 - t1)
-        return depth.astype(np.float32), normal.astype(np.float32)
+        return depth.astype(np.float32), normal.astype(np.float32) if normals else None
 
     def predict_pose(self, rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
         """``T_b_a`` (4, 4) float64: camera a's points into camera b's frame, depth units."""

@@ -55,9 +55,6 @@ class VolumeConfig:
 
 
 TRACKERS = ("auto", "frame", "keyframe", "model_icp", "model_odometry", "none")
-LIVE_TRACKER = "none"
-"""The live service's tracker unless its --recon-config names one: PoseNet alone keeps 20 frames
-a second on two cores; ``frame`` (auto's choice offline) costs ~35 ms a frame more there."""
 
 
 @dataclass
@@ -78,8 +75,10 @@ class TrackerConfig:
     1.915 -> 1.772 mm, completeness 42.6 -> 48.8% against 0 (0.03: 1.857 mm / 46.4%, 0.08:
     1.786 / 49.1%). Without the depth power it was a trade (2.128 mm / 47.6%; on the test colons,
     before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
-    stride: int = 4
-    """Alignment uses every n-th pixel of the frame, and the model is rendered at that size."""
+    stride: int | None = None
+    """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. None:
+    the frame's width / 72, rounded (4 at the 288-pixel frames it was tuned on; 2 at 160 pixels,
+    where every 4th pixel left too few points and the frame tracker lost a quarter of a clip)."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 10
@@ -192,6 +191,14 @@ class ReconConfig:
     """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
     first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
     an oracle, for benchmarks/depth_ceiling.py's bound on what the network's depth allows)."""
+    deferred: bool | None = None
+    """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest
+    refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its
+    own, the newest waiting frame first (``fusion.refiner``). None: on in the live service, off
+    offline (where every frame is refined and fused in order)."""
+    refiner_nice: int = 10
+    """Deferred: the refiner thread's niceness above the frame path's (Linux), so that the answers
+    keep their pace and the refinement takes what the cores have left."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
@@ -219,6 +226,8 @@ class ReconConfig:
             raise ValueError(f"depth_window must be at least 1, got {self.depth_window}")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
+        if self.tracker.stride is not None and self.tracker.stride < 1:
+            raise ValueError(f"tracker.stride must be at least 1 or null, got {self.tracker.stride}")
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
         a = self.volume.max_view_angle_deg
@@ -230,19 +239,21 @@ class ReconConfig:
             raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
 
 
-def resolve_tracker(cfg: ReconConfig, live: bool = False) -> ReconConfig:
-    """``cfg`` with ``tracker.method`` made concrete, the one place ``auto`` is decided: the live
-    service takes ``LIVE_TRACKER``; offline, ``keyframe`` on ground-truth depth and ``frame`` on
-    the network's. A concrete method is kept as it is."""
+def resolve_tracker(cfg: ReconConfig) -> ReconConfig:
+    """``cfg`` with ``tracker.method`` made concrete, the one place ``auto`` is decided:
+    ``keyframe`` on ground-truth depth and ``frame`` on the network's, live (where it runs
+    behind the answers, ``deferred``) as offline. A concrete method is kept as it is."""
     if cfg.tracker.method != "auto":
         return cfg
-    method = LIVE_TRACKER if live else ("keyframe" if cfg.depth_source == "gt" else "frame")
+    method = "keyframe" if cfg.depth_source == "gt" else "frame"
     return dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, method=method))
 
 
 def live_config(cfg: ReconConfig) -> ReconConfig:
-    """``cfg`` as the live service runs it (``resolve_tracker(cfg, live=True)``)."""
-    return resolve_tracker(cfg, live=True)
+    """``cfg`` as the live service runs it: refined behind the answers (``deferred``) unless the
+    config says otherwise."""
+    cfg = resolve_tracker(cfg)
+    return cfg if cfg.deferred is not None else dataclasses.replace(cfg, deferred=True)
 
 
 def config_from_dict(data: dict) -> ReconConfig:

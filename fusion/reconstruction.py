@@ -10,7 +10,9 @@ Everything the per-frame path needs lives here; mesh extraction and hole finding
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
@@ -24,7 +26,8 @@ from colde_core.quality import check_frame
 from fusion.config import ReconConfig, resolve_tracker
 from fusion.depthscale import DepthScale, DepthScaleError
 from fusion.mesher import Handover, Mesher, MeshUpdate
-from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, make_tracker
+from fusion.refiner import Refiner
+from fusion.tracking import LOST, TRACKED, GuessTracker, Tracker, TrackResult, make_tracker
 from fusion.volume import TSDFVolume
 
 REJECTED = "rejected"
@@ -157,6 +160,40 @@ class DepthWindow:
         return np.where(count > 0, total / np.maximum(count, 1), 0).astype(np.float32)
 
 
+class LivePoses:
+    """The poses of live answers (``ReconConfig.deferred``): PoseNet's motion chained on the
+    newest refined pose. When the refiner reports frame r's pose, every pose answered since r
+    moves by the same correction, so the chain starts again from the refined one."""
+
+    def __init__(self, keep: int = 256) -> None:
+        self.pose: np.ndarray | None = None
+        self._answered: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._keep = keep
+        self._anchor: tuple[int, np.ndarray] | None = None
+        self._lock = threading.Lock()
+
+    def refined(self, index: int, T_world_cam: np.ndarray) -> None:
+        """The refiner's thread: frame ``index``'s refined (or, lost, guessed) pose."""
+        with self._lock:
+            self._anchor = (index, T_world_cam)
+
+    def next(self, index: int, T_cur_prev: np.ndarray | None) -> np.ndarray:
+        """The answer's pose for frame ``index`` (PoseNet's motion from the previous answered frame)."""
+        with self._lock:
+            anchor, self._anchor = self._anchor, None
+        if anchor is not None and anchor[0] in self._answered and self.pose is not None:
+            self.pose = anchor[1] @ invert_pose(self._answered[anchor[0]]) @ self.pose
+        if self.pose is None:
+            self.pose = np.eye(4)
+        elif T_cur_prev is not None:
+            self.pose = self.pose @ invert_pose(T_cur_prev)
+        self.pose = orthonormalize(self.pose)
+        self._answered[index] = self.pose
+        while len(self._answered) > self._keep:
+            self._answered.popitem(last=False)
+        return self.pose
+
+
 class Reconstruction:
     """One session: frames in order through ``step``; mesh and holes at any time from ``latest``."""
 
@@ -194,6 +231,27 @@ class Reconstruction:
         self._last_update = 0.0
         self._version = 0
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0, "skipped": 0}
+        """Frames by what became of them in the map (deferred: the refiner's verdict)."""
+        self._map_lock = threading.RLock()  # deferred: the refiner's thread against readers of the map
+        self.refiner: Refiner | None = None
+        self.live_poses = LivePoses()
+        self._quick: GuessTracker | None = None  # deferred: the answers' checks
+        self._answer_log: list[tuple[int, np.ndarray | None, bool]] = []
+        """Deferred: every answered frame with geometry: (index, PoseNet's T_cur_prev, answered tracked)."""
+        self._refined: dict[int, np.ndarray] = {}
+        """Deferred: each refined frame's pose (tracked, or the guess where the refiner lost it)."""
+        self._early: tuple[threading.Thread, list[TSDFVolume]] | None = None
+        if self.cfg.deferred and self.cfg.pose_source != "gt":
+            self.refiner = Refiner(self._refine, name="colde", nice=self.cfg.refiner_nice)
+            if self.cfg.volume.preallocate and self.scale is not None:
+                # Allocating the first segment's budget holds the GIL for about 0.25 s (600 MiB):
+                # at the first frame that stalled the answers and dropped the next three frames,
+                # so a live session allocates it now, at the depth scale it expects; a first
+                # frame of another scale allocates again then.
+                made: list[TSDFVolume] = []
+                thread = threading.Thread(target=lambda: made.append(TSDFVolume(self.cfg.volume, self.scale, preallocate=True)), name="colde-allocate", daemon=True)
+                thread.start()
+                self._early = (thread, made)
 
     @property
     def scale(self) -> float | None:
@@ -228,7 +286,67 @@ class Reconstruction:
         return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms)
 
     def fuse(self, p: Prepared) -> FrameResult:
-        """Track the prepared frame against the map and integrate it (frames in order)."""
+        """Track the prepared frame against the map and integrate it (frames in order). Deferred
+        (``ReconConfig.deferred``): answer it now and leave tracking and fusion to the refiner."""
+        if self.refiner is not None:
+            return self._answer(p)
+        with self._map_lock:
+            return self._fuse_now(p)
+
+    def _answer(self, p: Prepared) -> FrameResult:
+        """Deferred: the frame's answer from PoseNet's motion on the newest refined pose and the
+        quick checks of tracker ``none`` (plausible motion, an image the motion explains); the
+        frame then waits for the refiner."""
+        timer = StageTimer()
+        timer.ms.update(p.timings_ms)
+        if p.error or p.skip:
+            status = REJECTED if p.error else SKIPPED
+            self.counts[status] += 1
+            return FrameResult(p.frame.index, status, None, p.error or p.skip, timer.ms, max(0, len(self.volumes) - 1))
+        with timer("track"):
+            scale = self.depth_scale.settle(p.depth)
+            if self._quick is None:
+                self._quick = GuessTracker(replace(self.cfg.tracker, method="none"), self.camera.intrinsics, scale)
+            T = self.live_poses.next(p.frame.index, p.T_cur_prev)
+            # the motion alone is judged: a refined pose may have just moved the chain
+            T_prev = T @ p.T_cur_prev if p.T_cur_prev is not None else None
+            result = self._quick.track(p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev)
+        self._answer_log.append((p.frame.index, p.T_cur_prev, result.state == TRACKED))
+        self.refiner.submit(p)
+        pose = T if result.state == TRACKED else None
+        return FrameResult(p.frame.index, result.state, pose, result.reason, timer.ms, max(0, len(self.volumes) - 1), result, p.depth)
+
+    def _refine(self, p: Prepared) -> None:
+        """Deferred, the refiner's thread: track and fuse as offline, then re-anchor the answers."""
+        with self._map_lock:
+            self._fuse_now(p)
+            self._refined[p.frame.index] = self._last_pose
+            self.live_poses.refined(p.frame.index, self._last_pose)
+
+    def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
+        """(frame indices, T_world_cam) of every tracked frame. Offline: the fused frames' poses.
+        Deferred: every frame answered tracked, at its refined pose, or (passed over by the
+        refiner) PoseNet's motion chained on the refined pose before it."""
+        if self.refiner is None:
+            with self._map_lock:
+                return list(self.frames), list(self.poses)
+        with self._map_lock:
+            refined = dict(self._refined)
+            log = list(self._answer_log)
+        frames, poses, pose = [], [], None
+        for index, motion, tracked in log:
+            if index in refined:
+                pose = refined[index]
+            elif pose is None:
+                continue  # nothing refined before it yet
+            elif motion is not None:
+                pose = orthonormalize(pose @ invert_pose(motion))
+            if tracked:
+                frames.append(index)
+                poses.append(pose)
+        return frames, poses
+
+    def _fuse_now(self, p: Prepared) -> FrameResult:
         timer = StageTimer()
         timer.ms.update(p.timings_ms)
         if p.error:
@@ -268,7 +386,7 @@ class Reconstruction:
             depth = self.camera.undistort(depth, nearest=True)
         else:
             image = rgb if self.camera.mask is None else fill_outside(rgb, self.camera.mask)  # no black corners for the network
-            depth, _ = self.model.predict(image, timings)
+            depth, _ = self.model.predict(image, timings, normals=False)
             try:
                 depth = self.depth_scale.network(depth, frame)
             except DepthScaleError as e:
@@ -321,7 +439,9 @@ class Reconstruction:
             if self.volumes and remaining < 0.05 * self.cfg.volume.max_blocks:
                 self._lost_run = 0  # the budget is spent: keep the map, start nothing new
                 return
-            volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate)
+            volume = self._early_volume() if not self.volumes else None
+            if volume is None:
+                volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate)
             self.volumes.append(volume)
             self._lost_run = 0
             self._segment_frames = 0
@@ -336,6 +456,15 @@ class Reconstruction:
         self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)
+
+    def _early_volume(self) -> TSDFVolume | None:
+        """The first segment allocated with the session (deferred), if its scale is the map's."""
+        if self._early is None:
+            return None
+        thread, made = self._early
+        self._early = None
+        thread.join()
+        return made[0] if made and made[0].scale == float(self.scale) else None
 
     def _new_tracker(self) -> Tracker:
         return make_tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
@@ -353,7 +482,8 @@ class Reconstruction:
         return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale, views, self.views_K, *self.units())
 
     def _full_handover(self, latest: Handover) -> Handover:
-        blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
+        with self._map_lock:
+            blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
         return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale, list(self.views), self.views_K, *self.units())
 
     def units(self) -> tuple[float | None, str]:
@@ -378,10 +508,13 @@ class Reconstruction:
 
     def finish(self, timeout: float = 120.0) -> MeshUpdate:
         """Wait for the update in flight, then make one with everything integrated so far."""
+        if self.refiner is not None:
+            self.refiner.drain(timeout)
         if not self.volumes:
             return MeshUpdate.empty()
         self.mesher.wait(timeout)
-        self.mesher.submit(self._handover())
+        with self._map_lock:
+            self.mesher.submit(self._handover())
         if not self.mesher.wait(timeout):
             raise TimeoutError(f"mesher did not answer within {timeout} s")
         if self.mesher.error:
@@ -391,6 +524,10 @@ class Reconstruction:
     # -- persistence ---------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
         """Everything needed to continue later: fused volumes, trajectory, counts (arrays only)."""
+        with self._map_lock:
+            return self._state()
+
+    def _state(self) -> dict[str, np.ndarray]:
         out = {
             "scale": np.array(self.scale if self.scale is not None else np.nan),
             "poses": np.array(self.poses).reshape(-1, 4, 4),
@@ -400,6 +537,13 @@ class Reconstruction:
             "view_poses": np.array([T for T, _ in self.views]).reshape(-1, 4, 4),
             "view_depths": np.array([d for _, d in self.views], np.float16) if self.views else np.zeros((0, 1, 1), np.float16),
         }
+        if self.refiner is not None:  # the answers' poses (``trajectory``)
+            log = list(self._answer_log)
+            out["answer_frames"] = np.array([i for i, _, _ in log], np.int64)
+            out["answer_motions"] = np.array([m if m is not None else np.full((4, 4), np.nan) for _, m, _ in log]).reshape(-1, 4, 4)
+            out["answer_tracked"] = np.array([t for _, _, t in log], bool)
+            out["refined_frames"] = np.array(list(self._refined), np.int64)
+            out["refined_poses"] = np.array(list(self._refined.values())).reshape(-1, 4, 4)
         for k, vol in enumerate(self.volumes):
             keys, values = vol.all_blocks()
             out[f"seg{k}_keys"] = keys
@@ -411,6 +555,9 @@ class Reconstruction:
         """Load a ``state()`` into this fresh Reconstruction (same camera and config)."""
         if self.volumes or self.poses:
             raise RuntimeError("restore() needs a fresh Reconstruction")
+        if self._early is not None:  # the restored segments are allocated below
+            self._early[0].join()
+            self._early = None
         scale = float(state["scale"])
         if not np.isfinite(scale):
             return  # nothing had been integrated
@@ -430,13 +577,26 @@ class Reconstruction:
             self.volumes.append(vol)
         self.tracker = self._new_tracker()
         self._segment_frames = 3
+        if "answer_frames" in state:
+            motions = np.asarray(state["answer_motions"])
+            self._answer_log = [(int(i), None if np.isnan(m).any() else m, bool(t)) for i, m, t in zip(state["answer_frames"], motions, state["answer_tracked"])]
+            self._refined = {int(i): T for i, T in zip(state["refined_frames"], np.asarray(state["refined_poses"]))}
+        else:  # a snapshot of a session that fused every frame in order
+            self._answer_log = [(i, None, True) for i in self.frames]
+            self._refined = dict(zip(self.frames, self.poses))
         if self.poses:
             self._last_good = self._last_pose = self.poses[-1]
+            self.live_poses.pose = self.poses[-1]  # deferred answers go on from here
         self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:
         """Stop the mesher and let the map's memory go now: the volumes (hundreds of MB) are
         dropped here, not whenever the garbage collector breaks the session's reference cycles."""
+        if self.refiner is not None:
+            self.refiner.close()
+        if self._early is not None:
+            self._early[0].join()
+            self._early = None
         self.mesher.close()
         self.volumes, self.tracker = [], None
         self.window.history = []

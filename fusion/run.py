@@ -52,7 +52,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
             bar.set_postfix(state=r.status, coverage=f"{100 * cov['fraction']:.0f}%", holes=cov["holes"], refresh=False)
         elapsed = time.perf_counter() - t0
         update = recon.finish()
-        frames, poses = list(recon.frames), list(recon.poses)
+        frames, poses = recon.trajectory()
         scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))

@@ -35,6 +35,9 @@ from fusion.config import TrackerConfig
 from fusion.volume import TSDFVolume
 
 TRACKED, LOST = "tracked", "lost"
+TRACKING_WIDTH = 72
+"""Points across the decimated image that tracking aligns (``TrackerConfig.stride`` None): every
+4th pixel of the 288-pixel-wide frames the tracker was tuned on."""
 REG = o3d.t.pipelines.registration
 
 
@@ -58,7 +61,11 @@ class TrackResult:
 @dataclass
 class Keyframe:
     T_world_cam: np.ndarray
-    cloud: o3d.t.geometry.PointCloud  # camera frame, with normals
+    cloud: o3d.geometry.PointCloud
+    """Camera frame, with normals (and colours): Open3D's legacy cloud, whose ICP is about twice
+    as fast as the tensor API's at these sizes (a few thousand points) on the CPU."""
+    points: np.ndarray
+    """The same points, (n, 3) float32."""
     rgb: np.ndarray | None = None  # the frame (frame method: its photometric check)
 
 
@@ -102,7 +109,7 @@ class Tracker:
 
     def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
         self.cfg, self.scale = cfg, scale
-        n = cfg.stride
+        n = self.stride = cfg.stride or max(1, round(intrinsics.width / TRACKING_WIDTH))
         # Every n-th pixel: pixel (u, v) of the decimated image is pixel (n u, n v) of the frame,
         # so its K is K / n exactly (a resize would shift it by a fraction of a pixel).
         K = intrinsics.K.copy()
@@ -112,7 +119,7 @@ class Tracker:
         self.keyframe: Keyframe | None = None
 
     def small_image(self, image: np.ndarray) -> np.ndarray:
-        n = self.cfg.stride
+        n = self.stride
         return np.ascontiguousarray(image[::n, ::n])
 
     def points(self, depth: np.ndarray, volume: TSDFVolume) -> tuple[np.ndarray, np.ndarray]:
@@ -188,21 +195,22 @@ class Tracker:
     def _make_keyframe(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, volume: TSDFVolume) -> None:
         points, valid = self.points(depth, volume)
         ok = valid
-        cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
-        if self.cfg.pca_normals:
-            cloud.estimate_normals(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
-        else:
+        if not self.cfg.pca_normals:
             normals = depth_normals(points)
             ok = valid & (np.abs(normals).sum(-1) > 0)
-            cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points[ok])))
-            cloud.point.normals = o3c.Tensor(np.ascontiguousarray(normals[ok]))
-        if self.cfg.photometric:
-            cloud.point.colors = o3c.Tensor(np.ascontiguousarray(self.small_image(rgb)[ok].astype(np.float32) / 255))
-            cloud.estimate_color_gradients(max_nn=16, radius=2 * self.cfg.max_correspondence_rel * self.scale)
-        self.keyframe = Keyframe(T_world_cam, cloud, rgb)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ok].astype(np.float64)))
+        if self.cfg.pca_normals:
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.cfg.max_correspondence_rel * self.scale, max_nn=16))
+        else:
+            cloud.normals = o3d.utility.Vector3dVector(normals[ok].astype(np.float64))
+        if self.cfg.photometric:  # coloured ICP computes the colour gradients of its target itself
+            cloud.colors = o3d.utility.Vector3dVector(self.small_image(rgb)[ok].astype(np.float64) / 255)
+        self.keyframe = Keyframe(T_world_cam, cloud, np.ascontiguousarray(points[ok]), rgb)
 
     # -- aligners ---------------------------------------------------------------------------------
-    def _icp(self, points: np.ndarray, target: o3d.t.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None):
+    def _icp(self, points: np.ndarray, target, init: np.ndarray, colors: np.ndarray | None = None):
+        if isinstance(target, o3d.geometry.PointCloud):
+            return self._icp_legacy(points, target, init, colors)
         source = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points)))
         estimation = REG.TransformationEstimationPointToPlane()
         if colors is not None:
@@ -220,6 +228,23 @@ class Tracker:
             )
             T = result.transformation
         return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
+
+    def _icp_legacy(self, points: np.ndarray, target: o3d.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None):
+        """``_icp`` against a keyframe's legacy cloud: the same point-to-plane or coloured ICP
+        (Park et al.), in Open3D's legacy pipeline."""
+        legacy = o3d.pipelines.registration
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+        fine = self.cfg.max_correspondence_rel * self.scale
+        T = np.asarray(init, np.float64)
+        for radius in ((self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,)):
+            criteria = legacy.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations)
+            if colors is not None:
+                source.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64))
+                result = legacy.registration_colored_icp(source, target, radius, T, legacy.TransformationEstimationForColoredICP(self.cfg.geometric_weight), criteria)
+            else:
+                result = legacy.registration_icp(source, target, radius, T, legacy.TransformationEstimationPointToPlane(), criteria)
+            T = result.transformation
+        return np.asarray(result.transformation, np.float64), float(result.fitness), float(result.inlier_rmse)
 
     def _odometry(self, small_depth, small_rgb, model, T_guess):
         odo = o3d.t.pipelines.odometry
@@ -308,7 +333,7 @@ class FrameTracker(Tracker):
         from the guessed pose, their depth against this frame's depth at the same pixels (median
         ratio). A network's depth scale wobbles by 5-8% (std) from frame to frame on the phantom
         validation colons, more than rigid ICP can absorb. 1 when too few pixels overlap."""
-        return depth_gain(self.keyframe.cloud.point.positions.numpy(), invert_pose(T_key_cam), small_depth, self.small.K)
+        return depth_gain(self.keyframe.points, invert_pose(T_key_cam), small_depth, self.small.K)
 
     def _image_agrees(self, result: TrackResult, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray) -> TrackResult:
         """``result``, or lost (at the guess) when the keyframe's image, warped into this frame by

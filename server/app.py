@@ -27,6 +27,7 @@ from fastapi import (
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
+import open3d as o3d
 from pydantic import BaseModel
 
 from colde_core.inference import ModelFolder
@@ -80,7 +81,8 @@ def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         model = ModelFolder(settings.model, providers=list(settings.providers) or None, threads=settings.threads)
-        cfg = live_config(load_config(settings.recon_config))  # PoseNet alone unless --recon-config names a tracker (fusion.config.LIVE_TRACKER)
+        o3d.utility.set_max_threads(settings.fusion_threads)  # process-wide (docs/service.md)
+        cfg = live_config(load_config(settings.recon_config))  # tracked and fused behind the answers (fusion.refiner)
         registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
         restored = registry.restore_all()
         app.state.registry, app.state.model = registry, model
@@ -179,7 +181,7 @@ def create_app(settings: Settings) -> FastAPI:
 
     @app.get("/v1/sessions/{sid}/mesh")
     async def session_mesh(sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
-        return _mesh(reg.get(sid), format)
+        return await asyncio.to_thread(_mesh, reg.get(sid), format)  # off the event loop: frames keep arriving
 
     @app.get("/v1/sessions/{sid}/holes")
     async def session_holes(sid: str, _: Auth, reg: Reg):
@@ -198,7 +200,7 @@ def create_app(settings: Settings) -> FastAPI:
 
     @app.get("/mesh")
     async def mesh(_: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
-        return _mesh(reg.get(session) if session else reg.latest(), format)
+        return await asyncio.to_thread(_mesh, reg.get(session) if session else reg.latest(), format)
 
     @app.get("/metrics")
     async def metrics(_: Docs, reg: Reg):

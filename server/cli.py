@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue-frames", type=int, help="frames waiting per session before the oldest is dropped (default 2)")
     p.add_argument("--max-frame-bytes", type=int, help="largest accepted websocket message (default 8 MiB)")
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
+    p.add_argument("--fusion-threads", type=int, help="Open3D threads for tracking and fusion in the server process (default 1; 0: Open3D's choice)")
     p.add_argument("--provider", action="append", dest="providers", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")
     p.add_argument("--recon-config", help="JSON file of fusion/config.py settings for every session")
     p.add_argument("--session-memory-mb", type=float, help="per-session memory budget checked when a session is created (default 1536)")

@@ -328,16 +328,28 @@ class Session:
             "resized_to": [self.camera.width, self.camera.height] if self.resized_from else None,
             "worker_restarts": self.worker_restarts,
             "tracker": self.recon.cfg.tracker.method,
+            "deferred": self.recon.refiner is not None,
+            "refiner": {"refined": self.recon.refiner.refined, "passed_over": self.recon.refiner.passed_over, "waiting": self.recon.refiner.waiting} if self.recon.refiner else None,
         }
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
-        with self._lock:
-            return list(self.recon.frames), list(self.recon.poses)
+        return self.recon.trajectory()
 
     # -- persistence -------------------------------------------------------------------------
     def _maybe_snapshot(self) -> None:
+        """From the pipeline's workers when idle: a due snapshot is written on a thread of its own,
+        so that the copy and the write (tens of MB) never hold a frame up."""
         if self.data_dir is not None and self._dirty and time.monotonic() - self._last_snapshot >= self.settings.snapshot_interval_s:
+            if self._snapshot_lock.acquire(blocking=False):  # none in progress
+                self._snapshot_lock.release()
+                self._last_snapshot = time.monotonic()
+                threading.Thread(target=self._snapshot_quietly, name=f"colde-{self.id}-snapshot", daemon=True).start()
+
+    def _snapshot_quietly(self) -> None:
+        try:
             self.snapshot()
+        except Exception:
+            log.exception("session %s: snapshot failed", self.id)
 
     def snapshot(self, only_if_changed: bool = False) -> None:
         """Write session.json, state.npz and holes.json atomically under data_dir/sessions/<id>/.

@@ -34,6 +34,11 @@ class Settings:
     """Largest accepted websocket message."""
     threads: int | None = None
     """Threads of the network runtime (default: its own choice)."""
+    fusion_threads: int = 1
+    """Open3D's threads in this process (tracking and fusion; the mesher process has its own).
+    One: each session's refiner then takes one core at its lowered priority and leaves the rest to
+    the networks (at a few thousand points ICP ran as fast on one thread as on two here). 0:
+    Open3D's own choice."""
     providers: tuple[str, ...] = ()
     """Runtimes in order: ONNX Runtime execution providers or "OpenVINO" (default: the first of
     TensorRT, CUDA, OpenVINO, CPU installed here; see colde_core/inference.py)."""
@@ -84,6 +89,8 @@ class Settings:
     def validate(self) -> None:
         if self.max_sessions < 1:
             raise ValueError(f"max_sessions must be at least 1, got {self.max_sessions}")
+        if self.fusion_threads < 0:
+            raise ValueError(f"fusion_threads must be 0 (Open3D's choice) or more, got {self.fusion_threads}")
         if self.queue_frames < 1:
             raise ValueError(f"queue_frames must be at least 1, got {self.queue_frames}")
         if self.max_frame_bytes < 1024:

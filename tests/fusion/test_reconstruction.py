@@ -426,3 +426,91 @@ def test_a_plain_mp4_with_a_border_an_overlay_and_red_outs_runs_and_says_what_it
     assert "skipped 3 frames: red-out" in run.stdout and "frames 12, 13, 14" in run.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["counts"]["skipped"] == 3 and summary["field_of_view"].startswith("found from the video")
+
+
+def deferred_run(phantom_seq, wait: bool):
+    """wobbling_run's 15 frames through a deferred Reconstruction (answers now, the refiner
+    behind them); ``wait``: let the refiner finish each frame before the next one arrives; else
+    it is held while three frames arrive (as when it falls behind), then let go."""
+    import threading
+
+    from colde_core.geometry import invert_pose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
+    frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0)
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        gate = threading.Semaphore(0 if not wait else 1000)
+        refine = recon.refiner._fuse
+        recon.refiner._fuse = lambda p: (gate.acquire(), refine(p))
+        answers = []
+        for k, f in enumerate(frames):
+            answers.append(recon.step(f))
+            if wait or k % 3 == 0:
+                while not recon.refiner.drain(0.05):
+                    gate.release()
+                while not wait and gate.acquire(blocking=False):
+                    pass  # held again for the next three
+        gate.release(1000)
+        recon.finish()
+        return answers, list(recon.frames), list(recon.poses), recon.refiner, seq
+
+
+def test_deferred_answers_at_once_and_the_refiner_makes_the_offline_map(phantom_seq):
+    """Deferred (the live service): every frame is answered with PoseNet's motion chained on the
+    newest refined pose; the refiner then tracks and fuses as offline. When it keeps up, its
+    trajectory is the offline one, pose for pose."""
+    results, _, _, _ = wobbling_run(phantom_seq, scale_anchor=0.0)
+    answers, frames, poses, refiner, seq = deferred_run(phantom_seq, wait=True)
+    assert [a.status for a in answers] == ["tracked"] * 15 and all(not a.track.refined for a in answers)
+    assert frames == list(range(15)) and refiner.refined == 15 and refiner.passed_over == 0
+    assert max(np.abs(P - r.T_world_cam).max() for P, r in zip(poses, results)) < 1e-6  # mm: the same computation
+    # the answers follow the refined poses: each is PoseNet's step from the previous frame's refined pose
+    from colde_core.geometry import invert_pose
+
+    for k in range(1, 15):
+        step = invert_pose(seq[k].T_world_cam) @ seq[k - 1].T_world_cam
+        assert np.abs(answers[k].T_world_cam - poses[k - 1] @ invert_pose(step)).max() < 1e-6
+
+
+def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(phantom_seq):
+    """Frames that arrive while the refiner is busy are not fused; their PoseNet motions are
+    chained into the newest frame's guess, so the refined poses stay on the true path."""
+    from colde_core.geometry import invert_pose
+
+    answers, frames, poses, refiner, seq = deferred_run(phantom_seq, wait=False)
+    assert refiner.refined + refiner.passed_over == 15 and refiner.refined == len(frames) and refiner.errors == 0
+    assert refiner.passed_over >= 4  # of every three frames that arrived while it was held, at most two were refined
+    assert frames[0] == 0 and frames == sorted(frames)
+    G0 = seq[0].T_world_cam
+    moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
+    errors = [np.linalg.norm(P[:3, 3] - (invert_pose(G0) @ seq[i].T_world_cam)[:3, 3]) for i, P in zip(frames, poses)]
+    assert max(errors) < 0.05 * moved
+    assert [a.status for a in answers] == ["tracked"] * 15
+
+
+def test_chain_motions_composes_the_passed_over_frames():
+    from fusion.refiner import chain_motions
+    from fusion.reconstruction import Prepared
+
+    rng = np.random.default_rng(1)
+
+    def motion():
+        import cv2
+
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rng.normal(0, 0.05, 3))[0]
+        T[:3, 3] = rng.normal(0, 1, 3)
+        return T
+
+    ms = [motion() for _ in range(3)]
+    waiting = [Prepared(frame=None, rgb=None, depth=None, T_cur_prev=m, prev_rgb=np.full((2, 2, 3), k, np.uint8)) for k, m in enumerate(ms)]
+    newest = chain_motions(waiting)
+    assert np.allclose(newest.T_cur_prev, ms[2] @ ms[1] @ ms[0]) and int(newest.prev_rgb[0, 0, 0]) == 0
+    assert chain_motions(waiting[:1]) is waiting[0]
+    waiting[1] = replace(waiting[1], T_cur_prev=None)
+    assert chain_motions(waiting).T_cur_prev is None  # a frame without PoseNet's motion breaks the chain

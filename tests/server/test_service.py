@@ -182,14 +182,16 @@ def test_idle_sessions_expire(served):
     assert "colde_sessions_active 0" in httpx.get(server.url + "/metrics", headers=AUTH).text
 
 
-def test_sessions_track_with_posenet_alone_unless_the_recon_config_names_a_tracker(served, tmp_path):
-    """The live default keeps 20 fps on two cores (docs/service.md); a config file picks another."""
-    trackers = []
+def test_sessions_track_behind_the_answers_unless_the_recon_config_says_otherwise(served, tmp_path):
+    """The live default is the offline tracker, run behind the answers (docs/service.md); a config
+    file picks another, or the frame path."""
+    seen = []
     config = tmp_path / "recon.json"
-    config.write_text(json.dumps({"tracker": {"method": "frame"}}))
+    config.write_text(json.dumps({"tracker": {"method": "none"}, "deferred": False}))
     for flags in ({}, {"recon_config": config}):
         server = served(**flags)
         sid = httpx.post(server.url + "/v1/sessions", json={}, headers=AUTH).json()["session_id"]
-        trackers.append(httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()["tracker"])
+        state = httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
+        seen.append((state["tracker"], state["deferred"]))
         server.stop()
-    assert trackers == ["none", "frame"]
+    assert seen == [("frame", True), ("none", False)]
