@@ -119,7 +119,7 @@ def stream_live(client: ColdeClient, url: str, seq, fps: float, viewer: bool, ou
         "latency_ms": {q: float(np.percentile(lat, int(q[1:]))) for q in ("p50", "p95", "p99")} if len(lat) else None,
         "dropped": sum(m["status"] == "dropped" for m in msgs), "lost": sum(m["status"] == "lost" for m in msgs),
         "viewer_requests": poller.requests if poller else 0, "viewer_errors": poller.errors if poller else 0,
-        "end": end, "tracker": state.get("tracker"),
+        "end": end, "tracker": state.get("tracker"), "refiner": state.get("refiner"),
     }
 
 
@@ -213,7 +213,8 @@ def main() -> None:
             streams.append(s)
             rows["live"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(live_out, seq_path))})
             print(f"{seq_path.name} live: {s['fps']:.1f} fps, p95 {s['latency_ms']['p95']:.1f} ms, dropped {s['dropped']} ({s['dropped_at'] or 'none'}), lost {s['lost']}, "
-                  f"viewer requests {s['viewer_requests']} ({s['viewer_errors']} failed); tracker {s['tracker']}", flush=True)
+                  f"viewer requests {s['viewer_requests']} ({s['viewer_errors']} failed); tracker {s['tracker']}"
+                  + (f", refined {s['refiner']['refined']}, passed over {s['refiner']['passed_over']}" if s["refiner"] else ""), flush=True)
     finally:
         stop.set()
         proc.terminate()

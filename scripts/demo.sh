@@ -37,6 +37,6 @@ echo "== scoring against the phantom's ground truth"
 echo
 echo "Service:  $url   (API docs: $url/docs, metrics: $url/metrics; with --token they need it too); it keeps running."
 echo "Result:   $out/result/picture.png  (mesh with the unsurveyed wall marked), mesh.ply, holes.json, trajectory.txt"
-echo "Better map, offline (ICP against the previous frame, which the live service skips to keep 20 fps on 2 cores):"
+echo "Offline, every frame refined (the live service refines behind its answers and passes frames over when the cores are busy):"
 echo "          .venv/bin/colde-reconstruct $out/clip --out $out/offline && .venv/bin/colde-eval recon $out/offline $out/clip"
 [ -f "$out/server.pid" ] && echo "Stop it:  kill $(cat "$out/server.pid")"
