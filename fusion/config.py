@@ -196,9 +196,12 @@ class ReconConfig:
     refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its
     own, the newest waiting frame first (``fusion.refiner``). None: on in the live service, off
     offline (where every frame is refined and fused in order)."""
-    refiner_nice: int = 10
+    refiner_nice: int = 5
     """Deferred: the refiner thread's niceness above the frame path's (Linux), so that the answers
-    keep their pace and the refinement takes what the cores have left."""
+    keep their pace and the refinement takes what the cores have left. Six val/tune colons live
+    (``benchmarks/live_map.py``): 10 refined about 70% of the frames (accuracy +5% against the
+    offline map, completeness -8%), 5 and 0 about 93% (-2% / +2%, -4% / +3%), p95 latency 41 and
+    48 ms."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
