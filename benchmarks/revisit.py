@@ -27,7 +27,7 @@ import numpy as np
 from colde_core import tum
 from colde_core.geometry import umeyama_sim3
 from colde_core.meshio import read_mesh
-from fusion.evaluate import _distance, _scene, evaluate_reconstruction
+from fusion.evaluate import distances_to_mesh, evaluate_reconstruction
 from live_map import offline, scores, stream_live  # benchmarks/ (the scripts run from this folder)
 from server.client import ColdeClient
 from stream_load import free_port
@@ -87,8 +87,8 @@ def layering(out: Path, seq: Path, tolerance: float = 2.0) -> float:
     per = 4.0  # samples per mm^2
     map_pts = area_samples(rv, rtri, per, rng)
     true_pts = area_samples(gv, gtri, per, rng)
-    near_map = (_distance(_scene(gv, gtri), map_pts) <= tolerance).sum()
-    near_true = (_distance(_scene(rv, rtri), true_pts) <= tolerance).sum()
+    near_map = (distances_to_mesh(gv, gtri, map_pts) <= tolerance).sum()
+    near_true = (distances_to_mesh(rv, rtri, true_pts) <= tolerance).sum()
     return float(near_map / max(1, near_true))
 
 

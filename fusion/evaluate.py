@@ -48,6 +48,11 @@ def _distance(scene, points: np.ndarray) -> np.ndarray:
     return scene.compute_distance(o3c.Tensor(np.ascontiguousarray(points, np.float32))).numpy()
 
 
+def distances_to_mesh(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Each point's distance (n,) to the triangle mesh (the accuracy and completeness measure)."""
+    return _distance(_scene(vertices, triangles), points)
+
+
 def _surface_samples(vertices: np.ndarray, triangles: np.ndarray, per_mm2: float, rng) -> tuple[np.ndarray, np.ndarray]:
     """Area-uniform samples on triangles: points and the triangle each lies on."""
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
