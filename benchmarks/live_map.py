@@ -1,7 +1,7 @@
 """The live map against the offline map of the same clips, with the live speed beside them.
 
     .venv/bin/python benchmarks/live_map.py [--root data/phantom/test] [--model DIR] [--fps 20]
-        [--no-viewer] [--set KEY=VALUE ...] [--out out/live-map] [--json FILE]
+        [--no-viewer | --browser] [--set KEY=VALUE ...] [--out out/live-map] [--live-only] [--json FILE]
 
 For every clip (``seed-*`` under each ``--root``, phantom sequences with ground truth):
 
@@ -9,7 +9,8 @@ For every clip (``seed-*`` under each ``--root``, phantom sequences with ground 
    ``--recon-config``); the clip streamed over the websocket at ``--fps`` while a second client
    polls what the viewer page polls, at its rate (``server/static/viewer.js``: the session list
    and state every 0.5 s, the frame and depth previews when a new frame was processed, the holes
-   every second, the mesh and trajectory whenever the mesh version changed); at the end the
+   every second, the mesh and trajectory whenever the mesh version changed; ``--browser``: the page
+   itself in headless Chromium, rendering on the same cores, which follows the newest session); at the end the
    session's mesh, holes and trajectory, scored by ``colde-eval recon``;
 2. **offline**: ``colde-reconstruct`` on the same clip (with the same ``--set``), scored the same way.
 
@@ -86,11 +87,43 @@ class ViewerPoller(threading.Thread):
                 self.stop.wait(max(0.0, POLL_S - (time.monotonic() - t0)))
 
 
-def stream_live(client: ColdeClient, url: str, seq, fps: float, viewer: bool, out: Path) -> dict:
+class BrowserViewer(threading.Thread):
+    """The viewer page itself, rendered by headless Chromium (Debian's package, software GL) on
+    the same cores: what a browser beside the service costs."""
+
+    def __init__(self, url: str, sid: str) -> None:
+        super().__init__(daemon=True, name="viewer-browser")
+        self.url, self.sid = url, sid
+        self.stop = threading.Event()
+        self.ready = threading.Event()
+        self.requests = 0
+        self.errors = 0
+
+    def run(self) -> None:
+        import shutil
+
+        from playwright.sync_api import sync_playwright
+
+        chromium = shutil.which("chromium") or "/usr/bin/chromium"
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])
+            page = browser.new_page(viewport={"width": 1400, "height": 850})
+            page.on("request", lambda r: setattr(self, "requests", self.requests + 1))
+            page.on("requestfailed", lambda r: setattr(self, "errors", self.errors + 1))
+            page.goto(f"{self.url}/")
+            self.ready.set()
+            while not self.stop.is_set():
+                page.wait_for_timeout(250)
+            browser.close()
+
+
+def stream_live(client: ColdeClient, url: str, seq, fps: float, viewer: bool | str, out: Path) -> dict:
     sid = client.create_session(camera_to_json(seq.intrinsics))["session_id"]
-    poller = ViewerPoller(url, sid) if viewer else None
+    poller = (BrowserViewer(url, sid) if viewer == "browser" else ViewerPoller(url, sid)) if viewer else None
     if poller:
         poller.start()
+        if isinstance(poller, BrowserViewer):
+            poller.ready.wait(60)  # the page is up (it follows the newest session) before the first frame
     msgs: list[dict] = []
     seen: list[float] = []
 
@@ -170,6 +203,7 @@ def main() -> None:
     p.add_argument("--model", help="model folder (default: the shipped one)")
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--no-viewer", action="store_true", help="no client polling the viewer's routes")
+    p.add_argument("--browser", action="store_true", help="the viewer page in headless Chromium instead of the poller (Debian's chromium; scripts/install.sh dev)")
     p.add_argument("--threads", type=int, help="colde-serve --threads (the network runtime's)")
     p.add_argument("--live-only", action="store_true", help="score the live maps against the offline maps already in --out")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fusion/config.py setting for both maps (JSON values)")
@@ -204,12 +238,12 @@ def main() -> None:
         client = ColdeClient(url)
         health = client.wait_until_up()
         print(f"server: model {health['model']}, runtime {health['providers'][0]} {health.get('inference_precision')}; "
-              f"viewer poller {'off' if args.no_viewer else 'on'}; {args.fps:g} fps" + (f"; set {' '.join(args.set)}" if args.set else ""), flush=True)
+              f"viewer {'off' if args.no_viewer else ('Chromium' if args.browser else 'poller')}; {args.fps:g} fps" + (f"; set {' '.join(args.set)}" if args.set else ""), flush=True)
         threading.Thread(target=sample, daemon=True).start()
         for seq_path in seqs:
             seq = open_sequence(seq_path)
             live_out = out / "live" / seq_path.name
-            s = stream_live(client, url, seq, args.fps, not args.no_viewer, live_out)
+            s = stream_live(client, url, seq, args.fps, False if args.no_viewer else ("browser" if args.browser else True), live_out)
             streams.append(s)
             rows["live"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(live_out, seq_path))})
             print(f"{seq_path.name} live: {s['fps']:.1f} fps, p95 {s['latency_ms']['p95']:.1f} ms, dropped {s['dropped']} ({s['dropped_at'] or 'none'}), lost {s['lost']}, "
