@@ -5,7 +5,9 @@
     recon.finish()                 # a last, up-to-date mesh and report
 
 Everything the per-frame path needs lives here; mesh extraction and hole finding run in
-``fusion.mesher`` so that they never hold a frame up.
+``fusion.mesher`` so that they never hold a frame up. With ``ReconConfig.deferred`` (the live
+service) ``step`` answers at once with PoseNet's motion on the newest refined pose, and tracking
+and integration run behind it on ``fusion.refiner``'s thread; ``trajectory()`` gives the poses.
 """
 
 from __future__ import annotations
