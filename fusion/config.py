@@ -25,7 +25,20 @@ class VolumeConfig:
     depth_min_rel: float = 0.05
     """Depth nearer than this (x depth scale) is not integrated."""
     depth_max_rel: float = 2.5
-    """Depth farther than this (x depth scale) is not integrated: far wall is noisy and dim."""
+    """Depth farther than this (x depth scale) is not integrated: far wall is noisy and dim.
+    Used when the map has no metric scale (network depth, no calibration)."""
+    depth_max_mm: float | None = 50.0
+    """When the map is in known mm (ground-truth depth or poses, or ``mm_per_unit``): depth
+    farther than this is not integrated, nor carved as seen, instead of ``depth_max_rel``. Wall
+    seen from more than 5 cm is not surveyed (the phantom counts it so). A scale taken from a
+    first frame that looks at a near fold (16 mm on hard colon 5000) made the relative limit
+    40 mm, and the wall between 40 and 50 mm was never mapped. None: always relative."""
+    def depth_max(self, scale: float, mm_per_unit: float | None = None) -> float:
+        """The far limit in map units (``depth_max_mm`` when the map's mm are known)."""
+        if mm_per_unit is not None and self.depth_max_mm is not None:
+            return self.depth_max_mm / mm_per_unit
+        return self.depth_max_rel * scale
+
     block_resolution: int = 8
     """Voxels per block edge (Open3D VoxelBlockGrid)."""
     max_blocks: int = 60000
@@ -160,6 +173,12 @@ class HoleConfig:
     calibration): the lumen measured on the map is taken to be this wide. Adult colons run from
     about 25 mm (sigmoid, collapsed) to 70 mm (caecum); the phantom spans the same range, so a
     single prior is off by up to about +-40% on any one colon (docs/reconstruction.md)."""
+    unseen_area: str = "frontier"
+    """How coverage counts the unseen wall of the travelled segment: ``frontier``, the surface
+    where seen free space meets unseen space (cell faces, inside the segment and toward the
+    wall); ``footprint``, the holes' footprint on the unrolled wall at its outer radius (misses
+    the back faces of folds: on the two hard-tune colons it counted a third of the truth's unseen
+    wall). Chosen on the val, tune and hard-tune colons: mean coverage error 5.0 points against 7.4."""
     frontier_link: float = 1.8
     """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
     sample_rel: float | None = 0.025
@@ -217,6 +236,8 @@ class ReconConfig:
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
         if self.holes.method not in ("frontier", "unrolled"):
             raise ValueError(f"holes.method must be 'frontier' or 'unrolled', got {self.holes.method!r}")
+        if self.holes.unseen_area not in ("frontier", "footprint"):
+            raise ValueError(f"holes.unseen_area must be 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
         if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
             raise ValueError(f"holes.ray_stride must be at least 1 and holes.space_cell_rel positive, got {self.holes.ray_stride}, {self.holes.space_cell_rel}")
         if self.gt_scale not in ("session", "frame"):

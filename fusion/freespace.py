@@ -128,6 +128,22 @@ class FreeSpace:
         self._shadow_steps, self._dirty = steps, None
         return ((self._shadow + 0.5) * self.cell).astype(np.float32)
 
+    def free_faces(self, points: np.ndarray) -> np.ndarray:
+        """For each point's cell, how many of its 6 face neighbours are free: the frontier's surface
+        there, in cell faces (0 for a cell inside unseen space)."""
+        if len(points) == 0 or self.grid.size == 0:
+            return np.zeros(len(points), np.int64)
+        i = self._index(np.asarray(points, np.float32)) - self.lo
+        shape = np.array(self.grid.shape)
+        count = np.zeros(len(i), np.int64)
+        for axis in range(3):
+            for step in (-1, 1):
+                j = i.copy()
+                j[:, axis] += step
+                inside = ((j >= 0) & (j < shape)).all(axis=1)
+                count[inside] += self.grid[j[inside, 0], j[inside, 1], j[inside, 2]] == FREE
+        return count
+
     @property
     def nbytes(self) -> int:
         return int(self.grid.nbytes)

@@ -356,9 +356,16 @@ class HoleFinder:
         s_v, rows_v = unrolled[0], unrolled[3]
         beside = judged[rows_v] & (np.abs(s_v - grid.line.s[rows_v]) <= grid.line.step)
         seen_area = wall_area * (float(beside.mean()) if len(rows_v) else 0.0)
-        unseen_area = float(np.sum((unseen & judged[:, None]) * (grid.cell * outer * dtheta)[:, None]))
+        if self.cfg.unseen_area == "frontier":
+            # the frontier's own surface: the faces where seen free space meets unseen space, the
+            # opening through which the unseen wall would have been seen
+            unseen_area = float(space.free_faces(pts[judged[rows]]).sum()) * space.cell**2 if len(pts) else 0.0
+        else:
+            unseen_area = float(np.sum((unseen & judged[:, None]) * (grid.cell * outer * dtheta)[:, None]))
         coverage = {
             "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
+            "seen_area": seen_area,
+            "unseen_area": unseen_area,
             "holes": len(holes),
             "hole_area": float(sum(h.area for h in holes)),
             "wall_area": float(wall_area),

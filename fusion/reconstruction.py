@@ -251,7 +251,7 @@ class Reconstruction:
                 # so a live session allocates it now, at the depth scale it expects; a first
                 # frame of another scale allocates again then.
                 made: list[TSDFVolume] = []
-                thread = threading.Thread(target=lambda: made.append(TSDFVolume(self.cfg.volume, self.scale, preallocate=True)), name="colde-allocate", daemon=True)
+                thread = threading.Thread(target=lambda: made.append(TSDFVolume(self.cfg.volume, self.scale, preallocate=True, mm_per_unit=self.units()[0])), name="colde-allocate", daemon=True)
                 thread.start()
                 self._early = (thread, made)
 
@@ -443,7 +443,8 @@ class Reconstruction:
                 return
             volume = self._early_volume() if not self.volumes else None
             if volume is None:
-                volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate)
+                volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate,
+                                     mm_per_unit=self.units()[0])
             self.volumes.append(volume)
             self._lost_run = 0
             self._segment_frames = 0
@@ -574,7 +575,8 @@ class Reconstruction:
         for k in range(count):
             # the last segment goes on growing: it gets the rest of the budget up front, as a first one does
             last = k == count - 1 and self.cfg.volume.preallocate
-            vol = TSDFVolume(self.cfg.volume, scale, budget=self.cfg.volume.max_blocks - used + len(state[f"seg{k}_keys"]) if last else None, preallocate=last)
+            vol = TSDFVolume(self.cfg.volume, scale, budget=self.cfg.volume.max_blocks - used + len(state[f"seg{k}_keys"]) if last else None, preallocate=last,
+                             mm_per_unit=self.units()[0])
             vol.load_blocks(state[f"seg{k}_keys"], [state[f"seg{k}_{n}"] for n in ("tsdf", "weight", "color")])
             self.volumes.append(vol)
         self.tracker = self._new_tracker()

@@ -46,14 +46,16 @@ class Rendered:
 class TSDFVolume:
     """One map segment. Lengths in depth units; ``scale`` is the session's depth scale."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None, preallocate: bool = False) -> None:
+    def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None, preallocate: bool = False,
+                 mm_per_unit: float | None = None) -> None:
+        """``mm_per_unit``: the map's metric scale when known (the far limit is then in mm)."""
         self.cfg, self.scale = cfg, float(scale)
         self.last_fused: np.ndarray | None = None
         self.budget = cfg.max_blocks if budget is None else int(budget)
         """Blocks this segment may hold (the session's budget less its other segments')."""
         self.voxel = cfg.voxel_rel * self.scale
         self.depth_min = cfg.depth_min_rel * self.scale
-        self.depth_max = cfg.depth_max_rel * self.scale
+        self.depth_max = cfg.depth_max(self.scale, mm_per_unit)
         # preallocate: the whole budget now, so the hash map never doubles mid-stream (VolumeConfig.preallocate)
         self.grid = _grid(self.voxel, cfg.block_resolution, max(1, self.budget if preallocate else min(4096, self.budget)))
         self._touched: list[o3c.Tensor] = []

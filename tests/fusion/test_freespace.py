@@ -1,5 +1,7 @@
 """The free-space grid and the frontier hole finder on a tube with a pocket behind a leaning fold."""
 
+from dataclasses import replace
+
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -142,3 +144,26 @@ def test_the_shadow_redone_where_it_changed_equals_the_whole_grid_redone():
     want = full.shadow(steps)
     assert len(want) > 50
     assert set(map(tuple, np.round(got / inc.cell).astype(int))) == set(map(tuple, np.round(want / inc.cell).astype(int)))
+
+
+def test_free_faces_count_the_frontier_surface_of_a_cell():
+    space = FreeSpace(1.0, 40.0)
+    space._fit(np.zeros(3, np.int64), np.full(3, 4, np.int64))
+    space._set(np.array([[2, 2, 1], [2, 1, 2], [1, 1, 1]]), FREE)  # two face neighbours of (2, 2, 2), one diagonal
+    counts = space.free_faces(np.array([[2.5, 2.5, 2.5], [3.5, 3.5, 3.5], [2.5, 2.5, 1.5]]))
+    assert counts.tolist() == [2, 0, 0]
+
+
+def test_coverage_counts_the_frontier_surface_as_unseen_wall():
+    cfg = HoleConfig()
+    space, wall, poses = fused(True, cfg)
+    report = HoleFinder(cfg, scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, np.arange(len(poses)), space)
+    cov = report.coverage
+    assert cov["unseen_area"] > 40.0  # the pocket behind the fold: its opening is more than 40 mm^2
+    assert cov["fraction"] == pytest.approx(cov["seen_area"] / (cov["seen_area"] + cov["unseen_area"]))
+    footprint = HoleFinder(replace(cfg, unseen_area="footprint"), scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, np.arange(len(poses)), space)
+    assert footprint.coverage["seen_area"] == pytest.approx(cov["seen_area"])
+    # hidden: the wall behind the fold (2 pi 20 x 10 mm) and the fold's underside (a cone, about
+    # 2 pi 16 x 12.8 mm), 2540 mm^2; the footprint counts the wall under the pocket only
+    hidden = 2 * np.pi * 20 * 10 + 2 * np.pi * 16 * np.hypot(10, 8)
+    assert footprint.coverage["unseen_area"] < cov["unseen_area"] < hidden

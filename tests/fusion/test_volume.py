@@ -148,3 +148,17 @@ def test_oblique_depth_is_not_integrated_when_a_view_angle_limit_is_set():
         assert 0.1 < keep.mean() < 0.9
         assert (keep == (in_range & (true_deg <= limit))).mean() > 0.98
     assert (TSDFVolume(VolumeConfig(max_view_angle_deg=None), scale=20.0).integrable(depth, CAM.K) == in_range).all()
+
+
+def test_the_far_limit_is_in_mm_when_the_map_is_metric():
+    """A first frame that looks at a near fold (scale 15) must not cut the map at 2.5 x 15 mm when
+    the map is in mm: the limit is then ``depth_max_mm``."""
+    far = plane(45.0)
+    relative = TSDFVolume(VolumeConfig(max_view_angle_deg=None), scale=15.0)
+    metric = TSDFVolume(VolumeConfig(max_view_angle_deg=None), scale=15.0, mm_per_unit=1.0)
+    assert relative.depth_max == pytest.approx(37.5) and metric.depth_max == pytest.approx(50.0)
+    assert not relative.integrable(far, CAM.K).any()
+    assert metric.integrable(far, CAM.K).all()
+    in_units = TSDFVolume(VolumeConfig(), scale=15.0, mm_per_unit=2.0)  # 2 mm a unit: 25 units
+    assert in_units.depth_max == pytest.approx(25.0)
+    assert TSDFVolume(VolumeConfig(depth_max_mm=None), scale=15.0, mm_per_unit=1.0).depth_max == pytest.approx(37.5)
