@@ -173,12 +173,15 @@ class HoleConfig:
     calibration): the lumen measured on the map is taken to be this wide. Adult colons run from
     about 25 mm (sigmoid, collapsed) to 70 mm (caecum); the phantom spans the same range, so a
     single prior is off by up to about +-40% on any one colon (docs/reconstruction.md)."""
-    unseen_area: str = "frontier"
+    unseen_area: str = "auto"
     """How coverage counts the unseen wall of the travelled segment: ``frontier``, the surface
     where seen free space meets unseen space (cell faces, inside the segment and toward the
     wall); ``footprint``, the holes' footprint on the unrolled wall at its outer radius (misses
-    the back faces of folds: on the two hard-tune colons it counted a third of the truth's unseen
-    wall). Chosen on the val, tune and hard-tune colons: mean coverage error 5.0 points against 7.4."""
+    the back faces of folds); ``auto`` (``resolve_unseen_area``): ``frontier`` where every pixel
+    carves free space (no view-angle limit: ground-truth depth), ``footprint`` where only the
+    fused pixels do (network depth: its frontier then also runs along the wall the camera saw but
+    the map did not fuse). Mean coverage error, frontier / footprint: true depth and poses, val,
+    tune and hard-tune colons 4.9 / 7.4 points; the shipped model, val and tune 32.4 / 6.4."""
     frontier_link: float = 1.8
     """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
     sample_rel: float | None = 0.025
@@ -236,8 +239,8 @@ class ReconConfig:
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
         if self.holes.method not in ("frontier", "unrolled"):
             raise ValueError(f"holes.method must be 'frontier' or 'unrolled', got {self.holes.method!r}")
-        if self.holes.unseen_area not in ("frontier", "footprint"):
-            raise ValueError(f"holes.unseen_area must be 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
+        if self.holes.unseen_area not in ("auto", "frontier", "footprint"):
+            raise ValueError(f"holes.unseen_area must be 'auto', 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
         if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
             raise ValueError(f"holes.ray_stride must be at least 1 and holes.space_cell_rel positive, got {self.holes.ray_stride}, {self.holes.space_cell_rel}")
         if self.gt_scale not in ("session", "frame"):
@@ -271,6 +274,16 @@ def resolve_tracker(cfg: ReconConfig) -> ReconConfig:
         return cfg
     method = "keyframe" if cfg.depth_source == "gt" else "frame"
     return dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, method=method))
+
+
+def resolve_unseen_area(cfg: ReconConfig) -> ReconConfig:
+    """``cfg`` with ``holes.unseen_area`` made concrete (see ``HoleConfig.unseen_area``): the
+    frontier's surface where every pixel carves (``volume.max_view_angle_deg`` None), the holes'
+    footprint where only fused pixels do."""
+    if cfg.holes.unseen_area != "auto":
+        return cfg
+    unseen = "frontier" if cfg.volume.max_view_angle_deg is None else "footprint"
+    return dataclasses.replace(cfg, holes=dataclasses.replace(cfg.holes, unseen_area=unseen))
 
 
 def live_config(cfg: ReconConfig) -> ReconConfig:

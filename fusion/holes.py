@@ -356,7 +356,7 @@ class HoleFinder:
         s_v, rows_v = unrolled[0], unrolled[3]
         beside = judged[rows_v] & (np.abs(s_v - grid.line.s[rows_v]) <= grid.line.step)
         seen_area = wall_area * (float(beside.mean()) if len(rows_v) else 0.0)
-        if self.cfg.unseen_area == "frontier":
+        if self.cfg.unseen_area == "frontier":  # "auto" is decided by the Reconstruction (fusion.config.resolve_unseen_area)
             # the frontier's own surface: the faces where seen free space meets unseen space, the
             # opening through which the unseen wall would have been seen
             unseen_area = float(space.free_faces(pts[judged[rows]]).sum()) * space.cell**2 if len(pts) else 0.0

@@ -25,7 +25,7 @@ from colde_core.geometry import backproject, invert_pose, orthonormalize, projec
 from colde_core.types import Frame, Intrinsics
 from colde_core.fovmask import fill_outside
 from colde_core.quality import check_frame
-from fusion.config import ReconConfig, resolve_tracker
+from fusion.config import ReconConfig, resolve_tracker, resolve_unseen_area
 from fusion.depthscale import DepthScale, DepthScaleError
 from fusion.mesher import Handover, Mesher, MeshUpdate
 from fusion.refiner import Refiner
@@ -204,6 +204,7 @@ class Reconstruction:
         self.cfg.validate()
         if self.cfg.depth_source == "gt":  # the view-angle limit is for the network's depth
             self.cfg = replace(self.cfg, volume=replace(self.cfg.volume, max_view_angle_deg=None))
+        self.cfg = resolve_unseen_area(self.cfg)  # after the view-angle limit it depends on
         if self.cfg.depth_source == "model" and model is None:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
         self.camera = Camera(intrinsics, mask)

@@ -155,7 +155,7 @@ def test_free_faces_count_the_frontier_surface_of_a_cell():
 
 
 def test_coverage_counts_the_frontier_surface_as_unseen_wall():
-    cfg = HoleConfig()
+    cfg = HoleConfig(unseen_area="frontier")
     space, wall, poses = fused(True, cfg)
     report = HoleFinder(cfg, scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, np.arange(len(poses)), space)
     cov = report.coverage
@@ -167,3 +167,12 @@ def test_coverage_counts_the_frontier_surface_as_unseen_wall():
     # 2 pi 16 x 12.8 mm), 2540 mm^2; the footprint counts the wall under the pocket only
     hidden = 2 * np.pi * 20 * 10 + 2 * np.pi * 16 * np.hypot(10, 8)
     assert footprint.coverage["unseen_area"] < cov["unseen_area"] < hidden
+
+
+def test_the_unseen_area_is_the_frontier_only_where_every_pixel_carves():
+    from fusion.config import ReconConfig, VolumeConfig, resolve_unseen_area
+
+    assert resolve_unseen_area(ReconConfig(volume=VolumeConfig(max_view_angle_deg=None))).holes.unseen_area == "frontier"
+    assert resolve_unseen_area(ReconConfig()).holes.unseen_area == "footprint"  # network depth: only fused pixels carve
+    kept = ReconConfig(holes=HoleConfig(unseen_area="frontier"))
+    assert resolve_unseen_area(kept).holes.unseen_area == "frontier"
