@@ -184,6 +184,11 @@ class HoleConfig:
     tune and hard-tune colons 4.9 / 7.4 points; the shipped model, val and tune 32.4 / 6.4."""
     frontier_link: float = 1.8
     """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
+    max_samples: int | None = 300_000
+    """The hole finder reads at most this many wall samples, an even share of them (the wall's
+    radius along the path, the seen share beside it, the picture): at frame 5000 of a long run the
+    map held about 1.2 M and reading them all took most of a second an update. The 200-frame
+    phantom colons hold fewer. None: all of them."""
     sample_rel: float | None = 0.025
     """The hole finder reads one mesh vertex per cube of this edge (x depth scale; one voxel),
     not every vertex: 26% fewer points on a test colon, the same hole recall and precision on

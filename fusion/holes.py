@@ -83,19 +83,22 @@ class HoleReport:
         return cls([], {"fraction": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
 
 
-def travelled(positions: np.ndarray, back: int = 5) -> np.ndarray:
+def travelled(positions: np.ndarray, back: int = 5, resume: tuple[int, list[int]] | None = None) -> np.ndarray:
     """Indices of the poses that reach new ground, in order along the colon.
 
     A withdrawal that goes back over wall it has passed (and on again) would lay the camera path
     over itself, and a path-distance ``s`` would then count the same wall twice and judge wall
     beyond the turn as travelled. A pose is kept when the kept path's nearest point to it is one of
     its ends and it lies beyond that end (past the point ``back`` poses before it): the path's
-    extent along the colon, each place once."""
+    extent along the colon, each place once.
+
+    ``resume``: (n, the kept list of ``positions[:n]``) from an earlier call on the same first n
+    poses: only the poses after them are walked (``kept`` is extended in place)."""
     positions = np.asarray(positions, np.float64)
     if len(positions) < 3:
         return np.arange(len(positions))
-    kept = [0]
-    for i in range(1, len(positions)):
+    start, kept = (1, [0]) if resume is None or resume[0] < 3 else resume
+    for i in range(start, len(positions)):
         p = positions[i]
         pts = positions[kept]
         j = int(np.argmin(np.linalg.norm(pts - p, axis=1)))
@@ -259,17 +262,30 @@ class HoleFinder:
         self.mm_per_unit, self.units_source = mm_per_unit, units_source
         self._previous: list[tuple[Hole, set[int]]] = []
         self._next_id = 1
+        self._walked: tuple[np.ndarray, list[int]] = (np.zeros((0, 3)), [])
 
     def grid_for(self, positions: np.ndarray, ups: np.ndarray) -> UnrolledGrid | None:
         """The unrolled grid along the travelled path (``travelled``: each place once);
         ``grid.line.poses`` are the indices of the poses it was built from."""
         cell = self.cfg.cell_rel * self.scale
-        keep = travelled(positions)
+        keep = self._travelled(positions)
         line = Centreline(positions[keep], ups[keep], cell, smooth=self.cfg.centreline_smooth_rel * self.scale)
         line.poses = keep
         if line.length < 2 * self.cfg.end_margin_rel * self.scale + 2 * cell:
             return None
         return UnrolledGrid(line, cell, self.cfg.angle_bins, self.cfg.end_margin_rel * self.scale)
+
+    def _travelled(self, positions: np.ndarray) -> np.ndarray:
+        """``travelled`` walked on from the last update's poses where they are unchanged (fused
+        poses are not moved afterwards): at frame 5000 a full walk took 0.8 s an update."""
+        done, kept = self._walked
+        positions = np.asarray(positions, np.float64)
+        n = len(done)
+        if not (3 <= n <= len(positions) and np.array_equal(positions[:n], done)):
+            n, kept = 0, []
+        keep = travelled(positions, resume=(n, kept) if n else None)
+        self._walked = (positions.copy(), keep.tolist())
+        return keep
 
     def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray, space=None) -> HoleReport:
         """``poses`` (N, 4, 4) T_world_cam of tracked frames with their ``frames`` indices;

@@ -60,13 +60,6 @@ class Handover:
     units_source: str = ""
 
 
-def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
-    if len(triangles) == 0:
-        return 0.0
-    a, b, c = (vertices[triangles[:, k]].astype(np.float64) for k in range(3))
-    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-
-
 class MeshState:
     """The mesher's side: one mirror per map segment and the hole finder."""
 
@@ -91,7 +84,11 @@ class MeshState:
         for segment, keys, values in h.blocks:
             if segment not in self.mirrors:
                 spacing = None if self.cfg.holes.sample_rel is None else self.cfg.holes.sample_rel * self.scale
-                self.mirrors[segment] = BlockMirror(self.cfg.volume, self.scale, sample_spacing=spacing)
+                # the first segment's mirror holds its whole budget from the start, as the frame
+                # side's map does (VolumeConfig.preallocate): a full hash map grows by rehashing
+                first = segment == 0 and self.cfg.volume.preallocate
+                self.mirrors[segment] = BlockMirror(self.cfg.volume, self.scale, sample_spacing=spacing,
+                                                    capacity=self.cfg.volume.max_blocks if first else 4096)
             self.mirrors[segment].update(keys, values)
         parts = [m.mesh() for _, m in sorted(self.mirrors.items())]
         offset, tris = 0, []
@@ -102,11 +99,16 @@ class MeshState:
         colors = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 3), np.float32)
         triangles = np.concatenate(tris) if tris else np.zeros((0, 3), np.int32)
         t1 = time.perf_counter()
-        samples = [m.samples() for _, m in sorted(self.mirrors.items())]
-        samples = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
+        mirrors = [m for _, m in sorted(self.mirrors.items())]
         if self.space is not None:
-            self.space.mark_occupied(samples)
-        report = self.finder.find(samples, triangle_area(vertices, triangles), h.poses, h.frames, self.space)
+            fresh = [m.fresh_samples() for m in mirrors]  # wall the space has not been told of
+            self.space.mark_occupied(np.concatenate(fresh) if fresh else np.zeros((0, 3), np.float32))
+        samples = [m.samples() for m in mirrors]
+        samples = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
+        cap = self.cfg.holes.max_samples
+        if cap and len(samples) > cap:  # the finder reads statistics of the wall: an even share is enough
+            samples = samples[:: int(np.ceil(len(samples) / cap))]
+        report = self.finder.find(samples, sum(m.area() for m in mirrors), h.poses, h.frames, self.space)
         t2 = time.perf_counter()
         return MeshUpdate(vertices, triangles, colors, report, h.version, {"carve": 1000 * (t_carve - t0), "mesh": 1000 * (t1 - t_carve), "holes": 1000 * (t2 - t1)})
 

@@ -220,13 +220,18 @@ class BlockMirror:
     re-extracts only the chunks whose blocks (or the blocks just past their far faces, which
     marching cubes reads) changed: the cost follows the camera, not the size of the map."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float, chunk: int = 4, sample_spacing: float | None = None) -> None:
+    def __init__(self, cfg: VolumeConfig, scale: float, chunk: int = 4, sample_spacing: float | None = None, capacity: int = 4096) -> None:
+        """``capacity``: blocks the hash map holds before it grows. Open3D grows a full map by
+        rehashing all of it (4.3 s at 38 000 blocks on this machine, in the mesher's update), so
+        the first segment's mirror is made with the segment's whole budget (``MeshState``)."""
         self.cfg, self.chunk = cfg, int(chunk)
         self.sample_spacing = sample_spacing
         """``samples()`` keeps one vertex per cube of this edge (None: every vertex)."""
         self._samples: dict[tuple[int, int, int], np.ndarray] = {}
+        self._areas: dict[tuple[int, int, int], float] = {}
+        self._fresh: set[tuple[int, int, int]] = set()
         self.voxel = cfg.voxel_rel * scale
-        self.grid = _grid(self.voxel, cfg.block_resolution, 4096)
+        self.grid = _grid(self.voxel, cfg.block_resolution, max(1, int(capacity)))
         self.chunk_size = self.voxel * cfg.block_resolution * self.chunk
         self._dirty = np.zeros((0, 3), np.int64)
         self._parts: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -262,6 +267,7 @@ class BlockMirror:
             # most of the map changed (a short clip, a restore): one extraction of everything
             self._parts.clear()
             self._samples.clear()
+            self._areas.clear()
             v, t, col = _extract(self.grid, self.cfg.weight_threshold)
             dirty = None
             self.extractions["full"] += 1
@@ -269,6 +275,7 @@ class BlockMirror:
             for key in dirty:
                 self._parts.pop(key, None)
                 self._samples.pop(key, None)
+                self._areas.pop(key, None)
             if not found.any():
                 return
             scratch = _grid(self.voxel, self.cfg.block_resolution, int(found.sum()))
@@ -289,12 +296,26 @@ class BlockMirror:
             used, local = np.unique(t[a:b], return_inverse=True)
             self._parts[key] = (v[used], local.reshape(-1, 3).astype(np.int32), col[used])
             self._samples[key] = _thin(v[used], self.sample_spacing)
+            self._areas[key] = _area(v[used], self._parts[key][1])
+            self._fresh.add(key)
 
     def samples(self) -> np.ndarray:
         """Wall points for the hole finder: the mesh vertices thinned to one per
         ``sample_spacing`` cube, kept per chunk, so an update thins only what changed."""
         self._refresh()
         return np.concatenate(list(self._samples.values())) if self._samples else np.zeros((0, 3), np.float32)
+
+    def fresh_samples(self) -> np.ndarray:
+        """The samples of the chunks extracted since the last call (``samples`` refreshes first)."""
+        self._refresh()
+        keys, self._fresh = self._fresh, set()
+        parts = [self._samples[k] for k in keys if k in self._samples]
+        return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+
+    def area(self) -> float:
+        """The mesh's surface area, summed per chunk (each computed when its chunk was extracted)."""
+        self._refresh()
+        return float(sum(self._areas.values()))
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertices (n, 3) float32, triangles (m, 3) int32, vertex colours (n, 3) float32 in [0, 1]."""
@@ -306,6 +327,13 @@ class BlockMirror:
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         tris = np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32)
         return np.concatenate([p[0] for p in parts]), tris, np.concatenate([p[2] for p in parts])
+
+
+def _area(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    if len(triangles) == 0:
+        return 0.0
+    a, b, c = (vertices[triangles[:, k]].astype(np.float64) for k in range(3))
+    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
 
 
 def _thin(points: np.ndarray, spacing: float | None) -> np.ndarray:

@@ -110,3 +110,22 @@ def test_complete_tube_has_no_holes_and_full_coverage():
     report = HoleFinder(HoleConfig(), scale=20.0).find(tube_points(), 1.0, poses, np.arange(len(poses)))
     assert report.holes == []
     assert report.coverage["fraction"] == pytest.approx(1.0)
+
+
+def test_travelled_walked_on_from_an_earlier_call_gives_the_same_path():
+    from fusion.holes import travelled
+
+    rng = np.random.default_rng(3)
+    s = np.concatenate([np.linspace(0, 60, 61), np.linspace(59, 30, 30), np.linspace(31, 100, 70)])
+    positions = np.stack([rng.normal(0, 0.3, len(s)), rng.normal(0, 0.3, len(s)), -s], 1)
+    full = travelled(positions)
+    for n in (40, 75, 120):
+        first = travelled(positions[:n]).tolist()
+        assert travelled(positions, resume=(n, first)).tolist() == full.tolist()
+    finder = HoleFinder(HoleConfig(), scale=20.0)
+    ups = np.tile([0.0, 1.0, 0.0], (len(s), 1))
+    assert finder.grid_for(positions[:100], ups[:100]).line.poses.tolist() == travelled(positions[:100]).tolist()
+    assert finder.grid_for(positions, ups).line.poses.tolist() == full.tolist()  # walked on from pose 100
+    moved = positions.copy()
+    moved[10, 0] += 5.0  # an earlier pose changed: walked again from the start
+    assert finder.grid_for(moved, ups).line.poses.tolist() == travelled(moved).tolist()

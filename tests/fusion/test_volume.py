@@ -162,3 +162,20 @@ def test_the_far_limit_is_in_mm_when_the_map_is_metric():
     in_units = TSDFVolume(VolumeConfig(), scale=15.0, mm_per_unit=2.0)  # 2 mm a unit: 25 units
     assert in_units.depth_max == pytest.approx(25.0)
     assert TSDFVolume(VolumeConfig(depth_max_mm=None), scale=15.0, mm_per_unit=1.0).depth_max == pytest.approx(37.5)
+
+
+def test_the_mirror_keeps_its_area_and_new_samples_per_chunk():
+    vol = TSDFVolume(VolumeConfig(), scale=20.0)
+    for _ in range(3):
+        vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
+    mirror = BlockMirror(vol.cfg, 20.0, sample_spacing=0.5, capacity=64)
+    mirror.update(*vol.take_touched())
+    v, t, _ = mirror.mesh()
+    a, b, c = (v[t[:, k]].astype(np.float64) for k in range(3))
+    assert mirror.area() == pytest.approx(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum(), rel=1e-6)
+    fresh = mirror.fresh_samples()
+    assert len(fresh) == len(mirror.samples()) > 0
+    assert len(mirror.fresh_samples()) == 0  # nothing extracted since
+    vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
+    mirror.update(*vol.take_touched())
+    assert len(mirror.fresh_samples()) > 0
