@@ -164,6 +164,12 @@ class Centreline:
         theta = np.mod(np.arctan2(y, x), 2 * np.pi)
         return s, theta, np.hypot(x, y), k
 
+    def wall_points(self, rows: np.ndarray, theta: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """``wall_point`` for many points at once, each at its row's sample (n, 3)."""
+        rows = np.asarray(rows, np.int64)
+        th = np.asarray(theta, np.float64)[:, None]
+        return self.points[rows] + np.asarray(radius, np.float64)[:, None] * (np.cos(th) * self.u[rows] + np.sin(th) * self.v[rows])
+
     def wall_point(self, s: float, theta: float, radius: float) -> np.ndarray:
         k = int(np.argmin(np.abs(self.s - s)))
         return self.points[k] + radius * (np.cos(theta) * self.u[k] + np.sin(theta) * self.v[k])
@@ -447,7 +453,7 @@ class HoleFinder:
         phi = np.degrees(np.arctan2(d_cam[0], -d_cam[1])) % 360.0
         clock = int(round(phi / 30.0)) % 12 or 12
         pick = np.linspace(0, len(rr) - 1, min(64, len(rr))).astype(int)
-        points = [grid.line.wall_point(grid.line.s[rr[i]], (cc[i] + 0.5) * dtheta, radius[rr[i]]).tolist() for i in pick]
+        points = grid.line.wall_points(rr[pick], (cc[pick] + 0.5) * dtheta, radius[rr[pick]]).tolist()
         span = np.unique(cc)
         hole_id, first = self._match(flat, last)
         return Hole(

@@ -21,7 +21,7 @@ import numpy as np
 from fusion.config import ReconConfig
 from fusion.freespace import FreeSpace
 from fusion.holes import HoleFinder, HoleReport
-from fusion.volume import BlockMirror
+from fusion.volume import BlockMirror, assemble
 
 _SPAWN_LOCK = threading.Lock()
 
@@ -90,14 +90,7 @@ class MeshState:
                 self.mirrors[segment] = BlockMirror(self.cfg.volume, self.scale, sample_spacing=spacing,
                                                     capacity=self.cfg.volume.max_blocks if first else 4096)
             self.mirrors[segment].update(keys, values)
-        parts = [m.mesh() for _, m in sorted(self.mirrors.items())]
-        offset, tris = 0, []
-        for v, t, _ in parts:
-            tris.append(t + offset)
-            offset += len(v)
-        vertices = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3), np.float32)
-        colors = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 3), np.float32)
-        triangles = np.concatenate(tris) if tris else np.zeros((0, 3), np.int32)
+        vertices, triangles, colors = assemble([p for _, m in sorted(self.mirrors.items()) for p in m.parts()])
         t1 = time.perf_counter()
         mirrors = [m for _, m in sorted(self.mirrors.items())]
         if self.space is not None:

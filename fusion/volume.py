@@ -317,16 +317,34 @@ class BlockMirror:
         self._refresh()
         return float(sum(self._areas.values()))
 
+    def parts(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The mesh per chunk, (vertices, triangles, colours) each (``assemble`` joins them)."""
+        self._refresh()
+        return list(self._parts.values())
+
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertices (n, 3) float32, triangles (m, 3) int32, vertex colours (n, 3) float32 in [0, 1]."""
         self._refresh()
         if not self._parts:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
-        parts = list(self._parts.values())
-        sizes = np.array([len(p[0]) for p in parts])
-        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        tris = np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32)
-        return np.concatenate([p[0] for p in parts]), tris, np.concatenate([p[2] for p in parts])
+        return assemble(list(self._parts.values()))
+
+
+def assemble(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One mesh from (vertices, triangles, colours) parts, written into arrays made once (at
+    frame 5000 of a long run, concatenating per-part int64 index copies took 0.35 s an update)."""
+    if not parts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+    nv, nt = sum(len(p[0]) for p in parts), sum(len(p[1]) for p in parts)
+    vertices, colors = np.empty((nv, 3), np.float32), np.empty((nv, 3), np.float32)
+    triangles = np.empty((nt, 3), np.int32)
+    v0 = t0 = 0
+    for v, t, c in parts:
+        vertices[v0:v0 + len(v)] = v
+        colors[v0:v0 + len(v)] = c
+        np.add(t, np.int32(v0), out=triangles[t0:t0 + len(t)], casting="unsafe")
+        v0, t0 = v0 + len(v), t0 + len(t)
+    return vertices, triangles, colors
 
 
 def _area(vertices: np.ndarray, triangles: np.ndarray) -> float:

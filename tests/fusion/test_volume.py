@@ -179,3 +179,22 @@ def test_the_mirror_keeps_its_area_and_new_samples_per_chunk():
     vol.integrate(plane(), rgb(), CAM.K, np.eye(4))
     mirror.update(*vol.take_touched())
     assert len(mirror.fresh_samples()) > 0
+
+
+def test_assemble_joins_parts_with_their_vertex_offsets():
+    from fusion.volume import assemble
+
+    rng = np.random.default_rng(1)
+    parts = []
+    for n in (5, 3, 7):
+        v = rng.normal(size=(n, 3)).astype(np.float32)
+        parts.append((v, rng.integers(0, n, size=(2 * n, 3)).astype(np.int32), rng.random((n, 3)).astype(np.float32)))
+    v, t, c = assemble(parts)
+    assert t.dtype == np.int32 and len(v) == 15 and len(t) == 30
+    for k, (pv, pt, pc) in enumerate(parts):
+        o = sum(len(p[0]) for p in parts[:k])
+        start = sum(len(p[1]) for p in parts[:k])
+        assert np.array_equal(v[t[start:start + len(pt)]], pv[pt])
+        assert np.array_equal(c[o:o + len(pv)], pc)
+    empty = assemble([])
+    assert [len(a) for a in empty] == [0, 0, 0]
