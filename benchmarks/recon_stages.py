@@ -2,10 +2,13 @@
 the map grows? Prints median milliseconds per stage around frames 100, 1000 and 5000 (a
 window of 50 frames each), mesher update times, and peak memory of both processes.
 
-    .venv/bin/python benchmarks/recon_stages.py [--frames 5000] [--depth-source gt|model] [--pose-source gt|track] [--model DIR]
+    .venv/bin/python benchmarks/recon_stages.py [--frames 5000] [--fps 20] [--depth-source gt|model] [--pose-source gt|track] [--model DIR]
 
 Frames are rendered on the fly (not counted); ground-truth depth and pose by default, so the
-figures isolate fusion, tracking and meshing from the network.
+figures isolate fusion, tracking and meshing from the network. ``--fps``: the frames are rendered
+first (about 0.45 MB each, without normals) and then fed at that rate, as a stream arrives, so the
+mesher (niced, in its own process) gets what a real-time session leaves it; the seconds between
+its updates near the end are printed.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import resource
 import time
 
 import numpy as np
+from dataclasses import replace
 
 from colde_core.phantom.simulate import PhantomConfig, build_phantom
 from fusion.config import ReconConfig
@@ -42,6 +46,7 @@ def main() -> None:
     p.add_argument("--pose-source", default="gt")
     p.add_argument("--model")
     p.add_argument("--json")
+    p.add_argument("--fps", type=float, help="feed pre-rendered frames at this rate (default: as fast as they fuse)")
     args = p.parse_args()
     cfg = PhantomConfig(seed=args.seed, frames=args.frames)
     phantom = build_phantom(cfg)
@@ -54,11 +59,29 @@ def main() -> None:
     marks = [m for m in (100, 1000, 5000) if m <= args.frames]
     timings, updates, child_peak = [], [], 0.0
     t_render = 0.0
-    with Reconstruction(phantom.intrinsics, rc, model=model, on_update=lambda u: updates.append((u.version, len(u.triangles), u.timings_ms))) as recon:
+    rendered = None
+    if args.fps:
+        t0 = time.perf_counter()
+        rendered = [replace(phantom.render_frame(i)[0], normals=None) for i in range(args.frames)]
+        t_render = time.perf_counter() - t0
+        print(f"  {args.frames} frames rendered in {t_render:.0f} s; feeding them at {args.fps:g} fps", flush=True)
+    late = 0
+    on_update = lambda u: updates.append((u.version, len(u.triangles), u.timings_ms, time.perf_counter(), len(recon.frames)))  # noqa: E731
+    with Reconstruction(phantom.intrinsics, rc, model=model, on_update=on_update) as recon:
+        start = time.perf_counter()
         for i in range(args.frames):
-            t0 = time.perf_counter()
-            frame, _ = phantom.render_frame(i)
-            t_render += time.perf_counter() - t0
+            if rendered is not None:
+                wait = start + i / args.fps - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                else:
+                    late += wait < -1.0 / args.fps  # more than a frame behind its time
+                frame = rendered[i]
+                rendered[i] = None
+            else:
+                t0 = time.perf_counter()
+                frame, _ = phantom.render_frame(i)
+                t_render += time.perf_counter() - t0
             r = recon.step(frame)
             timings.append(r.timings_ms)
             if recon.mesher.child_pid is not None and i % 100 == 0:
@@ -86,11 +109,17 @@ def main() -> None:
               f"ray carving {carve_ms[0]:.0f} / {carve_ms[-1]:.0f} ms; last mesh {updates[-1][1]} triangles; {blocks} blocks")
         tail = updates[-10:]
         print("last 10 updates, median ms: " + ", ".join(f"{k} {np.median([u[2].get(k, 0) for u in tail]):.0f}" for k in ("carve", "mesh", "holes")))
+        near_end = [u for u in updates if u[4] >= 0.9 * args.frames]
+        if len(near_end) > 1:
+            gaps = np.diff([u[3] for u in near_end])
+            print(f"updates over the last 10% of the frames: {len(near_end)}, seconds between them median {np.median(gaps):.2f}, max {gaps.max():.2f}")
+    if rendered is not None:
+        print(f"frames fed more than a frame late: {late} of {args.frames}")
     parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak memory: frame process {parent:.0f} MiB, mesher process {child_peak:.0f} MiB")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": rows, "updates": [{"version": u[0], "triangles": u[1], **u[2]} for u in updates], "peak_mib": {"frame": parent, "mesher": child_peak}}, f, indent=2)
+            json.dump({"rows": rows, "updates": [{"version": u[0], "triangles": u[1], "frames": u[4], **u[2]} for u in updates], "peak_mib": {"frame": parent, "mesher": child_peak}}, f, indent=2)
 
 
 if __name__ == "__main__":
