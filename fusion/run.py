@@ -54,6 +54,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         update = recon.finish()
         frames, poses = recon.trajectory()
         scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
+        ran = {"tracker": recon.cfg.tracker.method, "unseen_area": recon.cfg.holes.unseen_area}  # what each "auto" became
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
 
@@ -74,6 +75,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         "skipped": {why: {"frames": len(ix), "first": ix[:20]} for why, ix in skipped.items()},
         "field_of_view": mask_source,
         "config": dataclasses.asdict(cfg),
+        "resolved": ran,
         "model": str(model.path) if model is not None else None,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
