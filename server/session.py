@@ -47,12 +47,13 @@ class SessionError(Exception):
         self.status = status
 
 
-def session_memory_mb(camera: Intrinsics, voxel_blocks: int) -> float:
+def session_memory_mb(camera: Intrinsics, voxel_blocks: int, preallocate: bool = True) -> float:
     """What a session's camera costs before any frame beyond the fixed per-session part: the
     undistortion maps (CV_16SC2 + CV_16UC1: 6 bytes a pixel) and the TSDF's voxel budget
-    (8^3 voxels of tsdf, weight and colour floats, 20 bytes each)."""
+    (8^3 voxels of tsdf, weight and colour floats, 20 bytes each), twice where the mesher's
+    mirror of the map holds the same budget from its first update (``VolumeConfig.preallocate``)."""
     maps = 6 * camera.width * camera.height if camera.distortion is not None else 0
-    return (maps + voxel_blocks * 512 * 20) / 2**20
+    return (maps + (2 if preallocate else 1) * voxel_blocks * 512 * 20) / 2**20
 
 
 def frame_message(index: int, status: str, T=None, latency_ms: float | None = None, coverage: dict | None = None, error: str = "", stages: dict | None = None) -> dict:
@@ -432,9 +433,9 @@ class Registry:
 
     def create(self, camera: Intrinsics | None, mask: dict | None = None) -> Session:
         camera = camera or self.default_camera()
-        need = session_memory_mb(camera, self.recon_cfg.volume.max_blocks)
+        need = session_memory_mb(camera, self.recon_cfg.volume.max_blocks, self.recon_cfg.volume.preallocate)
         if need > self.settings.session_memory_mb:
-            raise SessionError(422, f"camera: a {camera.width}x{camera.height} session would need about {need:.0f} MB (undistortion maps and voxel budget), over the {self.settings.session_memory_mb:.0f} MB per-session budget (--session-memory-mb)")
+            raise SessionError(422, f"camera: a {camera.width}x{camera.height} session would need about {need:.0f} MB (undistortion maps, the voxel budget and the mesher's copy of it), over the {self.settings.session_memory_mb:.0f} MB per-session budget (--session-memory-mb)")
         with self._lock:
             if len(self.sessions) >= self.settings.max_sessions:
                 raise SessionError(503, f"server is at its limit of {self.settings.max_sessions} sessions: DELETE one or try later")
