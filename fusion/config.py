@@ -218,6 +218,11 @@ class ReconConfig:
     """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
     first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
     an oracle, for benchmarks/depth_ceiling.py's bound on what the network's depth allows)."""
+    steady_exposure: float | None = 0.2
+    """Each frame's brightness scaled to a running mean of the frames before it (exponential, this
+    much weight on the newest, in log brightness), before the networks, the tracker and the fusion
+    see it: a light whose gain swings from frame to frame (flicker, an auto-gain hunting) reads as
+    a steady one, while slower changes (the wall coming near) pass. None: frames as they come."""
     deferred: bool | None = None
     """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest
     refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its

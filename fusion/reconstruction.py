@@ -227,6 +227,7 @@ class Reconstruction:
         self.views: list[tuple[np.ndarray, np.ndarray]] = []
         self._views_sent = 0
         self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet (prepare side)
+        self._exposure: float | None = None  # steady_exposure: the running log brightness
         self._last_good: np.ndarray | None = None  # the last tracked T_world_cam (fuse side)
         self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
         self._lost_run = 0
@@ -277,6 +278,8 @@ class Reconstruction:
                 verdict = check_frame(rgb, self.camera.mask, self.cfg.quality)
             if not verdict.ok:  # no network, no PoseNet pair: the next good frame pairs with the last good one
                 return Prepared(frame, rgb, None, None, None, "", timer.ms, skip=verdict.reason)
+            if self.cfg.steady_exposure:
+                rgb = self._steady(rgb)
             with timer("depth"):
                 depth = self._depth(frame, rgb, timer.ms)
                 if verdict.unusable is not None:  # water, bubbles, red: no wall shows there
@@ -287,6 +290,19 @@ class Reconstruction:
             return Prepared(frame, None, None, None, None, str(e), timer.ms)
         prev, self._last_rgb = self._last_rgb, rgb
         return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms)
+
+    def _steady(self, rgb: np.ndarray) -> np.ndarray:
+        """``ReconConfig.steady_exposure``: the frame scaled to the running brightness."""
+        view = rgb if self.camera.mask is None else rgb[self.camera.mask]
+        level = float(np.log(max(float(np.median(view)), 1.0)))
+        if self._exposure is None:
+            self._exposure = level
+        target = self._exposure
+        self._exposure += self.cfg.steady_exposure * (level - self._exposure)
+        gain = np.exp(target - level)
+        if abs(gain - 1.0) < 0.01:
+            return rgb
+        return np.clip(rgb.astype(np.float32) * np.float32(gain), 0, 255).astype(np.uint8)
 
     def fuse(self, p: Prepared) -> FrameResult:
         """Track the prepared frame against the map and integrate it (frames in order). Deferred

@@ -514,3 +514,27 @@ def test_chain_motions_composes_the_passed_over_frames():
     assert chain_motions(waiting[:1]) is waiting[0]
     waiting[1] = replace(waiting[1], T_cur_prev=None)
     assert chain_motions(waiting).T_cur_prev is None  # a frame without PoseNet's motion breaks the chain
+
+
+def test_a_flickering_light_is_steadied_before_anything_reads_the_frame(phantom_seq):
+    """``steady_exposure``: frame-to-frame swings of the light's gain are scaled out of what the
+    networks, the tracker and the fusion see; a steady clip passes nearly unchanged."""
+    from dataclasses import replace as swap
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    gains = [1.0, 1.15, 0.8, 1.15, 0.8, 1.15, 0.8, 1.0]  # swings the frame check lets through
+    flicker = [swap(seq[i], rgb=np.clip(seq[i].rgb * g, 0, 255).astype(np.uint8)) for i, g in enumerate(gains)]
+
+    def brightness(frames, steady):
+        cfg = ReconConfig(depth_source="gt", pose_source="gt", steady_exposure=steady)
+        with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+            prepared = [recon.prepare(f) for f in frames]
+            assert not any(p.skip for p in prepared)
+            return np.array([np.median(p.rgb) for p in prepared])
+
+    raw, steadied = brightness(flicker, None), brightness(flicker, 0.2)
+    assert np.std(np.diff(np.log(raw))) > 0.2
+    assert np.std(np.diff(np.log(steadied))) < 0.2 * np.std(np.diff(np.log(raw)))
+    clean = [seq[i] for i in range(len(gains))]
+    assert np.allclose(brightness(clean, 0.2), brightness(clean, None), rtol=0.05)
