@@ -218,11 +218,15 @@ class ReconConfig:
     """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
     first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
     an oracle, for benchmarks/depth_ceiling.py's bound on what the network's depth allows)."""
-    steady_exposure: float | None = 0.2
+    steady_exposure: float | None = None
     """Each frame's brightness scaled to a running mean of the frames before it (exponential, this
     much weight on the newest, in log brightness), before the networks, the tracker and the fusion
     see it: a light whose gain swings from frame to frame (flicker, an auto-gain hunting) reads as
-    a steady one, while slower changes (the wall coming near) pass. None: frames as they come."""
+    a steady one. Off by default: on tuning colon 2002 (`benchmarks/artefacts.py`) 0.2 took the
+    flickering clip from 4.01 mm, 94 of 200 frames tracked, 1 cm^2 recall 0.40 to 1.92 mm, 179,
+    1.00 (0.1: 2.97 mm; 0.3: 2.10; 0.5: 3.02), but the water clip from 2.70 mm to 9.99 mm (104
+    tracked; the jets move the median) and the border MP4's recall from 1.00 to 0.40; the clean
+    val and tune colons 1.857 -> 1.902 mm. Try it on a source whose light flickers."""
     deferred: bool | None = None
     """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest
     refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its

@@ -292,7 +292,8 @@ class Reconstruction:
         return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms)
 
     def _steady(self, rgb: np.ndarray) -> np.ndarray:
-        """``ReconConfig.steady_exposure``: the frame scaled to the running brightness."""
+        """``ReconConfig.steady_exposure``: the frame scaled to the running brightness (its
+        median inside the field of view)."""
         view = rgb if self.camera.mask is None else rgb[self.camera.mask]
         level = float(np.log(max(float(np.median(view)), 1.0)))
         if self._exposure is None:
