@@ -21,6 +21,11 @@ if .venv/bin/python -c "import httpx,sys; sys.exit(httpx.get('$url/healthz', tim
   echo "== a service already answers at $url: streaming to it"
 else
   echo "== starting colde-serve at $url (log: $out/server.log)"
+  # The service restores the sessions it finds in its data folder (nothing is lost on a restart);
+  # each demo run leaves one, so a fresh demo server starts from an empty folder (the results of
+  # earlier runs stay in $out/result): restored sessions took the cores and memory of the stream,
+  # and the fifth run met the session limit.
+  rm -rf "$out/sessions"
   nohup .venv/bin/colde-serve --port "$port" --data-dir "$out/sessions" > "$out/server.log" 2>&1 &
   echo $! > "$out/server.pid"
   for _ in $(seq 120); do
