@@ -90,8 +90,10 @@ class TrackerConfig:
     before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
     stride: int | None = None
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. None:
-    the frame's width / 72, rounded (4 at the 288-pixel frames it was tuned on; 2 at 160 pixels,
-    where every 4th pixel left too few points and the frame tracker lost a quarter of a clip)."""
+    the largest stride that keeps as many pixels inside the field of view as 72 columns over the
+    whole frame (``fusion.tracking.tracking_stride``: 4 at the 288-pixel frames it was tuned on; 2
+    at 160 pixels, where every 4th pixel left too few points and the frame tracker lost a quarter
+    of a clip; 3 at 288 pixels behind a border that shows 81% of the frame)."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 10

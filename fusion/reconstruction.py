@@ -326,7 +326,7 @@ class Reconstruction:
         with timer("track"):
             scale = self.depth_scale.settle(p.depth)
             if self._quick is None:
-                self._quick = GuessTracker(replace(self.cfg.tracker, method="none"), self.camera.intrinsics, scale)
+                self._quick = GuessTracker(replace(self.cfg.tracker, method="none"), self.camera.intrinsics, scale, self._view())
             T = self.live_poses.next(p.frame.index, p.T_cur_prev)
             # the motion alone is judged: a refined pose may have just moved the chain
             T_prev = T @ p.T_cur_prev if p.T_cur_prev is not None else None
@@ -488,7 +488,11 @@ class Reconstruction:
         return made[0] if made and made[0].scale == float(self.scale) else None
 
     def _new_tracker(self) -> Tracker:
-        return make_tracker(self.cfg.tracker, self.camera.intrinsics, self.scale)
+        return make_tracker(self.cfg.tracker, self.camera.intrinsics, self.scale, self._view())
+
+    def _view(self) -> float:
+        """The share of the frame inside the field of view (1 without a mask)."""
+        return 1.0 if self.camera.mask is None else float(np.mean(self.camera.mask))
 
     # -- mesh and holes ------------------------------------------------------------------------
     def _handover(self, limit: int | None = None) -> Handover:

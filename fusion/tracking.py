@@ -107,9 +107,11 @@ class Tracker:
 
     method = ""
 
-    def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
+    def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view: float = 1.0) -> None:
+        """``view``: the share of the frame inside the field of view (the stride keeps enough
+        points there, ``tracking_stride``)."""
         self.cfg, self.scale = cfg, scale
-        n = self.stride = cfg.stride or max(1, round(intrinsics.width / TRACKING_WIDTH))
+        n = self.stride = cfg.stride or tracking_stride(intrinsics.width, intrinsics.height, view)
         # Every n-th pixel: pixel (u, v) of the decimated image is pixel (n u, n v) of the frame,
         # so its K is K / n exactly (a resize would shift it by a fraction of a pixel).
         K = intrinsics.K.copy()
@@ -304,8 +306,8 @@ class FrameTracker(Tracker):
 
     method = "frame"
 
-    def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> None:
-        super().__init__(cfg, intrinsics, scale)
+    def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view: float = 1.0) -> None:
+        super().__init__(cfg, intrinsics, scale, view)
         self.skipped = 0  # frames since the last ICP (icp_every)
 
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
@@ -388,8 +390,17 @@ class OdometryTracker(ModelTracker):
 TRACKER_CLASSES: dict[str, type[Tracker]] = {c.method: c for c in (FrameTracker, KeyframeTracker, ModelTracker, OdometryTracker, GuessTracker)}
 
 
-def make_tracker(cfg: TrackerConfig, intrinsics: Intrinsics, scale: float) -> Tracker:
+def make_tracker(cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view: float = 1.0) -> Tracker:
     """The tracker of ``cfg.method`` (already resolved: ``fusion.config.resolve_tracker``)."""
     if cfg.method not in TRACKER_CLASSES:
         raise ValueError(f"tracker.method {cfg.method!r} is not one of {sorted(TRACKER_CLASSES)} (resolve 'auto' first)")
-    return TRACKER_CLASSES[cfg.method](cfg, intrinsics, scale)
+    return TRACKER_CLASSES[cfg.method](cfg, intrinsics, scale, view)
+
+
+def tracking_stride(width: int, height: int, view: float = 1.0) -> int:
+    """The largest pixel stride that keeps at least as many pixels inside the field of view
+    (``view``: its share of the frame) as a grid of ``TRACKING_WIDTH`` columns over the whole
+    frame: 4 at 288 x 224 (as tuned), 2 at 160 x 128, 3 at 288 x 224 behind a round border that
+    shows 81% of it (on tuning colon 2002 as an MP4 with a border: 1.370 mm against 1.918 at 4)."""
+    target = TRACKING_WIDTH * TRACKING_WIDTH * height / width
+    return max(1, int(np.floor(np.sqrt(max(view, 1e-3) * width * height / target) + 1e-6)))

@@ -538,3 +538,21 @@ def test_a_flickering_light_is_steadied_before_anything_reads_the_frame(phantom_
     assert np.std(np.diff(np.log(steadied))) < 0.2 * np.std(np.diff(np.log(raw)))
     clean = [seq[i] for i in range(len(gains))]
     assert np.allclose(brightness(clean, 0.2), brightness(clean, None), rtol=0.05)
+
+
+def test_the_tracking_stride_keeps_enough_points_inside_the_field_of_view(phantom_seq):
+    from fusion.tracking import TRACKING_WIDTH, make_tracker, tracking_stride
+    from fusion.config import TrackerConfig
+
+    assert tracking_stride(288, 224) == 4 and tracking_stride(160, 128) == 2  # the sizes it was tuned at
+    for w, h in ((288, 224), (160, 128), (640, 480), (1920, 1080)):
+        full = (w / tracking_stride(w, h)) * (h / tracking_stride(w, h))
+        assert full >= TRACKING_WIDTH * TRACKING_WIDTH * h / w * 0.999
+        for view in (0.81, 0.5):
+            n = tracking_stride(w, h, view)
+            assert view * w * h / n**2 >= TRACKING_WIDTH * TRACKING_WIDTH * h / w * 0.999  # enough inside the view
+            assert view * w * h / (n + 1) ** 2 < TRACKING_WIDTH * TRACKING_WIDTH * h / w  # and no more than needed
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    tracker = make_tracker(TrackerConfig(method="frame"), seq.intrinsics, 20.0, view=0.81)
+    assert tracker.stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height, 0.81)
