@@ -4,7 +4,7 @@
 
 Renders the same colon and withdrawal clean and with one artefact each (colde-sim --set ...):
 the round border with a burnt-in overlay, wall contact (red-out), motion blur, water and bubbles,
-flicker of the light, a 140-degree lens with strong barrel distortion; reconstructs each with
+flicker of the light, a 140-degree lens with strong barrel distortion, a 160-degree fisheye; reconstructs each with
 colde-reconstruct (no camera.json mask is passed for the border clip: the field of view is in
 its camera.json as the phantom writes it) and scores it with colde-eval recon. The border and
 overlay clip goes in as an ordinary MP4 with no camera.json, as a user's first recording would:
@@ -29,6 +29,9 @@ VARIANTS = {
     "water": ["appearance.water_every=30", "appearance.water_frames=3"],
     "flicker": ["appearance.flicker=0.35"],
     "140 deg, barrel": ["camera.hfov_deg=140", 'appearance.distortion=["opencv", [-0.3, 0.08, 0.0, 0.0, 0.0]]'],
+    # an equidistant fisheye spanning 160 degrees across the frame: f = 143.5 px / 80 degrees
+    # in radians, the pinhole focal length of a 108.8-degree camera
+    "160 deg, fisheye": ["camera.hfov_deg=108.81", 'appearance.distortion=["fisheye", [0.0, 0.0, 0.0, 0.0]]'],
 }
 
 

@@ -187,3 +187,32 @@ def read_camera_mask(path: str | Path) -> np.ndarray | None:
     """The field of view a camera.json gives, (H, W) bool, or None."""
     intrinsics, meta = read_camera_json(path)
     return mask_pixels(meta.get("mask"), intrinsics.width, intrinsics.height)
+
+
+def horizontal_fov_deg(width: int, K: np.ndarray) -> float:
+    """A pinhole's horizontal field of view: the wider of the two sides of the principal point."""
+    half = max(K[0, 2] + 0.5, width - 0.5 - K[0, 2])
+    return float(2 * np.degrees(np.arctan(half / K[0, 0])))
+
+
+def narrowed_K(intrinsics: Intrinsics, max_fov_deg: float | None) -> np.ndarray:
+    """K of the pinhole the frames are undistorted to: the camera's own K, or where its
+    horizontal field of view is wider than ``max_fov_deg`` (by over half a degree), the same principal point with the
+    focal length (both axes alike) that spans ``max_fov_deg``."""
+    K = np.array(intrinsics.K, np.float64)
+    if max_fov_deg is None or horizontal_fov_deg(intrinsics.width, K) <= max_fov_deg + 0.5:  # (half a degree: rounding)
+        return K
+    half = max(K[0, 2] + 0.5, intrinsics.width - 0.5 - K[0, 2])
+    gain = half / np.tan(np.radians(max_fov_deg) / 2) / K[0, 0]
+    out = K.copy()
+    out[0, 0] *= gain
+    out[1, 1] *= gain
+    return out
+
+
+def camera_fov_deg(camera: dict | None) -> float | None:
+    """The horizontal field of view of a camera object (model.json's ``camera``: the camera a
+    model was trained with), or None where it gives none."""
+    if not isinstance(camera, dict) or "K" not in camera or "width" not in camera:
+        return None
+    return horizontal_fov_deg(int(camera["width"]), np.asarray(camera["K"], np.float64))

@@ -38,7 +38,16 @@ def _value(tp, value, where: str):
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        (tp,) = [a for a in args if a is not type(None)]
+        options = [a for a in args if a is not type(None)]
+        if len(options) > 1:  # e.g. float | str: the first that takes the value
+            errors = []
+            for option in options:
+                try:
+                    return _value(option, value, where)
+                except ValueError as e:
+                    errors.append(str(e).removeprefix(f"{where}: "))
+            raise ValueError(f"{where}: " + "; or ".join(errors))
+        (tp,) = options
         origin, args = typing.get_origin(tp), typing.get_args(tp)
         null = " or null"
     if dataclasses.is_dataclass(tp):

@@ -88,6 +88,9 @@ class TrackerConfig:
     1.915 -> 1.772 mm, completeness 42.6 -> 48.8% against 0 (0.03: 1.857 mm / 46.4%, 0.08:
     1.786 / 49.1%). Without the depth power it was a trade (2.128 mm / 47.6%; on the test colons,
     before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
+    gain_passes: int = 1
+    """Frame tracker: how many times the depth gain is read and ICP run, each pass reading the
+    gain at the pose the previous pass found (1: the gain at PoseNet's guess only)."""
     stride: int | None = None
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. None:
     the largest stride that keeps as many pixels inside the field of view as 72 columns over the
@@ -229,6 +232,13 @@ class ReconConfig:
     1.00 (0.1: 2.97 mm; 0.3: 2.10; 0.5: 3.02), but the water clip from 2.70 mm to 9.99 mm (104
     tracked; the jets move the median) and the border MP4's recall from 1.00 to 0.40; the clean
     val and tune colons 1.857 -> 1.902 mm. Try it on a source whose light flickers."""
+    max_fov_deg: float | str | None = "model"
+    """The widest horizontal field of view the undistorted frame keeps: a lens wider than this is
+    undistorted to a pinhole of this field of view (the centre of the view; the rim is left out),
+    not to the pinhole of its own K, whose rim a 140-degree lens stretches past anything the
+    network saw. ``model``: the field of view of the model's training camera (model.json's
+    ``camera``; 110 degrees for the shipped model), none on ground-truth depth; a number; None:
+    every lens to the pinhole of its own K."""
     deferred: bool | None = None
     """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest
     refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its
@@ -265,6 +275,9 @@ class ReconConfig:
             raise ValueError(f"tracker.method must be one of {TRACKERS}, got {self.tracker.method!r}")
         if self.depth_power is not None and not self.depth_power > 0:
             raise ValueError(f"depth_power must be positive (1: depth as predicted) or null, got {self.depth_power}")
+        f = self.max_fov_deg
+        if f is not None and f != "model" and not (isinstance(f, (int, float)) and 10 <= f < 180):
+            raise ValueError(f"max_fov_deg must be 'model', null or degrees in [10, 180), got {f!r}")
         if self.depth_window < 1:
             raise ValueError(f"depth_window must be at least 1, got {self.depth_window}")
         if self.depth_scale is not None and not self.depth_scale > 0:

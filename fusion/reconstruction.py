@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from colde_core.camera import camera_fov_deg, horizontal_fov_deg, narrowed_K
 from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.types import Frame, Intrinsics
 from colde_core.fovmask import fill_outside
@@ -88,23 +89,29 @@ class StageTimer:
 
 
 class Camera:
-    """The session's camera; frames with lens distortion are undistorted (K is kept).
+    """The session's camera; frames with lens distortion are undistorted to a pinhole of the
+    same K, or of ``max_fov_deg`` (horizontal) where the lens is wider (the centre of the view).
 
     ``mask``: the scope's field of view, (H, W) bool in the raw image (True = image), or None;
     depth outside it is never tracked or fused."""
 
-    def __init__(self, intrinsics: Intrinsics, mask: np.ndarray | None = None) -> None:
+    def __init__(self, intrinsics: Intrinsics, mask: np.ndarray | None = None, max_fov_deg: float | None = None) -> None:
         self.raw = intrinsics
-        self.intrinsics = Intrinsics(intrinsics.width, intrinsics.height, intrinsics.K)
+        K = narrowed_K(intrinsics, max_fov_deg)
+        self.intrinsics = Intrinsics(intrinsics.width, intrinsics.height, K)
+        self.fov_deg = horizontal_fov_deg(intrinsics.width, K)
+        """The undistorted frame's horizontal field of view."""
+        self.narrowed = not np.allclose(K, intrinsics.K)
+        """True where the lens was wider than ``max_fov_deg`` and the rim of its view is left out."""
         self._maps = None
         d = intrinsics.distortion
-        if d is not None:
-            size, K = (intrinsics.width, intrinsics.height), intrinsics.K
-            coeffs = np.array(d.coeffs, np.float64)
-            if d.model == "fisheye":
-                self._maps = cv2.fisheye.initUndistortRectifyMap(K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
+        if d is not None or not np.allclose(K, intrinsics.K):
+            size = (intrinsics.width, intrinsics.height)
+            coeffs = np.array(d.coeffs, np.float64) if d is not None else np.zeros(5)
+            if d is not None and d.model == "fisheye":
+                self._maps = cv2.fisheye.initUndistortRectifyMap(intrinsics.K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
             else:
-                self._maps = cv2.initUndistortRectifyMap(K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
+                self._maps = cv2.initUndistortRectifyMap(intrinsics.K, coeffs, np.eye(3), K, size, cv2.CV_16SC2)
         self.mask = None
         if mask is not None:
             if mask.shape != (intrinsics.height, intrinsics.width):
@@ -126,11 +133,16 @@ class Camera:
         return self.undistort(rgb)
 
     def undistort(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
-        """An image of the raw camera through the lens model to the pinhole of the same K
+        """An image of the raw camera through the lens model to the session's pinhole
         (``nearest`` for depth and normals: no blending across edges)."""
         if self._maps is None:
             return image
         return cv2.remap(image, self._maps[0], self._maps[1], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+
+
+def model_fov_deg(model) -> float | None:
+    """The horizontal field of view of the camera a model was trained with (model.json), or None."""
+    return camera_fov_deg(getattr(model, "meta", {}).get("camera") if model is not None else None)
 
 
 class DepthWindow:
@@ -207,7 +219,10 @@ class Reconstruction:
         self.cfg = resolve_unseen_area(self.cfg)  # after the view-angle limit it depends on
         if self.cfg.depth_source == "model" and model is None:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
-        self.camera = Camera(intrinsics, mask)
+        fov = self.cfg.max_fov_deg
+        if fov == "model":
+            fov = model_fov_deg(model) if self.cfg.depth_source == "model" else None
+        self.camera = Camera(intrinsics, mask, fov)
         self.model = model
         self.depth_scale = DepthScale(self.cfg, model)
         self.background, self.on_update = background, on_update

@@ -40,6 +40,8 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         tqdm.write(f"{seq.name}: {mask_source}", file=sys.stderr)
     skipped: dict[str, list[int]] = {}
     with Reconstruction(seq.intrinsics, cfg, model=model, mask=mask) as recon:
+        if recon.camera.narrowed:
+            tqdm.write(f"{seq.name}: the lens is wider than max_fov_deg: undistorted to a pinhole of {recon.camera.fov_deg:.0f} degrees across (the centre of the view)", file=sys.stderr)
         bar = tqdm(range(len(seq)), desc="colde-reconstruct", unit="frame", disable=not progress)
         for i in bar:
             r = recon.step(seq[i])
@@ -54,7 +56,8 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         update = recon.finish()
         frames, poses = recon.trajectory()
         scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
-        ran = {"tracker": recon.cfg.tracker.method, "unseen_area": recon.cfg.holes.unseen_area}  # what each "auto" became
+        ran = {"tracker": recon.cfg.tracker.method, "unseen_area": recon.cfg.holes.unseen_area,  # what each "auto" became
+               "undistorted_fov_deg": round(recon.camera.fov_deg, 1), "fov_narrowed": recon.camera.narrowed}
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
 

@@ -323,6 +323,9 @@ class FrameTracker(Tracker):
             self.skipped = 0
             colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
             T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+            for _ in range(self.cfg.gain_passes - 1):  # the gain again at the aligned pose, and ICP from there
+                gain = self.depth_gain(self.small_image(depth), T_key_cam) ** (1 - self.cfg.scale_anchor)
+                T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
             result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
         if result.state == TRACKED:
             # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too

@@ -327,6 +327,8 @@ class Session:
             "depth_scale": self.recon.scale,
             "resized_from": self.resized_from,
             "resized_to": [self.camera.width, self.camera.height] if self.resized_from else None,
+            "undistorted_fov_deg": round(self.recon.camera.fov_deg, 1),
+            "fov_narrowed": self.recon.camera.narrowed,
             "worker_restarts": self.worker_restarts,
             "tracker": self.recon.cfg.tracker.method,
             "deferred": self.recon.refiner is not None,

@@ -94,6 +94,12 @@ class TrainConfig:
     batch_size: int = 8
     frame_gap: int = 1
     """Source frames are t - gap and t + gap."""
+    max_fov_deg: float | None = None
+    """Frames of a lens wider than this (horizontally) are undistorted to a pinhole of this field
+    of view, the centre of their view, as colde-reconstruct and the service undistort them for a
+    model (``fusion.config.ReconConfig.max_fov_deg``); model.json then records that pinhole. None:
+    the field of view of the ``--init`` model folder's training camera when there is one (110
+    degrees for the shipped model), otherwise every lens to the pinhole of its own K."""
     seed: int = 0
     max_steps: int | None = None
     """Cap on total steps, shared among stages in proportion to their epochs."""
@@ -118,6 +124,8 @@ class TrainConfig:
             raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
         if self.frame_gap < 1:
             raise ValueError(f"frame_gap must be at least 1, got {self.frame_gap}")
+        if self.max_fov_deg is not None and not 10 <= self.max_fov_deg < 180:
+            raise ValueError(f"max_fov_deg must be degrees in [10, 180) or null, got {self.max_fov_deg}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         if not self.stages:

@@ -9,15 +9,17 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from colde_core.camera import narrowed_K
 from colde_core.readers import DatasetError, open_sequence
 from colde_core.train.objective import Batch
 from colde_core.train.supervised import Truth
+from colde_core.types import Intrinsics
 
 
 class TripletDataset(Dataset):
     """Every (t - gap, t, t + gap) triplet of every sequence (any reader's input)."""
 
-    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1, cache_bytes: int = 1 << 30, camera: str | Path | None = None) -> None:
+    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1, cache_bytes: int = 1 << 30, camera: str | Path | None = None, max_fov_deg: float | None = None) -> None:
         if not paths:
             raise DatasetError("no training data given")
         self.height, self.width, self.gap = height, width, gap
@@ -30,6 +32,8 @@ class TripletDataset(Dataset):
         self._truth_cache: dict = {}
         self._maps: dict[int, tuple] = {}
         self.sequences = []
+        self.pinholes: list[Intrinsics] = []
+        """Each sequence's undistorted camera: its own K, or narrowed to ``max_fov_deg``."""
         self.views: list[torch.Tensor | None] = []
         """Each sequence's field of view at the training size (1, H, W), undistorted, or None."""
         self.paths = [str(p) for p in paths]
@@ -40,6 +44,8 @@ class TripletDataset(Dataset):
                 raise DatasetError(f"{path}: {len(seq)} frames is too short for frame gap {gap} (needs {2 * gap + 1})")
             k = len(self.sequences)
             self.sequences.append(seq)
+            cam = seq.intrinsics
+            self.pinholes.append(Intrinsics(cam.width, cam.height, narrowed_K(cam, max_fov_deg)))
             self.views.append(None)
             self.index.extend((k, t) for t in range(gap, len(seq) - gap))
         if not self.index:
@@ -54,14 +60,15 @@ class TripletDataset(Dataset):
         return len(self.index)
 
     def _undistort(self, k: int, image: np.ndarray, nearest: bool) -> np.ndarray:
-        """A frame through its camera's lens distortion, to the pinhole of the same K (as fusion does)."""
-        cam = self.sequences[k].intrinsics
-        if cam.distortion is None:
+        """A frame through its camera's lens distortion to the sequence's pinhole (as fusion does)."""
+        cam, K = self.sequences[k].intrinsics, self.pinholes[k].K
+        if cam.distortion is None and np.array_equal(K, cam.K):
             return image
         if k not in self._maps:
-            coeffs, size = np.asarray(cam.distortion.coeffs, dtype=np.float64), (cam.width, cam.height)
-            init = cv2.fisheye.initUndistortRectifyMap if cam.distortion.model == "fisheye" else cv2.initUndistortRectifyMap
-            self._maps[k] = init(cam.K, coeffs, np.eye(3), cam.K, size, cv2.CV_32FC1)
+            size = (cam.width, cam.height)
+            coeffs = np.asarray(cam.distortion.coeffs, dtype=np.float64) if cam.distortion else np.zeros(5)
+            init = cv2.fisheye.initUndistortRectifyMap if cam.distortion and cam.distortion.model == "fisheye" else cv2.initUndistortRectifyMap
+            self._maps[k] = init(cam.K, coeffs, np.eye(3), K, size, cv2.CV_32FC1)
         mx, my = self._maps[k]
         return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -103,7 +110,7 @@ class TripletDataset(Dataset):
         seq = self.sequences[k]
         frames = [self._image(k, i) for i in (t, t - self.gap, t + self.gap)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
-        K = torch.from_numpy(seq.intrinsics.scaled(self.width, self.height).K).float()
+        K = torch.from_numpy(self.pinholes[k].scaled(self.width, self.height).K).float()
         view = self.views[k]
         if not self.truth:
             return images, K, None, view

@@ -15,6 +15,8 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
+from colde_core.camera import camera_fov_deg
+from colde_core.types import Intrinsics
 from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
 from colde_core.train.networks import DepthNormalNet, PoseNet
@@ -45,6 +47,17 @@ def ramped_lambdas(stage: StageConfig, step: int, count: int) -> tuple[float, ..
     return (*(ramp * w for w in terms), smooth)
 
 
+def init_fov_deg(init: str | Path | None) -> float | None:
+    """The field of view of the camera an ``--init`` model folder was trained with, or None."""
+    meta = Path(init) / "model.json" if init is not None else None
+    if meta is None or not meta.is_file():
+        return None
+    try:
+        return camera_fov_deg(json.loads(meta.read_text()).get("camera"))
+    except (ValueError, AttributeError):
+        return None
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False, init: str | Path | None = None, camera: str | Path | None = None) -> None:
         self.cfg, self.out, self.command = cfg, Path(out), command
@@ -58,7 +71,8 @@ class Trainer:
         if self.device.type == "cuda" and self.distributed:
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.manual_seed(cfg.seed)
-        self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap, camera=camera)  # errors before any training
+        self.max_fov_deg = cfg.max_fov_deg if cfg.max_fov_deg is not None else init_fov_deg(init)
+        self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap, camera=camera, max_fov_deg=self.max_fov_deg)  # errors before any training
         if any(s.supervised for s in cfg.stages):
             self.dataset.check_truth()
         self.data = data
@@ -257,6 +271,7 @@ class Trainer:
 
     def metadata(self) -> dict:
         cam = self.dataset.sequences[0].intrinsics
+        cam = Intrinsics(cam.width, cam.height, self.dataset.pinholes[0].K, cam.distortion)  # the pinhole the network saw
         return {
             "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None},
             "training_data": [str(p) for p in self.data],

@@ -556,3 +556,72 @@ def test_the_tracking_stride_keeps_enough_points_inside_the_field_of_view(phanto
     seq = open_sequence(path)
     tracker = make_tracker(TrackerConfig(method="frame"), seq.intrinsics, 20.0, view=0.81)
     assert tracker.stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height, 0.81)
+
+
+def test_a_lens_wider_than_the_model_is_undistorted_to_the_centre_of_its_view():
+    """A 140-degree barrel lens is undistorted to a pinhole of max_fov_deg: each pixel of the
+    undistorted frame shows the raw pixel its ray projects to through the lens."""
+    import cv2
+
+    from colde_core.types import Distortion, Intrinsics
+    from fusion.reconstruction import Camera, horizontal_fov_deg, model_fov_deg  # (horizontal_fov_deg: colde_core.camera)
+
+    w, h, f = 288, 224, 52.4
+    K = np.array([[f, 0, 143.5], [0, f, 111.5], [0, 0, 1.0]])
+    coeffs = (-0.3, 0.08, 0.0, 0.0, 0.0)
+    lens = Intrinsics(w, h, K, Distortion("opencv", coeffs))
+    assert horizontal_fov_deg(w, K) == pytest.approx(140.0, abs=0.1)  # the frame edge, half a pixel past the last centre
+    cam = Camera(lens, np.ones((h, w), bool), max_fov_deg=110.0)
+    assert cam.narrowed and cam.fov_deg == pytest.approx(110.0, abs=1e-6)
+    assert cam.intrinsics.K[0, 2] == 143.5 and cam.intrinsics.K[0, 0] == pytest.approx(144.0 / np.tan(np.radians(55)))
+    # an image holding each raw pixel's own column and row, through the undistortion
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    seen_u, seen_v = cam.undistort(u, nearest=True), cam.undistort(v, nearest=True)
+    Kn = cam.intrinsics.K
+    rng = np.random.default_rng(0)
+    px = rng.uniform([20, 20], [w - 20, h - 20], size=(50, 2))
+    rays = np.column_stack([(px - Kn[:2, 2]) / np.diag(Kn)[:2], np.ones(len(px))])
+    raw, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, np.array(coeffs))
+    raw = raw.reshape(-1, 2)
+    ui, vi = np.round(px).astype(int).T
+    assert np.abs(seen_u[vi, ui] - raw[:, 0]).max() < 1.5 and np.abs(seen_v[vi, ui] - raw[:, 1]).max() < 1.5
+    assert cam.mask.mean() > 0.99  # the whole narrowed view lies inside the raw frame
+    # a lens no wider than the limit keeps its own K, and so does no limit at all
+    same = Camera(Intrinsics(w, h, np.array([[100.8, 0, 143.5], [0, 100.8, 111.5], [0, 0, 1.0]])), None, 110.0)
+    assert not same.narrowed and same._maps is None
+    assert not Camera(lens, None, None).narrowed
+    # the limit a model gives: its training camera's field of view
+
+    class Folder:
+        meta = {"camera": {"width": 288, "K": [[100.83, 0, 143.5], [0, 100.83, 111.5], [0, 0, 1]]}}
+
+    assert model_fov_deg(Folder()) == pytest.approx(110.0, abs=0.1) and model_fov_deg(None) is None
+
+
+def test_a_narrowed_view_fuses_the_true_wall(phantom_seq):
+    """max_fov_deg on a phantom's true depth: depth, K and the mask all follow the narrowed
+    pinhole, so the fused surface lies on the phantom's wall, and the config's value is checked."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from fusion.config import config_from_dict
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = gt_config(max_fov_deg=60.0)
+    cfg.volume.max_blocks = 4000
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        assert recon.camera.narrowed and recon.camera.fov_deg == pytest.approx(60.0)
+        results = [recon.step(seq[i]) for i in range(6)]
+        update = recon.finish()
+    assert all(r.status == "tracked" for r in results)
+    gt = o3d.io.read_triangle_mesh(str(path / "mesh.ply"))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt))
+    dist = scene.compute_distance(o3c.Tensor(update.vertices)).numpy()
+    assert len(dist) > 500 and np.median(dist) < 0.5
+    assert config_from_dict({"max_fov_deg": "model"}).max_fov_deg == "model"
+    assert config_from_dict({"max_fov_deg": 100}).max_fov_deg == 100.0
+    for bad in ("wide", 200, True):
+        with pytest.raises(ValueError, match="max_fov_deg"):
+            config_from_dict({"max_fov_deg": bad})

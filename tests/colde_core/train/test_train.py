@@ -373,3 +373,31 @@ def test_the_field_of_view_keeps_the_losses_inside_it(tmp_path):
     batch.view = None
     _, whole = colde_loss(depth_net, pose_net, batch, loss_cfg, lambdas, 3)
     assert whole["mask"] > terms["mask"] + 0.1  # without it, the border's pixels would
+
+
+def test_a_wide_lens_is_trained_on_the_centre_of_its_view(tmp_path):
+    """A 140-degree barrel lens with max_fov_deg 110: the dataset's frames and K are those of a
+    110-degree pinhole (as fusion undistorts them for the model), and an --init model folder's
+    training camera gives the limit when none is set."""
+    from colde_core.camera import horizontal_fov_deg
+    from colde_core.phantom import PhantomConfig, simulate
+    from colde_core.train.data import TripletDataset, collate
+    from colde_core.train.trainer import init_fov_deg
+
+    seq = tmp_path / "wide"
+    simulate(PhantomConfig(seed=7, frames=4, width=96, height=64, hfov_deg=140.0, overrides={"appearance.distortion": ["opencv", [-0.3, 0.08, 0.0, 0.0, 0.0]]}), seq, progress=False)
+    own = TripletDataset([str(seq)], 64, 96, 1)
+    narrow = TripletDataset([str(seq)], 64, 96, 1, max_fov_deg=110.0)
+    assert horizontal_fov_deg(96, own.pinholes[0].K) == pytest.approx(140.0, abs=0.5)
+    assert horizontal_fov_deg(96, narrow.pinholes[0].K) == pytest.approx(110.0, abs=1e-6)
+    b_own, b_narrow = collate([own[0]]), collate([narrow[0]])
+    assert float(b_narrow.K[0, 0, 0]) / float(b_own.K[0, 0, 0]) == pytest.approx(narrow.pinholes[0].K[0, 0] / own.pinholes[0].K[0, 0], rel=1e-5)
+    # the 140-degree pinhole of its own K reaches past the raw frame at its corners (black);
+    # the 110-degree one lies inside it
+    dark = lambda b: float((b.target.sum(dim=1) == 0).float().mean())
+    assert dark(b_own) > 0.02 and dark(b_narrow) < 0.002
+    folder = tmp_path / "model"
+    folder.mkdir()
+    (folder / "model.json").write_text(json.dumps({"camera": {"width": 288, "height": 224, "K": [[100.83, 0, 143.5], [0, 100.83, 111.5], [0, 0, 1]]}}))
+    assert init_fov_deg(folder) == pytest.approx(110.0, abs=0.1)
+    assert init_fov_deg(None) is None and init_fov_deg(tmp_path / "nothing") is None
