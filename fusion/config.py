@@ -90,7 +90,24 @@ class TrackerConfig:
     before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
     gain_passes: int = 1
     """Frame tracker: how many times the depth gain is read and ICP run, each pass reading the
-    gain at the pose the previous pass found (1: the gain at PoseNet's guess only)."""
+    gain at the pose the previous pass found (1: the gain at PoseNet's guess only). 2 on the six
+    val/tune colons: 1.770 mm / 48.1% against 1.857 / 47.2%, 1 cm^2 recall 0.96 against 1.00, 20%
+    slower (a second ICP every frame, which live is refinement the refiner cannot keep up with)."""
+    retry_from_keyframe: bool = True
+    """Frame tracker: when ICP from PoseNet's guess fails, align once more from the last tracked
+    pose (the keyframe's) and keep that if it passes the checks. PoseNet's motion is read from
+    frame pairs, and a frame it could not read (water, a glare) leaves the next guesses far off:
+    on the water clip of tuning colon 2002 frames 33-45 were lost after three frames of water,
+    each ICP from the drifted guess stuck at 0.043 x scale of residual; from the keyframe's pose
+    they align at 0.012. Costs one ICP on a lost frame only; the six clean val/tune colons lose
+    none, so their maps are unchanged."""
+    keyframe_min_points: float = 0.9
+    """Frame tracker: a tracked frame replaces the keyframe only with at least this share of the
+    keyframe's valid points (0: always), so a frame half hidden by water or bubbles, though it
+    aligned, does not become what the next frames align to. With ``retry_from_keyframe`` it took
+    the water clip of tuning colon 2002 from 2.624 mm / 27.7% (31 frames lost, two map segments)
+    to 1.487 / 47.1% (16 lost, the water frames themselves; the clean clip: 1.418 / 49.4%);
+    either alone did not (0.75 let a frame of 79% through)."""
     stride: int | None = None
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. None:
     the largest stride that keeps as many pixels inside the field of view as 72 columns over the

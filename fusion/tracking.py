@@ -327,6 +327,14 @@ class FrameTracker(Tracker):
                 gain = self.depth_gain(self.small_image(depth), T_key_cam) ** (1 - self.cfg.scale_anchor)
                 T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
             result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
+            if result.state != TRACKED and self.cfg.retry_from_keyframe:
+                # PoseNet's guess can be far off after frames it could not read (water, a
+                # red-out that passed the check): ICP again from the last tracked pose itself
+                retry_gain = self.depth_gain(self.small_image(depth), np.eye(4)) ** (1 - self.cfg.scale_anchor)
+                T_key_cam, overlap, residual = self._icp(retry_gain * points[valid], self.keyframe.cloud, np.eye(4), colors)
+                retry = self._judge(self.keyframe.T_world_cam @ T_key_cam, self.keyframe.T_world_cam, overlap, residual)
+                if retry.state == TRACKED:
+                    result, gain, T_guess = retry, retry_gain, self.keyframe.T_world_cam
         if result.state == TRACKED:
             # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too
             result = self._image_agrees(result, gain * depth, rgb, T_guess)
@@ -352,6 +360,10 @@ class FrameTracker(Tracker):
     def accept(self, depth, rgb, T_world_cam, result, volume) -> None:
         if self.keyframe is not None and not result.refined:
             return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
+        if self.keyframe is not None and self.cfg.keyframe_min_points:
+            _, valid = self.points(depth, volume)
+            if valid.sum() < self.cfg.keyframe_min_points * len(self.keyframe.points):
+                return  # much of it hidden (water, bubbles): the next frame aligns to the fuller view
         self._make_keyframe(depth, rgb, T_world_cam, volume)
 
     def reset(self) -> None:

@@ -625,3 +625,45 @@ def test_a_narrowed_view_fuses_the_true_wall(phantom_seq):
     for bad in ("wide", 200, True):
         with pytest.raises(ValueError, match="max_fov_deg"):
             config_from_dict({"max_fov_deg": bad})
+
+
+def test_a_frame_whose_guess_is_far_off_is_aligned_again_from_the_last_tracked_pose(phantom_seq):
+    """After frames PoseNet could not read, its guess can be far off: ICP from there is rejected
+    (the correction is implausible), and the retry from the keyframe's pose finds the motion. A
+    frame that shows much less wall than the keyframe does not replace it."""
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig
+    from fusion.tracking import LOST, TRACKED, make_tracker
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    G0 = invert_pose(seq[0].T_world_cam)
+    truth = [G0 @ seq[i].T_world_cam for i in range(3)]
+    far = truth[1].copy()
+    far[:3, 3] += np.array([0.35, -0.2, 0.25]) * scale  # a guess a third of the lumen off
+    states = {}
+    for retry in (False, True):
+        tracker = make_tracker(TrackerConfig(method="frame", retry_from_keyframe=retry), seq.intrinsics, scale)
+        first = tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume)
+        tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), first, volume)
+        r = tracker.track(seq[1].depth_mm, seq[1].rgb, far, volume)
+        states[retry] = r.state
+        if retry:
+            assert np.linalg.norm(r.T_world_cam[:3, 3] - truth[1][:3, 3]) < 0.02 * scale
+    assert states == {False: LOST, True: TRACKED}
+    # half the view hidden: tracked, but the keyframe stays the fuller frame
+    tracker = make_tracker(TrackerConfig(method="frame"), seq.intrinsics, scale)
+    tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+    kept = tracker.keyframe
+    half = seq[1].depth_mm.copy()
+    half[:, : half.shape[1] // 2] = 0
+    r = tracker.track(half, seq[1].rgb, truth[1], volume)
+    assert r.state == TRACKED
+    tracker.accept(half, seq[1].rgb, r.T_world_cam, r, volume)
+    assert tracker.keyframe is kept
+    r = tracker.track(seq[2].depth_mm, seq[2].rgb, truth[2], volume)
+    tracker.accept(seq[2].depth_mm, seq[2].rgb, r.T_world_cam, r, volume)
+    assert r.state == TRACKED and tracker.keyframe is not kept
