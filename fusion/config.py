@@ -248,7 +248,8 @@ class ReconConfig:
     flickering clip from 4.01 mm, 94 of 200 frames tracked, 1 cm^2 recall 0.40 to 1.92 mm, 179,
     1.00 (0.1: 2.97 mm; 0.3: 2.10; 0.5: 3.02), but the water clip from 2.70 mm to 9.99 mm (104
     tracked; the jets move the median) and the border MP4's recall from 1.00 to 0.40; the clean
-    val and tune colons 1.857 -> 1.902 mm. Try it on a source whose light flickers."""
+    val and tune colons 1.857 -> 1.902 mm (measured before the frame tracker's retry; with it:
+    ``steady_quantile``). Try it on a source whose light flickers."""
     max_fov_deg: float | str | None = "model"
     """The widest horizontal field of view the undistorted frame keeps: a lens wider than this is
     undistorted to a pinhole of this field of view (the centre of the view; the rim is left out),
@@ -256,6 +257,13 @@ class ReconConfig:
     network saw. ``model``: the field of view of the model's training camera (model.json's
     ``camera``; 110 degrees for the shipped model), none on ground-truth depth; a number; None:
     every lens to the pinhole of its own K."""
+    steady_quantile: float = 0.5
+    """``steady_exposure``: the frame's brightness is this quantile of its pixel values inside the
+    field of view (0.5: the median). With the frame tracker's retry (tuning colon 2002, weight
+    0.2): 0.5 gives flicker 1.871 mm, water 3.878, the border MP4 1.397 with 1 cm^2 recall 1.00;
+    0.3 gives flicker 2.071, water 1.632 (bright water and bubbles move a low quantile less),
+    the border MP4 1.516 with recall 0.40; 0.15 flicker 3.801. The clean val/tune colons at 0.3:
+    1.860 mm / 46.6% (off: 1.857 / 47.2%)."""
     deferred: bool | None = None
     """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest
     refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its

@@ -310,7 +310,7 @@ class Reconstruction:
         """``ReconConfig.steady_exposure``: the frame scaled to the running brightness (its
         median inside the field of view)."""
         view = rgb if self.camera.mask is None else rgb[self.camera.mask]
-        level = float(np.log(max(float(np.median(view)), 1.0)))
+        level = float(np.log(max(float(np.quantile(view, self.cfg.steady_quantile)), 1.0)))
         if self._exposure is None:
             self._exposure = level
         target = self._exposure
