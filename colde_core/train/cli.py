@@ -26,15 +26,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-weights", help="local torchvision resnet18 state dict (e.g. ImageNet) for both encoders")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key, e.g. loss.specular_mask=false (JSON values)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
-    p.add_argument("--init", metavar="CKPT|MODEL", help="start the schedule from another run's weights, not its position: a checkpoint (OUT/checkpoints/last.pt) or a model folder colde-train wrote (it carries weights.pt), e.g. to fine-tune on your own video; with --resume, a checkpoint in OUT wins")
+    p.add_argument("--init", metavar="CKPT|MODEL", help="start the schedule from another run's weights, not its position: a checkpoint (OUT/checkpoints/last.pt) or a model folder (its weights.pt, or read back from its ONNX files, as for the shipped models/colde-phantom), e.g. to fine-tune on your own video; a model folder also sets the input size unless given; with --resume, a checkpoint in OUT wins")
     p.add_argument("--camera", help="camera.json for the videos and image folders in --data (their lens, and the field of view the losses keep to)")
     p.add_argument("--export-only", action="store_true", help="export OUT/checkpoints/last.pt as it is (no training), e.g. to look at a run midway")
     p.add_argument("--export-to", help="model folder to write (default OUT/model)")
     return p
 
 
+def _init_size(init: str | None) -> tuple[int | None, int | None]:
+    """The input size of an ``--init`` model folder (its model.json), or (None, None)."""
+    import json
+
+    meta = os.path.join(init, "model.json") if init and os.path.isdir(init) else None
+    if not meta or not os.path.isfile(meta):
+        return None, None
+    try:
+        size = json.loads(open(meta).read()).get("input", {})
+        return int(size["height"]), int(size["width"])
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return None, None
+
+
 def _overrides(args) -> dict:
-    out = {"height": args.height, "width": args.width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "precision": args.precision, "model.encoder_weights": args.encoder_weights}
+    height, width = args.height, args.width
+    if height is None and width is None and not args.config and not any(s.split("=")[0] in ("height", "width") for s in args.set):
+        height, width = _init_size(args.init)  # a model folder fine-tuned at the size it was trained at
+    out = {"height": height, "width": width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "precision": args.precision, "model.encoder_weights": args.encoder_weights}
     out.update(overrides.parse(args.set))
     return out
 

@@ -19,6 +19,7 @@ from colde_core.camera import camera_fov_deg
 from colde_core.types import Intrinsics
 from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
+from colde_core.train.from_onnx import freeze_batch_norm, load_model_folder
 from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.objective import colde_loss
 from colde_core.train.supervised import SupervisedWeights, colour_jitter, supervised_loss
@@ -62,6 +63,8 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False, init: str | Path | None = None, camera: str | Path | None = None) -> None:
         self.cfg, self.out, self.command = cfg, Path(out), command
         self.init = None
+        self.frozen_batch_norm = False
+        """True when the weights came from a model folder's ONNX files (``from_onnx``)."""
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
@@ -113,6 +116,8 @@ class Trainer:
         for name, module in self._modules().items():
             trained = name in stage.train
             module.train(trained)  # frozen modules keep their batch-norm statistics
+            if self.frozen_batch_norm:  # weights read back from ONNX: the batch norms folded into them stay as loaded
+                freeze_batch_norm(module)
             for p in module.parameters():
                 p.requires_grad_(trained)
             if trained:
@@ -232,6 +237,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict() if self.optimizer else None,
             "config": config_to_json(self.cfg),
             "init": self.init,
+            "frozen_batch_norm": self.frozen_batch_norm,
         }
         tmp = self.ckpt_path.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -242,8 +248,18 @@ class Trainer:
         model folder colde-train wrote), not from scratch."""
         if path.is_dir():
             if not (path / "weights.pt").is_file():
-                raise FileNotFoundError(f"--init {path}: this model folder carries no torch weights (weights.pt), only the ONNX model; "
-                                        "folders colde-train writes carry them: pass one of those, or a run's checkpoints/last.pt")
+                if not (path / "depth_normal.onnx").is_file():
+                    raise FileNotFoundError(f"--init {path}: not a model folder (no weights.pt, no depth_normal.onnx) and not a checkpoint")
+                # only the ONNX files (the shipped model): the weights read back from them
+                try:
+                    load_model_folder(self.depth_net, self.pose_net, path, self.cfg.height, self.cfg.width)
+                except ValueError as e:
+                    raise ValueError(f"--init {path}: {e}") from None
+                self.depth_net.to(self.device)
+                self.pose_net.to(self.device)
+                self.frozen_batch_norm = True
+                self.init = f"{path} (weights read back from its ONNX files; batch norms folded, kept frozen)"
+                return
             path = path / "weights.pt"
         if not path.is_file():
             raise FileNotFoundError(f"--init {path}: no such file")
@@ -266,6 +282,7 @@ class Trainer:
         self.pose_net.load_state_dict(state["pose_net"])
         self.position = Position(**state["position"])
         self.init = state.get("init")
+        self.frozen_batch_norm = bool(state.get("frozen_batch_norm", False))
         if state.get("optimizer") and self.position.step > 0:
             self._optimizer_state = state["optimizer"]
 

@@ -338,12 +338,55 @@ def test_fine_tune_a_model_folder_on_a_plain_video_and_serve_it(trained, tiny_se
     assert depth.shape == (seq.intrinsics.height, seq.intrinsics.width) and (depth > 0).all()
 
 
-def test_init_from_a_folder_without_weights_says_so(tmp_path, tiny_seq, capsys):
-    folder = tmp_path / "onnx-only"
+def test_init_from_a_folder_without_a_model_says_so(tmp_path, tiny_seq, capsys):
+    folder = tmp_path / "empty"
     folder.mkdir()
     (folder / "model.json").write_text("{}")
     assert train_main(["--data", str(tiny_seq), "--out", str(tmp_path / "o"), *TINY, "--init", str(folder)]) == 2
-    assert "carries no torch weights (weights.pt)" in capsys.readouterr().err
+    assert "not a model folder (no weights.pt, no depth_normal.onnx)" in capsys.readouterr().err
+
+
+def test_an_onnx_only_model_folder_is_read_back_into_the_networks(trained, tiny_seq, tmp_path):
+    """A model folder with only its ONNX files (as the shipped model, int8 too): the weights come
+    back into the torch networks, which then compute what the ONNX files do; colde-train --init
+    fine-tunes from it at its own input size, with the batch norms kept as loaded."""
+    import shutil
+
+    from colde_core.inference import ModelFolder
+    from colde_core.readers import open_sequence
+    from colde_core.train.from_onnx import load_model_folder, module_name
+    from colde_core.train.networks import DepthNormalNet, PoseNet
+    from exporters.quantize import quantize_model
+
+    assert module_name("/net/encoder/layer1/layer1.0/conv1/Conv") == "encoder.layer1.0.conv1"
+    assert module_name("/net/depth_decoder/outconv.0/outconv.0.1/Conv") == "depth_decoder.outconv.0.1"
+    seq = open_sequence(tiny_seq)
+    fp32 = tmp_path / "fp32"
+    shutil.copytree(trained / "model", fp32)
+    (fp32 / "weights.pt").unlink()
+    int8 = quantize_model(fp32, tmp_path / "int8", [str(tiny_seq)], frames=6)
+    for folder, depth_tol, pose_tol in ((fp32, 1e-4, 1e-5), (int8, 0.05, 0.01)):
+        onnx_model = ModelFolder(folder, providers=["CPUExecutionProvider"])
+        depth_net, pose_net = DepthNormalNet(), PoseNet()
+        torch.manual_seed(1)  # other weights than the run's
+        load_model_folder(depth_net, pose_net, folder, 64, 96)
+        a, b = onnx_model.input_tensor(seq[2].rgb), onnx_model.input_tensor(seq[3].rgb)
+        with torch.no_grad():
+            depths, normals, _ = depth_net.eval()(torch.from_numpy(a))
+            T = pose_net.eval()(torch.from_numpy(a), torch.from_numpy(b))[0].numpy()
+        depth, _ = onnx_model.depth_session(["depth", "normal"], {"image": a})
+        rel = np.abs(depths[0][0, 0].numpy() / depth[0, 0] - 1)
+        assert np.median(rel) < depth_tol, (folder.name, np.median(rel))
+        assert np.abs(T - onnx_model.predict_pose(seq[2].rgb, seq[3].rgb)).max() < pose_tol
+    out = tmp_path / "tuned"
+    assert train_main(["--init", str(int8), "--data", str(tiny_seq), "--out", str(out), "--batch-size", "2", "--max-steps", "3"]) == 0
+    info = json.loads((out / "model" / "model.json").read_text())
+    assert "read back from its ONNX files" in info["init"]
+    assert info["input"]["height"] == 64 and info["input"]["width"] == 96  # the --init folder's size, none given
+    state = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert state["frozen_batch_norm"] is True
+    var = [v for k, v in state["depth_net"].items() if k.endswith("running_var")]
+    assert var and all(torch.allclose(v, torch.full_like(v, 1 - 1e-5)) for v in var)  # statistics as loaded
 
 
 def test_the_field_of_view_keeps_the_losses_inside_it(tmp_path):
