@@ -160,5 +160,5 @@ def freeze_batch_norm(*nets: nn.Module) -> None:
     """Every batch norm to eval mode (its statistics as loaded), after ``.train()``."""
     for net in nets:
         for m in net.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)):
                 m.eval()
