@@ -43,19 +43,21 @@ class DepthScale:
             self.scale = float(typical)
         self.mm_per_unit: float | None = None
 
-    def network(self, depth: np.ndarray, frame: Frame) -> np.ndarray:
-        """The network's depth with the power applied and, with ground-truth poses, in mm."""
+    def network(self, depth: np.ndarray, frame: Frame, truth: np.ndarray | None = None) -> np.ndarray:
+        """The network's depth with the power applied and, with ground-truth poses, in mm.
+        ``truth``: the frame's true depth as the network saw it (undistorted like the image);
+        default the frame's own."""
         if self.power != 1.0:
             m = self.reference
             depth = (m * (depth / m) ** self.power).astype(np.float32)
         if self.cfg.pose_source == "gt":
-            depth = depth * self.to_mm(frame, depth)
+            depth = depth * self.to_mm(frame, depth, truth)
         return depth
 
-    def to_mm(self, frame: Frame, depth: np.ndarray) -> float:
+    def to_mm(self, frame: Frame, depth: np.ndarray, truth: np.ndarray | None = None) -> float:
         """The factor that puts the network's depth in the phantom's mm (see the module's text)."""
         if self.mm_per_unit is None or self.cfg.gt_scale == "frame":
-            gt = None if frame.depth_mm is None else np.asarray(frame.depth_mm, np.float32)
+            gt = truth if truth is not None else None if frame.depth_mm is None else np.asarray(frame.depth_mm, np.float32)
             ok = None if gt is None or gt.shape != depth.shape else (gt > 0) & np.isfinite(gt) & (depth > 0) & np.isfinite(depth)
             if ok is None or not ok.any():
                 raise DepthScaleError("pose_source gt with network depth: the first frame needs ground-truth depth to put the network's relative depth in mm")

@@ -423,7 +423,10 @@ class Reconstruction:
             image = rgb if self.camera.mask is None else fill_outside(rgb, self.camera.mask)  # no black corners for the network
             depth, _ = self.model.predict(image, timings, normals=False)
             try:
-                depth = self.depth_scale.network(depth, frame)
+                truth = None  # the true depth, undistorted as the image was (an oracle scale, pose_source gt)
+                if self.cfg.pose_source == "gt" and frame.depth_mm is not None:
+                    truth = self.camera.undistort(np.asarray(frame.depth_mm, np.float32), nearest=True)
+                depth = self.depth_scale.network(depth, frame, truth)
             except DepthScaleError as e:
                 raise FrameError(str(e)) from None
         if self.camera.mask is not None:

@@ -241,6 +241,19 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     with Reconstruction(seq.intrinsics, cfg, model=model, background=False) as recon:
         first = recon.step(no_truth)
     assert first.status == "rejected" and "needs ground-truth depth" in first.error
+    # a lens narrowed to the centre of its view: the factor is read from the true depth of the
+    # same (undistorted) pixels, not of the whole raw frame
+    from colde_core.types import Distortion, Intrinsics
+
+    lens = Intrinsics(seq.intrinsics.width, seq.intrinsics.height, seq.intrinsics.K, Distortion("opencv", (-0.3, 0.08, 0.0, 0.0, 0.0)))
+    with Reconstruction(lens, replace(cfg, max_fov_deg=70.0), model=model, background=False) as recon:
+        recon.step(seq[0])
+        truth = recon.camera.undistort(seq[0].depth_mm, nearest=True)
+        pred = model.predict(recon.camera.prepare(seq[0].rgb))[0]
+        ok = truth > 0
+        assert recon.depth_scale.mm_per_unit == pytest.approx(np.median(truth[ok]) / np.median(pred[ok]), rel=0.02)
+        whole = np.median(seq[0].depth_mm[seq[0].depth_mm > 0]) / np.median(pred)
+        assert abs(recon.depth_scale.mm_per_unit / whole - 1) > 0.05  # (what the raw frame's truth gave)
 
 
 def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_model):
