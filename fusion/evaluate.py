@@ -115,6 +115,11 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
         holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
         holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
         coverage = {"reported": reported_cov, "true": truth["coverage"], "error_points": None if reported_cov is None else 100 * (reported_cov - truth["coverage"])}
+        # the two areas behind each, in mm^2 (the report's after the Sim(3) scale): which side is off
+        cov = report.get("coverage", {})
+        for key, true in (("seen", truth["seen_mm2"]), ("unseen", truth["unseen_mm2"])):
+            reported = cov.get(f"{key}_area")
+            coverage[f"{key}_mm2"] = {"reported": None if reported is None else float(reported) * s * s, "true": true}
     mm = report.get("units", {}).get("mm_per_unit")
     units = {"reported_mm_per_unit": mm, "source": report.get("units", {}).get("source"), "true_mm_per_unit": s,
              "error": None if mm is None else mm / s - 1}
@@ -171,6 +176,7 @@ def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray
     return {
         "labels": labels[unseen], "centroids": centroids, "area_mm2": hole_area,
         "coverage": float(area[judged & surveyed].sum() / max(area[judged].sum(), 1e-9)),
+        "seen_mm2": float(area[judged & surveyed].sum()), "unseen_mm2": float(area[unseen].sum()),
         "segment_mm2": float(area[judged].sum()), "path_mm": line.length, "end_margin_mm": margin,
     }
 
