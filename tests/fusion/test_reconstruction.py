@@ -125,6 +125,27 @@ def test_cli_reconstructs_and_scores_a_phantom(phantom_seq, tmp_path):
     assert result["surface"]["accuracy_median_mm"] < 0.5
 
 
+def test_the_evaluation_gives_the_areas_behind_the_coverage_figure(tmp_path):
+    """colde-eval recon's coverage: the seen and unseen wall, reported (after the Sim(3) scale)
+    and true, whose shares are the two coverage figures; on true depth and poses the map's seen
+    wall is the phantom's."""
+    from colde_core.phantom import PhantomConfig, simulate
+    from fusion.evaluate import evaluate_reconstruction
+    from fusion.run import reconstruct_sequence
+
+    seq = tmp_path / "seq"
+    simulate(PhantomConfig(seed=3, frames=90, width=160, height=128), seq, progress=False)
+    cfg = gt_config()
+    cfg.volume.max_blocks = 8000
+    reconstruct_sequence(open_sequence(seq), tmp_path / "out", cfg, progress=False)
+    cov = evaluate_reconstruction(tmp_path / "out", seq)["coverage"]
+    assert cov["true"] is not None
+    seen, unseen = cov["seen_mm2"], cov["unseen_mm2"]
+    assert seen["true"] / (seen["true"] + unseen["true"]) == pytest.approx(cov["true"], rel=1e-6)
+    assert seen["reported"] / (seen["reported"] + unseen["reported"]) == pytest.approx(cov["reported"], rel=1e-3)
+    assert seen["reported"] == pytest.approx(seen["true"], rel=0.15)
+
+
 def test_cli_errors_are_clear(tmp_path):
     run = subprocess.run([BIN / "colde-reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--depth-source", "gt", "--pose-source", "gt"], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "colde-reconstruct: error:" in run.stderr
