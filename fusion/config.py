@@ -204,6 +204,16 @@ class HoleConfig:
     fused pixels do (network depth: its frontier then also runs along the wall the camera saw but
     the map did not fuse). Mean coverage error, frontier / footprint: true depth and poses, val,
     tune and hard-tune colons 4.9 / 7.4 points; the shipped model, val and tune 32.4 / 6.4."""
+    hole_points: str = "auto"
+    """Where a hole's ``points`` (drawing and scoring) lie: ``footprint``, its cells on the
+    unrolled wall at the wall's outer radius; ``space``, the unseen cells themselves (in 3D, in
+    the pocket the unseen wall bounds); ``auto`` (``resolve_unseen_area``): ``space`` where every
+    pixel carves free space (true depth: the unseen cells are then the pocket itself),
+    ``footprint`` where only the fused pixels do (network depth: unseen cells also fill wall that
+    was seen but not fused). True depth and poses, six hard-tune and six val/tune colons, holes of
+    1 cm^2: space recall 1.00 (47/47) / precision 0.96 (52/54), footprint 0.98 (46/47) / 0.93
+    (50/54); the shipped model on the val/tune colons: space 1.00 / 0.75 (24/32), footprint 1.00 /
+    0.84 (27/32)."""
     frontier_link: float = 1.8
     """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
     max_samples: int | None = 300_000
@@ -290,6 +300,8 @@ class ReconConfig:
             raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
         if self.holes.method not in ("frontier", "unrolled"):
             raise ValueError(f"holes.method must be 'frontier' or 'unrolled', got {self.holes.method!r}")
+        if self.holes.hole_points not in ("auto", "footprint", "space"):
+            raise ValueError(f"holes.hole_points must be 'auto', 'footprint' or 'space', got {self.holes.hole_points!r}")
         if self.holes.unseen_area not in ("auto", "frontier", "footprint"):
             raise ValueError(f"holes.unseen_area must be 'auto', 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
         if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
@@ -331,13 +343,16 @@ def resolve_tracker(cfg: ReconConfig) -> ReconConfig:
 
 
 def resolve_unseen_area(cfg: ReconConfig) -> ReconConfig:
-    """``cfg`` with ``holes.unseen_area`` made concrete (see ``HoleConfig.unseen_area``): the
-    frontier's surface where every pixel carves (``volume.max_view_angle_deg`` None), the holes'
-    footprint where only fused pixels do."""
-    if cfg.holes.unseen_area != "auto":
-        return cfg
-    unseen = "frontier" if cfg.volume.max_view_angle_deg is None else "footprint"
-    return dataclasses.replace(cfg, holes=dataclasses.replace(cfg.holes, unseen_area=unseen))
+    """``cfg`` with ``holes.unseen_area`` and ``holes.hole_points`` made concrete (see
+    ``HoleConfig``): the frontier's surface and the unseen cells where every pixel carves
+    (``volume.max_view_angle_deg`` None), the holes' footprint where only fused pixels do."""
+    carves_all = cfg.volume.max_view_angle_deg is None
+    holes = cfg.holes
+    if holes.unseen_area == "auto":
+        holes = dataclasses.replace(holes, unseen_area="frontier" if carves_all else "footprint")
+    if holes.hole_points == "auto":  # the same reason: where every pixel carved, unseen space is the pocket
+        holes = dataclasses.replace(holes, hole_points="space" if carves_all else "footprint")
+    return dataclasses.replace(cfg, holes=holes)
 
 
 def live_config(cfg: ReconConfig) -> ReconConfig:

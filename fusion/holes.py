@@ -369,7 +369,11 @@ class HoleFinder:
                 area = float(np.sum(grid.cell * outer[fr] * dtheta))
                 if area < self.cfg.min_area_rel * self.scale**2:
                     continue
-                holes.append(self._frontier_hole(grid, fr, fc, outer, area, wall_area, poses, frames, set(foot.tolist()), last))
+                hole = self._frontier_hole(grid, fr, fc, outer, area, wall_area, poses, frames, set(foot.tolist()), last)
+                if self.cfg.hole_points == "space":  # the unseen cells themselves, in the pocket
+                    pick = np.linspace(0, len(member) - 1, min(64, len(member))).astype(int)
+                    hole.points = pts[member[pick]].astype(np.float64).tolist()
+                holes.append(hole)
                 kept.append(set(foot.tolist()))
         self._previous = list(zip(holes, kept))
         # coverage by area, the way the phantom's truth counts it: the seen wall of the travelled

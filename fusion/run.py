@@ -56,7 +56,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         update = recon.finish()
         frames, poses = recon.trajectory()
         scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
-        ran = {"tracker": recon.cfg.tracker.method, "unseen_area": recon.cfg.holes.unseen_area,  # what each "auto" became
+        ran = {"tracker": recon.cfg.tracker.method, "unseen_area": recon.cfg.holes.unseen_area, "hole_points": recon.cfg.holes.hole_points,  # what each "auto" became
                "undistorted_fov_deg": round(recon.camera.fov_deg, 1), "fov_narrowed": recon.camera.narrowed}
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))

@@ -701,3 +701,35 @@ def test_a_frame_whose_guess_is_far_off_is_aligned_again_from_the_last_tracked_p
     r = tracker.track(seq[2].depth_mm, seq[2].rgb, truth[2], volume)
     tracker.accept(seq[2].depth_mm, seq[2].rgb, r.T_world_cam, r, volume)
     assert r.state == TRACKED and tracker.keyframe is not kept
+
+
+def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
+    """Where every pixel carves free space (true depth), a hole's points are its unseen cells, in
+    the pocket, nearer the phantom's unsurveyed wall than its footprint at the wall's outer radius;
+    on network depth ``auto`` keeps the footprint."""
+    from colde_core import tum
+    from colde_core.phantom import PhantomConfig, simulate
+    from fusion.config import resolve_unseen_area
+    from fusion.evaluate import _hole_config, read_mesh, true_holes
+    from fusion.run import reconstruct_sequence
+
+    assert resolve_unseen_area(gt_config(volume=replace(ReconConfig().volume, max_view_angle_deg=None))).holes.hole_points == "space"
+    assert resolve_unseen_area(ReconConfig()).holes.hole_points == "footprint"
+    seq = tmp_path / "seq"
+    simulate(PhantomConfig(seed=3, frames=90, width=160, height=128), seq, progress=False)
+    gv, gtri = read_mesh(seq / "mesh.ply")
+    _, poses = tum.read(seq / "poses.txt")
+    gaps = {}
+    for how in ("space", "footprint"):
+        cfg = gt_config()
+        cfg.volume.max_blocks = 8000
+        cfg.holes.hole_points = how
+        out = tmp_path / how
+        summary = reconstruct_sequence(open_sequence(seq), out, cfg, progress=False)
+        assert summary["resolved"]["hole_points"] == how
+        truth = true_holes(gv, gtri, np.load(seq / "surveyed.npy"), np.array(poses), _hole_config(out), open_sequence(seq))
+        holes = json.loads((out / "holes.json").read_text())["holes"]
+        assert holes and truth is not None
+        unseen = truth["centroids"]
+        gaps[how] = np.mean([np.linalg.norm(np.array(h["points"])[:, None] - unseen[None], axis=2).min(axis=1).mean() for h in holes])
+    assert gaps["space"] < gaps["footprint"]
