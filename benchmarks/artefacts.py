@@ -60,7 +60,10 @@ def main() -> None:
     for name, sets in VARIANTS.items():
         tag = name.replace(" ", "").replace("+", "-").replace(",", "")
         seq, rec = out / "clips" / tag, out / "recon" / tag
-        if not (seq / "phantom.json").exists():
+        meta = seq / "phantom.json"
+        if meta.exists() and (json.loads(meta.read_text()).get("seed") != args.seed or json.loads(meta.read_text()).get("frames") != args.frames):
+            raise SystemExit(f"{seq}: rendered for another colon or length than --seed {args.seed} --frames {args.frames}; give another --out")
+        if not meta.exists():
             cmd = [str(BIN / "colde-sim"), str(seq), "--seed", str(args.seed), "--frames", str(args.frames), "--quiet"]
             subprocess.run(cmd + [a for s in sets for a in ("--set", s)], check=True, stdout=subprocess.DEVNULL)
         source = seq
