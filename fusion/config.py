@@ -108,6 +108,24 @@ class TrackerConfig:
     the water clip of tuning colon 2002 from 2.624 mm / 27.7% (31 frames lost, two map segments)
     to 1.487 / 47.1% (16 lost, the water frames themselves; the clean clip: 1.418 / 49.4%);
     either alone did not (0.75 let a frame of 79% through)."""
+    revisit: bool = True
+    """Frame tracker: keep anchors (keyframes spread along the path, ``anchor_spacing_rel``
+    apart) and, when the camera comes back near one it left long ago (``revisit_path_rel``), align
+    the frame to that anchor as well and take its pose and depth scale: the map's old wall, not the
+    chain of frame-to-frame steps since, places a revisit, so drift does not map it twice. A frame
+    lost from the guess and the keyframe is tried against the nearest anchors too (relocalisation)."""
+    anchor_spacing_rel: float = 0.4
+    """Revisit: a new anchor only where none lies this close (x depth scale) looking the same way
+    (within ``revisit_max_deg``); so a pass over wall already anchored adds none."""
+    revisit_path_rel: float = 1.5
+    """Revisit: an anchor counts as left long ago when the path travelled since it is longer than
+    this (x depth scale) and three times the distance to it (a forward withdrawal never qualifies)."""
+    revisit_radius_rel: float = 0.4
+    """Revisit: anchors within this distance (x depth scale) of the tracked pose are tried."""
+    revisit_max_deg: float = 25.0
+    """Revisit: ... and looking within this angle of its view direction."""
+    revisit_every: int = 4
+    """Revisit: at most every n-th tracked frame tries an anchor (one ICP each)."""
     stride: int | None = None
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. None:
     the largest stride that keeps as many pixels inside the field of view as 72 columns over the

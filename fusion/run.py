@@ -76,6 +76,9 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         "coverage": update.report.coverage,
         "holes": len(update.report.holes),
         "skipped": {why: {"frames": len(ix), "first": ix[:20]} for why, ix in skipped.items()},
+        # frames the frame tracker placed against an anchor of the map (tracker.revisit)
+        "placed_by_map": {kind: sum(1 for r in results if r.track is not None and r.track.reason.startswith(prefix))
+                          for kind, prefix in (("revisit", "revisit"), ("relocalised", "relocalised"))},
         "field_of_view": mask_source,
         "config": dataclasses.asdict(cfg),
         "resolved": ran,

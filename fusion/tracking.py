@@ -209,6 +209,7 @@ class Tracker:
             cloud.colors = o3d.utility.Vector3dVector(self.small_image(rgb)[ok].astype(np.float64) / 255)
         self.keyframe = Keyframe(T_world_cam, cloud, np.ascontiguousarray(points[ok]), rgb)
 
+
     # -- aligners ---------------------------------------------------------------------------------
     def _icp(self, points: np.ndarray, target, init: np.ndarray, colors: np.ndarray | None = None):
         if isinstance(target, o3d.geometry.PointCloud):
@@ -299,16 +300,31 @@ class KeyframeTracker(Tracker):
         self._make_keyframe(depth, rgb, T_world_cam, volume)
 
 
+@dataclass
+class Anchor:
+    """A keyframe kept along the path (``TrackerConfig.revisit``) and how far the camera had
+    travelled when it was taken."""
+
+    key: Keyframe
+    travelled: float
+
+
 class FrameTracker(Tracker):
     """``frame`` (network depth): ICP against the previous ICP frame after this frame's depth is
     scaled to it (``depth_gain``, pulled ``scale_anchor`` toward the first frame's scale); every
-    ``icp_every``-th frame only, PoseNet's guess between; the image must agree with the result."""
+    ``icp_every``-th frame only, PoseNet's guess between; the image must agree with the result.
+    With ``revisit``, a frame back near an anchor it left long ago is aligned to that anchor too."""
 
     method = "frame"
 
     def __init__(self, cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view: float = 1.0) -> None:
         super().__init__(cfg, intrinsics, scale, view)
         self.skipped = 0  # frames since the last ICP (icp_every)
+        self.anchors: list[Anchor] = []
+        self.travelled = 0.0  # path length of the accepted poses (depth units)
+        self._last_accepted: np.ndarray | None = None
+        self._since_revisit = 0
+        self.revisits = 0  # frames placed by an anchor (revisit or relocalisation)
 
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
         if self.keyframe is None:
@@ -339,6 +355,53 @@ class FrameTracker(Tracker):
             # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too
             result = self._image_agrees(result, gain * depth, rgb, T_guess)
             result.depth_gain = gain if result.state == TRACKED else 1.0
+        if self.cfg.revisit and result.refined:
+            result = self._revisit(result, depth, rgb, points, valid, T_guess)
+        return result
+
+    # -- revisits (cfg.revisit) --------------------------------------------------------------------
+    def _near(self, T: np.ndarray, a: Anchor, radius: float) -> float | None:
+        """Distance from pose ``T`` to anchor ``a`` when within ``radius`` and looking the same way."""
+        d = float(np.linalg.norm(T[:3, 3] - a.key.T_world_cam[:3, 3]))
+        if d > radius or float(T[:3, 2] @ a.key.T_world_cam[:3, 2]) < np.cos(np.radians(self.cfg.revisit_max_deg)):
+            return None
+        return d
+
+    def _revisit(self, result: TrackResult, depth, rgb, points, valid, T_guess) -> TrackResult:
+        """A tracked frame back near an anchor left long ago, or a lost one near any anchor,
+        aligned to the anchor; its result replaces ``result`` when it passes every check."""
+        lost = result.state != TRACKED
+        T = T_guess if lost else result.T_world_cam
+        if not lost:
+            self._since_revisit += 1
+            if self._since_revisit < self.cfg.revisit_every:
+                return result
+        radius = self.cfg.revisit_radius_rel * self.scale
+        found = []
+        for a in self.anchors:
+            d = self._near(T, a, radius)
+            if d is None or a.key is self.keyframe:
+                continue
+            since = self.travelled - a.travelled
+            if lost or (since > self.cfg.revisit_path_rel * self.scale and since > 3 * d):
+                found.append((d, a))
+        if not found:
+            return result
+        self._since_revisit = 0
+        colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+        for _, a in sorted(found, key=lambda f: f[0])[: 2 if lost else 1]:
+            T_a_cam = invert_pose(a.key.T_world_cam) @ T
+            gain = depth_gain(a.key.points, invert_pose(T_a_cam), self.small_image(depth), self.small.K) ** (1 - self.cfg.scale_anchor)
+            T_a_cam, overlap, residual = self._icp(gain * points[valid], a.key.cloud, T_a_cam, colors)
+            placed = self._judge(a.key.T_world_cam @ T_a_cam, T, overlap, residual)
+            if placed.state != TRACKED or overlap < self.cfg.keyframe_overlap:
+                continue
+            photometric = self.photometric_residual(gain * depth, rgb, a.key.rgb, invert_pose(placed.T_world_cam) @ a.key.T_world_cam)
+            if photometric > self.cfg.max_photometric:
+                continue
+            placed.depth_gain, placed.reason = gain, "relocalised against the map" if lost else "revisit: aligned to the map"
+            self.revisits += 1
+            return placed
         return result
 
     def depth_gain(self, small_depth: np.ndarray, T_key_cam: np.ndarray) -> float:
@@ -358,6 +421,9 @@ class FrameTracker(Tracker):
         return TrackResult(T_guess, LOST, result.refined, result.overlap, result.residual, reason)
 
     def accept(self, depth, rgb, T_world_cam, result, volume) -> None:
+        if self._last_accepted is not None:
+            self.travelled += float(np.linalg.norm(T_world_cam[:3, 3] - self._last_accepted[:3, 3]))
+        self._last_accepted = T_world_cam
         if self.keyframe is not None and not result.refined:
             return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
         if self.keyframe is not None and self.cfg.keyframe_min_points:
@@ -365,10 +431,15 @@ class FrameTracker(Tracker):
             if valid.sum() < self.cfg.keyframe_min_points * len(self.keyframe.points):
                 return  # much of it hidden (water, bubbles): the next frame aligns to the fuller view
         self._make_keyframe(depth, rgb, T_world_cam, volume)
+        if self.cfg.revisit:
+            spacing = self.cfg.anchor_spacing_rel * self.scale
+            if not any(self._near(T_world_cam, a, spacing) is not None for a in self.anchors):
+                self.anchors.append(Anchor(self.keyframe, self.travelled))
 
     def reset(self) -> None:
         super().reset()
         self.skipped = 0
+        self.anchors, self.travelled, self._last_accepted, self._since_revisit = [], 0.0, None, 0
 
 
 class ModelTracker(Tracker):

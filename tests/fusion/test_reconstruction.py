@@ -733,3 +733,47 @@ def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
         unseen = truth["centroids"]
         gaps[how] = np.mean([np.linalg.norm(np.array(h["points"])[:, None] - unseen[None], axis=2).min(axis=1).mean() for h in holes])
     assert gaps["space"] < gaps["footprint"]
+
+
+@pytest.mark.parametrize("revisit", [False, True])
+def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phantom_seq, revisit):
+    """Forward along the clip and back over half of it on exact depth, with the chain of frames
+    knocked 0.06 x scale sideways at the turn (drift). Frame to frame, the way back keeps the
+    offset; with revisits, frames back near an anchor left long ago are aligned to it and the
+    offset goes (down to the anchors' own error, about 0.015 x scale on this clip)."""
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig
+    from fusion.tracking import TRACKED, make_tracker
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    G0 = invert_pose(seq[0].T_world_cam)
+    truth = {i: G0 @ seq[i].T_world_cam for i in range(len(seq))}
+    cfg = TrackerConfig(method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1)
+    tracker = make_tracker(cfg, seq.intrinsics, scale)
+    n = len(seq)
+    order = list(range(n)) + list(range(n - 2, n // 2, -1))
+    drift = np.eye(4)
+    errors = []
+    for step, i in enumerate(order):
+        if step == n:  # the turn: everything chained from here on is off by the drift
+            drift[:3, 3] = [0.06 * scale, 0.0, 0.0]
+            tracker.keyframe.T_world_cam = drift @ tracker.keyframe.T_world_cam
+        guess = drift @ truth[i] if step else np.eye(4)
+        r = tracker.track(seq[i].depth_mm, seq[i].rgb, guess, volume)
+        assert r.state == TRACKED, (step, r.reason)
+        tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
+        if r.reason.startswith("revisit"):
+            drift = r.T_world_cam @ invert_pose(truth[i])  # what the chain carries on from
+        errors.append(float(np.linalg.norm(r.T_world_cam[:3, 3] - truth[i][:3, 3])))
+    back = np.mean(errors[-5:])  # the last five frames of the way back
+    if revisit:
+        assert tracker.revisits >= 5
+        assert len(tracker.anchors) < n / 2  # spaced out: not every keyframe
+        assert back < 0.03 * scale
+    else:
+        assert tracker.revisits == 0
+        assert back > 0.05 * scale
