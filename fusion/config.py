@@ -113,10 +113,15 @@ class TrackerConfig:
     apart) and, when the camera comes back near one it left long ago (``revisit_path_rel``), align
     the frame to that anchor as well and take its pose and depth scale: the map's old wall, not the
     chain of frame-to-frame steps since, places a revisit, so drift does not map it twice. A frame
-    lost from the guess and the keyframe is tried against the nearest anchors too (relocalisation)."""
-    anchor_spacing_rel: float = 0.4
+    lost from the guess and the keyframe is tried against the nearest anchors too (relocalisation).
+    Tuning colons 2002-2004 played forward, back 30 mm and forward, and back and forth three
+    times over 60% of the clip (six clips): mean accuracy 5.615 mm -> 2.064 mm; the six plain
+    val/tune clips unchanged (1.857 mm / 47.2%): going forward it never fires."""
+    anchor_spacing_rel: float = 0.2
     """Revisit: a new anchor only where none lies this close (x depth scale) looking the same way
-    (within ``revisit_max_deg``); so a pass over wall already anchored adds none."""
+    (within ``revisit_max_deg``); so a pass over wall already anchored adds none. On the six
+    clips above: 0.4 apart 3.220 mm, 0.2 2.064, 0.1 2.096 (0.4 left anchors too far from the
+    frames coming back for ICP to meet them: residual over ``max_residual_rel``)."""
     revisit_path_rel: float = 1.5
     """Revisit: an anchor counts as left long ago when the path travelled since it is longer than
     this (x depth scale) and three times the distance to it (a forward withdrawal never qualifies)."""
