@@ -37,6 +37,14 @@ from colde_core.camera import camera_to_json
 from stream_load import BIN, free_port, pingpong, tree_rss_mib  # benchmarks/ (the scripts run from this folder)
 
 
+def own_rss_mib(pid: int) -> float:
+    """The resident memory of one process (not its children, the mesher processes)."""
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def start(port: int, *flags: str) -> subprocess.Popen:
     proc = subprocess.Popen([str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", *flags], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ColdeClient(f"http://127.0.0.1:{port}").wait_until_up()
@@ -51,9 +59,18 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
     stop = threading.Event()
     t0 = time.perf_counter()
 
+    maps: list[tuple[float, float, int, int]] = []  # (time, the server process's own RSS MiB, voxel blocks, triangles)
+    sids: list[str] = []
+
     def sample():
         while not stop.is_set():
             samples.append((time.perf_counter() - t0, tree_rss_mib(proc.pid)))
+            if sids:
+                try:
+                    mesh = client.state(sids[0])["mesh"]
+                    maps.append((time.perf_counter() - t0, own_rss_mib(proc.pid), mesh.get("blocks", 0), mesh["triangles"]))
+                except Exception:  # the session is going away at the end of the run
+                    pass
             time.sleep(2.0)
 
     threading.Thread(target=sample, daemon=True).start()
@@ -61,7 +78,7 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
     clip = [frames[pingpong(i, len(frames))] for i in range(n)]
     answers: list[tuple[float, dict]] = []
     try:
-        sids = [client.create_session(camera)["session_id"] for _ in range(args.k)]
+        sids += [client.create_session(camera)["session_id"] for _ in range(args.k)]
 
         def keep(m):
             if m["type"] == "frame":
@@ -78,7 +95,7 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
     window = 30.0
     rows = []
     print(f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps: {len(answers)} answers of {n * args.k} frames sent")
-    print("  window s   answered   p50 ms   p95 ms   p99 ms   dropped   RSS MiB")
+    print("  window s   answered   p50 ms   p95 ms   p99 ms   dropped   RSS MiB   frame process MiB   blocks   triangles (the first session)")
     for w0 in np.arange(0, max(t for t, _ in answers) + 1e-9, window):
         inside = [m for t, m in answers if w0 <= t < w0 + window]
         lat = np.array([m["latency_ms"] for m in inside if m["status"] in ("tracked", "lost")])
@@ -87,8 +104,12 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
             continue
         row = {"t0": float(w0), "answered": len(inside), "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)), "p99": float(np.percentile(lat, 99)),
                "dropped": sum(m["status"] == "dropped" for m in inside) / len(inside), "rss": float(max(rss) if rss else np.nan)}
+        here = [m for m in maps if w0 <= m[0] < w0 + window]
+        if here:  # the last sample of the window
+            row.update(frame_process=here[-1][1], blocks=here[-1][2], triangles=here[-1][3])
         rows.append(row)
-        print(f"  {w0:5.0f}-{w0 + window:<5.0f} {row['answered']:8d} {row['p50']:8.1f} {row['p95']:8.1f} {row['p99']:8.1f} {100 * row['dropped']:8.1f}% {row['rss']:9.0f}")
+        print(f"  {w0:5.0f}-{w0 + window:<5.0f} {row['answered']:8d} {row['p50']:8.1f} {row['p95']:8.1f} {row['p99']:8.1f} {100 * row['dropped']:8.1f}% {row['rss']:9.0f}"
+              + (f" {row['frame_process']:19.0f} {row['blocks']:8d} {row['triangles']:11d}" if here else ""))
     lat = np.array([m["latency_ms"] for _, m in answers if m["status"] in ("tracked", "lost")])
     print(f"all: p50 {np.percentile(lat, 50):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms; "
           f"dropped {100 * np.mean([m['status'] == 'dropped' for _, m in answers]):.1f}%; RSS first window {rows[0]['rss']:.0f} MiB, last {rows[-1]['rss']:.0f} MiB, peak {max(r for _, r in samples):.0f} MiB")

@@ -241,11 +241,16 @@ class Tracker:
         T = np.asarray(init, np.float64)
         for radius in ((self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,)):
             criteria = legacy.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations)
-            if colors is not None:
-                source.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64))
-                result = legacy.registration_colored_icp(source, target, radius, T, legacy.TransformationEstimationForColoredICP(self.cfg.geometric_weight), criteria)
-            else:
-                result = legacy.registration_icp(source, target, radius, T, legacy.TransformationEstimationPointToPlane(), criteria)
+            try:
+                if colors is not None:
+                    source.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64))
+                    result = legacy.registration_colored_icp(source, target, radius, T, legacy.TransformationEstimationForColoredICP(self.cfg.geometric_weight), criteria)
+                else:
+                    result = legacy.registration_icp(source, target, radius, T, legacy.TransformationEstimationPointToPlane(), criteria)
+            except RuntimeError as e:  # coloured ICP raises when no point is within the radius
+                if "correspondence" not in str(e).lower():
+                    raise
+                return np.asarray(init, np.float64), 0.0, float("inf")  # nothing met: lost (overlap 0)
             T = result.transformation
         return np.asarray(result.transformation, np.float64), float(result.fitness), float(result.inlier_rmse)
 

@@ -777,3 +777,24 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
     else:
         assert tracker.revisits == 0
         assert back > 0.05 * scale
+
+
+def test_a_guess_so_far_off_that_no_point_meets_the_keyframe_is_lost_not_an_error(phantom_seq):
+    """Open3D's coloured ICP raises when no point lies within the correspondence radius (a live
+    refiner that passed many frames over can guess that far): the frame is lost, the tracker goes on."""
+    from fusion.config import TrackerConfig, VolumeConfig
+    from fusion.tracking import LOST, TRACKED, make_tracker
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    tracker = make_tracker(TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False), seq.intrinsics, scale)
+    tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+    far = np.eye(4)
+    far[:3, 3] = [0.0, 0.0, 20 * scale]  # twenty lumen depths away
+    r = tracker.track(seq[1].depth_mm, seq[1].rgb, far, volume)
+    assert r.state == LOST and r.overlap == 0.0 and "overlap" in r.reason
+    r = tracker.track(seq[1].depth_mm, seq[1].rgb, np.eye(4), volume)
+    assert r.state == TRACKED
