@@ -112,11 +112,16 @@ class TrackerConfig:
     """Frame tracker: keep anchors (keyframes spread along the path, ``anchor_spacing_rel``
     apart) and, when the camera comes back near one it left long ago (``revisit_path_rel``), align
     the frame to that anchor as well and take its pose and depth scale: the map's old wall, not the
-    chain of frame-to-frame steps since, places a revisit, so drift does not map it twice. A frame
-    lost from the guess and the keyframe is tried against the nearest anchors too (relocalisation).
+    chain of frame-to-frame steps since, places a revisit, so drift does not map it twice (and, with
+    ``relocalise``, a frame lost from the guess and the keyframe is tried against the nearest anchors).
     Tuning colons 2002-2004 played forward, back 30 mm and forward, and back and forth three
     times over 60% of the clip (six clips): mean accuracy 5.615 mm -> 2.064 mm; the six plain
     val/tune clips unchanged (1.857 mm / 47.2%): going forward it never fires."""
+    relocalise: bool = False
+    """Revisit: a frame lost from the guess and the keyframe is tried against the two nearest
+    anchors. Off: on the flicker clips of tuning colons 2002 and 2003 (the only artefact clips where
+    it fired) it placed 12 and 7 frames and made the maps worse, 4.737 -> 5.257 mm and 2.708 ->
+    4.537 mm; on the back-and-forth clips it never fired."""
     anchor_spacing_rel: float = 0.2
     """Revisit: a new anchor only where none lies this close (x depth scale) looking the same way
     (within ``revisit_max_deg``); so a pass over wall already anchored adds none. On the six

@@ -376,6 +376,8 @@ class FrameTracker(Tracker):
         """A tracked frame back near an anchor left long ago, or a lost one near any anchor,
         aligned to the anchor; its result replaces ``result`` when it passes every check."""
         lost = result.state != TRACKED
+        if lost and not self.cfg.relocalise:
+            return result
         T = T_guess if lost else result.T_world_cam
         if not lost:
             self._since_revisit += 1
