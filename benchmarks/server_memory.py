@@ -1,12 +1,12 @@
 """Where the frame process's memory grows on a long stream: a real server in this process, parts switched off.
 
-    .venv/bin/python benchmarks/server_memory.py [full|nosubmit|noanswer|noholes] [--frames 2400] [--clip data/phantom/test/seed-3000]
+    .venv/bin/python benchmarks/server_memory.py [full|nosubmit] [--frames 2400] [--clip data/phantom/test/seed-3000]
 
 uvicorn serves ``server.app`` on loopback in a thread of this process; a client process streams
 the clip back and forth at 20 fps (``server.client``); every 15 s this process's resident memory is
-printed. The mode switches one part of the session off to bisect a growth: ``nosubmit`` (frames
-are received and never processed), ``noanswer`` (no frame answers are made), ``noholes`` (no hole
-messages). Findings in ``docs/service.md`` (memory over 5000 frames).
+printed. ``nosubmit`` receives every frame over the websocket and never processes it (the
+session's public ``submit`` replaced), to tell the websocket layer from the session's processing.
+Findings in ``docs/service.md`` (memory over 5000 frames).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def rss_mib() -> int:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("mode", nargs="?", default="full", choices=("full", "nosubmit", "noanswer", "noholes"))
+    p.add_argument("mode", nargs="?", default="full", choices=("full", "nosubmit"))
     p.add_argument("--frames", type=int, default=2400)
     p.add_argument("--clip", default="data/phantom/test/seed-3000")
     args = p.parse_args()
@@ -53,10 +53,6 @@ def main() -> None:
 
     if args.mode == "nosubmit":
         S.Session.submit = lambda self, data: None
-    elif args.mode == "noanswer":
-        S.Session._answer = lambda self, *a, **k: None
-    elif args.mode == "noholes":
-        S.Session._publish_holes = lambda self, update, force=False: None
     port = free_port()
     settings = Settings.from_env(port=port, log_level="warning")
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
