@@ -181,7 +181,7 @@ def main() -> None:
     o3d.utility.set_max_threads(args.fusion_threads)  # as the server sets it
     seq = open_sequence(args.clip)
     jpegs = [cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in range(min(args.frames, len(seq)))]
-    model = ModelFolder(args.model, providers=args.provider, threads=args.threads)
+    model = ModelFolder(args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads)
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.runtime_precision}, input {model.height} x {model.width}); providers {model.providers}")
     print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
     cfg = live_config(config_from_dict(overrides.nested(overrides.parse(args.set))))  # as the service runs it

@@ -96,9 +96,15 @@ class ModelFolder:
 
     ``providers``: ONNX Runtime execution providers in order, or ``["OpenVINO"]`` for the
     OpenVINO runtime; default the first of ``PREFERRED_PROVIDERS`` installed here.
-    ``openvino_precision``: "bf16" or "f32" to override OpenVINO's automatic choice."""
+    ``openvino_precision``: "bf16" or "f32" to override OpenVINO's automatic choice.
+    ``thread_limit``: the process-wide thread limit set with ``open3d.utility.set_max_threads``
+    (0 or None: none). It is oneTBB's global limit, and OpenVINO runs on the same oneTBB library:
+    an OpenVINO network is compiled for no more threads than that. Compiled for more (its default
+    is every core) under a limit of one, each inference left about 75 KB behind and the server grew
+    by 70 KB a frame (docs/service.md, "Memory"); compiled for the limit it stays flat, as fast."""
 
-    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None, openvino_precision: str | None = None) -> None:
+    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None, openvino_precision: str | None = None,
+                 thread_limit: int | None = None) -> None:
         self.path = Path(path)
         meta_path = self.path / "model.json"
         if not (self.path / "depth_normal.onnx").is_file():
@@ -124,9 +130,11 @@ class ModelFolder:
                 raise ValueError(f"openvino_precision must be bf16 or f32, got {hint!r}")
             self.runtime_precision = "bf16" if hint == "bf16" and short == "fp32" else short
 
+            ov_threads = min(threads or thread_limit, thread_limit) if thread_limit else threads
+
             def make(p: Path):
                 try:
-                    return _OpenVinoRunner(p, threads, hint)
+                    return _OpenVinoRunner(p, ov_threads, hint)
                 except RuntimeError as e:  # an operator OpenVINO cannot compile: that file on ONNX Runtime
                     first = str(e).strip().splitlines()[-1][:200] if str(e).strip() else type(e).__name__
                     warnings.warn(f"{p.name}: OpenVINO could not compile it ({first}); running it on ONNX Runtime's CPU provider")

@@ -80,8 +80,8 @@ Reg = Annotated[Registry, Depends(get_registry)]
 def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        model = ModelFolder(settings.model, providers=list(settings.providers) or None, threads=settings.threads)
-        o3d.utility.set_max_threads(settings.fusion_threads)  # process-wide (docs/service.md)
+        o3d.utility.set_max_threads(settings.fusion_threads)  # process-wide, OpenVINO's too (docs/service.md)
+        model = ModelFolder(settings.model, providers=list(settings.providers) or None, threads=settings.threads, thread_limit=settings.fusion_threads)
         cfg = live_config(load_config(settings.recon_config))  # tracked and fused behind the answers (fusion.refiner)
         registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
         restored = registry.restore_all()

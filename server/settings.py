@@ -33,7 +33,8 @@ class Settings:
     max_frame_bytes: int = 8 * 1024 * 1024
     """Largest accepted websocket message."""
     threads: int | None = None
-    """Threads of the network runtime (default: its own choice)."""
+    """Threads of the network runtime (default: its own choice; OpenVINO at most ``fusion_threads``
+    when that is set, since Open3D's limit is oneTBB's for the whole process and OpenVINO runs on it)."""
     fusion_threads: int = 1
     """Open3D's threads in this process (tracking and fusion; the mesher process has its own).
     One: each session's refiner then takes one core at its lowered priority and leaves the rest to

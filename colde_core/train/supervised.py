@@ -88,8 +88,13 @@ def supervised_loss(depth_net, pose_net, target, sources, truth: Truth, w: Super
     B, S, _, H, W = sources.shape
     with torch.autocast(target.device.type, dtype=torch.bfloat16, enabled=bf16):
         depths, normals, _ = depth_net(target, with_normals=w.normal > 0)
-        # PoseNet on the pair (t, t - gap) alone: a 6-channel ResNet18 per pair is most of a step's cost
-        T_s_t = pose_net(target, sources[:, 0]) if w.pose > 0 else None
+        # PoseNet on one pair per sample (a 6-channel ResNet18 per pair is most of a step's cost),
+        # the source drawn from t - gap and t + gap: taught on (t, t - gap) alone, v5's PoseNet saw
+        # a withdrawal always step back and answered that step for a pair fed forward in time
+        # (translation against the truth's, median cosine -0.81; docs/model-card.md)
+        pick = torch.randint(0, S, (B,), device=target.device) if w.pose > 0 else None
+        rows = torch.arange(B, device=target.device)
+        T_s_t = pose_net(target, sources[rows, pick]) if w.pose > 0 else None
     gt = truth.depth_mm / w.unit_mm
     valid = truth.depth_mm > 0
     terms = {"si_depth": 0.0, "grad": 0.0, "normal": 0.0, "pose": 0.0}
@@ -109,7 +114,7 @@ def supervised_loss(depth_net, pose_net, target, sources, truth: Truth, w: Super
         terms["si_depth"] += float(si.detach()) / len(depths)
         terms["grad"] += float(gm.detach()) / len(depths)
     if T_s_t is not None:
-        pe = pose_error(T_s_t.float(), truth.T_s_t[:, 0], w.unit_mm)
+        pe = pose_error(T_s_t.float(), truth.T_s_t[rows, pick], w.unit_mm)
         total = total + w.pose * pe
         terms["pose"] = float(pe.detach())
     terms["loss"] = float(total.detach())

@@ -100,3 +100,17 @@ def test_a_file_openvino_cannot_compile_runs_on_onnx_runtime(model_dir, monkeypa
     assert model.providers == ["OpenVINO"] and model.fallbacks == {"pose.onnx": "CPUExecutionProvider"}
     rgb = np.random.default_rng(2).integers(0, 255, (64, 96, 3), dtype=np.uint8)
     assert np.allclose(model.predict_pose(rgb, rgb), ModelFolder(model_dir, providers=["CPUExecutionProvider"]).predict_pose(rgb, rgb), atol=1e-5)
+
+
+def test_openvino_is_compiled_for_no_more_threads_than_the_process_limit(model_dir):
+    # Open3D's set_max_threads is oneTBB's process-wide limit, which OpenVINO shares; compiled for
+    # more threads than that limit, each inference left memory behind (docs/service.md, "Memory")
+    pytest.importorskip("openvino")
+
+    def compiled_threads(model):
+        return [int(s.compiled.get_property("INFERENCE_NUM_THREADS")) for s in (model.depth_session, model.pose_session)]
+
+    assert compiled_threads(ModelFolder(model_dir, thread_limit=1)) == [1, 1]
+    assert compiled_threads(ModelFolder(model_dir, threads=4, thread_limit=1)) == [1, 1]
+    assert compiled_threads(ModelFolder(model_dir, threads=1, thread_limit=2)) == [1, 1]
+    assert compiled_threads(ModelFolder(model_dir, thread_limit=0)) == compiled_threads(ModelFolder(model_dir))

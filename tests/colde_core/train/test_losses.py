@@ -145,3 +145,32 @@ def test_argmin_over_sources_matches_torch_and_breaks_ties_to_the_first(sources)
     x = torch.randint(0, 4, (2, sources, 9, 11), generator=g).float()  # many ties
     assert torch.equal(L.argmin_sources(x), x.argmin(1, keepdim=True))
     assert torch.equal(L.argmin_sources(torch.zeros(1, sources, 3, 3)), torch.zeros(1, 1, 3, 3, dtype=torch.long))
+
+
+def test_supervised_posenet_is_taught_both_directions_against_the_matching_truth():
+    # the source of each sample is drawn from t - gap and t + gap, and its own truth is the target:
+    # taught on (t, t - gap) alone, a PoseNet learns the one way a withdrawal steps
+    from colde_core.train.supervised import SupervisedWeights, Truth, supervised_loss
+
+    torch.manual_seed(0)
+    B, H, W = 8, 8, 8
+    target = torch.full((B, 3, H, W), 0.5)
+    sources = torch.stack([torch.full((B, 3, H, W), 0.2), torch.full((B, 3, H, W), 0.8)], 1)  # t - gap, t + gap
+    T = torch.eye(4).repeat(B, 2, 1, 1)
+    T[:, 0, 2, 3], T[:, 1, 2, 3] = 30.0, -30.0  # mm: the earlier camera ahead, the later one behind
+    seen = []
+
+    def pose_net(tgt, src):  # answers the truth of whichever source it is given
+        later = src.mean(dim=(1, 2, 3)) > 0.5
+        seen.extend(later.tolist())
+        out = torch.eye(4).repeat(len(src), 1, 1)
+        out[:, 2, 3] = torch.where(later, -3.0, 3.0)  # units of 10 mm
+        return out
+
+    def depth_net(tgt, with_normals=False):
+        return {0: torch.ones(len(tgt), 1, H, W)}, None, None
+
+    truth = Truth(torch.full((B, 1, H, W), 10.0), torch.zeros(B, 3, H, W), T)
+    _, terms = supervised_loss(depth_net, pose_net, target, sources, truth, SupervisedWeights(normal=0.0, gradient=0.0))
+    assert 0 < sum(seen) < B  # both directions in one batch of 8
+    assert terms["pose"] == pytest.approx(0.0, abs=1e-6)  # each answer scored against its own source's truth
