@@ -13,6 +13,12 @@ docs/ablation.md with this command line. Variants:
   full               + Eq. 5-7 normal consistency and depth-normal orthogonality (ColDE)
   full-specular      full, without the specular mask
   full-valid         full, without the valid mask
+  photometric-spec   photometric, without the specular mask (the paper's Table 2)
+  photometric-spec-valid  photometric, without the specular and the valid masks (Table 2)
+
+The paper's Table 2 with two seeds:
+
+    .venv/bin/python benchmarks/ablation.py --only photometric photometric-spec photometric-spec-valid --seed S --runs runs/table2-sS --doc out/table2-sS.md
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ VARIANTS = {
     "full": [],
     "full-specular": ["loss.specular_mask=false"],
     "full-valid": ["loss.valid_mask=false"],
+    "photometric-spec": OFF_ALL + ["loss.specular_mask=false"],
+    "photometric-spec-valid": OFF_ALL + ["loss.specular_mask=false", "loss.valid_mask=false"],
 }
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "normal_median_deg")
 
