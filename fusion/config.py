@@ -142,6 +142,13 @@ class TrackerConfig:
     whole frame (``fusion.tracking.tracking_stride``: 4 at the 288-pixel frames it was tuned on; 2
     at 160 pixels, where every 4th pixel left too few points and the frame tracker lost a quarter
     of a clip; 3 at 288 pixels behind a border that shows 81% of the frame)."""
+    aligner: str = "icp"
+    """Frame tracker: icp (coloured point-to-plane ICP of the points) or odometry (Open3D's
+    RGB-D odometry of the images, ``odometry_method``)."""
+    odometry_method: str = "hybrid"
+    """aligner odometry: hybrid (intensity and depth) or intensity."""
+    odometry_iterations: tuple[int, ...] = (10, 5)
+    """aligner odometry: iterations per pyramid level (Open3D's criteria list; one level each)."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 10
@@ -349,6 +356,11 @@ class ReconConfig:
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
         if self.tracker.stride is not None and self.tracker.stride < 1:
             raise ValueError(f"tracker.stride must be at least 1 or null, got {self.tracker.stride}")
+        if self.tracker.aligner not in ("icp", "odometry") or self.tracker.odometry_method not in ("hybrid", "intensity"):
+            raise ValueError(f"tracker.aligner must be 'icp' or 'odometry' and tracker.odometry_method 'hybrid' or 'intensity', got {self.tracker.aligner!r}, {self.tracker.odometry_method!r}")
+        its = self.tracker.odometry_iterations
+        if not its or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in its):
+            raise ValueError(f"tracker.odometry_iterations must be a list of iteration counts of at least 1, got {its!r}")
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
         a = self.volume.max_view_angle_deg

@@ -38,6 +38,10 @@ TRACKED, LOST = "tracked", "lost"
 TRACKING_WIDTH = 72
 """Points across the decimated image that tracking aligns (``TrackerConfig.stride`` None): every
 4th pixel of the 288-pixel-wide frames the tracker was tuned on."""
+ODOMETRY_WIDTH = 144
+"""... and across the images that the frame tracker's RGB-D odometry aligns (``aligner``
+odometry): every 2nd pixel at 288 (on the six val/tune colons with v5's depth: 1.586 mm / 57.4%
+against 1.991 / 51.4% at every 4th)."""
 REG = o3d.t.pipelines.registration
 
 
@@ -67,6 +71,7 @@ class Keyframe:
     points: np.ndarray
     """The same points, (n, 3) float32."""
     rgb: np.ndarray | None = None  # the frame (frame method: its photometric check)
+    depth: np.ndarray | None = None  # the decimated depth (frame method, ``aligner`` odometry)
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -111,7 +116,8 @@ class Tracker:
         """``view``: the share of the frame inside the field of view (the stride keeps enough
         points there, ``tracking_stride``)."""
         self.cfg, self.scale = cfg, scale
-        n = self.stride = cfg.stride or tracking_stride(intrinsics.width, intrinsics.height, view)
+        columns = ODOMETRY_WIDTH if cfg.method == "frame" and cfg.aligner == "odometry" else TRACKING_WIDTH
+        n = self.stride = cfg.stride or tracking_stride(intrinsics.width, intrinsics.height, view, columns)
         # Every n-th pixel: pixel (u, v) of the decimated image is pixel (n u, n v) of the frame,
         # so its K is K / n exactly (a resize would shift it by a fraction of a pixel).
         K = intrinsics.K.copy()
@@ -207,7 +213,7 @@ class Tracker:
             cloud.normals = o3d.utility.Vector3dVector(normals[ok].astype(np.float64))
         if self.cfg.photometric:  # coloured ICP computes the colour gradients of its target itself
             cloud.colors = o3d.utility.Vector3dVector(self.small_image(rgb)[ok].astype(np.float64) / 255)
-        self.keyframe = Keyframe(T_world_cam, cloud, np.ascontiguousarray(points[ok]), rgb)
+        self.keyframe = Keyframe(T_world_cam, cloud, np.ascontiguousarray(points[ok]), rgb, np.where(valid, self.small_image(depth), 0).astype(np.float32))
 
 
     # -- aligners ---------------------------------------------------------------------------------
@@ -343,16 +349,16 @@ class FrameTracker(Tracker):
         else:
             self.skipped = 0
             colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
-            T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
-            for _ in range(self.cfg.gain_passes - 1):  # the gain again at the aligned pose, and ICP from there
+            T_key_cam, overlap, residual = self._align(gain, depth, rgb, points, valid, T_key_cam, colors)
+            for _ in range(self.cfg.gain_passes - 1):  # the gain again at the aligned pose, and align from there
                 gain = self.depth_gain(self.small_image(depth), T_key_cam) ** (1 - self.cfg.scale_anchor)
-                T_key_cam, overlap, residual = self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+                T_key_cam, overlap, residual = self._align(gain, depth, rgb, points, valid, T_key_cam, colors)
             result = self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
             if result.state != TRACKED and self.cfg.retry_from_keyframe:
                 # PoseNet's guess can be far off after frames it could not read (water, a
                 # red-out that passed the check): ICP again from the last tracked pose itself
                 retry_gain = self.depth_gain(self.small_image(depth), np.eye(4)) ** (1 - self.cfg.scale_anchor)
-                T_key_cam, overlap, residual = self._icp(retry_gain * points[valid], self.keyframe.cloud, np.eye(4), colors)
+                T_key_cam, overlap, residual = self._align(retry_gain, depth, rgb, points, valid, np.eye(4), colors)
                 retry = self._judge(self.keyframe.T_world_cam @ T_key_cam, self.keyframe.T_world_cam, overlap, residual)
                 if retry.state == TRACKED:
                     result, gain, T_guess = retry, retry_gain, self.keyframe.T_world_cam
@@ -410,6 +416,29 @@ class FrameTracker(Tracker):
             self.revisits += 1
             return placed
         return result
+
+    def _align(self, gain, depth, rgb, points, valid, T_key_cam, colors):
+        """This frame (its depth times ``gain``) aligned to the keyframe from ``T_key_cam``: ICP
+        of the points, or RGB-D odometry of the images (``aligner``)."""
+        if self.cfg.aligner == "odometry":
+            return self._frame_odometry(gain * np.where(valid, self.small_image(depth), 0), self.small_image(rgb), T_key_cam)
+        return self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+
+    def _frame_odometry(self, small_depth: np.ndarray, small_rgb: np.ndarray, T_key_cam: np.ndarray):
+        """Open3D's RGB-D odometry of this frame against the keyframe's image and depth, from the guess."""
+        odo = o3d.t.pipelines.odometry
+        key = self.keyframe
+
+        def rgbd(rgb, depth):
+            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb.astype(np.float32) / 255))), o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth.astype(np.float32)))))
+
+        method = {"intensity": odo.Method.Intensity, "hybrid": odo.Method.Hybrid}[self.cfg.odometry_method]
+        result = odo.rgbd_odometry_multi_scale(
+            rgbd(small_rgb, small_depth), rgbd(self.small_image(key.rgb), key.depth), o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
+            1.0, float(self.scale * 10), [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations], method,
+            odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale),
+        )
+        return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
 
     def depth_gain(self, small_depth: np.ndarray, T_key_cam: np.ndarray) -> float:
         """The factor that brings this frame's depth to the keyframe's: the keyframe's points seen
@@ -490,10 +519,10 @@ def make_tracker(cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view:
     return TRACKER_CLASSES[cfg.method](cfg, intrinsics, scale, view)
 
 
-def tracking_stride(width: int, height: int, view: float = 1.0) -> int:
+def tracking_stride(width: int, height: int, view: float = 1.0, columns: int = TRACKING_WIDTH) -> int:
     """The largest pixel stride that keeps at least as many pixels inside the field of view
-    (``view``: its share of the frame) as a grid of ``TRACKING_WIDTH`` columns over the whole
+    (``view``: its share of the frame) as a grid of ``columns`` (``TRACKING_WIDTH``) over the whole
     frame: 4 at 288 x 224 (as tuned), 2 at 160 x 128, 3 at 288 x 224 behind a round border that
     shows 81% of it (on tuning colon 2002 as an MP4 with a border: 1.370 mm against 1.918 at 4)."""
-    target = TRACKING_WIDTH * TRACKING_WIDTH * height / width
+    target = columns * columns * height / width
     return max(1, int(np.floor(np.sqrt(max(view, 1e-3) * width * height / target) + 1e-6)))
