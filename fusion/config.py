@@ -81,18 +81,21 @@ class TrackerConfig:
     icp_every: int = 1
     """frame method: ICP on every n-th frame only; the frames between take PoseNet's guess, with
     their depth still rescaled to the last ICP frame (a cheaper frame tracker for live use)."""
-    scale_anchor: float = 0.05
+    scale_anchor: float = 0.02
     """frame method: each frame's depth gain is the ratio to the previous frame's raised to
     (1 - this), pulling the map's scale towards the network's own instead of letting it wander
-    with the chain of ratios. With the shipped model's ``depth_power`` (1.07), six tuning colons:
+    with the chain of ratios. The shipped model (v6), odometry, six val/tune colons: one gain
+    pass, 0.02 1.356 mm / 59.0% against 0.05 1.396 / 58.7%; two passes, 0.02 1.199 / 62.2% (the
+    default; 0.05 1.466 / 54.8% with the depth Huber at 0.0025). Before, v3 with ICP and ``depth_power`` (1.07), six tuning colons:
     1.915 -> 1.772 mm, completeness 42.6 -> 48.8% against 0 (0.03: 1.857 mm / 46.4%, 0.08:
     1.786 / 49.1%). Without the depth power it was a trade (2.128 mm / 47.6%; on the test colons,
     before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
-    gain_passes: int = 1
-    """Frame tracker: how many times the depth gain is read and ICP run, each pass reading the
-    gain at the pose the previous pass found (1: the gain at PoseNet's guess only). 2 on the six
-    val/tune colons: 1.770 mm / 48.1% against 1.857 / 47.2%, 1 cm^2 recall 0.96 against 1.00, 20%
-    slower (a second ICP every frame, which live is refinement the refiner cannot keep up with)."""
+    gain_passes: int = 2
+    """Frame tracker: how many times the depth gain is read and the frame aligned, each pass
+    reading the gain at the pose the previous pass found (1: the gain at PoseNet's guess only).
+    The shipped model (v6), odometry, six val/tune colons: 2 passes 1.199 mm / 62.2% against
+    1.356 / 59.0% for 1 (``scale_anchor`` 0.02, ``odometry_depth_huber_rel`` 0.01), 13.3 against
+    14.4 fps offline. Before, v3 with ICP: 2 passes 1.770 mm / 48.1% against 1.857 / 47.2%."""
     retry_from_keyframe: bool = True
     """Frame tracker: when ICP from PoseNet's guess fails, align once more from the last tracked
     pose (the keyframe's) and keep that if it passes the checks. PoseNet's motion is read from
@@ -142,13 +145,26 @@ class TrackerConfig:
     whole frame (``fusion.tracking.tracking_stride``: 4 at the 288-pixel frames it was tuned on; 2
     at 160 pixels, where every 4th pixel left too few points and the frame tracker lost a quarter
     of a clip; 3 at 288 pixels behind a border that shows 81% of the frame)."""
-    aligner: str = "icp"
-    """Frame tracker: icp (coloured point-to-plane ICP of the points) or odometry (Open3D's
-    RGB-D odometry of the images, ``odometry_method``)."""
+    aligner: str = "odometry"
+    """Frame tracker: odometry (Open3D's RGB-D odometry of the frame's image and scaled depth
+    against the keyframe's, ``odometry_method``; falls back to ICP for a frame where its system is
+    singular) or icp (coloured point-to-plane ICP of the points). Six val/tune colons
+    (``benchmarks/recon_phantom.py --root data/phantom/val --root data/phantom/tune``): the shipped
+    model (v6) 1.482 mm / 54.8% with odometry, 2.616 / 37.2% with ICP; v5's PoseNet 1.586 / 57.4%
+    (gain_passes 2) against 5.647 / 25.6%; v3 (ICP was tuned on its compressed depth) 1.928 / 49.2%
+    (gain_passes 2) against 1.857 / 47.2% with ICP."""
     odometry_method: str = "hybrid"
     """aligner odometry: hybrid (intensity and depth) or intensity."""
     odometry_iterations: tuple[int, ...] = (10, 5)
     """aligner odometry: iterations per pyramid level (Open3D's criteria list; one level each)."""
+    odometry_depth_huber_rel: float = 0.01
+    """aligner odometry: the Huber threshold of its depth residuals (x depth scale). It sets how
+    far the odometry moves from PoseNet's guess: at 0.05 it converges on exact depth (from 1 mm
+    off to 0.06 mm) but follows the network's depth errors; six val/tune colons, v6, one gain pass:
+    0.0025 (about Open3D's default 0.05 at our scale) 1.482 mm / 54.8%, 0.01 1.396 / 58.7%, 0.02
+    1.460 / 55.2%, 0.05 1.687 / 47.9%."""
+    odometry_intensity_huber: float = 0.1
+    """aligner odometry: the Huber threshold of its intensity residuals (grey, 0..1; Open3D's default)."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 10

@@ -336,6 +336,7 @@ class FrameTracker(Tracker):
         self._last_accepted: np.ndarray | None = None
         self._since_revisit = 0
         self.revisits = 0  # frames placed by an anchor (revisit or relocalisation)
+        self.odometry_failures = 0  # alignments where RGB-D odometry could not solve and ICP stood in
 
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
         if self.keyframe is None:
@@ -421,7 +422,12 @@ class FrameTracker(Tracker):
         """This frame (its depth times ``gain``) aligned to the keyframe from ``T_key_cam``: ICP
         of the points, or RGB-D odometry of the images (``aligner``)."""
         if self.cfg.aligner == "odometry":
-            return self._frame_odometry(gain * np.where(valid, self.small_image(depth), 0), self.small_image(rgb), T_key_cam)
+            try:
+                return self._frame_odometry(gain * np.where(valid, self.small_image(depth), 0), self.small_image(rgb), T_key_cam)
+            except RuntimeError as e:  # "Singular 6x6 linear system": too little texture or depth met; the points may still align
+                if "singular" not in str(e).lower():
+                    raise
+                self.odometry_failures += 1
         return self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
 
     def _frame_odometry(self, small_depth: np.ndarray, small_rgb: np.ndarray, T_key_cam: np.ndarray):
@@ -436,7 +442,8 @@ class FrameTracker(Tracker):
         result = odo.rgbd_odometry_multi_scale(
             rgbd(small_rgb, small_depth), rgbd(self.small_image(key.rgb), key.depth), o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
             1.0, float(self.scale * 10), [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations], method,
-            odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale),
+            odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale,
+                                   depth_huber_delta=self.cfg.odometry_depth_huber_rel * self.scale, intensity_huber_delta=self.cfg.odometry_intensity_huber),
         )
         return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
 

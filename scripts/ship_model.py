@@ -1,6 +1,6 @@
 """Turn the default model's training run into the shipped model folder, with its measurements.
 
-    .venv/bin/python scripts/ship_model.py [--run runs/colde-phantom] [--dest models/colde-phantom]
+    .venv/bin/python scripts/ship_model.py [--run runs/colde-phantom] [--dest models/colde-phantom] [--camera CAMERA_JSON]
 
 1. the run's fp32 model folder (``colde-train`` wrote it at the end of the run);
 2. an int8 QDQ copy calibrated on training frames (``exporters/quantize.py``);
@@ -65,6 +65,8 @@ def main() -> int:
     p.add_argument("--run", default="runs/colde-phantom")
     p.add_argument("--dest", default="models/colde-phantom")
     p.add_argument("--data", default="data/phantom")
+    p.add_argument("--camera", help="a camera.json written to model.json as the default camera (a session that names none gets it); "
+                   "otherwise the first training clip's, which for randomised styles is an arbitrary one (e.g. data/phantom/test/seed-3000/camera.json: the phantom's usual 288 x 224, 110 degrees)")
     p.add_argument("--depth-power", type=float, help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)")
     args = p.parse_args()
     run, dest = Path(args.run), Path(args.dest)
@@ -113,6 +115,13 @@ def main() -> int:
     meta["depth_median"] = typical_depth(dest, train)
     if args.depth_power is not None:
         meta["depth_power"] = args.depth_power
+    if args.camera:
+        from colde_core.camera import camera_from_json
+
+        raw = json.loads(Path(args.camera).read_text())
+        cam = {k: raw[k] for k in ("width", "height", "K", "distortion") if k in raw}  # a sequence's camera.json carries more
+        camera_from_json(cam)  # a clear error for a bad file before anything is written
+        meta["camera"] = cam
     (dest / "model.json").write_text(json.dumps(meta, indent=2))
     size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
     diffs = "; ".join(f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg" for rt, g in gate["runtimes"].items())

@@ -575,10 +575,11 @@ def test_a_flickering_light_is_steadied_before_anything_reads_the_frame(phantom_
 
 
 def test_the_tracking_stride_keeps_enough_points_inside_the_field_of_view(phantom_seq):
-    from fusion.tracking import TRACKING_WIDTH, make_tracker, tracking_stride
+    from fusion.tracking import ODOMETRY_WIDTH, TRACKING_WIDTH, make_tracker, tracking_stride
     from fusion.config import TrackerConfig
 
     assert tracking_stride(288, 224) == 4 and tracking_stride(160, 128) == 2  # the sizes it was tuned at
+    assert tracking_stride(288, 224, columns=ODOMETRY_WIDTH) == 2  # the frame tracker's odometry: twice as fine
     for w, h in ((288, 224), (160, 128), (640, 480), (1920, 1080)):
         full = (w / tracking_stride(w, h)) * (h / tracking_stride(w, h))
         assert full >= TRACKING_WIDTH * TRACKING_WIDTH * h / w * 0.999
@@ -588,8 +589,10 @@ def test_the_tracking_stride_keeps_enough_points_inside_the_field_of_view(phanto
             assert view * w * h / (n + 1) ** 2 < TRACKING_WIDTH * TRACKING_WIDTH * h / w  # and no more than needed
     path, _, _ = phantom_seq
     seq = open_sequence(path)
-    tracker = make_tracker(TrackerConfig(method="frame"), seq.intrinsics, 20.0, view=0.81)
-    assert tracker.stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height, 0.81)
+    for aligner, columns in (("icp", TRACKING_WIDTH), ("odometry", ODOMETRY_WIDTH)):
+        tracker = make_tracker(TrackerConfig(method="frame", aligner=aligner), seq.intrinsics, 20.0, view=0.81)
+        assert tracker.stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height, 0.81, columns)
+    assert make_tracker(TrackerConfig(method="keyframe"), seq.intrinsics, 20.0).stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height)
 
 
 def test_a_lens_wider_than_the_model_is_undistorted_to_the_centre_of_its_view():
@@ -798,3 +801,50 @@ def test_a_guess_so_far_off_that_no_point_meets_the_keyframe_is_lost_not_an_erro
     assert r.state == LOST and r.overlap == 0.0 and "overlap" in r.reason
     r = tracker.track(seq[1].depth_mm, seq[1].rgb, np.eye(4), volume)
     assert r.state == TRACKED
+
+
+def test_the_frame_trackers_odometry_pulls_a_wrong_guess_towards_the_true_motion(phantom_seq):
+    """``aligner`` odometry (the default): Open3D's RGB-D odometry of this frame's image and depth
+    against the keyframe's, from a guess 0.05 x scale and 1 degree off, lands within half that
+    distance of the true motion (its depth Huber threshold holds it near the guess: at 0.05 x
+    scale it converges on exact depth, which network depth does not reward); where its linear
+    system is singular (a view with no texture and no shape) ICP stands in, and the failure is
+    counted, not raised."""
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig
+    from fusion.tracking import TRACKED, make_tracker, rotation_deg
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    truth = invert_pose(seq[0].T_world_cam) @ seq[2].T_world_cam
+    c, s = np.cos(np.radians(1)), np.sin(np.radians(1))
+    guess = truth @ np.array([[c, -s, 0, 0.033 * scale], [s, c, 0, -0.033 * scale], [0, 0, 1, 0.017 * scale], [0, 0, 0, 1]])
+    off = np.linalg.norm(guess[:3, 3] - truth[:3, 3])
+
+    def aligned(huber_rel):
+        cfg = TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False, odometry_depth_huber_rel=huber_rel)
+        tracker = make_tracker(cfg, seq.intrinsics, scale)
+        tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+        r = tracker.track(seq[2].depth_mm, seq[2].rgb, guess, volume)
+        assert r.state == TRACKED and r.refined and tracker.odometry_failures == 0
+        return np.linalg.norm(r.T_world_cam[:3, 3] - truth[:3, 3]), rotation_deg(r.T_world_cam[:3, :3].T @ truth[:3, :3])
+
+    assert TrackerConfig().aligner == "odometry"
+    moved, turned = aligned(TrackerConfig().odometry_depth_huber_rel)
+    assert moved < 0.5 * off and turned < 1.5
+    assert aligned(0.05)[0] < 0.15 * off  # a looser threshold converges on exact depth
+    # a grey wall at one depth: nothing for the odometry to hold; ICP stands in, no exception
+    flat, grey = np.full_like(seq[0].depth_mm, scale), np.full_like(seq[0].rgb, 128)
+    tracker = make_tracker(TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False), seq.intrinsics, scale)
+    tracker.accept(flat, grey, np.eye(4), tracker.track(flat, grey, np.eye(4), volume), volume)
+    tracker.track(flat, grey, np.eye(4), volume)
+    assert tracker.odometry_failures == tracker.cfg.gain_passes  # each pass fell back
+    from fusion.config import config_from_dict
+
+    with pytest.raises(ValueError, match="tracker.aligner must be 'icp' or 'odometry'"):
+        config_from_dict({"tracker": {"aligner": "direct"}})
+    with pytest.raises(ValueError, match="tracker.odometry_iterations must be a list of iteration counts of at least 1, got \\(10, 0\\)"):
+        config_from_dict({"tracker": {"odometry_iterations": [10, 0]}})
