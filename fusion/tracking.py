@@ -65,13 +65,17 @@ class TrackResult:
 @dataclass
 class Keyframe:
     T_world_cam: np.ndarray
-    cloud: o3d.geometry.PointCloud
+    cloud: o3d.geometry.PointCloud | None
     """Camera frame, with normals (and colours): Open3D's legacy cloud, whose ICP is about twice
-    as fast as the tensor API's at these sizes (a few thousand points) on the CPU."""
+    as fast as the tensor API's at these sizes (a few thousand points) on the CPU. None until ICP
+    needs it (``Tracker.cloud``): the frame tracker's odometry aligns images, and the normals of
+    a keyframe cost more than its alignment (44 ms at every 2nd pixel of 288 x 224)."""
     points: np.ndarray
     """The same points, (n, 3) float32."""
     rgb: np.ndarray | None = None  # the frame (frame method: its photometric check)
     depth: np.ndarray | None = None  # the decimated depth (frame method, ``aligner`` odometry)
+    normals: np.ndarray | None = None  # image-neighbour normals of the points (``pca_normals`` off)
+    colors: np.ndarray | None = None  # the points' colours, uint8 (``photometric``)
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -202,18 +206,29 @@ class Tracker:
 
     def _make_keyframe(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, volume: TSDFVolume) -> None:
         points, valid = self.points(depth, volume)
-        ok = valid
+        ok, normals = valid, None
         if not self.cfg.pca_normals:
             normals = depth_normals(points)
             ok = valid & (np.abs(normals).sum(-1) > 0)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ok].astype(np.float64)))
-        if self.cfg.pca_normals:
-            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.cfg.max_correspondence_rel * self.scale, max_nn=16))
-        else:
-            cloud.normals = o3d.utility.Vector3dVector(normals[ok].astype(np.float64))
-        if self.cfg.photometric:  # coloured ICP computes the colour gradients of its target itself
-            cloud.colors = o3d.utility.Vector3dVector(self.small_image(rgb)[ok].astype(np.float64) / 255)
-        self.keyframe = Keyframe(T_world_cam, cloud, np.ascontiguousarray(points[ok]), rgb, np.where(valid, self.small_image(depth), 0).astype(np.float32))
+            normals = normals[ok]
+        small_depth = np.where(valid, self.small_image(depth), 0).astype(np.float32)
+        colors = self.small_image(rgb)[ok] if self.cfg.photometric else None
+        self.keyframe = Keyframe(T_world_cam, None, np.ascontiguousarray(points[ok]), rgb, small_depth, normals, colors)
+        if not (self.method == "frame" and self.cfg.aligner == "odometry"):
+            self.cloud(self.keyframe)  # ICP aligns to it every frame: built now
+
+    def cloud(self, key: Keyframe) -> o3d.geometry.PointCloud:
+        """The keyframe's cloud with normals (and colours) for ICP, built on first use."""
+        if key.cloud is None:
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(key.points.astype(np.float64)))
+            if key.normals is None:
+                cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.cfg.max_correspondence_rel * self.scale, max_nn=16))
+            else:
+                cloud.normals = o3d.utility.Vector3dVector(key.normals.astype(np.float64))
+            if key.colors is not None:  # coloured ICP computes the colour gradients of its target itself
+                cloud.colors = o3d.utility.Vector3dVector(key.colors.astype(np.float64) / 255)
+            key.cloud = cloud
+        return key.cloud
 
 
     # -- aligners ---------------------------------------------------------------------------------
@@ -300,7 +315,7 @@ class KeyframeTracker(Tracker):
             return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
         T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
         colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
-        T_key_cam, overlap, residual = self._icp(points[valid], self.keyframe.cloud, T_key_cam, colors)
+        T_key_cam, overlap, residual = self._icp(points[valid], self.cloud(self.keyframe), T_key_cam, colors)
         return self._judge(self.keyframe.T_world_cam @ T_key_cam, T_guess, overlap, residual)
 
     def accept(self, depth, rgb, T_world_cam, result, volume) -> None:
@@ -406,7 +421,7 @@ class FrameTracker(Tracker):
         for _, a in sorted(found, key=lambda f: f[0])[: 2 if lost else 1]:
             T_a_cam = invert_pose(a.key.T_world_cam) @ T
             gain = depth_gain(a.key.points, invert_pose(T_a_cam), self.small_image(depth), self.small.K) ** (1 - self.cfg.scale_anchor)
-            T_a_cam, overlap, residual = self._icp(gain * points[valid], a.key.cloud, T_a_cam, colors)
+            T_a_cam, overlap, residual = self._icp(gain * points[valid], self.cloud(a.key), T_a_cam, colors)
             placed = self._judge(a.key.T_world_cam @ T_a_cam, T, overlap, residual)
             if placed.state != TRACKED or overlap < self.cfg.keyframe_overlap:
                 continue
@@ -428,7 +443,7 @@ class FrameTracker(Tracker):
                 if "singular" not in str(e).lower():
                     raise
                 self.odometry_failures += 1
-        return self._icp(gain * points[valid], self.keyframe.cloud, T_key_cam, colors)
+        return self._icp(gain * points[valid], self.cloud(self.keyframe), T_key_cam, colors)
 
     def _frame_odometry(self, small_depth: np.ndarray, small_rgb: np.ndarray, T_key_cam: np.ndarray):
         """Open3D's RGB-D odometry of this frame against the keyframe's image and depth, from the guess."""

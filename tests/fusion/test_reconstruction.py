@@ -341,7 +341,9 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
     through, so that a chain of ratios cannot drift away."""
     from colde_core.geometry import invert_pose
 
-    results, kept, wobble, seq = wobbling_run(phantom_seq, scale_anchor=anchor)
+    # ICP: on exact depth it holds the path within 5%; the default odometry drifts there (the
+    # phantom's light moves with the camera, so the wall's brightness does too; docs/model-card.md)
+    results, kept, wobble, seq = wobbling_run(phantom_seq, scale_anchor=anchor, aligner="icp", gain_passes=1)
     assert [r.status for r in results] == ["tracked"] * 15
     assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames
     assert np.allclose([r.track.depth_gain for r in results], kept / wobble, rtol=1e-3)
@@ -355,6 +357,9 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
         assert moved > 3.0 and max(errors) < 0.05 * moved
     else:
         assert np.std(np.log(kept)) < 0.5 * np.std(np.log(wobble))  # mostly absorbed, a share let through
+    results, kept, _, _ = wobbling_run(phantom_seq, scale_anchor=anchor)  # the defaults (odometry, two gain passes) absorb it too
+    assert [r.status for r in results] == ["tracked"] * 15
+    assert np.std(np.log(kept)) < (0.1 if anchor == 0 else 0.5) * np.std(np.log(wobble))
 
 
 def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
@@ -475,7 +480,9 @@ def deferred_run(phantom_seq, wait: bool):
     wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
     frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
     cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
-    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0)
+    # ICP, as wobbling_run's reference: its result repeats bit for bit, the odometry's (parallel
+    # reductions in Open3D) only to about 0.01 mm, and on exact depth ICP holds the path better
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
         recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
         gate = threading.Semaphore(0 if not wait else 1000)
@@ -498,7 +505,7 @@ def test_deferred_answers_at_once_and_the_refiner_makes_the_offline_map(phantom_
     """Deferred (the live service): every frame is answered with PoseNet's motion chained on the
     newest refined pose; the refiner then tracks and fuses as offline. When it keeps up, its
     trajectory is the offline one, pose for pose."""
-    results, _, _, _ = wobbling_run(phantom_seq, scale_anchor=0.0)
+    results, _, _, _ = wobbling_run(phantom_seq, scale_anchor=0.0, aligner="icp")
     answers, frames, poses, refiner, seq = deferred_run(phantom_seq, wait=True)
     assert [a.status for a in answers] == ["tracked"] * 15 and all(not a.track.refined for a in answers)
     assert frames == list(range(15)) and refiner.refined == 15 and refiner.passed_over == 0
@@ -755,7 +762,7 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
     volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
     G0 = invert_pose(seq[0].T_world_cam)
     truth = {i: G0 @ seq[i].T_world_cam for i in range(len(seq))}
-    cfg = TrackerConfig(method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1)
+    cfg = TrackerConfig(method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1, aligner="icp")  # exact depth: ICP
     tracker = make_tracker(cfg, seq.intrinsics, scale)
     n = len(seq)
     order = list(range(n)) + list(range(n - 2, n // 2, -1))
