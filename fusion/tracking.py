@@ -100,8 +100,12 @@ def depth_gain(points: np.ndarray, T_cam_key: np.ndarray, depth: np.ndarray, K: 
     uv, z = project(points @ T_cam_key[:3, :3].T + T_cam_key[:3, 3], K)
     # bilinear, not the nearest pixel: on exact depth and poses the nearest pixel read the
     # previous frame's points 0.6% too far on average, and the kept scale crept up with it
-    here = cv2.remap(depth.astype(np.float32), uv[:, 0].astype(np.float32).reshape(-1, 1), uv[:, 1].astype(np.float32).reshape(-1, 1),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
+    # cv2.remap takes maps under 32767 rows: the points as rows of 1024 (padded off the image)
+    n = len(uv)
+    maps = np.full((2, -(-n // 1024) * 1024), -1.0, np.float32)
+    maps[:, :n] = uv.T
+    here = cv2.remap(depth.astype(np.float32), maps[0].reshape(-1, 1024), maps[1].reshape(-1, 1024),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()[:n]
     ok = (here > 0) & (z > 0)
     ratio = z[ok] / here[ok]
     ratio = ratio[np.abs(np.log(ratio)) < 0.3]

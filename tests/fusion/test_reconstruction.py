@@ -855,3 +855,18 @@ def test_the_frame_trackers_odometry_pulls_a_wrong_guess_towards_the_true_motion
         config_from_dict({"tracker": {"aligner": "direct"}})
     with pytest.raises(ValueError, match="tracker.odometry_iterations must be a list of iteration counts of at least 1, got \\(10, 0\\)"):
         config_from_dict({"tracker": {"odometry_iterations": [10, 0]}})
+
+
+def test_the_depth_gain_reads_any_number_of_points():
+    """``depth_gain`` samples the depth where another view's points land; cv2.remap takes maps of
+    under 32767 rows, and every pixel of a 288 x 224 frame (the odometry's stride behind a border)
+    is 64 512 points. A depth 1.25 times the points' reads a gain of 0.8, however many there are."""
+    from fusion.tracking import depth_gain
+
+    K = np.array([[100.0, 0, 143.5], [0, 100.0, 111.5], [0, 0, 1]])
+    v, u = np.mgrid[0:224, 0:288].astype(np.float32)
+    z = np.full(u.shape, 20.0, np.float32)
+    points = np.stack([(u - 143.5) * z / 100, (v - 111.5) * z / 100, z], -1).reshape(-1, 3)
+    assert len(points) > 32767
+    assert depth_gain(points, np.eye(4), np.full(u.shape, 25.0, np.float32), K) == pytest.approx(0.8, rel=1e-4)
+    assert depth_gain(points[:40], np.eye(4), np.full(u.shape, 25.0, np.float32), K) == 1.0  # too few: no reading
