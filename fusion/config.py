@@ -163,6 +163,12 @@ class TrackerConfig:
     off to 0.06 mm) but follows the network's depth errors; six val/tune colons, v6, one gain pass:
     0.0025 (about Open3D's default 0.05 at our scale) 1.482 mm / 54.8%, 0.01 1.396 / 58.7%, 0.02
     1.460 / 55.2%, 0.05 1.687 / 47.9%."""
+    odometry_gain: bool = True
+    """aligner odometry: scale each image's brightness to a median of 0.5 before aligning (and
+    before the frame tracker's photometric check), so a global change of the light's gain between
+    frames neither reads as motion nor fails the check. Flicker clips of tuning colons 2002 / 2003
+    (`benchmarks/artefacts.py`): 4.386 -> 1.436 mm (102 -> 192 frames tracked), 2.875 -> 1.475 mm
+    (112 -> 196); their clean clips 1.324 -> 1.316, 1.312 -> 1.215 mm."""
     odometry_intensity_huber: float = 0.1
     """aligner odometry: the Huber threshold of its intensity residuals (grey, 0..1; Open3D's default)."""
     max_correspondence_rel: float = 0.08

@@ -183,6 +183,10 @@ class Tracker:
         ok = (warped >= 0) & (z.reshape(d.shape) > 0) & (d > 0)
         if ok.mean() < 0.2:
             return 1.0
+        if self.cfg.odometry_gain:  # the same brightness on both sides (a light whose gain swings)
+            a, b = float(np.median(warped[ok])), float(np.median(grey[ok]))
+            if a > 1e-3 and b > 1e-3:
+                return float(np.mean(np.abs(warped[ok] * (0.5 / a) - grey[ok] * (0.5 / b))))
         return float(np.mean(np.abs(warped[ok] - grey[ok])))
 
     def _plausible(self, T_guess: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
@@ -455,7 +459,14 @@ class FrameTracker(Tracker):
         key = self.keyframe
 
         def rgbd(rgb, depth):
-            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb.astype(np.float32) / 255))), o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth.astype(np.float32)))))
+            image = rgb.astype(np.float32) / 255
+            if self.cfg.odometry_gain:
+                # each image's brightness over its median, where its depth is: a light whose gain
+                # swings between frames (flicker, auto-gain) would otherwise read as motion
+                seen = depth > 0
+                level = float(np.median(image[seen].mean(-1))) if seen.any() else 0.0
+                image = np.clip(image * (0.5 / level), 0, 1) if level > 1e-3 else image
+            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(image))), o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth.astype(np.float32)))))
 
         method = {"intensity": odo.Method.Intensity, "hybrid": odo.Method.Hybrid}[self.cfg.odometry_method]
         result = odo.rgbd_odometry_multi_scale(

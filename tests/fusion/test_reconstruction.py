@@ -870,3 +870,33 @@ def test_the_depth_gain_reads_any_number_of_points():
     assert len(points) > 32767
     assert depth_gain(points, np.eye(4), np.full(u.shape, 25.0, np.float32), K) == pytest.approx(0.8, rel=1e-4)
     assert depth_gain(points[:40], np.eye(4), np.full(u.shape, 25.0, np.float32), K) == 1.0  # too few: no reading
+
+
+def test_a_light_whose_gain_swings_neither_moves_the_odometry_nor_fails_the_check(phantom_seq):
+    """``odometry_gain`` (on): the frame tracker's odometry and photometric check compare images
+    brought to the same median brightness, so a frame 30% brighter than the keyframe (flicker, an
+    auto-gain) is aligned where the unchanged frame is and passes the check; off, the check fails it."""
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig
+    from fusion.tracking import TRACKED, make_tracker
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    truth = invert_pose(seq[0].T_world_cam) @ seq[1].T_world_cam
+    brighter = np.clip(seq[1].rgb.astype(np.float32) * 1.3, 0, 255).astype(np.uint8)
+    residual, poses = {}, {}
+    for gain in (True, False):
+        tracker = make_tracker(TrackerConfig(method="frame", odometry_gain=gain, revisit=False), seq.intrinsics, scale)
+        tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+        for name, rgb in (("same", seq[1].rgb), ("brighter", brighter)):
+            residual[gain, name] = tracker.photometric_residual(seq[1].depth_mm, rgb, seq[0].rgb, invert_pose(truth))
+            r = tracker.track(seq[1].depth_mm, rgb, truth, volume)
+            assert r.state == TRACKED or not gain
+            poses[gain, name] = r.T_world_cam
+    limit = TrackerConfig().max_photometric
+    assert residual[False, "brighter"] > max(limit, 5 * residual[False, "same"])  # off: the check fails it
+    assert residual[True, "brighter"] < min(0.5 * limit, 0.25 * residual[False, "brighter"])  # on: it passes
+    assert np.abs(poses[True, "brighter"][:3, 3] - poses[True, "same"][:3, 3]).max() < 0.02 * scale
