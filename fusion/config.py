@@ -104,6 +104,9 @@ class TrackerConfig:
     each ICP from the drifted guess stuck at 0.043 x scale of residual; from the keyframe's pose
     they align at 0.012. Costs one ICP on a lost frame only; the six clean val/tune colons lose
     none, so their maps are unchanged."""
+    keyframe_every: int = 1
+    """Frame tracker: an aligned frame becomes the keyframe, the next frames' target, only every
+    n-th time (1: every one): the steps whose small errors add up along the path are fewer."""
     keyframe_min_points: float = 0.9
     """Frame tracker: a tracked frame replaces the keyframe only with at least this share of the
     keyframe's valid points (0: always), so a frame half hidden by water or bubbles, though it
@@ -259,8 +262,18 @@ class HoleConfig:
     the back faces of folds); ``auto`` (``resolve_unseen_area``): ``frontier`` where every pixel
     carves free space (no view-angle limit: ground-truth depth), ``footprint`` where only the
     fused pixels do (network depth: its frontier then also runs along the wall the camera saw but
-    the map did not fuse). Mean coverage error, frontier / footprint: true depth and poses, val,
-    tune and hard-tune colons 4.9 / 7.4 points; the shipped model, val and tune 32.4 / 6.4."""
+    the map did not fuse; ``looked`` then counts that wall as seen). Mean coverage error,
+    frontier / footprint: true depth and poses, val, tune and hard-tune colons 4.9 / 7.4 points;
+    the model shipped before v6, val and tune 32.4 / 6.4."""
+    looked: str = "wall"
+    """With ``unseen_area`` ``footprint``, wall the camera looked at within range but did not fuse
+    (seen more obliquely than ``volume.max_view_angle_deg``) counts as seen, not unseen:
+    ``wall``, the unseen footprint cells such a ray ends in at the wall's outer radius; ``any``,
+    those it ends in anywhere toward the wall (fold flanks too); ``off``, not counted (the map's
+    wall alone is seen). The shipped model (v6) on the six val/tune colons, mean coverage error
+    (signed mean): wall 6.6 (+6.6), any 16.7 (+16.7), off 9.6 (-9.1) points; with ``off`` the seen
+    wall came out 9-23% short of the truth's (the map leaves out what it saw obliquely), with
+    ``wall`` within -10..+15%."""
     hole_points: str = "auto"
     """Where a hole's ``points`` (drawing and scoring) lie: ``footprint``, its cells on the
     unrolled wall at the wall's outer radius; ``space``, the unseen cells themselves (in 3D, in
@@ -359,6 +372,8 @@ class ReconConfig:
             raise ValueError(f"holes.method must be 'frontier' or 'unrolled', got {self.holes.method!r}")
         if self.holes.hole_points not in ("auto", "footprint", "space"):
             raise ValueError(f"holes.hole_points must be 'auto', 'footprint' or 'space', got {self.holes.hole_points!r}")
+        if self.holes.looked not in ("wall", "any", "off"):
+            raise ValueError(f"holes.looked must be 'wall', 'any' or 'off', got {self.holes.looked!r}")
         if self.holes.unseen_area not in ("auto", "frontier", "footprint"):
             raise ValueError(f"holes.unseen_area must be 'auto', 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
         if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
@@ -385,6 +400,8 @@ class ReconConfig:
             raise ValueError(f"tracker.odometry_iterations must be a list of iteration counts of at least 1, got {its!r}")
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
+        if not isinstance(self.tracker.keyframe_every, int) or self.tracker.keyframe_every < 1:
+            raise ValueError(f"tracker.keyframe_every must be a whole number of at least 1, got {self.tracker.keyframe_every!r}")
         a = self.volume.max_view_angle_deg
         if a is not None and not 0 < a <= 90:
             raise ValueError(f"volume.max_view_angle_deg must be in (0, 90] degrees or null, got {a}")

@@ -37,13 +37,19 @@ class FreeSpace:
         self._dirty: tuple[np.ndarray, np.ndarray] | None = None
         self._shadow = np.zeros((0, 3), np.int64)
         self._shadow_steps = -1
+        # cells where a ray met wall seen too obliquely to fuse: looked at, neither free nor held
+        self._looked = np.zeros((0, 3), np.int64)
+        self._looked_new: list[np.ndarray] = []
 
     # -- filling ------------------------------------------------------------------------------
     def carve(self, T_world_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
-        """One view: ``depth`` (h, w) along z, 0 where unknown (no ray), with its camera ``K``."""
+        """One view: ``depth`` (h, w) along z, 0 where unknown (no ray), with its camera ``K``.
+        A negative depth is wall the camera looked at but did not fuse (seen too obliquely): it
+        carves nothing and is kept as looked at (``looked``)."""
         h, w = depth.shape
         v, u = np.mgrid[0:h, 0:w]
         d = depth.astype(np.float32).ravel()
+        self._look(T_world_cam, u.ravel(), v.ravel(), d, K)
         ray = d > 0
         if not ray.any():
             return
@@ -80,7 +86,24 @@ class FreeSpace:
                 self._set(idx[new], OCCUPIED)
                 self._touch(idx[new])
 
+    def _look(self, T_world_cam: np.ndarray, u: np.ndarray, v: np.ndarray, d: np.ndarray, K: np.ndarray) -> None:
+        seen = d < 0
+        if not seen.any():
+            return
+        z = np.minimum(-d[seen], self.max_range)
+        cam = np.stack([(u[seen] - K[0, 2]) / K[0, 0] * z, (v[seen] - K[1, 2]) / K[1, 1] * z, z], axis=1).astype(np.float32)
+        R, t = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
+        self._looked_new.append(np.unique(self._index(cam @ R.T + t), axis=0))
+
     # -- reading -------------------------------------------------------------------------------
+    def looked(self) -> np.ndarray:
+        """Centres (n, 3) of the cells where a ray met wall seen too obliquely to fuse (each once):
+        wall the camera looked at that the map does not hold."""
+        if self._looked_new:
+            self._looked = np.unique(np.concatenate([self._looked, *self._looked_new]), axis=0)
+            self._looked_new = []
+        return ((self._looked + 0.5) * self.cell).astype(np.float32)
+
     def frontier(self) -> np.ndarray:
         """Centres (n, 3) of the unknown cells that touch a free cell (6-neighbours) and lie at
         least a cell from any occupied one (26-neighbours): the openings into unseen space."""

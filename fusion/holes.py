@@ -387,7 +387,11 @@ class HoleFinder:
             # opening through which the unseen wall would have been seen
             unseen_area = float(space.free_faces(pts[judged[rows]]).sum()) * space.cell**2 if len(pts) else 0.0
         else:
-            unseen_area = float(np.sum((unseen & judged[:, None]) * (grid.cell * outer * dtheta)[:, None]))
+            cell_area = (grid.cell * outer * dtheta)[:, None]
+            unseen &= judged[:, None]
+            looked = self._looked(grid, space, radius, outer) & unseen
+            seen_area += float(np.sum(looked * cell_area))  # looked at, too obliquely to fuse
+            unseen_area = float(np.sum((unseen & ~looked) * cell_area))
         coverage = {
             "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
             "seen_area": seen_area,
@@ -399,6 +403,22 @@ class HoleFinder:
         }
         holes.sort(key=lambda h: h.area, reverse=True)
         return HoleReport(holes, coverage, last, cells)
+
+    def _looked(self, grid, space, radius, outer) -> np.ndarray:
+        """The unrolled cells (rows, bins) holding wall the camera looked at without fusing it
+        (``FreeSpace.looked``), by ``holes.looked``."""
+        cells = np.zeros((grid.rows, grid.bins), bool)
+        if self.cfg.looked == "off":
+            return cells
+        pts = space.looked()
+        if not len(pts):
+            return cells
+        s, theta, r, rows = grid.line.unroll(pts)
+        keep = (np.abs(s - grid.line.s[rows]) <= grid.line.step) & (r <= outer[rows] + space.cell)
+        keep &= r >= (outer[rows] - 2 * space.cell if self.cfg.looked == "wall" else self.cfg.radial_min * radius[rows])
+        dtheta = 2 * np.pi / grid.bins
+        cells[rows[keep], np.clip((theta[keep] / dtheta).astype(np.int64), 0, grid.bins - 1)] = True
+        return cells
 
     def _frontier_hole(self, grid, rr, cc, outer, area, wall_area, poses, frames, keys, last) -> Hole:
         hole = self._hole(grid, rr, cc, outer, area, wall_area, poses, frames, keys, last)

@@ -52,7 +52,8 @@ class Handover:
     scale: float  # the session's depth scale (known from its first frame)
     views: list = field(default_factory=list)
     """(T_world_cam, decimated depth (h, w) float16) of the frames fused since the last hand-over
-    (all of them in a full one): carved into the free-space grid."""
+    (all of them in a full one): carved into the free-space grid (the pixels seen too obliquely to
+    fuse negated: kept only as wall looked at, ``FreeSpace.looked``)."""
     K_views: np.ndarray | None = None
     """The decimated depth's camera matrix."""
     mm_per_unit: float | None = None

@@ -490,8 +490,11 @@ class Reconstruction:
         self.volumes[-1].integrate(depth, rgb, self.camera.intrinsics.K, T_world_cam)
         if self.cfg.holes.method == "frontier":
             n = self.cfg.holes.ray_stride
-            fused = self.volumes[-1].last_fused  # only the rays whose wall was fused carve free space
-            self.views.append((T_world_cam, np.ascontiguousarray(fused[::n, ::n]).astype(np.float16)))
+            # only the rays whose wall was fused carve free space; those it looked at too obliquely
+            # to fuse ride along negated (fusion.freespace.FreeSpace.carve), for the coverage figure
+            volume = self.volumes[-1]
+            view = np.where(volume.last_fused > 0, volume.last_fused, -volume.last_looked)
+            self.views.append((T_world_cam, np.ascontiguousarray(view[::n, ::n]).astype(np.float16)))
         self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)

@@ -360,6 +360,7 @@ class FrameTracker(Tracker):
         self._since_revisit = 0
         self.revisits = 0  # frames placed by an anchor (revisit or relocalisation)
         self.odometry_failures = 0  # alignments where RGB-D odometry could not solve and ICP stood in
+        self._since_key = 0  # aligned frames since the keyframe (keyframe_every)
 
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
         if self.keyframe is None:
@@ -499,11 +500,15 @@ class FrameTracker(Tracker):
         self._last_accepted = T_world_cam
         if self.keyframe is not None and not result.refined:
             return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
+        self._since_key += 1
+        if self.keyframe is not None and self._since_key < self.cfg.keyframe_every:
+            return
         if self.keyframe is not None and self.cfg.keyframe_min_points:
             _, valid = self.points(depth, volume)
             if valid.sum() < self.cfg.keyframe_min_points * len(self.keyframe.points):
                 return  # much of it hidden (water, bubbles): the next frame aligns to the fuller view
         self._make_keyframe(depth, rgb, T_world_cam, volume)
+        self._since_key = 0
         if self.cfg.revisit:
             spacing = self.cfg.anchor_spacing_rel * self.scale
             if not any(self._near(T_world_cam, a, spacing) is not None for a in self.anchors):
@@ -512,7 +517,7 @@ class FrameTracker(Tracker):
     def reset(self) -> None:
         super().reset()
         self.skipped = 0
-        self.anchors, self.travelled, self._last_accepted, self._since_revisit = [], 0.0, None, 0
+        self.anchors, self.travelled, self._last_accepted, self._since_revisit, self._since_key = [], 0.0, None, 0, 0
 
 
 class ModelTracker(Tracker):

@@ -51,6 +51,7 @@ class TSDFVolume:
         """``mm_per_unit``: the map's metric scale when known (the far limit is then in mm)."""
         self.cfg, self.scale = cfg, float(scale)
         self.last_fused: np.ndarray | None = None
+        self.last_looked: np.ndarray | None = None
         self.budget = cfg.max_blocks if budget is None else int(budget)
         """Blocks this segment may hold (the session's budget less its other segments')."""
         self.voxel = cfg.voxel_rel * self.scale
@@ -83,7 +84,12 @@ class TSDFVolume:
 
     def integrate(self, depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> int:
         """Fuse one frame; returns how many blocks the map holds. Depth outside range is skipped."""
-        depth = np.where(self.integrable(depth, K), depth, 0).astype(np.float32)
+        keep = self.integrable(depth, K)
+        in_range = (depth >= self.depth_min) & (depth <= self.depth_max)
+        # what the camera looked at within range but did not fuse (too oblique): wall it saw, for
+        # the coverage figure (fusion.holes), never for the map or the free space
+        self.last_looked = np.where(in_range & ~keep, depth, 0).astype(np.float32)
+        depth = np.where(keep, depth, 0).astype(np.float32)
         self.last_fused = depth  # what this frame fused (out of range, too oblique: 0), for the free-space grid
         d, c = self._images(depth, rgb)
         K64, T_cam_world = _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam))

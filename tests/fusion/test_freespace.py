@@ -176,3 +176,30 @@ def test_the_unseen_area_is_the_frontier_only_where_every_pixel_carves():
     assert resolve_unseen_area(ReconConfig()).holes.unseen_area == "footprint"  # network depth: only fused pixels carve
     kept = ReconConfig(holes=HoleConfig(unseen_area="frontier"))
     assert resolve_unseen_area(kept).holes.unseen_area == "frontier"
+
+
+def test_wall_looked_at_too_obliquely_to_fuse_counts_as_seen_not_unseen():
+    """A patch of the tube's wall reaches the views only negated (seen, too oblique to fuse): it
+    carves nothing and is not in the map, so the footprint counts it unseen unless ``looked``."""
+    cfg = HoleConfig(unseen_area="footprint")
+    scene, poses = tube_with_pocket(False), poses_along()
+    space = FreeSpace(cfg.space_cell_rel * 20.0, max_range=60.0)
+    walls, free_if_fused = [], 0
+    for T in poses:
+        depth, K = render(scene, T)
+        P = backproject(depth, K) @ T[:3, :3].T + T[:3, 3]
+        a, s = np.arctan2(P[..., 1], P[..., 0]), -P[..., 2]
+        patch = (depth > 0) & (a > 0) & (a < np.pi / 3) & (s > 60) & (s < 90)
+        space.carve(T, np.where(patch, -depth, depth), K)
+        walls.append(P[(depth > 0) & ~patch])
+    wall = np.concatenate(walls)[::3]
+    space.mark_occupied(wall)
+    assert len(space.looked()) > 50
+    cell = lambda p: tuple(np.floor(np.array(p) / space.cell).astype(np.int64) - space.lo)
+    assert not space.grid[cell([17.3, 10.0, -75.0])] & OCCUPIED  # the patch's wall: no ray ended in it
+    area = 2 * np.pi * 20 * 150 - 20 * np.pi / 3 * 30
+    run = lambda looked: HoleFinder(replace(cfg, looked=looked), scale=20.0).find(wall, area, poses, np.arange(len(poses)), space).coverage
+    off, on = run("off"), run("wall")
+    assert off["fraction"] < 0.97  # the patch (about 6% of the judged wall) read as unseen
+    assert on["fraction"] > 0.985
+    assert on["seen_area"] + on["unseen_area"] == pytest.approx(off["seen_area"] + off["unseen_area"])
