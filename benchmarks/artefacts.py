@@ -1,6 +1,6 @@
 """The offline map on phantom clips with each artefact of real video, against the clean clip.
 
-    .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200]
+    .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200] [--set KEY=VALUE] [--only CLIP]
 
 Renders the same colon and withdrawal clean and with one artefact each (colde-sim --set ...):
 the round border with a burnt-in overlay, wall contact (red-out), motion blur, water and bubbles,
@@ -54,12 +54,17 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--model", default="models/colde-phantom")
     p.add_argument("--out", default="out/artefacts")
+    p.add_argument("--set", action="append", default=[], help="a colde-reconstruct setting, KEY=VALUE (repeatable)")
+    p.add_argument("--recon", default="recon", help="the folder under --out for the maps (default %(default)s)")
+    p.add_argument("--only", action="append", choices=list(VARIANTS), help="these clips (and the clean one) only (repeatable)")
     args = p.parse_args()
     out = Path(args.out)
     rows = {}
     for name, sets in VARIANTS.items():
+        if args.only and name != "clean" and name not in args.only:
+            continue
         tag = name.replace(" ", "").replace("+", "-").replace(",", "")
-        seq, rec = out / "clips" / tag, out / "recon" / tag
+        seq, rec = out / "clips" / tag, out / args.recon / tag
         meta = seq / "phantom.json"
         if meta.exists() and (json.loads(meta.read_text()).get("seed") != args.seed or json.loads(meta.read_text()).get("frames") != args.frames):
             raise SystemExit(f"{seq}: rendered for another colon or length than --seed {args.seed} --frames {args.frames}; give another --out")
@@ -71,11 +76,12 @@ def main() -> None:
             source = out / "clips" / f"{tag}.mp4"
             if not source.exists():
                 write_mp4(seq, source)
-        subprocess.run([str(BIN / "colde-reconstruct"), str(source), "--out", str(rec), "--model", args.model, "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        settings = [a for s in args.set for a in ("--set", s)]
+        subprocess.run([str(BIN / "colde-reconstruct"), str(source), "--out", str(rec), "--model", args.model, "--quiet", *settings], check=True, stdout=subprocess.DEVNULL)
         subprocess.run([str(BIN / "colde-eval"), "recon", str(rec), str(seq), "--json", str(rec / "eval.json")], check=True, stdout=subprocess.DEVNULL)
         rows[name] = (json.loads((rec / "eval.json").read_text()), json.loads((rec / "summary.json").read_text()))
     clean = rows["clean"][0]
-    print(f"colon {args.seed}, {args.frames} frames, model {args.model}")
+    print(f"colon {args.seed}, {args.frames} frames, model {args.model}" + (f", set {' '.join(args.set)}" if args.set else ""))
     print("| clip | tracked | skipped | accuracy mm | completeness | recall >= 20 mm^2 | recall >= 1 cm^2 | accuracy / clean | recall 1 cm^2 / clean |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, (e, s) in rows.items():

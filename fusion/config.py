@@ -104,9 +104,17 @@ class TrackerConfig:
     each ICP from the drifted guess stuck at 0.043 x scale of residual; from the keyframe's pose
     they align at 0.012. Costs one ICP on a lost frame only; the six clean val/tune colons lose
     none, so their maps are unchanged."""
-    keyframe_every: int = 1
+    map_refine: bool = False
+    """Frame tracker: each aligned frame is aligned once more to the map ray-cast at its pose,
+    its depth first scaled to the map's there."""
+    fov_margin_rel: float = 0.0
+    """With a field-of-view mask, the tracker leaves out a band this wide (x the frame's width)
+    along its edge and the overlays' (the map still fuses it)."""
+    keyframe_every: int = 2
     """Frame tracker: an aligned frame becomes the keyframe, the next frames' target, only every
-    n-th time (1: every one): the steps whose small errors add up along the path are fewer."""
+    n-th time (1: every one): the steps whose small errors add up along the path are fewer. The
+    shipped model (v6), six val/tune colons, accuracy / completeness / ATE: 1 1.306 mm / 62.1% /
+    1.31%, 2 1.213 / 64.6% / 1.16%, 3 1.268 / 63.8% / 1.21% (one 1 cm^2 hole missed)."""
     keyframe_min_points: float = 0.9
     """Frame tracker: a tracked frame replaces the keyframe only with at least this share of the
     keyframe's valid points (0: always), so a frame half hidden by water or bubbles, though it

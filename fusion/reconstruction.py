@@ -121,6 +121,12 @@ class Camera:
                 m = cv2.remap(m, self._maps[0], self._maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             self.mask = m.astype(bool)
 
+    def inner(self, margin_px: int) -> np.ndarray | None:
+        """The field of view less ``margin_px`` pixels along its edge (None without a mask)."""
+        if self.mask is None or margin_px <= 0:
+            return self.mask
+        return cv2.erode(self.mask.astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8), borderValue=0).astype(bool)
+
     def prepare(self, rgb: np.ndarray) -> np.ndarray:
         if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
             got = f"{rgb.dtype} {rgb.shape}" if isinstance(rgb, np.ndarray) else type(rgb).__name__
@@ -223,6 +229,7 @@ class Reconstruction:
         if fov == "model":
             fov = model_fov_deg(model) if self.cfg.depth_source == "model" else None
         self.camera = Camera(intrinsics, mask, fov)
+        self._track_mask = self.camera.inner(int(round(self.cfg.tracker.fov_margin_rel * intrinsics.width)))
         self.model = model
         self.depth_scale = DepthScale(self.cfg, model)
         self.background, self.on_update = background, on_update
@@ -394,7 +401,7 @@ class Reconstruction:
         self.depth_scale.settle(depth)
         guess = self._guess(p)
         with timer("track"):
-            track = self._track(depth, rgb, guess, p)
+            track = self._track(self._for_tracker(depth), rgb, guess, p)
             track.T_world_cam = orthonormalize(track.T_world_cam)  # every later pose chains on it
         if track.state == TRACKED or self._lost_run > self.cfg.tracker.max_lost:
             if track.depth_gain != 1.0:
@@ -402,7 +409,7 @@ class Reconstruction:
             with timer("integrate"):
                 depth = self.window(depth, track.T_world_cam)
                 self._integrate(p.frame.index, depth, rgb, track.T_world_cam, new_segment=track.state != TRACKED)
-                self.tracker.accept(depth, rgb, track.T_world_cam, track, self.volumes[-1])
+                self.tracker.accept(self._for_tracker(depth), rgb, track.T_world_cam, track, self.volumes[-1])
         if track.state == TRACKED or self._last_good is None:
             self._last_good = track.T_world_cam
         self._last_pose = track.T_world_cam  # tracked, or (lost) the guess: PoseNet chains on it
@@ -459,6 +466,14 @@ class Reconstruction:
         # No PoseNet: guess no motion. A constant-velocity guess fed the tracker's slide along
         # the lumen back into itself on the phantom (docs/reconstruction.md).
         return self._last_good
+
+    def _for_tracker(self, depth: np.ndarray) -> np.ndarray:
+        """``depth`` without the rim of the field of view (``tracker.fov_margin_rel``): the image
+        there is the border's dark blend (and, from a video, its compression ringing), whose
+        edge the odometry's image gradients would lock onto as if it were wall."""
+        if self._track_mask is None or self._track_mask is self.camera.mask:
+            return depth
+        return np.where(self._track_mask, depth, np.float32(0.0))
 
     def _track(self, depth: np.ndarray, rgb: np.ndarray, guess: np.ndarray, p: Prepared) -> TrackResult:
         if not self.volumes:

@@ -849,6 +849,18 @@ def test_the_frame_trackers_odometry_pulls_a_wrong_guess_towards_the_true_motion
     tracker.accept(flat, grey, np.eye(4), tracker.track(flat, grey, np.eye(4), volume), volume)
     tracker.track(flat, grey, np.eye(4), volume)
     assert tracker.odometry_failures == tracker.cfg.gain_passes  # each pass fell back
+    # the same for the map ray-cast odometry (model_odometry), whose singular system (seen on val
+    # colon 2000) raised out of colde-reconstruct before; Open3D's error stood in for here
+    model_tracker = make_tracker(TrackerConfig(method="model_odometry"), seq.intrinsics, scale)
+    model_map = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    model_map.integrate(seq[0].depth_mm, seq[0].rgb, seq.intrinsics.K, np.eye(4))
+
+    def singular(*args):
+        raise RuntimeError("[Open3D Error] DecodeAndSolve6x6: Singular 6x6 linear system detected, tracking failed.")
+
+    model_tracker._odometry = singular
+    r = model_tracker.track(seq[1].depth_mm, seq[1].rgb, np.eye(4), model_map)
+    assert model_tracker.odometry_failures == 1 and r.state == TRACKED and r.refined  # ICP of the points stood in
     from fusion.config import config_from_dict
 
     with pytest.raises(ValueError, match="tracker.aligner must be 'icp' or 'odometry'"):
