@@ -104,12 +104,14 @@ class TrackerConfig:
     each ICP from the drifted guess stuck at 0.043 x scale of residual; from the keyframe's pose
     they align at 0.012. Costs one ICP on a lost frame only; the six clean val/tune colons lose
     none, so their maps are unchanged."""
-    map_refine: bool = False
-    """Frame tracker: each aligned frame is aligned once more to the map ray-cast at its pose,
-    its depth first scaled to the map's there."""
-    fov_margin_rel: float = 0.0
+    fov_margin_rel: float = 0.04
     """With a field-of-view mask, the tracker leaves out a band this wide (x the frame's width)
-    along its edge and the overlays' (the map still fuses it)."""
+    along its edge and the overlays' (the map still fuses it): there the image is the border's
+    dark blend and, from a video, its compression ringing, whose edges the odometry's image
+    gradients lock onto as though they were wall, and the border holds still while the wall moves.
+    Border + overlay clips as MP4 with no camera.json, tuning colons 2002 / 2003, accuracy against
+    the clean clip's: 0 0.95 / 8.54 (184 and 152 of 200 frames tracked), 4 px 2.09 on 2003, 8 px
+    (0.028) 1.04 / 1.15, 12 px (0.042) 1.03 / 1.12, all frames tracked."""
     keyframe_every: int = 2
     """Frame tracker: an aligned frame becomes the keyframe, the next frames' target, only every
     n-th time (1: every one): the steps whose small errors add up along the path are fewer. The

@@ -122,10 +122,13 @@ class Camera:
             self.mask = m.astype(bool)
 
     def inner(self, margin_px: int) -> np.ndarray | None:
-        """The field of view less ``margin_px`` pixels along its edge (None without a mask)."""
+        """The field of view less ``margin_px`` pixels along its edges, the overlays' too (None
+        without a mask)."""
         if self.mask is None or margin_px <= 0:
             return self.mask
-        return cv2.erode(self.mask.astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8), borderValue=0).astype(bool)
+        # the frame's own edge is no border: beyond it counts as inside
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1,) * 2)
+        return cv2.erode(self.mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=1).astype(bool)
 
     def prepare(self, rgb: np.ndarray) -> np.ndarray:
         if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:

@@ -387,8 +387,6 @@ class FrameTracker(Tracker):
                 retry = self._judge(self.keyframe.T_world_cam @ T_key_cam, self.keyframe.T_world_cam, overlap, residual)
                 if retry.state == TRACKED:
                     result, gain, T_guess = retry, retry_gain, self.keyframe.T_world_cam
-        if result.state == TRACKED and result.refined and self.cfg.map_refine:
-            result, gain = self._against_map(result, gain, depth, rgb, volume)
         if result.state == TRACKED:
             # tubes look alike: ICP (or PoseNet) can place a frame of another place; the image must agree too
             result = self._image_agrees(result, gain * depth, rgb, T_guess)
@@ -456,38 +454,10 @@ class FrameTracker(Tracker):
                 self.odometry_failures += 1
         return self._icp(gain * points[valid], self.cloud(self.keyframe), T_key_cam, colors)
 
-    def _against_map(self, result: TrackResult, gain: float, depth, rgb, volume: TSDFVolume) -> tuple[TrackResult, float]:
-        """``map_refine``: the frame aligned once more, to the map ray-cast at its tracked pose
-        (its depth scaled to the map's there first): the map holds the path's past, which the
-        chain of frame-to-frame steps forgets. The result if anything fails."""
-        small = self.small_image(depth) * np.float32(gain)
-        T = result.T_world_cam
-        model = volume.render(self.small.K, self.small.width, self.small.height, T, volume.frustum_blocks(small, self.small.K, T))
-        both = (model.depth > 0) & (small > 0)
-        if both.mean() < self.cfg.min_model_pixels:
-            return result, gain
-        to_map = float(np.median(model.depth[both] / small[both])) ** (1 - self.cfg.scale_anchor)
-        if not 0.8 < to_map < 1.25:
-            return result, gain
-        target = (np.clip(model.color * 255, 0, 255).astype(np.uint8), model.depth.astype(np.float32))
-        try:
-            T_map_cam, overlap, residual = self._frame_odometry(small * np.float32(to_map), self.small_image(rgb), np.eye(4), target)
-        except RuntimeError as e:
-            if "singular" not in str(e).lower():
-                raise
-            self.odometry_failures += 1
-            return result, gain
-        placed = self._judge(T @ T_map_cam, T, overlap, residual)
-        if placed.state != TRACKED:
-            return result, gain
-        return placed, gain * to_map
-
-    def _frame_odometry(self, small_depth: np.ndarray, small_rgb: np.ndarray, T_key_cam: np.ndarray, target=None):
-        """Open3D's RGB-D odometry of this frame against the keyframe's image and depth (or
-        ``target``'s: (small rgb, small depth)), from the guess."""
+    def _frame_odometry(self, small_depth: np.ndarray, small_rgb: np.ndarray, T_key_cam: np.ndarray):
+        """Open3D's RGB-D odometry of this frame against the keyframe's image and depth, from the guess."""
         odo = o3d.t.pipelines.odometry
         key = self.keyframe
-        target_rgb, target_depth = (self.small_image(key.rgb), key.depth) if target is None else target
 
         def rgbd(rgb, depth):
             image = rgb.astype(np.float32) / 255
@@ -501,7 +471,7 @@ class FrameTracker(Tracker):
 
         method = {"intensity": odo.Method.Intensity, "hybrid": odo.Method.Hybrid}[self.cfg.odometry_method]
         result = odo.rgbd_odometry_multi_scale(
-            rgbd(small_rgb, small_depth), rgbd(target_rgb, target_depth), o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
+            rgbd(small_rgb, small_depth), rgbd(self.small_image(key.rgb), key.depth), o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
             1.0, float(self.scale * 10), [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations], method,
             odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale,
                                    depth_huber_delta=self.cfg.odometry_depth_huber_rel * self.scale, intensity_huber_delta=self.cfg.odometry_intensity_huber),

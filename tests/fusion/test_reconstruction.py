@@ -427,6 +427,30 @@ def test_nothing_outside_the_field_of_view_mask_is_used(phantom_seq):
         assert inside[vi, ui].mean() > 0.97  # (points fused from earlier frames may project a little outside)
 
 
+def test_the_tracker_leaves_out_a_band_along_the_field_of_views_edge(phantom_seq):
+    """``tracker.fov_margin_rel``: the border's dark blend and a video's ringing along it are not
+    aligned to (the map still fuses up to the mask's edge)."""
+    path, _, _ = phantom_seq
+    cam = open_sequence(path).intrinsics
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    radius = np.hypot(u - cam.cx, v - cam.cy)
+    inside = radius <= 0.45 * cam.width
+    depth = np.where(inside, np.float32(20.0), np.float32(0.0))
+    margin = round(ReconConfig().tracker.fov_margin_rel * cam.width)
+    assert margin >= 4
+    with Reconstruction(cam, ReconConfig(depth_source="gt"), background=False, mask=inside) as recon:
+        tracked = recon._for_tracker(depth)
+    rim = radius > 0.45 * cam.width - margin + 1
+    assert rim[0].sum() < cam.width  # the circle runs off the frame's top edge
+    away = (u > margin + 1) & (u < cam.width - margin - 2) & (v > margin + 1) & (v < cam.height - margin - 2)
+    assert (tracked[rim & away] == 0).all() and (tracked[~inside] == 0).all()
+    assert (tracked[radius < 0.45 * cam.width - margin - 1] == 20.0).all()  # the frame's own edge cuts nothing
+    cfg = ReconConfig(depth_source="gt")
+    cfg.tracker.fov_margin_rel = 0.0
+    with Reconstruction(cam, cfg, background=False, mask=inside) as recon:
+        assert np.array_equal(recon._for_tracker(depth), depth)
+
+
 def test_pixels_under_water_are_not_fused(phantom_seq):
     """Bubbles over part of a frame that still passes: their pixels' depth is dropped before
     tracking and fusion."""
