@@ -343,7 +343,8 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
 
     # ICP: on exact depth it holds the path within 5%; the default odometry drifts there (the
     # phantom's light moves with the camera, so the wall's brightness does too; docs/model-card.md)
-    results, kept, wobble, seq = wobbling_run(phantom_seq, scale_anchor=anchor, aligner="icp", gain_passes=1)
+    # every frame a keyframe, so each frame's scale follows the one before (the recurrence below)
+    results, kept, wobble, seq = wobbling_run(phantom_seq, scale_anchor=anchor, aligner="icp", gain_passes=1, keyframe_every=1)
     assert [r.status for r in results] == ["tracked"] * 15
     assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames
     assert np.allclose([r.track.depth_gain for r in results], kept / wobble, rtol=1e-3)
@@ -371,6 +372,34 @@ def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
 
     with pytest.raises(ValueError, match="tracker.icp_every must be at least 1, got 0"):
         config_from_dict({"tracker": {"icp_every": 0}})
+
+
+def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_seq):
+    """``keyframe_every`` 2 (the default): frames 1 and 2 both align to frame 0, frame 2 becomes
+    the keyframe, frames 3 and 4 align to it; the poses stay on the true path."""
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig, config_from_dict
+    from fusion.tracking import TRACKED, make_tracker
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    assert TrackerConfig().keyframe_every == 2
+    tracker = make_tracker(TrackerConfig(method="frame", revisit=False, aligner="icp"), seq.intrinsics, scale)
+    G0 = invert_pose(seq[0].T_world_cam)
+    keyframes = []
+    for i in range(5):
+        truth = G0 @ seq[i].T_world_cam
+        r = tracker.track(seq[i].depth_mm, seq[i].rgb, truth, volume)
+        assert r.state == TRACKED
+        assert np.linalg.norm(r.T_world_cam[:3, 3] - truth[:3, 3]) < 0.02 * scale
+        tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
+        keyframes.append(id(tracker.keyframe))
+    assert [keyframes.index(k) for k in keyframes] == [0, 0, 2, 2, 4]
+    with pytest.raises(ValueError, match="tracker.keyframe_every must be a whole number of at least 1, got 0"):
+        config_from_dict({"tracker": {"keyframe_every": 0}})
 
 
 def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_model):
