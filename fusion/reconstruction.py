@@ -260,6 +260,7 @@ class Reconstruction:
         self._last_update = 0.0
         self._version = 0
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0, "skipped": 0}
+        self._tracked_index: int | None = None  # the last frame that reached the tracker
         """Frames by what became of them in the map (deferred: the refiner's verdict)."""
         self._map_lock = threading.RLock()  # deferred: the refiner's thread against readers of the map
         self.refiner: Refiner | None = None
@@ -403,6 +404,9 @@ class Reconstruction:
         depth, rgb = p.depth, p.rgb
         self.depth_scale.settle(depth)
         guess = self._guess(p)
+        if self.tracker is not None and self._tracked_index is not None and p.frame.index > self._tracked_index + 1:
+            self.tracker.gap()  # frames skipped or passed over since the last one: the camera moved on
+        self._tracked_index = p.frame.index
         with timer("track"):
             track = self._track(self._for_tracker(depth), rgb, guess, p)
             track.T_world_cam = orthonormalize(track.T_world_cam)  # every later pose chains on it

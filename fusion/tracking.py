@@ -162,6 +162,10 @@ class Tracker:
     def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
         """After a frame was tracked (and integrated); methods with keyframes take one here."""
 
+    def gap(self) -> None:
+        """Frames were passed over (skipped by the quality check, or lost): methods that keep an
+        older keyframe than the last tracked frame take that frame instead."""
+
     def reset(self) -> None:
         self.keyframe = None
 
@@ -361,6 +365,7 @@ class FrameTracker(Tracker):
         self.revisits = 0  # frames placed by an anchor (revisit or relocalisation)
         self.odometry_failures = 0  # alignments where RGB-D odometry could not solve and ICP stood in
         self._since_key = 0  # aligned frames since the keyframe (keyframe_every)
+        self._latest = None  # the last aligned frame when it is not the keyframe
 
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
         if self.keyframe is None:
@@ -393,7 +398,16 @@ class FrameTracker(Tracker):
             result.depth_gain = gain if result.state == TRACKED else 1.0
         if self.cfg.revisit and result.refined:
             result = self._revisit(result, depth, rgb, points, valid, T_guess)
+        if result.state != TRACKED:
+            self.gap()
         return result
+
+    def gap(self) -> None:
+        """After frames passed over, the next frame aligns to the last tracked frame, not to an
+        older keyframe (``keyframe_every``): the camera has moved on meanwhile."""
+        if self._latest is not None:
+            self._make_keyframe(*self._latest)
+            self._latest, self._since_key = None, 0
 
     # -- revisits (cfg.revisit) --------------------------------------------------------------------
     def _near(self, T: np.ndarray, a: Anchor, radius: float) -> float | None:
@@ -500,13 +514,15 @@ class FrameTracker(Tracker):
         self._last_accepted = T_world_cam
         if self.keyframe is not None and not result.refined:
             return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
-        self._since_key += 1
-        if self.keyframe is not None and self._since_key < self.cfg.keyframe_every:
-            return
         if self.keyframe is not None and self.cfg.keyframe_min_points:
             _, valid = self.points(depth, volume)
             if valid.sum() < self.cfg.keyframe_min_points * len(self.keyframe.points):
                 return  # much of it hidden (water, bubbles): the next frame aligns to the fuller view
+        self._since_key += 1
+        if self.keyframe is not None and self._since_key < self.cfg.keyframe_every:
+            self._latest = (depth, rgb, T_world_cam, volume)  # the keyframe to be, should a gap come next
+            return
+        self._latest = None
         self._make_keyframe(depth, rgb, T_world_cam, volume)
         self._since_key = 0
         if self.cfg.revisit:
@@ -518,6 +534,7 @@ class FrameTracker(Tracker):
         super().reset()
         self.skipped = 0
         self.anchors, self.travelled, self._last_accepted, self._since_revisit, self._since_key = [], 0.0, None, 0, 0
+        self._latest = None
 
 
 class ModelTracker(Tracker):

@@ -2,6 +2,7 @@
 process, colde-reconstruct and colde-eval recon."""
 
 import json
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -376,7 +377,8 @@ def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
 
 def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_seq):
     """``keyframe_every`` 2 (the default): frames 1 and 2 both align to frame 0, frame 2 becomes
-    the keyframe, frames 3 and 4 align to it; the poses stay on the true path."""
+    the keyframe, frames 3 and 4 align to it; the poses stay on the true path. After a gap the
+    last tracked frame is the keyframe."""
     from colde_core.geometry import invert_pose
     from fusion.config import TrackerConfig, VolumeConfig, config_from_dict
     from fusion.tracking import TRACKED, make_tracker
@@ -398,6 +400,12 @@ def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_
         tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
         keyframes.append(id(tracker.keyframe))
     assert [keyframes.index(k) for k in keyframes] == [0, 0, 2, 2, 4]
+    # frames passed over (skipped, lost): the next frame aligns to the last tracked one, frame 5
+    r = tracker.track(seq[5].depth_mm, seq[5].rgb, G0 @ seq[5].T_world_cam, volume)
+    tracker.accept(seq[5].depth_mm, seq[5].rgb, r.T_world_cam, r, volume)
+    assert id(tracker.keyframe) == keyframes[4]
+    tracker.gap()
+    assert np.array_equal(tracker.keyframe.T_world_cam, r.T_world_cam)
     with pytest.raises(ValueError, match="tracker.keyframe_every must be a whole number of at least 1, got 0"):
         config_from_dict({"tracker": {"keyframe_every": 0}})
 
@@ -480,19 +488,26 @@ def test_the_tracker_leaves_out_a_band_along_the_field_of_views_edge(phantom_seq
         assert np.array_equal(recon._for_tracker(depth), depth)
 
 
-def test_pixels_under_water_are_not_fused(phantom_seq):
-    """Bubbles over part of a frame that still passes: their pixels' depth is dropped before
-    tracking and fusion."""
+def test_pixels_under_water_are_not_fused_and_a_frame_under_water_is_skipped(phantom_seq):
+    """Bubbles over a little of a frame (under ``quality.max_washed`` of the view): the frame
+    passes and their pixels' depth is dropped before tracking and fusion. Over more of it, the
+    frame is skipped, its reason said, and the next frame tracks."""
     path, _, _ = phantom_seq
     seq = open_sequence(path)
     frame = seq[1]
     rgb = frame.rgb.copy()
-    rgb[:, :40] = 235  # a white, flat sheet over the left quarter
+    rgb[:, :6] = 235  # a white, flat sheet down the left edge: 3.75% of the view
+    sheet = frame.rgb.copy()
+    sheet[:, :40] = 235  # over the left quarter
     with Reconstruction(seq.intrinsics, gt_config(), background=False) as recon:
         recon.step(seq[0])
         r = recon.step(replace(frame, rgb=rgb))
+        under = recon.step(replace(seq[2], rgb=sheet))
+        after = recon.step(seq[3])
     assert r.status == "tracked"
-    assert (r.depth[:, :38] == 0).all() and (r.depth[:, 45:] > 0).mean() > 0.9
+    assert (r.depth[:, :4] == 0).all() and (r.depth[:, 10:] > 0).mean() > 0.9
+    assert under.status == "skipped" and re.search(r"under water: 2[3-5]% of the view washed white > 5%", under.error)
+    assert after.status == "tracked"
 
 
 def test_a_plain_mp4_with_a_border_an_overlay_and_red_outs_runs_and_says_what_it_skipped(tmp_path, tiny_model):
