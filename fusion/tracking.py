@@ -514,11 +514,11 @@ class FrameTracker(Tracker):
         self._last_accepted = T_world_cam
         if self.keyframe is not None and not result.refined:
             return  # a frame between ICP frames (icp_every): the next one still aligns to the last ICP frame
+        self._since_key += 1
         if self.keyframe is not None and self.cfg.keyframe_min_points:
             _, valid = self.points(depth, volume)
             if valid.sum() < self.cfg.keyframe_min_points * len(self.keyframe.points):
                 return  # much of it hidden (water, bubbles): the next frame aligns to the fuller view
-        self._since_key += 1
         if self.keyframe is not None and self._since_key < self.cfg.keyframe_every:
             self._latest = (depth, rgb, T_world_cam, volume)  # the keyframe to be, should a gap come next
             return
