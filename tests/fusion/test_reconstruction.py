@@ -398,12 +398,12 @@ def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_
         assert r.state == TRACKED
         assert np.linalg.norm(r.T_world_cam[:3, 3] - truth[:3, 3]) < 0.02 * scale
         tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
-        keyframes.append(id(tracker.keyframe))
-    assert [keyframes.index(k) for k in keyframes] == [0, 0, 2, 2, 4]
+        keyframes.append(tracker.keyframe)  # the objects themselves: an id() can be reused once freed
+    assert [next(j for j, k in enumerate(keyframes) if k is key) for key in keyframes] == [0, 0, 2, 2, 4]
     # frames passed over (skipped, lost): the next frame aligns to the last tracked one, frame 5
     r = tracker.track(seq[5].depth_mm, seq[5].rgb, G0 @ seq[5].T_world_cam, volume)
     tracker.accept(seq[5].depth_mm, seq[5].rgb, r.T_world_cam, r, volume)
-    assert id(tracker.keyframe) == keyframes[4]
+    assert tracker.keyframe is keyframes[4]
     tracker.gap()
     assert np.array_equal(tracker.keyframe.T_world_cam, r.T_world_cam)
     with pytest.raises(ValueError, match="tracker.keyframe_every must be a whole number of at least 1, got 0"):
