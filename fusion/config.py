@@ -283,7 +283,7 @@ class HoleConfig:
     wall alone is seen). The shipped model (v6) on the six val/tune colons, mean coverage error
     (signed mean): wall 6.6 (+6.6), any 16.7 (+16.7), off 9.6 (-9.1) points; with ``off`` the seen
     wall came out 9-23% short of the truth's (the map leaves out what it saw obliquely), with
-    ``wall`` within -10..+15%."""
+    ``wall`` within -10..+16%."""
     hole_points: str = "auto"
     """Where a hole's ``points`` (drawing and scoring) lie: ``footprint``, its cells on the
     unrolled wall at the wall's outer radius; ``space``, the unseen cells themselves (in 3D, in
