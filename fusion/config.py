@@ -330,16 +330,18 @@ class ReconConfig:
     """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
     first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
     an oracle, for benchmarks/depth_ceiling.py's bound on what the network's depth allows)."""
-    steady_exposure: float | None = None
+    steady_exposure: float | None = 0.2
     """Each frame's brightness scaled to a running mean of the frames before it (exponential, this
     much weight on the newest, in log brightness), before the networks, the tracker and the fusion
     see it: a light whose gain swings from frame to frame (flicker, an auto-gain hunting) reads as
-    a steady one. Off by default: on tuning colon 2002 (`benchmarks/artefacts.py`) 0.2 took the
-    flickering clip from 4.01 mm, 94 of 200 frames tracked, 1 cm^2 recall 0.40 to 1.92 mm, 179,
-    1.00 (0.1: 2.97 mm; 0.3: 2.10; 0.5: 3.02), but the water clip from 2.70 mm to 9.99 mm (104
-    tracked; the jets move the median) and the border MP4's recall from 1.00 to 0.40; the clean
-    val and tune colons 1.857 -> 1.902 mm (measured before the frame tracker's retry; with it:
-    ``steady_quantile``). Try it on a source whose light flickers."""
+    a steady one; None: off. On since 2026-12-18, when frames under water had come to be skipped
+    (``quality.max_washed``, so the jets no longer move the running level): the flicker clips of
+    tuning colons 2002 / 2003 (`benchmarks/artefacts.py`) 1.484 -> 1.389 mm and 1.387 -> 1.161 mm
+    (1.09x / 1.37x the clean clip -> 1.04x / 1.07x); the clean val/tune colons 1.218 mm / 64.1% ->
+    1.224 / 64.2%; the other artefact clips within a few per cent (water 1.324 -> 1.337 and
+    1.100 -> 1.194 mm, the border MP4 1.359 -> 1.368 and 1.292 -> 1.310). Off until then: it had
+    taken the water clip of colon 2002 from 2.70 to 9.99 mm (docs/real-video.md). Weights 0.1,
+    0.3, 0.5 on the flicker clip of 2002 (before): 2.97, 2.10, 3.02 mm against 1.92 at 0.2."""
     max_fov_deg: float | str | None = "model"
     """The widest horizontal field of view the undistorted frame keeps: a lens wider than this is
     undistorted to a pinhole of this field of view (the centre of the view; the rim is left out),
