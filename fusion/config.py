@@ -182,8 +182,13 @@ class TrackerConfig:
     frames neither reads as motion nor fails the check. Flicker clips of tuning colons 2002 / 2003
     (`benchmarks/artefacts.py`): 4.386 -> 1.436 mm (102 -> 192 frames tracked), 2.875 -> 1.475 mm
     (112 -> 196); their clean clips 1.324 -> 1.316, 1.312 -> 1.215 mm."""
-    odometry_intensity_huber: float = 0.1
-    """aligner odometry: the Huber threshold of its intensity residuals (grey, 0..1; Open3D's default)."""
+    odometry_intensity_huber: float = 0.4
+    """aligner odometry: the Huber threshold of its intensity residuals (grey, 0..1, after each
+    image's median is brought to 0.5 by ``odometry_gain``). The shipped model (v6), six val/tune
+    colons (2026-12-18, with ``steady_exposure``), accuracy / completeness / ATE: 0.05 1.402 mm /
+    58.6% / 1.52%, 0.1 (Open3D's default, before) 1.224 / 64.2% / 1.14%, 0.2 1.147 / 66.7% / 0.92%,
+    0.4 1.136 / 66.9% / 0.89% (0.2 with ``odometry_iterations`` (20, 10): 1.119 / 67.1%, twice
+    the iterations). Chosen with the artefact clips of tuning colons 2002 / 2003 (docs/real-video.md)."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 10
