@@ -1,6 +1,7 @@
 """The offline map on phantom clips with each artefact of real video, against the clean clip.
 
     .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200] [--set KEY=VALUE] [--only CLIP]
+        [--render KEY=VALUE --out DIR]
 
 Renders the same colon and withdrawal clean and with one artefact each (colde-sim --set ...):
 the round border with a burnt-in overlay, wall contact (red-out), motion blur, water and bubbles,
@@ -10,6 +11,9 @@ its camera.json as the phantom writes it) and scores it with colde-eval recon. T
 overlay clip goes in as an ordinary MP4 with no camera.json, as a user's first recording would:
 the field of view and the overlay are found from the video, the camera is the readers' guess.
 Prints one row each, and the ratio of accuracy and hole recall to the clean clip's.
+``--render`` renders every clip with one more colde-sim setting (``camera.width=576
+camera.height=448``: twice the pixels a side, as a high-definition scope gives the network more
+than it takes); give it its own ``--out``.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ def main() -> None:
     p.add_argument("--model", default="models/colde-phantom")
     p.add_argument("--out", default="out/artefacts")
     p.add_argument("--set", action="append", default=[], help="a colde-reconstruct setting, KEY=VALUE (repeatable)")
+    p.add_argument("--render", action="append", default=[], help="a colde-sim setting for every clip, KEY=VALUE (repeatable; its own --out)")
     p.add_argument("--recon", default="recon", help="the folder under --out for the maps (default %(default)s)")
     p.add_argument("--only", action="append", choices=list(VARIANTS), help="these clips (and the clean one) only (repeatable)")
     args = p.parse_args()
@@ -66,11 +71,17 @@ def main() -> None:
         tag = name.replace(" ", "").replace("+", "-").replace(",", "")
         seq, rec = out / "clips" / tag, out / args.recon / tag
         meta = seq / "phantom.json"
-        if meta.exists() and (json.loads(meta.read_text()).get("seed") != args.seed or json.loads(meta.read_text()).get("frames") != args.frames):
-            raise SystemExit(f"{seq}: rendered for another colon or length than --seed {args.seed} --frames {args.frames}; give another --out")
-        if not meta.exists():
+        wanted = {"seed": args.seed, "frames": args.frames, "render": args.render}
+        if meta.exists():
+            m = json.loads(meta.read_text())
+            marker = seq / "artefacts.json"  # the --render it was made with (none before it existed)
+            had = {"seed": m.get("seed"), "frames": m.get("frames"), "render": json.loads(marker.read_text())["render"] if marker.exists() else []}
+            if had != wanted:
+                raise SystemExit(f"{seq}: rendered as {had}, not {wanted}; give another --out")
+        else:
             cmd = [str(BIN / "colde-sim"), str(seq), "--seed", str(args.seed), "--frames", str(args.frames), "--quiet"]
-            subprocess.run(cmd + [a for s in sets for a in ("--set", s)], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(cmd + [a for s in [*args.render, *sets] for a in ("--set", s)], check=True, stdout=subprocess.DEVNULL)
+            (seq / "artefacts.json").write_text(json.dumps({"render": args.render}))
         source = seq
         if name.endswith("MP4"):
             source = out / "clips" / f"{tag}.mp4"
@@ -81,7 +92,8 @@ def main() -> None:
         subprocess.run([str(BIN / "colde-eval"), "recon", str(rec), str(seq), "--json", str(rec / "eval.json")], check=True, stdout=subprocess.DEVNULL)
         rows[name] = (json.loads((rec / "eval.json").read_text()), json.loads((rec / "summary.json").read_text()))
     clean = rows["clean"][0]
-    print(f"colon {args.seed}, {args.frames} frames, model {args.model}" + (f", set {' '.join(args.set)}" if args.set else ""))
+    print(f"colon {args.seed}, {args.frames} frames, model {args.model}" + (f", set {' '.join(args.set)}" if args.set else "")
+          + (f", rendered with {' '.join(args.render)}" if args.render else ""))
     print("| clip | tracked | skipped | accuracy mm | completeness | recall >= 20 mm^2 | recall >= 1 cm^2 | accuracy / clean | recall 1 cm^2 / clean |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, (e, s) in rows.items():

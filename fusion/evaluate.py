@@ -6,7 +6,8 @@
   completeness = area share of the *surveyed* true wall within ``tolerance`` mm of the
   reconstruction;
 - holes, in 3D on the true mesh: the travelled segment is the true wall whose nearest point
-  of the true camera path lies at least the finder's end margin from either end (the tube is
+  of the true camera path lies at least the finder's end margin (read from the first frame as
+  the run saw it, ``first_view_depth``) from either end (the tube is
   open there); its unsurveyed triangles (``surveyed.npy``) joined by shared edges are the true
   holes, with their area in mm^2. A true hole of at least ``min_hole_area`` mm^2 (and,
   separately, of 1 cm^2) is recalled when a reported hole has a point within ``match_mm`` of
@@ -105,7 +106,7 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
     seen_samples = samples[surveyed[tri]]
     complete = _distance(_scene(rv, rtri), seen_samples) <= tolerance if len(rtri) else np.zeros(len(seen_samples), bool)
 
-    truth = true_holes(gv, gtri, surveyed, np.array([gt_by[i] for i in sorted(gt_by)]), _hole_config(out), seq)
+    truth = true_holes(gv, gtri, surveyed, np.array([gt_by[i] for i in sorted(gt_by)]), _hole_config(out), seq, first_view_depth(seq, out))
     report = json.loads((out / "holes.json").read_text())
     reported_cov = report.get("coverage", {}).get("fraction")
     if truth is None:
@@ -149,10 +150,29 @@ def _hole_config(out: Path) -> HoleConfig:
     return HoleConfig(**summary.get("config", {}).get("holes", {})) if summary.get("config") else HoleConfig()
 
 
-def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray, poses: np.ndarray, cfg: HoleConfig, seq) -> dict | None:
-    """The phantom's unsurveyed regions of the travelled segment, in 3D (see the module's text);
-    None when the path is too short to have a segment."""
+def first_view_depth(seq, out: Path) -> np.ndarray | None:
+    """The first frame's true depth as the run's camera saw it: through the lens model to the
+    pinhole it undistorted to (``resolved.undistorted_fov_deg`` in its summary.json), where the
+    sequence has a lens distortion or the run narrowed the view; the raw depth otherwise. The
+    finder's end margin is a multiple of the depth scale it read from that view, and a fisheye
+    or wide lens's raw frame, which sees the near wall at its rim, reads a smaller one."""
     d0 = seq[0].depth_mm
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+    fov = summary.get("resolved", {}).get("undistorted_fov_deg")
+    if d0 is None or (seq.intrinsics.distortion is None and not summary.get("resolved", {}).get("fov_narrowed")):
+        return d0
+    from fusion.reconstruction import Camera
+
+    return Camera(seq.intrinsics, None, fov).undistort(d0, nearest=True)
+
+
+def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray, poses: np.ndarray, cfg: HoleConfig, seq,
+               depth0: np.ndarray | None = None) -> dict | None:
+    """The phantom's unsurveyed regions of the travelled segment, in 3D (see the module's text);
+    None when the path is too short to have a segment. ``depth0``: the first frame's true depth
+    in the run's view (``first_view_depth``; default the sequence's raw first frame), which sets
+    the finder's depth scale and so the end margin."""
+    d0 = seq[0].depth_mm if depth0 is None else depth0
     scale = float(np.median(d0[d0 > 0])) if d0 is not None and (d0 > 0).any() else 20.0
     grid = HoleFinder(cfg, scale).grid_for(poses[:, :3, 3], -poses[:, :3, 1])  # the finder's travelled path, on the truth
     if grid is None:

@@ -35,7 +35,7 @@ RECIPE = {
         # the hard split: colons of the harder geometry (deep, thin, leaning, incomplete folds, tight
         # bends, diverticula, turns back), classic look; never used to choose any setting
         "hard": {"seeds": [5000, 5001, 5002, 5003], "frames": 200, "geometry": "hard"},
-        "hard-tune": {"seeds": [5100, 5101, 5102, 5103, 5104, 5105], "frames": 200, "geometry": "hard"},
+        "hard-tune": {"seeds": list(range(5100, 5112)), "frames": 200, "geometry": "hard"},
     },
 }
 

@@ -147,6 +147,37 @@ def test_the_evaluation_gives_the_areas_behind_the_coverage_figure(tmp_path):
     assert seen["reported"] == pytest.approx(seen["true"], rel=0.15)
 
 
+def test_the_true_holes_end_where_the_finder_ends_on_a_fisheye(tmp_path):
+    """The true segment's end margin is a multiple of the depth scale the finder read from the
+    first frame as the run saw it (undistorted), not from the raw fisheye frame, whose rim sees
+    the near wall and reads a depth a third smaller."""
+    from colde_core import tum
+    from colde_core.phantom import PhantomConfig, simulate
+    from fusion.evaluate import _hole_config, first_view_depth, read_mesh, true_holes
+    from fusion.run import reconstruct_sequence
+
+    seq = tmp_path / "seq"
+    simulate(PhantomConfig(seed=3, frames=90, width=160, height=128, hfov_deg=108.81,
+                           overrides={"appearance.distortion": ["fisheye", [0.0, 0.0, 0.0, 0.0]]}), seq, progress=False)
+    cfg = gt_config()
+    cfg.volume.max_blocks = 8000
+    out = tmp_path / "out"
+    summary = reconstruct_sequence(open_sequence(seq), out, cfg, progress=False)
+    s = open_sequence(seq)
+    raw, view = s[0].depth_mm, first_view_depth(s, out)
+    assert np.median(view[view > 0]) == pytest.approx(summary["depth_scale"], rel=0.01)
+    assert np.median(raw[raw > 0]) < 0.9 * summary["depth_scale"]
+    gv, gtri = read_mesh(seq / "mesh.ply")
+    _, poses = tum.read(seq / "poses.txt")
+    ends = {}
+    for name, d0 in (("raw", None), ("view", view)):
+        truth = true_holes(gv, gtri, np.load(seq / "surveyed.npy"), np.array(poses), _hole_config(out), s, d0)
+        assert truth is not None
+        ends[name] = truth["end_margin_mm"]
+    assert ends["view"] == pytest.approx(_hole_config(out).end_margin_rel * summary["depth_scale"], rel=0.01)
+    assert ends["raw"] < 0.9 * ends["view"]
+
+
 def test_cli_errors_are_clear(tmp_path):
     run = subprocess.run([BIN / "colde-reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--depth-source", "gt", "--pose-source", "gt"], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "colde-reconstruct: error:" in run.stderr
