@@ -23,6 +23,8 @@
 from __future__ import annotations
 
 import json
+import warnings
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -146,8 +148,15 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
 
 
 def _hole_config(out: Path) -> HoleConfig:
+    """The hole settings the run used (its summary.json), those this version knows: a folder
+    written by another version may name settings it has not."""
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    return HoleConfig(**summary.get("config", {}).get("holes", {})) if summary.get("config") else HoleConfig()
+    known = {f.name for f in fields(HoleConfig)}
+    ran = summary.get("config", {}).get("holes", {})
+    unknown = sorted(set(ran) - known)
+    if unknown:
+        warnings.warn(f"{out}: summary.json names hole settings this version does not know, left out: {', '.join(unknown)}")
+    return HoleConfig(**{k: v for k, v in ran.items() if k in known})
 
 
 def first_view_depth(seq, out: Path) -> np.ndarray | None:

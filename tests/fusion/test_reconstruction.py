@@ -147,6 +147,17 @@ def test_the_evaluation_gives_the_areas_behind_the_coverage_figure(tmp_path):
     assert seen["reported"] == pytest.approx(seen["true"], rel=0.15)
 
 
+def test_the_evaluation_reads_a_run_of_another_version(tmp_path):
+    """A summary.json naming a hole setting this version does not know is read with a warning:
+    the settings it knows are the run's, the unknown one is left out."""
+    from fusion.evaluate import _hole_config
+
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"holes": {"end_margin_rel": 0.5, "from_the_future": 3}}}))
+    with pytest.warns(UserWarning, match="from_the_future"):
+        cfg = _hole_config(tmp_path)
+    assert cfg.end_margin_rel == 0.5
+
+
 def test_the_true_holes_end_where_the_finder_ends_on_a_fisheye(tmp_path):
     """The true segment's end margin is a multiple of the depth scale the finder read from the
     first frame as the run saw it (undistorted), not from the raw fisheye frame, whose rim sees
