@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from colde_core.train.config import load_config
     from colde_core.train.trainer import Trainer
-    from colde_core.train.export import ParityError, export_model
+    from colde_core.train.export import ParityError, export_model, record_typical_depth
+    from colde_core.train.trainer import TYPICAL_FRAMES
 
     command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:
@@ -87,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         except ParityError as e:
             print(f"colde-train: error: {e} (the checkpoint is kept: {trainer.ckpt_path})", file=sys.stderr)
             return 1
+        typical = record_typical_depth(model, trainer.sample_frames())
+        print(f"depth_median {typical:.4f} (the model's median depth on {TYPICAL_FRAMES} training frames)")
         print(f"model folder: {model}")
     return 0
 

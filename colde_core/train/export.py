@@ -96,3 +96,22 @@ def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, 
         half = lambda net: {k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu() for k, v in net.state_dict().items()}
         torch.save({"depth_net": half(depth_net), "pose_net": half(pose_net), "format": "colde-weights"}, out / WEIGHTS)
     return out
+
+
+def record_typical_depth(model_dir: str | Path, images) -> float:
+    """Measure the model's usual median depth, the median of its per-frame medians on ``images``
+    ((H, W, 3) uint8 RGB frames as it was trained on), and write it to model.json as
+    ``depth_median``: the service takes it as a session's depth scale before the first frame
+    (checked against that frame), and every ``*_rel`` setting of the map is a multiple of it.
+    Without it the first frame's median is the scale, and a session's thresholds move with the
+    first view."""
+    from colde_core.inference import ModelFolder
+
+    model = ModelFolder(model_dir)
+    typical = float(np.median([np.median(model.predict(rgb, normals=False)[0]) for rgb in images]))
+    meta_path = Path(model_dir) / "model.json"
+    meta = json.loads(meta_path.read_text())
+    meta["depth_median"] = typical
+    meta_path.write_text(json.dumps(meta, indent=2))
+    return typical
+

@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
@@ -23,6 +24,9 @@ from colde_core.train.from_onnx import freeze_batch_norm, load_model_folder
 from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.objective import colde_loss
 from colde_core.train.supervised import SupervisedWeights, colour_jitter, supervised_loss
+
+TYPICAL_FRAMES = 32
+"""Training frames the exported model's usual depth (model.json ``depth_median``) is read on."""
 
 
 @dataclass
@@ -285,6 +289,17 @@ class Trainer:
         self.frozen_batch_norm = bool(state.get("frozen_batch_norm", False))
         if state.get("optimizer") and self.position.step > 0:
             self._optimizer_state = state["optimizer"]
+
+    def sample_frames(self, n: int | None = None) -> list:
+        """``n`` target frames spread over the training samples, (H, W, 3) uint8 RGB as the
+        network saw them (undistorted, at the training size)."""
+        n = n or TYPICAL_FRAMES
+        truth, self.dataset.truth = self.dataset.truth, False
+        try:
+            picks = np.unique(np.linspace(0, len(self.dataset) - 1, min(n, len(self.dataset))).astype(int))
+            return [(self.dataset[int(i)][0][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for i in picks]
+        finally:
+            self.dataset.truth = truth
 
     def metadata(self) -> dict:
         cam = self.dataset.sequences[0].intrinsics

@@ -37,6 +37,13 @@ def test_three_stages_write_a_contract_model_folder(trained):
     assert info["command"].startswith("colde-train --data")
     assert info["train_precision"] == "fp32" and "precision" not in info  # "precision" names the weights' (docs/api.md section 2, quantize)
     assert max(info["onnx_parity_relative_error"].values()) <= PARITY_RTOL
+    # the session's depth scale before its first frame: the model's median depth on its training frames
+    from colde_core.inference import ModelFolder
+    from colde_core.readers import open_sequence
+
+    seq, net = open_sequence(info["training_data"][0]), ModelFolder(model)
+    medians = [float(np.median(net.predict(seq[i].rgb, normals=False)[0])) for i in range(len(seq))]
+    assert min(medians) <= info["depth_median"] <= max(medians)
 
     sess = ort.InferenceSession(str(model / "depth_normal.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == ["image"]
