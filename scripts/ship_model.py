@@ -3,7 +3,8 @@
     .venv/bin/python scripts/ship_model.py [--run runs/colde-phantom] [--dest models/colde-phantom] [--camera CAMERA_JSON]
 
 1. the run's fp32 model folder (``colde-train`` wrote it at the end of the run);
-2. an int8 QDQ copy calibrated on training frames (``exporters/quantize.py``);
+2. an int8 QDQ copy calibrated on training frames, eight of each clip of ``--calibration``'s
+   splits (``exporters/quantize.py``; by default the classic and the randomised training colons);
 3. both scored on the phantom test colons with ``colde-eval depth`` (every frame): fp32 on ONNX
    Runtime's CPU provider (the exact reference), int8 on it and on OpenVINO when installed (the
    runtime the service picks by default on an Intel CPU);
@@ -67,6 +68,10 @@ def main() -> int:
     p.add_argument("--data", default="data/phantom")
     p.add_argument("--camera", help="a camera.json written to model.json as the default camera (a session that names none gets it); "
                    "otherwise the first training clip's, which for randomised styles is an arbitrary one (e.g. data/phantom/test/seed-3000/camera.json: the phantom's usual 288 x 224, 110 degrees)")
+    p.add_argument("--calibration", default="train,train-random",
+                   help="the --data splits whose frames calibrate the int8 copy's activations, comma-separated (default %(default)s: "
+                        "the training data, the randomised renders too; on the classic colons alone the wide-lens clip of colon 2002 "
+                        "mapped at 1.692 mm against 1.436, docs/model-card.md)")
     p.add_argument("--depth-power", type=float, help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)")
     args = p.parse_args()
     run, dest = Path(args.run), Path(args.dest)
@@ -79,7 +84,12 @@ def main() -> int:
     int8 = run / "model-int8"
     if int8.exists():
         shutil.rmtree(int8)
-    subprocess.run([sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *train, "--frames", "96"], check=True, cwd=ROOT)
+    calibration = sorted(str(x) for split in args.calibration.split(",") for x in (Path(args.data) / split.strip()).glob("seed-*"))
+    if not calibration:
+        print(f"--calibration {args.calibration}: no seed-* sequences under {args.data}", file=sys.stderr)
+        return 2
+    frames = 8 * len(calibration)  # eight frames of each clip (96 of the classic colons alone, before)
+    subprocess.run([sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *calibration, "--frames", str(frames)], check=True, cwd=ROOT)
     from colde_core.evaluate import precision_gate
     from colde_core.inference import OPENVINO, available_providers
 
