@@ -259,6 +259,10 @@ class HoleConfig:
     ray_stride: int = 8
     """Every n-th pixel's ray is carved into the free-space grid (two hard-tune colons, true depth:
     the same holes and coverage at 4 and 8; 8 costs a quarter)."""
+    ray_fill: bool = True
+    """Carve the beams between neighbouring rays too (``fusion.freespace.FreeSpace.carve``): past
+    a depth of ``space_cell_rel x f / ray_stride`` the decimated rays are more than a cell apart,
+    and the unknown cells between them, beside free ones, read as unseen wall."""
     radial_min: float = 0.5
     """Frontier cells nearer the centreline than this share of the wall's radius are open lumen
     (the tube's far end, gaps between rays), not unseen wall."""

@@ -24,10 +24,13 @@ GROW = 64  # cells added beyond the carved box when the grid grows (a copy of th
 
 
 class FreeSpace:
-    def __init__(self, cell: float, max_range: float, max_cells: int = 2**27) -> None:
+    def __init__(self, cell: float, max_range: float, max_cells: int = 2**27, fill: bool = True) -> None:
         """``cell``: edge of a grid cell (map units); ``max_range``: rays are carved no further
-        (the fusion's own depth limit); ``max_cells``: the grid's size limit (bytes, one a cell)."""
+        (the fusion's own depth limit); ``max_cells``: the grid's size limit (bytes, one a cell);
+        ``fill``: carve the beams between neighbouring rays too (``carve``), so that no cell of the
+        lumen is left unknown for lying between two rays."""
         self.cell, self.max_range, self.max_cells = float(cell), float(max_range), int(max_cells)
+        self.fill = bool(fill)
         self.lo = np.zeros(3, np.int64)
         self.grid = np.zeros((0, 0, 0), np.uint8)
         self.views = 0
@@ -45,7 +48,15 @@ class FreeSpace:
     def carve(self, T_world_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
         """One view: ``depth`` (h, w) along z, 0 where unknown (no ray), with its camera ``K``.
         A negative depth is wall the camera looked at but did not fuse (seen too obliquely): it
-        carves nothing and is kept as looked at (``looked``)."""
+        carves nothing and is kept as looked at (``looked``).
+
+        Each pixel's ray is free up to a cell short of its depth. Neighbouring rays part with
+        depth: past ``cell * f`` they are more than a cell apart, and the cells between them would
+        stay unknown beside free ones, a frontier in open lumen that reads as unseen wall (the
+        decimated rays of a colon 13 mm across left 0.35 cm^2 of it on one hard-tune colon). So,
+        with ``fill``, each square of four valid rays also carves sub-rays between them, as many as
+        keep them within a cell of each other, up to the nearest of the four depths (so a fold's
+        edge never carves the pocket behind it)."""
         h, w = depth.shape
         v, u = np.mgrid[0:h, 0:w]
         d = depth.astype(np.float32).ravel()
@@ -57,22 +68,55 @@ class FreeSpace:
         y = ((v.ravel()[ray] - K[1, 2]) / K[1, 1]).astype(np.float32)
         d = d[ray]
         end = np.minimum(d, self.max_range) - self.cell  # free up to a cell short of the wall
-        step = 0.5 * self.cell
-        z = ((np.arange(int(np.ceil(self.max_range / step))) + 0.5) * step).astype(np.float32)
+        z = self._steps(0.0, self.max_range)
         r, k = np.nonzero(z[None, :] < end[:, None])
         zk = z[k]
         free_cam = np.stack([x[r] * zk, y[r] * zk, zk], axis=1)
+        if self.fill and h > 1 and w > 1:
+            free_cam = np.concatenate([free_cam, self._beams(depth.astype(np.float32), K)])
         hit = d <= self.max_range
         occ_cam = np.stack([x[hit] * d[hit], y[hit] * d[hit], d[hit]], axis=1)
         R, t = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
-        free = self._index(free_cam @ R.T + t)
-        occ = self._index(occ_cam @ R.T + t)
-        both = np.concatenate([free, occ, self._index(t[None])])
-        self._fit(both.min(axis=0), both.max(axis=0))
-        self._set(free, FREE)
-        self._set(occ, OCCUPIED)
-        self._touch(both)
+        # every sample lies between the camera and its rays' far ends (a sub-ray, between four rays
+        # and no deeper than the nearest): their cells bound the view's
+        far = np.minimum(d, self.max_range)
+        bound = self._index(np.concatenate([np.stack([x * far, y * far, far], axis=1) @ R.T + t, t[None]]))
+        lo, hi = bound.min(axis=0), bound.max(axis=0)
+        held = self._fit(lo, hi)
+        self._set_points(free_cam @ R.T + t, FREE, held)
+        self._set_points(occ_cam @ R.T + t, OCCUPIED, held)
+        self._dirty = (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
         self.views += 1
+
+    def _steps(self, z0: float, z1: float) -> np.ndarray:
+        """The depths a ray is sampled at in [z0, z1): every half cell, on one grid for all rays."""
+        step = 0.5 * self.cell
+        k = np.arange(int(np.floor(z0 / step)), int(np.ceil(z1 / step)))
+        z = ((k + 0.5) * step).astype(np.float32)
+        return z[(z >= z0) & (z < z1)]
+
+    def _beams(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """Camera-frame samples (n, 3) of the sub-rays between each square of four valid rays
+        (``carve``): m x m of them where the rays are between m - 1 and m cells apart."""
+        near = np.minimum(np.minimum(depth[:-1, :-1], depth[1:, :-1]), np.minimum(depth[:-1, 1:], depth[1:, 1:]))
+        vq, uq = np.nonzero(near > 0)  # all four rays valid (0: none, negative: not fused)
+        if not len(vq):
+            return np.zeros((0, 3), np.float32)
+        end = np.minimum(near[vq, uq], self.max_range) - self.cell
+        apart = self.cell * min(K[0, 0], K[1, 1])  # the depth at which neighbouring rays are a cell apart
+        parts = []
+        for m in range(2, int(np.ceil(end.max() / apart)) + 1):
+            z = self._steps((m - 1) * apart, m * apart)
+            r, k = np.nonzero(z[None, :] < end[:, None])
+            if not len(r):
+                continue
+            o = (np.arange(m, dtype=np.float32) + 0.5) / m
+            ou, ov = (a.ravel() for a in np.meshgrid(o, o))
+            xs = (uq[r, None] + ou[None, :] - K[0, 2]) / K[0, 0]
+            ys = (vq[r, None] + ov[None, :] - K[1, 2]) / K[1, 1]
+            zk = np.broadcast_to(z[k][:, None], xs.shape)
+            parts.append(np.stack([xs * zk, ys * zk, zk], axis=-1).reshape(-1, 3).astype(np.float32))
+        return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
 
     def mark_occupied(self, points: np.ndarray) -> None:
         """Wall points (n, 3) seen by the map: their cells hold wall."""
@@ -179,25 +223,37 @@ class FreeSpace:
         lo, hi = idx.min(axis=0), idx.max(axis=0)
         self._dirty = (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
 
-    def _fit(self, lo: np.ndarray, hi: np.ndarray) -> None:
+    def _fit(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         """Grow the grid to hold cells lo..hi (inclusive), keeping what it holds, by ``GROW``
         cells more where it grows (one copy now and then, not one a frame); beyond ``max_cells``
-        it stops growing (cells outside are dropped by ``_set``)."""
+        it stops growing (cells outside are dropped by ``_set``). Whether it holds them now."""
+        want_lo, want_hi = lo, hi
         lo, hi = lo - MARGIN, hi + MARGIN
         if self.grid.size:
             old_hi = self.lo + np.array(self.grid.shape) - 1
             if (lo >= self.lo).all() and (hi <= old_hi).all():
-                return
+                return True
             lo = np.where(lo < self.lo, lo - GROW, self.lo)
             hi = np.where(hi > old_hi, hi + GROW, old_hi)
         shape = hi - lo + 1
-        if int(np.prod(shape)) > self.max_cells:
-            return
-        grid = np.zeros(tuple(int(s) for s in shape), np.uint8)
-        if self.grid.size:
-            o = self.lo - lo
-            grid[o[0]:o[0] + self.grid.shape[0], o[1]:o[1] + self.grid.shape[1], o[2]:o[2] + self.grid.shape[2]] = self.grid
-        self.grid, self.lo = grid, lo
+        if int(np.prod(shape)) <= self.max_cells:
+            grid = np.zeros(tuple(int(s) for s in shape), np.uint8)
+            if self.grid.size:
+                o = self.lo - lo
+                grid[o[0]:o[0] + self.grid.shape[0], o[1]:o[1] + self.grid.shape[1], o[2]:o[2] + self.grid.shape[2]] = self.grid
+            self.grid, self.lo = grid, lo
+        return bool(self.grid.size) and (want_lo >= self.lo).all() and (want_hi < self.lo + np.array(self.grid.shape)).all()
+
+    def _set_points(self, points: np.ndarray, bit: np.uint8, held: bool) -> None:
+        """``_set`` for the cells of world points (n, 3), by flat index (a view's hundreds of
+        thousands of samples: the per-point bounds test and 3-D indexing were most of a carving);
+        ``held``: the grid is known to hold them all (``_fit``)."""
+        i = np.floor(points / np.float32(self.cell)).astype(np.int32) - self.lo.astype(np.int32)
+        shape = self.grid.shape
+        if not held:  # the grid is at its size limit
+            i = i[((i >= 0) & (i < np.array(shape))).all(axis=1)]
+        flat = (i[:, 0] * shape[1] + i[:, 1]) * shape[2] + i[:, 2]  # int32: the grid is under 2^31 cells
+        self.grid.reshape(-1)[flat] |= bit
 
     def _set(self, idx: np.ndarray, bit: np.uint8) -> None:
         i = idx - self.lo

@@ -77,7 +77,7 @@ class MeshState:
             self.scale = h.scale
             self.finder = HoleFinder(self.cfg.holes, h.scale, h.mm_per_unit, h.units_source)
             if self.cfg.holes.method == "frontier":
-                self.space = FreeSpace(self.cfg.holes.space_cell_rel * h.scale, self.cfg.volume.depth_max(h.scale, h.mm_per_unit))
+                self.space = FreeSpace(self.cfg.holes.space_cell_rel * h.scale, self.cfg.volume.depth_max(h.scale, h.mm_per_unit), fill=self.cfg.holes.ray_fill)
         if self.space is not None:
             for T, depth in h.views:
                 self.space.carve(T, depth, h.K_views)

@@ -203,3 +203,38 @@ def test_wall_looked_at_too_obliquely_to_fuse_counts_as_seen_not_unseen():
     assert off["fraction"] < 0.97  # the patch (about 6% of the judged wall) read as unseen
     assert on["fraction"] > 0.985
     assert on["seen_area"] + on["unseen_area"] == pytest.approx(off["seen_area"] + off["unseen_area"])
+
+
+def _plane_view(depth_of_column, fill: bool):
+    """A 9 x 12 view of wall at a depth per image column, rays 15 cells apart where it lies at
+    60 (f = 4 px)."""
+    h, w, f = 9, 12, 4.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    depth = np.tile(np.asarray(depth_of_column, np.float32), (h, 1))
+    space = FreeSpace(1.0, 100.0, fill=fill)
+    space.carve(np.eye(4), depth, K)
+    return space, K
+
+
+def _state_at(space, K, u, v, z):
+    p = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+    return space.grid[tuple(np.floor(p / space.cell).astype(np.int64) - space.lo)]
+
+
+def test_the_beams_between_decimated_rays_are_carved():
+    """Decimated rays far apart leave unknown cells between them in open lumen (a frontier that
+    reads as unseen wall); with ``fill`` the beams between them are free too."""
+    between = [(u + 0.5, v + 0.5) for u in range(2, 9) for v in range(2, 6)]  # the middle of each square of four rays
+    for fill, want in ((False, 0), (True, len(between))):
+        space, K = _plane_view(np.full(12, 60.0), fill)
+        free = sum(_state_at(space, K, u, v, 40.0) == FREE for u, v in between)
+        assert free == want, (fill, free)
+
+
+def test_the_beams_stop_at_the_nearest_of_their_four_rays():
+    """Beside a fold's edge (near wall in the left columns, far wall in the right), the beam
+    between them carves no deeper than the near wall: the pocket behind the edge stays unknown."""
+    space, K = _plane_view(np.where(np.arange(12) < 6, 20.0, 60.0), True)
+    assert _state_at(space, K, 5.5, 4.5, 10.0) == FREE  # in front of the near wall
+    assert _state_at(space, K, 5.5, 4.5, 40.0) == 0  # behind it, between the two rays: not carved
+    assert _state_at(space, K, 7.5, 4.5, 40.0) == FREE  # between two far rays
