@@ -163,6 +163,37 @@ def time_torch(height: int, width: int, rgb: np.ndarray, runs: int = 40) -> floa
     return 1000 * float(np.median(t))
 
 
+def multiply_adds(height: int, width: int) -> dict[str, float] | None:
+    """The depth+normal network's multiply-adds a frame, by part, counted over the convolutions
+    the exported model runs (the decoders' coarser output heads are left out, as the export
+    leaves them)."""
+    try:
+        import torch
+
+        from colde_core.train.export import DepthNormalExport
+        from colde_core.train.networks import DepthNormalNet
+    except ImportError:
+        return None
+    net = DepthNormalNet().eval()
+    counts: dict[str, float] = {}
+
+    def count(name):
+        def hook(module, inputs, output):
+            if ".outconv." in f".{name}" and not name.split("outconv.")[1].startswith("0."):
+                return
+            part = name.split(".")[0]
+            per_output = module.kernel_size[0] * module.kernel_size[1] * module.in_channels // module.groups
+            counts[part] = counts.get(part, 0.0) + output.numel() * per_output
+        return hook
+
+    for name, module in net.named_modules():
+        if isinstance(module, torch.nn.Conv2d):
+            module.register_forward_hook(count(name))
+    with torch.inference_mode():
+        DepthNormalExport(net)(torch.zeros(1, 3, height, width))
+    return counts
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--model", default="models/colde-phantom")
@@ -227,6 +258,11 @@ def main() -> None:
         print(f"   {'PyTorch eager, fp32 (' + str(os.cpu_count()) + ' threads)':<58}{torch_ms:8.2f}")
         used = out["net_ms"][next(iter(variants))]
         print(f"   the pipeline's runtime is {torch_ms / used:.1f}x faster than PyTorch eager (bar: 3x)")
+        macs = multiply_adds(model.height, model.width)
+        total = sum(macs.values())
+        out["net_multiply_adds"] = macs
+        print(f"   the network is {total / 1e9:.2f} G multiply-adds a frame ({', '.join(f'{k} {v / 1e9:.2f}' for k, v in macs.items())}): "
+              f"{total / used / 1e6:.0f} G a second at {used:.2f} ms; 8 ms would need {total / 8 / 1e6:.0f}")
     else:
         print("   PyTorch eager: torch is not installed (the [train] extra)")
     if args.fp32_model:

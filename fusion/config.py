@@ -258,11 +258,14 @@ class HoleConfig:
     rim held seen wall and sealed narrow pockets (two hard-tune colons: recall 0.38 at 20 mm^2)."""
     ray_stride: int = 8
     """Every n-th pixel's ray is carved into the free-space grid (two hard-tune colons, true depth:
-    the same holes and coverage at 4 and 8; 8 costs a quarter)."""
-    ray_fill: bool = True
+    the same holes and coverage at 4 and 8; 8 costs a quarter). The rays are far apart at depth:
+    ``ray_fill`` carves between them."""
+    ray_fill: int = 4
     """Carve the beams between neighbouring rays too (``fusion.freespace.FreeSpace.carve``): past
     a depth of ``space_cell_rel x f / ray_stride`` the decimated rays are more than a cell apart,
-    and the unknown cells between them, beside free ones, read as unseen wall."""
+    and the unknown cells between them, beside free ones, read as unseen wall. Twelve hard-tune
+    colons, true depth and poses: coverage error 5.4 -> 4.0 points, the same 1 cm^2 recall; a
+    view costs about what carving did before its sampling was made cheaper (``benchmarks/carve.py``)."""
     radial_min: float = 0.5
     """Frontier cells nearer the centreline than this share of the wall's radius are open lumen
     (the tube's far end, gaps between rays), not unseen wall."""

@@ -24,13 +24,14 @@ GROW = 64  # cells added beyond the carved box when the grid grows (a copy of th
 
 
 class FreeSpace:
-    def __init__(self, cell: float, max_range: float, max_cells: int = 2**27, fill: bool = True) -> None:
+    def __init__(self, cell: float, max_range: float, max_cells: int = 2**27, fill: int = 4) -> None:
         """``cell``: edge of a grid cell (map units); ``max_range``: rays are carved no further
         (the fusion's own depth limit); ``max_cells``: the grid's size limit (bytes, one a cell);
-        ``fill``: carve the beams between neighbouring rays too (``carve``), so that no cell of the
-        lumen is left unknown for lying between two rays."""
+        ``fill``: carve the beams between neighbouring rays too (``carve``), a 1/``fill`` share of
+        their sub-rays in each view, in turn (1: all of them in every view; 0: the rays alone), so
+        that no cell of the lumen is left unknown for lying between two rays."""
         self.cell, self.max_range, self.max_cells = float(cell), float(max_range), int(max_cells)
-        self.fill = bool(fill)
+        self.fill = int(fill)
         self.lo = np.zeros(3, np.int64)
         self.grid = np.zeros((0, 0, 0), np.uint8)
         self.views = 0
@@ -56,7 +57,9 @@ class FreeSpace:
         decimated rays of a colon 13 mm across left 0.35 cm^2 of it on one hard-tune colon). So,
         with ``fill``, each square of four valid rays also carves sub-rays between them, as many as
         keep them within a cell of each other, up to the nearest of the four depths (so a fold's
-        edge never carves the pocket behind it)."""
+        edge never carves the pocket behind it). They cost several times the rays, and the next
+        views look at nearly the same lumen: so each view carves every ``fill``-th of them, the
+        next view the next share."""
         h, w = depth.shape
         v, u = np.mgrid[0:h, 0:w]
         d = depth.astype(np.float32).ravel()
@@ -72,7 +75,7 @@ class FreeSpace:
         r, k = np.nonzero(z[None, :] < end[:, None])
         zk = z[k]
         free_cam = np.stack([x[r] * zk, y[r] * zk, zk], axis=1)
-        if self.fill and h > 1 and w > 1:
+        if self.fill > 0 and h > 1 and w > 1:
             free_cam = np.concatenate([free_cam, self._beams(depth.astype(np.float32), K)])
         hit = d <= self.max_range
         occ_cam = np.stack([x[hit] * d[hit], y[hit] * d[hit], d[hit]], axis=1)
@@ -97,7 +100,8 @@ class FreeSpace:
 
     def _beams(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         """Camera-frame samples (n, 3) of the sub-rays between each square of four valid rays
-        (``carve``): m x m of them where the rays are between m - 1 and m cells apart."""
+        (``carve``): of the m x m of them where the rays are between m - 1 and m cells apart, this
+        view's share."""
         near = np.minimum(np.minimum(depth[:-1, :-1], depth[1:, :-1]), np.minimum(depth[:-1, 1:], depth[1:, 1:]))
         vq, uq = np.nonzero(near > 0)  # all four rays valid (0: none, negative: not fused)
         if not len(vq):
@@ -112,6 +116,10 @@ class FreeSpace:
                 continue
             o = (np.arange(m, dtype=np.float32) + 0.5) / m
             ou, ov = (a.ravel() for a in np.meshgrid(o, o))
+            turn = np.arange(m * m) % self.fill == self.views % self.fill  # this view's share
+            ou, ov = ou[turn], ov[turn]
+            if not len(ou):
+                continue
             xs = (uq[r, None] + ou[None, :] - K[0, 2]) / K[0, 0]
             ys = (vq[r, None] + ov[None, :] - K[1, 2]) / K[1, 1]
             zk = np.broadcast_to(z[k][:, None], xs.shape)

@@ -205,7 +205,7 @@ def test_wall_looked_at_too_obliquely_to_fuse_counts_as_seen_not_unseen():
     assert on["seen_area"] + on["unseen_area"] == pytest.approx(off["seen_area"] + off["unseen_area"])
 
 
-def _plane_view(depth_of_column, fill: bool):
+def _plane_view(depth_of_column, fill: int):
     """A 9 x 12 view of wall at a depth per image column, rays 15 cells apart where it lies at
     60 (f = 4 px)."""
     h, w, f = 9, 12, 4.0
@@ -225,7 +225,7 @@ def test_the_beams_between_decimated_rays_are_carved():
     """Decimated rays far apart leave unknown cells between them in open lumen (a frontier that
     reads as unseen wall); with ``fill`` the beams between them are free too."""
     between = [(u + 0.5, v + 0.5) for u in range(2, 9) for v in range(2, 6)]  # the middle of each square of four rays
-    for fill, want in ((False, 0), (True, len(between))):
+    for fill, want in ((0, 0), (1, len(between))):
         space, K = _plane_view(np.full(12, 60.0), fill)
         free = sum(_state_at(space, K, u, v, 40.0) == FREE for u, v in between)
         assert free == want, (fill, free)
@@ -234,7 +234,23 @@ def test_the_beams_between_decimated_rays_are_carved():
 def test_the_beams_stop_at_the_nearest_of_their_four_rays():
     """Beside a fold's edge (near wall in the left columns, far wall in the right), the beam
     between them carves no deeper than the near wall: the pocket behind the edge stays unknown."""
-    space, K = _plane_view(np.where(np.arange(12) < 6, 20.0, 60.0), True)
+    space, K = _plane_view(np.where(np.arange(12) < 6, 20.0, 60.0), 1)
     assert _state_at(space, K, 5.5, 4.5, 10.0) == FREE  # in front of the near wall
     assert _state_at(space, K, 5.5, 4.5, 40.0) == 0  # behind it, between the two rays: not carved
     assert _state_at(space, K, 7.5, 4.5, 40.0) == FREE  # between two far rays
+
+
+def test_the_beams_are_carved_a_share_a_view_in_turn():
+    """With ``fill`` 4 each view carves a quarter of the beams' sub-rays; four views of the same
+    wall carve what one view carves with all of them."""
+    h, w, f = 9, 12, 4.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    depth = np.full((h, w), 60.0, np.float32)
+    whole, turns = FreeSpace(1.0, 100.0, fill=1), FreeSpace(1.0, 100.0, fill=4)
+    whole.carve(np.eye(4), depth, K)
+    turns.carve(np.eye(4), depth, K)
+    once = int((turns.grid == FREE).sum())
+    for _ in range(3):
+        turns.carve(np.eye(4), depth, K)
+    assert once < 0.8 * int((whole.grid == FREE).sum())
+    assert np.array_equal(turns.grid == FREE, whole.grid == FREE)
