@@ -263,9 +263,11 @@ class HoleConfig:
     ray_fill: int = 4
     """Carve the beams between neighbouring rays too (``fusion.freespace.FreeSpace.carve``): past
     a depth of ``space_cell_rel x f / ray_stride`` the decimated rays are more than a cell apart,
-    and the unknown cells between them, beside free ones, read as unseen wall. Twelve hard-tune
-    colons, true depth and poses: coverage error 5.4 -> 4.0 points, the same 1 cm^2 recall; a
-    view costs about what carving did before its sampling was made cheaper (``benchmarks/carve.py``)."""
+    and the unknown cells between them, beside free ones, read as unseen wall. Each view carves
+    every ``ray_fill``-th of the beams' sub-rays, the next view the next share (1: all of them,
+    5x the cost of the rays alone; 0: none). Twelve hard-tune colons, true depth and poses:
+    coverage error 5.4 (none) -> 4.2 (4) / 4.0 (1) points, the same 1 cm^2 recall; at 4 a view
+    costs a third of what carving did before the change (``benchmarks/carve.py``)."""
     radial_min: float = 0.5
     """Frontier cells nearer the centreline than this share of the wall's radius are open lumen
     (the tube's far end, gaps between rays), not unseen wall."""
@@ -402,6 +404,8 @@ class ReconConfig:
             raise ValueError(f"holes.unseen_area must be 'auto', 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
         if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
             raise ValueError(f"holes.ray_stride must be at least 1 and holes.space_cell_rel positive, got {self.holes.ray_stride}, {self.holes.space_cell_rel}")
+        if isinstance(self.holes.ray_fill, bool) or not isinstance(self.holes.ray_fill, int) or self.holes.ray_fill < 0:
+            raise ValueError(f"holes.ray_fill must be a whole number, 0 or more (0: no beams carved), got {self.holes.ray_fill!r}")
         if self.gt_scale not in ("session", "frame"):
             raise ValueError(f"gt_scale must be 'session' or 'frame', got {self.gt_scale!r}")
         if self.tracker.method not in TRACKERS:

@@ -254,3 +254,12 @@ def test_the_beams_are_carved_a_share_a_view_in_turn():
         turns.carve(np.eye(4), depth, K)
     assert once < 0.8 * int((whole.grid == FREE).sum())
     assert np.array_equal(turns.grid == FREE, whole.grid == FREE)
+
+
+def test_a_bad_ray_fill_is_refused_with_its_name():
+    from fusion.config import config_from_dict
+
+    for bad in (-1, 1.5, "4", True):
+        with pytest.raises(ValueError, match="holes.ray_fill"):
+            config_from_dict({"holes": {"ray_fill": bad}})
+    assert config_from_dict({"holes": {"ray_fill": 0}}).holes.ray_fill == 0
