@@ -2,7 +2,7 @@
 the map grows? Prints median milliseconds per stage around frames 100, 1000 and 5000 (a
 window of 50 frames each), mesher update times, and peak memory of both processes.
 
-    .venv/bin/python benchmarks/recon_stages.py [--frames 5000] [--fps 20] [--depth-source gt|model] [--pose-source gt|track] [--model DIR]
+    .venv/bin/python benchmarks/recon_stages.py [--frames 5000] [--fps 20] [--depth-source gt|model] [--pose-source gt|track] [--model DIR] [--set KEY=VALUE]
 
 Frames are rendered on the fly (not counted); ground-truth depth and pose by default, so the
 figures isolate fusion, tracking and meshing from the network. ``--fps``: the frames are rendered
@@ -24,7 +24,8 @@ import numpy as np
 from dataclasses import replace
 
 from colde_core.phantom.simulate import PhantomConfig, build_phantom
-from fusion.config import ReconConfig
+from colde_core import overrides
+from fusion.config import config_from_dict
 from fusion.reconstruction import Reconstruction
 
 
@@ -47,6 +48,7 @@ def main() -> None:
     p.add_argument("--model")
     p.add_argument("--json")
     p.add_argument("--fps", type=float, help="feed pre-rendered frames at this rate (default: as fast as they fuse)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any fusion/config.py key, as colde-reconstruct takes it")
     args = p.parse_args()
     cfg = PhantomConfig(seed=args.seed, frames=args.frames)
     phantom = build_phantom(cfg)
@@ -55,7 +57,7 @@ def main() -> None:
         from colde_core.inference import ModelFolder
 
         model = ModelFolder(args.model)
-    rc = ReconConfig(depth_source=args.depth_source, pose_source=args.pose_source)
+    rc = config_from_dict({**overrides.nested(overrides.parse(args.set)), "depth_source": args.depth_source, "pose_source": args.pose_source})
     marks = [m for m in (100, 1000, 5000) if m <= args.frames]
     timings, updates, child_peak = [], [], 0.0
     t_render = 0.0
