@@ -570,6 +570,18 @@ class Reconstruction:
         self._last_update = now
         self.mesher.submit(self._handover(self.cfg.volume.handover_blocks))
 
+    def refresh(self) -> bool:
+        """An update, when one is due (``holes.interval_s``), none is in flight and the map holds
+        wall or views the mesher was not handed yet: for a caller whose stream has paused, so the
+        last frames reach the mesh and the holes without waiting for another frame (a frame's own
+        update is sent from ``fuse``). Whether one was sent."""
+        with self._map_lock:
+            pending = any(v.touched for v in self.volumes) or len(self.views) > self._views_sent
+            if not pending or self.mesher.busy or time.monotonic() - self._last_update < self.cfg.holes.interval_s:
+                return False
+            self._maybe_update()
+            return True
+
     @property
     def latest(self) -> MeshUpdate:
         return self.mesher.latest

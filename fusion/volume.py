@@ -144,6 +144,11 @@ class TSDFVolume:
         return self.grid.hashmap().size()
 
     # -- hand-over to the mesher ---------------------------------------------------------------
+    @property
+    def touched(self) -> bool:
+        """Whether blocks were integrated since the last ``take_touched``."""
+        return bool(self._touched)
+
     def take_touched(self, limit: int | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         """Keys (n, 3) int32 and values (tsdf, weight, color) of blocks integrated since the last
         call; at most ``limit`` of them (the copy is on the frame path), the rest stay for the next."""

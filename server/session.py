@@ -153,7 +153,7 @@ class Session:
         self.worker_restarts = 0
         # decode + networks overlap the previous frame's tracking + fusion; newest frame wins
         self.pipeline = FramePipeline(self._prepare, self._fuse, on_drop=lambda item: self._answer(item.index, "dropped", received=item.received),
-                                      queue_frames=settings.queue_frames, on_error=self._worker_failed, on_idle=lambda: self._maybe_snapshot(), name=f"colde-{sid}")
+                                      queue_frames=settings.queue_frames, on_error=self._worker_failed, on_idle=self._idle, name=f"colde-{sid}")
 
     # -- event-loop side ---------------------------------------------------------------------
     def submit(self, data: bytes) -> None:
@@ -340,6 +340,16 @@ class Session:
         return self.recon.trajectory()
 
     # -- persistence -------------------------------------------------------------------------
+    def _idle(self) -> None:
+        """From the pipeline's workers between frames and, while no frame comes, once a second:
+        the frames fused since the last mesh update reach the viewer even when the stream has
+        paused (a frame's own update waits for the next frame), and a due snapshot is written."""
+        try:
+            self.recon.refresh()
+        except Exception:  # the next frame's update tries again
+            log.exception("session %s: mesh refresh failed", self.id)
+        self._maybe_snapshot()
+
     def _maybe_snapshot(self) -> None:
         """From the pipeline's workers when idle: a due snapshot is written on a thread of its own,
         so that the copy and the write (tens of MB) never hold a frame up."""

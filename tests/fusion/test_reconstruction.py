@@ -103,6 +103,26 @@ def test_mesher_process_delivers_updates_off_the_frame_path(phantom_seq):
     assert update.version == seen[-1] and len(update.triangles) > 1000
 
 
+def test_a_paused_stream_gets_its_last_frames_into_the_mesh_by_refresh(phantom_seq):
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = gt_config()
+    cfg.holes.interval_s = 1e9  # no update is due while streaming, but perhaps the first frame's
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        for i in range(len(seq)):
+            recon.step(seq[i])
+        streamed = recon.latest
+        held_back = recon.refresh()  # not yet due
+        recon.cfg.holes.interval_s = 0.0
+        sent = recon.refresh()
+        refreshed = recon.latest
+        again = recon.refresh()  # nothing new since
+    assert streamed.report.frame <= 0 and not held_back
+    assert sent and refreshed.report.frame == len(seq) - 1 and refreshed.version == streamed.version + 1
+    assert len(refreshed.triangles) > 2 * len(streamed.triangles)
+    assert not again
+
+
 def test_cli_reconstructs_and_scores_a_phantom(phantom_seq, tmp_path):
     path, _, _ = phantom_seq
     out = tmp_path / "recon"

@@ -71,7 +71,8 @@ def test_viewer_shows_mesh_holes_coverage_and_lost_banner(clips, tmp_path):
             page.goto(f"{server.url}/?token={TOKEN}")
             coverage, spreads, holes_seen, banner_seen = [], [], 0, False
             deadline = time.time() + 240
-            while time.time() < deadline and not (done.is_set() and banner_seen):
+            # the stream's end is not the test's: a slow machine maps its last frames after it
+            while time.time() < deadline and not (done.is_set() and banner_seen and max(coverage, default=0) >= 20 and holes_seen >= 1):
                 time.sleep(0.5)
                 coverage.append(int(page.inner_text("#coverage-text").rstrip("%")))
                 spreads.append(page.evaluate(CANVAS_SPREAD))
