@@ -369,6 +369,14 @@ class Reconstruction:
             self._refined[p.frame.index] = self._last_pose
             self.live_poses.refined(p.frame.index, self._last_pose)
 
+    @property
+    def behind(self) -> bool:
+        """Deferred (with ``refiner_hold``): a frame waits for the refiner, busy with an earlier
+        one. The service prepares no new frame meanwhile (``FramePipeline``'s ``hold``): a frame
+        prepared now would only be passed over, its networks' time lost, and the refined frames
+        would come further apart than the tracker follows."""
+        return self.refiner is not None and self.cfg.refiner_hold and self.refiner.waiting > 0
+
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
         """(frame indices, T_world_cam) of every tracked frame. Offline: the fused frames' poses.
         Deferred: every frame answered tracked, at its refined pose, or (passed over by the

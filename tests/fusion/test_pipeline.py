@@ -24,6 +24,22 @@ def test_frames_are_fused_in_order_and_the_oldest_waiting_is_dropped():
     assert dropped == [1, 2, 3] and fused == [0, 4, 5]
 
 
+def test_while_held_no_frame_is_prepared_and_the_newest_goes_next():
+    prepared, dropped, behind = [], [], threading.Event()
+    behind.set()
+    p = FramePipeline(lambda item: prepared.append(item.index) or item.index, lambda item, x: None, lambda item: dropped.append(item.index),
+                      queue_frames=2, hold=behind.is_set)
+    for i in range(5):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    held = list(prepared)
+    behind.clear()
+    assert p.drain(10)
+    p.close()
+    # nothing was taken while held; the queue kept the newest two, the older three were dropped
+    assert held == [] and dropped == [0, 1, 2] and prepared == [3, 4]
+
+
 def test_block_waits_instead_of_dropping():
     fused, dropped = [], []
     p = FramePipeline(lambda item: (time.sleep(0.01), item.index)[1], lambda item, x: fused.append(x), lambda item: dropped.append(item.index))

@@ -618,9 +618,10 @@ def deferred_run(phantom_seq, wait: bool):
         gate = threading.Semaphore(0 if not wait else 1000)
         refine = recon.refiner._fuse
         recon.refiner._fuse = lambda p: (gate.acquire(), refine(p))
-        answers = []
+        answers, behind = [], []
         for k, f in enumerate(frames):
             answers.append(recon.step(f))
+            behind.append(recon.behind)
             if wait or k % 3 == 0:
                 while not recon.refiner.drain(0.05):
                     gate.release()
@@ -628,7 +629,8 @@ def deferred_run(phantom_seq, wait: bool):
                     pass  # held again for the next three
         gate.release(1000)
         recon.finish()
-        return answers, list(recon.frames), list(recon.poses), recon.refiner, seq
+        behind.append(recon.behind)
+        return answers, list(recon.frames), list(recon.poses), recon.refiner, seq, behind
 
 
 def test_deferred_answers_at_once_and_the_refiner_makes_the_offline_map(phantom_seq):
@@ -636,7 +638,7 @@ def test_deferred_answers_at_once_and_the_refiner_makes_the_offline_map(phantom_
     newest refined pose; the refiner then tracks and fuses as offline. When it keeps up, its
     trajectory is the offline one, pose for pose."""
     results, _, _, _ = wobbling_run(phantom_seq, scale_anchor=0.0, aligner="icp")
-    answers, frames, poses, refiner, seq = deferred_run(phantom_seq, wait=True)
+    answers, frames, poses, refiner, seq, _ = deferred_run(phantom_seq, wait=True)
     assert [a.status for a in answers] == ["tracked"] * 15 and all(not a.track.refined for a in answers)
     assert frames == list(range(15)) and refiner.refined == 15 and refiner.passed_over == 0
     assert max(np.abs(P - r.T_world_cam).max() for P, r in zip(poses, results)) < 1e-6  # mm: the same computation
@@ -653,8 +655,10 @@ def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(p
     chained into the newest frame's guess, so the refined poses stay on the true path."""
     from colde_core.geometry import invert_pose
 
-    answers, frames, poses, refiner, seq = deferred_run(phantom_seq, wait=False)
+    answers, frames, poses, refiner, seq, behind = deferred_run(phantom_seq, wait=False)
     assert refiner.refined + refiner.passed_over == 15 and refiner.refined == len(frames) and refiner.errors == 0
+    # a frame waiting for the held refiner reads as behind (the service then prepares no new one)
+    assert behind[1] and behind[2] and not behind[-1]
     assert refiner.passed_over >= 4  # of every three frames that arrived while it was held, at most two were refined
     assert frames[0] == 0 and frames == sorted(frames)
     G0 = seq[0].T_world_cam
