@@ -93,6 +93,11 @@ class FramePipeline:
         return True
 
     @property
+    def in_flight(self) -> int:
+        """Frames prepared and not yet fused."""
+        return self._in_flight
+
+    @property
     def alive(self) -> bool:
         return all(t.is_alive() for t in self._threads)
 

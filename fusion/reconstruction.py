@@ -369,13 +369,15 @@ class Reconstruction:
             self._refined[p.frame.index] = self._last_pose
             self.live_poses.refined(p.frame.index, self._last_pose)
 
-    @property
-    def behind(self) -> bool:
-        """Deferred (with ``refiner_hold``): a frame waits for the refiner, busy with an earlier
-        one. The service prepares no new frame meanwhile (``FramePipeline``'s ``hold``): a frame
+    def behind(self, coming: int = 0) -> bool:
+        """Deferred (with ``refiner_hold``): the refiner is busy and a frame waits for it, or is
+        on its way (``coming``: frames prepared and not yet answered, the pipeline's in flight).
+        The service prepares no new frame meanwhile (``FramePipeline``'s ``hold``): a frame
         prepared now would only be passed over, its networks' time lost, and the refined frames
         would come further apart than the tracker follows."""
-        return self.refiner is not None and self.cfg.refiner_hold and self.refiner.waiting > 0
+        if self.refiner is None or not self.cfg.refiner_hold:
+            return False
+        return self.refiner.busy and self.refiner.waiting + coming > 0
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
         """(frame indices, T_world_cam) of every tracked frame. Offline: the fused frames' poses.

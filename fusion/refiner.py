@@ -66,6 +66,11 @@ class Refiner:
     def waiting(self) -> int:
         return len(self._waiting)
 
+    @property
+    def busy(self) -> bool:
+        """Refining a frame now."""
+        return self._busy
+
     def drain(self, timeout: float = 300.0) -> bool:
         """Wait until nothing waits and nothing is being refined; False on time-out."""
         deadline = time.monotonic() + timeout

@@ -5,6 +5,7 @@ import json
 import re
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -621,7 +622,11 @@ def deferred_run(phantom_seq, wait: bool):
         answers, behind = [], []
         for k, f in enumerate(frames):
             answers.append(recon.step(f))
-            behind.append(recon.behind)
+            if not wait:  # the refiner takes the first waiting frame and is held there
+                deadline = time.time() + 5
+                while not recon.refiner.busy and time.time() < deadline:
+                    time.sleep(0.001)
+            behind.append(recon.behind())
             if wait or k % 3 == 0:
                 while not recon.refiner.drain(0.05):
                     gate.release()
@@ -629,7 +634,7 @@ def deferred_run(phantom_seq, wait: bool):
                     pass  # held again for the next three
         gate.release(1000)
         recon.finish()
-        behind.append(recon.behind)
+        behind.append(recon.behind(coming=1))
         return answers, list(recon.frames), list(recon.poses), recon.refiner, seq, behind
 
 
@@ -657,8 +662,9 @@ def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(p
 
     answers, frames, poses, refiner, seq, behind = deferred_run(phantom_seq, wait=False)
     assert refiner.refined + refiner.passed_over == 15 and refiner.refined == len(frames) and refiner.errors == 0
-    # a frame waiting for the held refiner reads as behind (the service then prepares no new one)
-    assert behind[1] and behind[2] and not behind[-1]
+    # behind: a frame waits for the held refiner (the service then prepares no new one); not
+    # while the refiner holds the only frame, nor once it is let go
+    assert behind[:4] == [False, False, True, True] and not behind[-1]
     assert refiner.passed_over >= 4  # of every three frames that arrived while it was held, at most two were refined
     assert frames[0] == 0 and frames == sorted(frames)
     G0 = seq[0].T_world_cam
