@@ -382,12 +382,14 @@ class ReconConfig:
     offline map, completeness -8%), 5 and 0 about 93% (-2% / +2%, -4% / +3%), p95 latency 41 and
     48 ms."""
     refiner_hold: bool = True
-    """Deferred: no new frame is prepared (decoded, through the networks) while a frame waits for
-    the busy refiner (``Reconstruction.behind``); the frames that arrive meanwhile wait, the
-    oldest dropped. Without it, on a CPU that cannot keep up, the networks ran on frames the
-    refiner then passed over, and the refined frames came 4-6 apart in bursts: past about 4 the
-    frame tracker loses its keyframe, and a loss cascades until a new segment starts (test colon
-    3000 live on a 2-core EPYC: 6.5 mm, 4 lost; the same frames offline 1.6 mm)."""
+    """Deferred: no new frame is prepared (decoded, through the networks) while the refiner is
+    busy and another frame waits for it or is on its way (``Reconstruction.behind``); the frames
+    that arrive meanwhile wait, the oldest dropped. Without it, on a CPU that cannot keep up, the
+    networks ran on frames the refiner then passed over, and the refined frames came 4-6 apart in
+    bursts: past about 4 the frame tracker loses its keyframe, and a loss cascades until a new
+    segment starts. Six val/tune colons live with a busy process on one of the two cores
+    (``benchmarks/live_map.py``): 4 of 6 live maps over 3 mm without it (12.0 mm pooled), 2 of 6
+    with it (``docs/service.md``)."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
