@@ -10,7 +10,8 @@ a one-slot hand-off between them keeps the order. When more than ``queue_frames`
 to be prepared, the oldest waiting one is given to ``on_drop`` (the service answers it
 ``dropped``): the newest frame wins, and latency stays bounded. ``prepare(item)`` returns what
 ``fuse(item, prepared)`` needs, or None when it already answered the frame itself. While
-``hold()`` is true (a stage after ``fuse`` is behind), no waiting frame is taken: the frames that
+``hold(in_flight)`` is true (a stage after ``fuse`` is behind; ``in_flight``: the frames prepared
+and not yet fused), no waiting frame is taken: the frames that
 arrive meanwhile wait, the oldest dropped, and the newest is prepared once it is false.
 
 Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
@@ -44,13 +45,13 @@ class Item:
 class FramePipeline:
     def __init__(self, prepare: Callable[[Item], Any], fuse: Callable[[Item, Any], None], on_drop: Callable[[Item], None],
                  queue_frames: int = 2, on_error: Callable[[str, Item | None, Exception], None] | None = None,
-                 on_idle: Callable[[], None] | None = None, hold: Callable[[], bool] | None = None, name: str = "colde") -> None:
+                 on_idle: Callable[[], None] | None = None, hold: Callable[[int], bool] | None = None, name: str = "colde") -> None:
         if queue_frames < 1:
             raise ValueError(f"queue_frames must be at least 1, got {queue_frames}")
         self._prepare, self._fuse, self._on_drop = prepare, fuse, on_drop
         self._on_error = on_error or (lambda stage, item, e: None)
         self._on_idle = on_idle or (lambda: None)
-        self._hold = hold or (lambda: False)
+        self._hold = hold or (lambda in_flight: False)
         self.queue_frames = queue_frames
         self.restarts = 0
         """Worker loops started again after an error escaped a callback."""
@@ -93,11 +94,6 @@ class FramePipeline:
         return True
 
     @property
-    def in_flight(self) -> int:
-        """Frames prepared and not yet fused."""
-        return self._in_flight
-
-    @property
     def alive(self) -> bool:
         return all(t.is_alive() for t in self._threads)
 
@@ -135,7 +131,7 @@ class FramePipeline:
 
     def _prepare_loop(self) -> None:
         while True:
-            while self._hold() and not self._closed:  # a later stage is behind: no frame is taken yet
+            while self._hold(self._in_flight) and not self._closed:  # a later stage is behind: no frame is taken yet
                 time.sleep(HOLD_POLL_S)
             with self._cond:
                 if not self._waiting and not self._closed:

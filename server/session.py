@@ -153,7 +153,7 @@ class Session:
         self.worker_restarts = 0
         # decode + networks overlap the previous frame's tracking + fusion; newest frame wins
         self.pipeline = FramePipeline(self._prepare, self._fuse, on_drop=lambda item: self._answer(item.index, "dropped", received=item.received),
-                                      queue_frames=settings.queue_frames, on_error=self._worker_failed, on_idle=self._idle, hold=lambda: self.recon.behind(self.pipeline.in_flight), name=f"colde-{sid}")
+                                      queue_frames=settings.queue_frames, on_error=self._worker_failed, on_idle=self._idle, hold=self.recon.behind, name=f"colde-{sid}")
 
     # -- event-loop side ---------------------------------------------------------------------
     def submit(self, data: bytes) -> None:

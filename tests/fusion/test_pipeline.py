@@ -28,7 +28,7 @@ def test_while_held_no_frame_is_prepared_and_the_newest_goes_next():
     prepared, dropped, behind = [], [], threading.Event()
     behind.set()
     p = FramePipeline(lambda item: prepared.append(item.index) or item.index, lambda item, x: None, lambda item: dropped.append(item.index),
-                      queue_frames=2, hold=behind.is_set)
+                      queue_frames=2, hold=lambda in_flight: behind.is_set())
     for i in range(5):
         p.submit(i, b"")
         time.sleep(0.02)
