@@ -124,8 +124,10 @@ class Centreline:
         """Which of the caller's poses each input was (``HoleFinder.grid_for`` passes a subset)."""
         self.length = float(along[-1])
         self.step = step
+        # samples at whole steps (the last at the path's end): a longer path keeps the samples it
+        # had, so an update can keep what it unrolled against them (``UnrollCache``)
         n = max(2, int(np.ceil(self.length / step)) + 1)
-        self.s = np.linspace(0.0, self.length, n)
+        self.s = np.minimum(np.arange(n) * step, self.length)
         pts = np.stack([np.interp(self.s, along, positions[:, k]) for k in range(3)], axis=1) if self.length > 0 else np.repeat(positions[:1], n, 0)
         w = max(1, int(round(smooth / step)))
         if w > 1 and n > 2:
@@ -164,6 +166,11 @@ class Centreline:
         theta = np.mod(np.arctan2(y, x), 2 * np.pi)
         return s, theta, np.hypot(x, y), k
 
+    def unroll_with_distance(self, points: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``unroll`` and each point's distance to its nearest sample."""
+        s, theta, r, k = self.unroll(points)
+        return s, theta, r, k, np.hypot(s - self.s[k], r)
+
     def wall_points(self, rows: np.ndarray, theta: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """``wall_point`` for many points at once, each at its row's sample (n, 3)."""
         rows = np.asarray(rows, np.int64)
@@ -173,6 +180,74 @@ class Centreline:
     def wall_point(self, s: float, theta: float, radius: float) -> np.ndarray:
         k = int(np.argmin(np.abs(self.s - s)))
         return self.points[k] + radius * (np.cos(theta) * self.u[k] + np.sin(theta) * self.v[k])
+
+
+class UnrollCache:
+    """``Centreline.unroll`` kept across updates, for points named by int64 keys.
+
+    Between two updates the centreline grows at its end and its samples before the last
+    smoothing window stay as they were (``stable``: compared exactly). A kept point's nearest
+    sample is still its nearest while that sample is stable and no changed or new sample can be
+    nearer: all of those lie in a ball (centre c, radius R), and a point farther than its distance
+    d from that ball keeps its answer. Only the wall near the camera's recent path is unrolled
+    again: at frame 5000 of a long run the nearest-sample search over every wall sample and
+    unseen cell was a third of the hole update."""
+
+    def __init__(self) -> None:
+        self._line: Centreline | None = None
+        self._kept: dict[str, tuple[np.ndarray, ...]] = {}
+        self.stable = 0
+        self._ball: tuple[np.ndarray, float] | None = None
+        self.reused = 0
+        """Points of the last ``unroll`` answered from what was kept."""
+
+    def rebase(self, line: Centreline) -> None:
+        """Start an update on ``line``: how many of its samples are those of the last one."""
+        old, n = self._line, 0
+        if old is not None:
+            m = min(len(old.s), len(line.s))
+            same = (old.points[:m] == line.points[:m]).all(axis=1) & (old.t[:m] == line.t[:m]).all(axis=1) & (old.u[:m] == line.u[:m]).all(axis=1)
+            n = int(np.argmin(same)) if not same.all() else m
+        self._line, self.stable = line, n
+        changed = line.points[n:]
+        if len(changed):
+            c = changed.mean(axis=0)
+            self._ball = (c, float(np.linalg.norm(changed - c, axis=1).max()))
+        else:
+            self._ball = None
+        if n == 0:
+            self._kept.clear()
+
+    def unroll(self, name: str, keys: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``Centreline.unroll`` of ``points`` on the rebased line (keys: unique per point)."""
+        line = self._line
+        n = len(points)
+        out = [np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.int64), np.zeros(n)]
+        redo = np.ones(n, bool)
+        kept = self._kept.get(name)
+        if kept is not None and n and len(kept[0]):
+            keys_old = kept[0]
+            at = np.minimum(np.searchsorted(keys_old, keys), len(keys_old) - 1)
+            hit = (keys_old[at] == keys) & (kept[4][at] < self.stable)
+            if self._ball is not None:
+                c, radius = self._ball
+                hit &= np.linalg.norm(points - c, axis=1) - radius > kept[5][at]
+            for a, b in zip(out, kept[1:]):
+                a[hit] = b[at[hit]]
+            redo = ~hit
+        self.reused = int(n - redo.sum())
+        if redo.any():
+            for a, b in zip(out, line.unroll_with_distance(points[redo])):
+                a[redo] = b
+        order = np.argsort(keys, kind="stable")
+        self._kept[name] = (keys[order], *(a[order] for a in out))
+        return out[0], out[1], out[2], out[3]
+
+
+def cell_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 per (n, 3) integer cell (|coordinate| < 2^20)."""
+    k = cells.astype(np.int64) + (1 << 20)
+    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
 @dataclass
@@ -269,6 +344,8 @@ class HoleFinder:
         self._previous: list[tuple[Hole, set[int]]] = []
         self._next_id = 1
         self._walked: tuple[np.ndarray, list[int]] = (np.zeros((0, 3)), [])
+        self.unrolls = UnrollCache()
+        """What the last update unrolled, kept for the next (``find``'s ``keys``, the unseen cells)."""
 
     def grid_for(self, positions: np.ndarray, ups: np.ndarray) -> UnrolledGrid | None:
         """The unrolled grid along the travelled path (``travelled``: each place once);
@@ -293,9 +370,12 @@ class HoleFinder:
         self._walked = (positions.copy(), keep.tolist())
         return keep
 
-    def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray, space=None) -> HoleReport:
+    def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray, space=None,
+             keys: np.ndarray | None = None) -> HoleReport:
         """``poses`` (N, 4, 4) T_world_cam of tracked frames with their ``frames`` indices;
-        ``space``: the session's ``fusion.freespace.FreeSpace`` (``holes.method`` frontier)."""
+        ``space``: the session's ``fusion.freespace.FreeSpace`` (``holes.method`` frontier);
+        ``keys``: an int64 per vertex, the same for the same point in the next update's call
+        (``fusion.volume.BlockMirror.samples``), so what was unrolled then is kept."""
         last = int(frames[-1]) if len(frames) else -1
         if len(poses) < 2:
             return HoleReport([], HoleReport.empty().coverage, last)
@@ -305,7 +385,9 @@ class HoleFinder:
             report = HoleReport.empty()
             report.frame = last
             return report
-        unrolled = grid.line.unroll(vertices)  # once: the nearest-sample search is most of the cost
+        self.unrolls.rebase(grid.line)
+        # once: the nearest-sample search is most of the cost
+        unrolled = grid.line.unroll(vertices) if keys is None else self.unrolls.unroll("wall", keys, vertices)
         cells = hole_grid(grid, vertices, self.cfg.closing, unrolled)
         labels = wrapped_components(cells == UNSEEN)
         _, _, radius_v, rows_v = unrolled
@@ -349,7 +431,7 @@ class HoleFinder:
         the unrolled ``cells`` stay the report's picture."""
         steps = int(np.ceil(self.cfg.shadow_rel * self.scale / space.cell))
         pts = space.shadow(steps) if steps > 0 else space.frontier()
-        s, theta, r, rows = grid.line.unroll(pts)
+        s, theta, r, rows = self.unrolls.unroll("space", cell_keys(np.floor(pts / space.cell)), pts)
         judged_s = (s >= grid.margin) & (s <= grid.line.length - grid.margin) & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
         keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
         pts, s, theta, r, rows = pts[keep], s[keep], theta[keep], r[keep], rows[keep]
@@ -429,7 +511,7 @@ class HoleFinder:
         in each row (folds stand inside it), filled in along the path where a row has none."""
         if len(r) == 0:
             return np.full(grid.rows, self.scale)
-        order = np.lexsort((r, rows))
+        order = np.argsort(rows + r / (float(r.max()) * 1.0001 + 1e-30))  # by row, then radius (one sort: lexsort took 4x longer)
         rows_s, r_s = rows[order], r[order]
         starts = np.searchsorted(rows_s, np.arange(grid.rows))
         ends = np.searchsorted(rows_s, np.arange(grid.rows), side="right")

@@ -97,12 +97,15 @@ class MeshState:
         if self.space is not None:
             fresh = [m.fresh_samples() for m in mirrors]  # wall the space has not been told of
             self.space.mark_occupied(np.concatenate(fresh) if fresh else np.zeros((0, 3), np.float32))
-        samples = [m.samples() for m in mirrors]
-        samples = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
+        parts = [part for m in mirrors for part in m.sample_parts()]
+        total = sum(len(p) for p, _ in parts)
         cap = self.cfg.holes.max_samples
-        if cap and len(samples) > cap:  # the finder reads statistics of the wall: an even share is enough
-            samples = samples[:: int(np.ceil(len(samples) / cap))]
-        report = self.finder.find(samples, sum(m.area() for m in mirrors), h.poses, h.frames, self.space)
+        # the finder reads statistics of the wall: an even share is enough, taken in each chunk
+        # (the same share of an unchanged chunk next time, so what was unrolled is kept)
+        every = int(np.ceil(total / cap)) if cap and total > cap else 1
+        samples = np.concatenate([p[::every] for p, _ in parts]) if parts else np.zeros((0, 3), np.float32)
+        keys = np.concatenate([k[::every] for _, k in parts]) if parts else np.zeros(0, np.int64)
+        report = self.finder.find(samples, sum(m.area() for m in mirrors), h.poses, h.frames, self.space, keys=keys)
         t2 = time.perf_counter()
         return MeshUpdate(vertices, triangles, colors, report, h.version, {"carve": 1000 * (t_carve - t0), "mesh": 1000 * (t1 - t_carve), "holes": 1000 * (t2 - t1)})
 

@@ -9,6 +9,7 @@ process (``fusion/mesher.py``) folds them into its own copy of the grid and extr
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,6 +222,8 @@ def insert_blocks(grid: o3d.t.geometry.VoxelBlockGrid, keys: np.ndarray, values:
     grid.hashmap().insert(k, [_tensor(v.astype(np.float32, copy=False)) for v in values])
 
 
+_EXTRACTIONS = itertools.count(1)
+"""Serial numbers of chunk extractions in this process (the high bits of the samples' keys)."""
 _CORNERS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
 
 
@@ -239,6 +242,7 @@ class BlockMirror:
         self.sample_spacing = sample_spacing
         """``samples()`` keeps one vertex per cube of this edge (None: every vertex)."""
         self._samples: dict[tuple[int, int, int], np.ndarray] = {}
+        self._sample_keys: dict[tuple[int, int, int], np.ndarray] = {}
         self._areas: dict[tuple[int, int, int], float] = {}
         self._fresh: set[tuple[int, int, int]] = set()
         self.voxel = cfg.voxel_rel * scale
@@ -278,6 +282,7 @@ class BlockMirror:
             # most of the map changed (a short clip, a restore): one extraction of everything
             self._parts.clear()
             self._samples.clear()
+            self._sample_keys.clear()
             self._areas.clear()
             v, t, col = _extract(self.grid, self.cfg.weight_threshold)
             dirty = None
@@ -286,6 +291,7 @@ class BlockMirror:
             for key in dirty:
                 self._parts.pop(key, None)
                 self._samples.pop(key, None)
+                self._sample_keys.pop(key, None)
                 self._areas.pop(key, None)
             if not found.any():
                 return
@@ -307,6 +313,7 @@ class BlockMirror:
             used, local = np.unique(t[a:b], return_inverse=True)
             self._parts[key] = (v[used], local.reshape(-1, 3).astype(np.int32), col[used])
             self._samples[key] = _thin(v[used], self.sample_spacing)
+            self._sample_keys[key] = (next(_EXTRACTIONS) << 24) | np.arange(len(self._samples[key]), dtype=np.int64)
             self._areas[key] = _area(v[used], self._parts[key][1])
             self._fresh.add(key)
 
@@ -315,6 +322,13 @@ class BlockMirror:
         ``sample_spacing`` cube, kept per chunk, so an update thins only what changed."""
         self._refresh()
         return np.concatenate(list(self._samples.values())) if self._samples else np.zeros((0, 3), np.float32)
+
+    def sample_parts(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``samples`` per chunk, each with an int64 key per sample: unique in this process and
+        kept while its chunk is not extracted again (``HoleFinder.find`` keeps what it unrolled
+        by them)."""
+        self._refresh()
+        return [(self._samples[k], self._sample_keys[k]) for k in self._samples]
 
     def fresh_samples(self) -> np.ndarray:
         """The samples of the chunks extracted since the last call (``samples`` refreshes first)."""

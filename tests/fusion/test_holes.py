@@ -9,6 +9,7 @@ from fusion.holes import (
     UNSEEN,
     Centreline,
     HoleFinder,
+    UnrollCache,
     close_wrapped,
     wrapped_components,
 )
@@ -45,6 +46,31 @@ def test_centreline_unrolls_distance_and_angle():
     # the reference "up" is the first camera's up (+y world): the point at +y has angle 0
     assert np.degrees(theta[1]) % 360 == pytest.approx(0.0, abs=1e-6)
     assert abs(np.degrees(theta[0]) - 90.0) % 180 == pytest.approx(0.0, abs=1e-6)
+
+
+def test_kept_unrolls_are_the_fresh_ones_as_the_path_grows_and_bends():
+    """A growing, bending path: every update's kept answers equal a fresh unroll, and most of
+    the wall far behind the camera is answered from what was kept."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 3 * np.pi, 400)
+    path = np.stack([60 * np.sin(t / 2), 25 * np.sin(t), -40 * t], 1)  # a bend in two planes
+    ups = np.tile([0.0, 1.0, 0.0], (len(path), 1))
+    near = rng.integers(0, len(path), 6000)  # the wall beside the path, as far as the camera went
+    wall = path[near] + rng.normal(0, 15, (6000, 3))
+    keys = np.arange(len(wall), dtype=np.int64)
+    cache = UnrollCache()
+    reused = []
+    for n in range(40, len(path) + 1, 30):
+        line = Centreline(path[:n], ups[:n], step=1.0, smooth=10.0)
+        cache.rebase(line)
+        shown = np.flatnonzero((near < n) & (rng.random(len(wall)) < 0.9))  # some points come and go
+        kept = cache.unroll("wall", keys[shown], wall[shown])
+        fresh = line.unroll(wall[shown])
+        for a, b in zip(kept, fresh):
+            np.testing.assert_array_equal(a, b)
+        reused.append(cache.reused / len(shown))
+    assert cache.stable > 0.9 * len(line.s)
+    assert np.mean(reused[3:]) > 0.6  # the wall behind is kept
 
 
 def test_wrapped_components_join_across_the_seam():
