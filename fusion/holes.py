@@ -244,6 +244,68 @@ class UnrollCache:
         return out[0], out[1], out[2], out[3]
 
 
+class KeptClusters:
+    """Clusters of grid cells (linked within ``link`` cells, as DBSCAN with one point per core)
+    kept across updates: only the clusters that lost a cell or touch a new one are clustered again.
+
+    A cluster that lost no cell and touches no new cell is still a cluster; the ones that did, with
+    the new cells, are whole clusters of the new set, so clustering them alone is exact. The labels
+    are numbered as DBSCAN numbers them (by each cluster's first point in the input), so the
+    answer is DBSCAN's on the whole set. At frame 5000 of a long run, clustering every unseen cell
+    each update was a fifth of the hole search."""
+
+    def __init__(self, link: float, cell: float) -> None:
+        self.link, self.cell = link, cell
+        reach = int(np.floor(link))
+        grid = np.stack(np.meshgrid(*[np.arange(-reach, reach + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        grid = grid[(np.linalg.norm(grid, axis=1) <= link) & (np.abs(grid).sum(axis=1) > 0)]
+        self._offsets = (grid[:, 0].astype(np.int64) << 42) + (grid[:, 1].astype(np.int64) << 21) + grid[:, 2]
+        self._keys = np.zeros(0, np.int64)  # sorted
+        self._labels = np.zeros(0, np.int64)
+        self.reclustered = 0
+        """Cells clustered again by the last ``labels`` (the rest kept their cluster)."""
+
+    def labels(self, keys: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Cluster label (0, 1, ...) of each point; ``keys``: ``cell_keys`` of the points' cells."""
+        n = len(keys)
+        if n == 0:
+            self._keys, self._labels, self.reclustered = keys.copy(), np.zeros(0, np.int64), 0
+            return np.zeros(0, np.int64)
+        order = np.argsort(keys, kind="stable")
+        ks = keys[order]
+        labels = np.full(n, -1, np.int64)
+        redo = np.ones(n, bool)
+        if len(self._keys):
+            at = np.minimum(np.searchsorted(self._keys, ks), len(self._keys) - 1)
+            known = self._keys[at] == ks
+            stay = np.minimum(np.searchsorted(ks, self._keys), n - 1)
+            lost = ks[stay] != self._keys
+            touched = [self._labels[lost]]
+            new = ks[~known]
+            for off in self._offsets:  # the old clusters a new cell touches
+                nb = new + off
+                j = np.minimum(np.searchsorted(self._keys, nb), len(self._keys) - 1)
+                touched.append(self._labels[j[self._keys[j] == nb]])
+            touched = np.unique(np.concatenate(touched))
+            kept = known & ~np.isin(self._labels[at], touched)
+            labels[kept] = self._labels[at[kept]]
+            redo = ~kept
+        self.reclustered = int(redo.sum())
+        if redo.any():
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[order][redo].astype(np.float64)))
+            sub = np.asarray(cloud.cluster_dbscan(eps=self.link * self.cell, min_points=1), np.int64)
+            labels[redo] = sub + (labels.max() + 1)
+        # numbered by each cluster's first point in the caller's order, as DBSCAN numbers them
+        mine = np.empty(n, np.int64)
+        mine[order] = labels
+        _, first, inverse = np.unique(mine, return_index=True, return_inverse=True)
+        rank = np.empty(len(first), np.int64)
+        rank[np.argsort(first)] = np.arange(len(first))
+        result = rank[inverse.reshape(-1)]
+        self._keys, self._labels = ks, result[order]
+        return result
+
+
 def cell_keys(cells: np.ndarray) -> np.ndarray:
     """One int64 per (n, 3) integer cell (|coordinate| < 2^20)."""
     k = cells.astype(np.int64) + (1 << 20)
@@ -342,9 +404,12 @@ class HoleFinder:
         self.cfg, self.scale = cfg, scale
         self.mm_per_unit, self.units_source = mm_per_unit, units_source
         self._previous: list[tuple[Hole, set[int]]] = []
+        self._index_of: list | None = None  # the ``_previous`` that ``_index`` was made from
+        self._index: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
         self._next_id = 1
         self._walked: tuple[np.ndarray, list[int]] = (np.zeros((0, 3)), [])
         self.unrolls = UnrollCache()
+        self._clusters: KeptClusters | None = None  # the unseen cells' clusters, kept likewise
         """What the last update unrolled, kept for the next (``find``'s ``keys``, the unseen cells)."""
 
     def grid_for(self, positions: np.ndarray, ups: np.ndarray) -> UnrolledGrid | None:
@@ -431,18 +496,20 @@ class HoleFinder:
         the unrolled ``cells`` stay the report's picture."""
         steps = int(np.ceil(self.cfg.shadow_rel * self.scale / space.cell))
         pts = space.shadow(steps) if steps > 0 else space.frontier()
-        s, theta, r, rows = self.unrolls.unroll("space", cell_keys(np.floor(pts / space.cell)), pts)
+        keys = cell_keys(np.floor(pts / space.cell))
+        s, theta, r, rows = self.unrolls.unroll("space", keys, pts)
         judged_s = (s >= grid.margin) & (s <= grid.line.length - grid.margin) & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
         keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
-        pts, s, theta, r, rows = pts[keep], s[keep], theta[keep], r[keep], rows[keep]
+        pts, keys, s, theta, r, rows = pts[keep], keys[keep], s[keep], theta[keep], r[keep], rows[keep]
         at_wall = r >= outer[rows] - 2 * space.cell  # the unseen space where it meets the wall's outer radius
         dtheta = 2 * np.pi / grid.bins
         cols = np.clip((theta / dtheta).astype(np.int64), 0, grid.bins - 1)
         unseen = np.zeros((grid.rows, grid.bins), bool)
         holes, kept = [], []
         if len(pts):
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
-            labels = np.asarray(cloud.cluster_dbscan(eps=self.cfg.frontier_link * space.cell, min_points=1))
+            if self._clusters is None or self._clusters.cell != space.cell:
+                self._clusters = KeptClusters(self.cfg.frontier_link, space.cell)
+            labels = self._clusters.labels(keys, pts)
             unseen[rows[at_wall], cols[at_wall]] = True
             for label in range(int(labels.max()) + 1):
                 member = np.nonzero(labels == label)[0]
@@ -569,13 +636,22 @@ class HoleFinder:
         )
 
     def _match(self, flat: set[int], last: int) -> tuple[int, int]:
-        best, overlap = None, 0
-        for hole, cells in self._previous:
-            if hole.id in self._used:
-                continue
-            n = len(flat & cells)
-            if n > overlap:
-                best, overlap = hole, n
+        """The id of the last update's hole that shares the most footprint cells with ``flat`` (the
+        first such, among those not taken yet in this update), or a new id."""
+        if self._index_of is not self._previous:  # every earlier footprint cell with its hole, sorted once
+            cells = [np.fromiter(c, np.int64, len(c)) for _, c in self._previous]
+            every = np.concatenate(cells) if cells else np.zeros(0, np.int64)
+            owner = np.repeat(np.arange(len(cells)), [len(c) for c in cells])
+            order = np.argsort(every, kind="stable")
+            self._index, self._index_of = (every[order], owner[order]), self._previous
+        every, owner = self._index
+        q = np.fromiter(flat, np.int64, len(flat))
+        lo, hi = np.searchsorted(every, q, "left"), np.searchsorted(every, q, "right")
+        lens = hi - lo
+        shared = np.repeat(lo - (np.cumsum(lens) - lens), lens) + np.arange(int(lens.sum()))
+        counts = np.bincount(owner[shared], minlength=len(self._previous))
+        counts[[i for i, (hole, _) in enumerate(self._previous) if hole.id in self._used]] = 0
+        best = self._previous[int(np.argmax(counts))][0] if len(counts) and counts.max() > 0 else None
         if best is not None:
             self._used.add(best.id)
             return best.id, best.first_seen_frame

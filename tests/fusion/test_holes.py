@@ -9,7 +9,9 @@ from fusion.holes import (
     UNSEEN,
     Centreline,
     HoleFinder,
+    KeptClusters,
     UnrollCache,
+    cell_keys,
     close_wrapped,
     wrapped_components,
 )
@@ -71,6 +73,32 @@ def test_kept_unrolls_are_the_fresh_ones_as_the_path_grows_and_bends():
         reused.append(cache.reused / len(shown))
     assert cache.stable > 0.9 * len(line.s)
     assert np.mean(reused[3:]) > 0.6  # the wall behind is kept
+
+
+def test_kept_clusters_are_dbscans_as_cells_come_and_go():
+    """Cells added and removed update after update (clusters growing, merging, splitting): the kept
+    labels equal DBSCAN's on the whole set, numbered alike, and far clusters are not redone."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(5)
+    cell = 0.5
+    blobs = [rng.integers(0, 60, 3) + rng.integers(-3, 4, (80, 3)) for _ in range(25)]
+    cells = np.unique(np.concatenate(blobs), axis=0)
+    kept = KeptClusters(1.8, cell)
+    redone = []
+    for step in range(8):
+        if step:
+            gone = rng.random(len(cells)) < 0.01  # a few cells seen at last (splits)
+            grow = cells[rng.integers(0, len(cells), 30)] + rng.integers(-2, 3, (30, 3))  # merges
+            cells = np.unique(np.concatenate([cells[~gone], grow]), axis=0)
+        cells = cells[rng.permutation(len(cells))]
+        pts = (cells + 0.5) * cell
+        labels = kept.labels(cell_keys(cells), pts)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        np.testing.assert_array_equal(labels, np.asarray(cloud.cluster_dbscan(eps=1.8 * cell, min_points=1)))
+        redone.append(kept.reclustered / len(cells))
+    assert labels.max() > 5
+    assert redone[0] == 1.0 and np.mean(redone[1:]) < 0.9
 
 
 def test_wrapped_components_join_across_the_seam():
