@@ -191,7 +191,7 @@ class UnrollCache:
     nearer: all of those lie in a ball (centre c, radius R), and a point farther than its distance
     d from that ball keeps its answer. Only the wall near the camera's recent path is unrolled
     again: at frame 5000 of a long run the nearest-sample search over every wall sample and
-    unseen cell was a third of the hole update."""
+    unseen cell took 0.13 s of the hole search's 0.54 s."""
 
     def __init__(self) -> None:
         self._line: Centreline | None = None
@@ -252,7 +252,7 @@ class KeptClusters:
     the new cells, are whole clusters of the new set, so clustering them alone is exact. The labels
     are numbered as DBSCAN numbers them (by each cluster's first point in the input), so the
     answer is DBSCAN's on the whole set. At frame 5000 of a long run, clustering every unseen cell
-    each update was a fifth of the hole search."""
+    took 0.08-0.10 s of the hole search's 0.54 s."""
 
     def __init__(self, link: float, cell: float) -> None:
         self.link, self.cell = link, cell
