@@ -104,6 +104,15 @@ class TrackerConfig:
     each ICP from the drifted guess stuck at 0.043 x scale of residual; from the keyframe's pose
     they align at 0.012. Costs one ICP on a lost frame only; the six clean val/tune colons lose
     none, so their maps are unchanged."""
+    rekey_on_loss: bool = True
+    """Frame tracker: a frame that could not be aligned becomes the next frames' target at its
+    guessed pose (PoseNet's motion chained on the last tracked pose), not fused, when that guess
+    lies within a frame's plausible motion of the target (``max_jump_rel``, ``max_jump_deg``; a guess
+    further off would re-key the tracker somewhere else in the colon). Otherwise every
+    later frame aligns to the last tracked one, further behind each time, and once the gap has
+    grown past what the alignment reaches every next frame fails its overlap check too, until a
+    new segment starts. Every 5th frame of tuning colon 2002 (what a slow CPU keeps live):
+    28.187 mm / 0.3% with 25 of 40 frames tracked, with it 1.879 / 38.3%, 40 of 40."""
     fov_margin_rel: float = 0.04
     """With a field-of-view mask, the tracker leaves out a band this wide (x the frame's width)
     along its edge and the overlays' (the map still fuses it): there the image is the border's

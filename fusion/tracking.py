@@ -398,7 +398,12 @@ class FrameTracker(Tracker):
             result.depth_gain = gain if result.state == TRACKED else 1.0
         if self.cfg.revisit and result.refined:
             result = self._revisit(result, depth, rgb, points, valid, T_guess)
-        if result.state != TRACKED:
+        if result.state != TRACKED and result.refined and self.cfg.rekey_on_loss and self._plausible(T_guess, self.keyframe.T_world_cam).state == TRACKED:
+            # the next frames align to this one where it was guessed to be (tracker.rekey_on_loss),
+            # unless the guess is further from the target than a frame can move
+            self._make_keyframe(depth, rgb, T_guess, volume)
+            self._latest, self._since_key = None, 0
+        elif result.state != TRACKED:
             self.gap()
         return result
 

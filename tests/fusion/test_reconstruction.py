@@ -473,6 +473,36 @@ def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_
         config_from_dict({"tracker": {"keyframe_every": 0}})
 
 
+@pytest.mark.parametrize("rekey", [True, False])
+def test_a_frame_that_cannot_be_aligned_becomes_the_target_at_its_guess(phantom_seq, rekey):
+    """``tracker.rekey_on_loss``: the next frames align to the lost frame where PoseNet's chain put
+    it, not to the last tracked frame, which falls further behind with every lost frame."""
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig
+    from fusion.tracking import LOST, make_tracker
+    from fusion.volume import TSDFVolume
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    tracker = make_tracker(TrackerConfig(method="frame", revisit=False, rekey_on_loss=rekey), seq.intrinsics, scale)
+    G0 = invert_pose(seq[0].T_world_cam)
+    for i in range(3):
+        r = tracker.track(seq[i].depth_mm, seq[i].rgb, G0 @ seq[i].T_world_cam, volume)
+        tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
+    last = r.T_world_cam
+    rng = np.random.default_rng(0)  # a frame of nothing the map holds: noise on a near, tilted plane
+    ramp = np.linspace(0.2, 0.6, seq.intrinsics.width, dtype=np.float32)[None] * scale
+    junk = np.repeat(ramp, seq.intrinsics.height, 0)
+    noise = rng.integers(0, 255, seq[3].rgb.shape, dtype=np.uint8)
+    guess = G0 @ seq[3].T_world_cam
+    r = tracker.track(junk, noise, guess, volume)
+    assert r.state == LOST and r.refined
+    expected = guess if rekey else last
+    assert np.allclose(tracker.keyframe.T_world_cam, expected)
+
+
 def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_model):
     """Ground-truth depth is fused whole; the network's depth loses the pixels whose surface its
     view ray meets more obliquely than ``volume.max_view_angle_deg``."""
