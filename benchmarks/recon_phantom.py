@@ -51,20 +51,30 @@ def main() -> None:
     tot = {k: [0, 0, 0, 0] for k in ("holes", "holes_1cm2")}  # recalled, true, correct, reported
 
     def holes(h, t):
+        if "recalled" not in h:  # the path was too short to have a judged segment
+            return "- | -"
         t[0] += h["recalled"]; t[1] += h["true_holes"]; t[2] += h["correct"]; t[3] += h["reported_in_range"]
         return f"{h['recall']:.2f} ({h['recalled']}/{h['true_holes']}) | {h['precision']:.2f} ({h['correct']}/{h['reported_in_range']})"
 
+    def coverage(c):
+        if c["error_points"] is None:
+            return "path too short to judge"
+        return f"{100 * c['reported']:.1f}% / {100 * c['true']:.1f}% ({c['error_points']:+.1f})"
+
     for name, e, s in rows:
-        c = e["coverage"]
         print(f"| {name} | {e['frames_tracked']}/{e['frames_total']} | {100 * e['trajectory']['ate_fraction_of_path']:.2f} | {e['surface']['accuracy_median_mm']:.3f} | {100 * e['surface']['completeness']:.1f}% | "
-              f"{holes(e['holes'], tot['holes'])} | {holes(e['holes_1cm2'], tot['holes_1cm2'])} | {100 * c['reported']:.1f}% / {100 * c['true']:.1f}% ({c['error_points']:+.1f}) | {s['fps']:.1f} |")
+              f"{holes(e['holes'], tot['holes'])} | {holes(e['holes_1cm2'], tot['holes_1cm2'])} | {coverage(e['coverage'])} | {s['fps']:.1f} |")
     n = len(rows)
     mean = lambda f: sum(f(r) for r in rows) / n
+    judged = [abs(r[1]["coverage"]["error_points"]) for r in rows if r[1]["coverage"]["error_points"] is not None]
+    error = f"mean abs error {sum(judged) / len(judged):.1f} points" if judged else "no colon judged"
+    if judged and len(judged) < n:
+        error += f" ({len(judged)} of {n} colons judged)"
     pooled = lambda t: f"{t[0] / max(1, t[1]):.2f} ({t[0]}/{t[1]}) | {t[2] / max(1, t[3]):.2f} ({t[2]}/{t[3]})"
     print(
         f"| **all {n}** | {sum(r[1]['frames_tracked'] for r in rows)}/{sum(r[1]['frames_total'] for r in rows)} | {100 * mean(lambda r: r[1]['trajectory']['ate_fraction_of_path']):.2f} | "
         f"{mean(lambda r: r[1]['surface']['accuracy_median_mm']):.3f} | {100 * mean(lambda r: r[1]['surface']['completeness']):.1f}% | "
-        f"{pooled(tot['holes'])} | {pooled(tot['holes_1cm2'])} | mean abs error {mean(lambda r: abs(r[1]['coverage']['error_points'])):.1f} points | {mean(lambda r: r[2]['fps']):.1f} |"
+        f"{pooled(tot['holes'])} | {pooled(tot['holes_1cm2'])} | {error} | {mean(lambda r: r[2]['fps']):.1f} |"
     )
 
 

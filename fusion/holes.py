@@ -1,12 +1,19 @@
-"""Unsurveyed wall as holes in the unrolled colon, after ColonHoleDetect.
+"""Unsurveyed wall as holes, found in 3D and drawn on the unrolled colon.
 
-The camera path is the centreline. Every point of the wall maps to (s, theta): s the distance
-along the path from the session's first frame, theta the angle around the lumen, measured
-from a reference that starts as the first camera's "up" and is carried along the path
-without twisting (a rotation-minimising frame). Reconstructed mesh vertices mark the cells
-of a (s, theta) grid as seen; a morphological closing fills gaps finer than the mesh; the
-unseen cells inside the travelled path (both open ends of the tube excluded) form
-connected components, wrapping around in theta: those are the holes.
+The camera path, each place counted once (``travelled``) and smoothed, is the centreline
+(``Centreline``). Every point of the wall maps to (s, theta): s the distance along the path from
+the session's first frame, theta the angle around the lumen from a reference that starts as the
+first camera's "up" and is carried along without twisting (a rotation-minimising frame).
+
+Holes (``holes.method`` ``frontier``, the default): the free-space grid of ``fusion.freespace``
+gives the unknown space that opens into the lumen the rays crossed, followed a fold's depth toward
+the wall (``FreeSpace.shadow``). Its 26-connected clusters inside the travelled segment (both
+open ends of the tube excluded) are the holes, sized by their footprint on the unrolled wall. So a
+pocket behind an overhanging fold is found even where the fold's front face was seen.
+``unrolled`` (the first version, after ColonHoleDetect) finds holes on the (s, theta) grid
+alone: cells no wall sample maps to. That grid is the report's picture either way.
+
+An update redoes only what changed near the camera (``UnrollCache``, ``KeptClusters``).
 """
 
 from __future__ import annotations

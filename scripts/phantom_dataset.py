@@ -36,6 +36,9 @@ RECIPE = {
         # bends, diverticula, turns back), classic look; never used to choose any setting
         "hard": {"seeds": [5000, 5001, 5002, 5003], "frames": 200, "geometry": "hard"},
         "hard-tune": {"seeds": list(range(5100, 5112)), "frames": 200, "geometry": "hard"},
+        # a fold shape nothing was fitted to (skewed and flat-topped folds on the hard geometry):
+        # a check that the hole finder carries over, run once; never used to choose any setting
+        "shapes": {"seeds": [6000, 6001, 6002, 6003, 6004, 6005], "frames": 200, "geometry": "hard", "overrides": {"colon.fold_profile": "mixed"}},
     },
 }
 
@@ -62,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
             if out.exists():
                 shutil.rmtree(out)  # an interrupted clip: render it again
             cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"],
-                                style=spec.get("style", "classic"), hold_out=spec.get("hold_out"), geometry=spec.get("geometry", "style"))
+                                style=spec.get("style", "classic"), hold_out=spec.get("hold_out"), geometry=spec.get("geometry", "style"),
+                                overrides=dict(spec.get("overrides", {})))
             summary = simulate(cfg, out, progress=not args.quiet)
             print(f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% of the wall surveyed")
     return 0

@@ -46,6 +46,11 @@ class ColonConfig:
     """Relative amplitude of an oval cross-section (its long axis turns slowly)."""
     collapse: float = 0.0
     """Share of the radius lost on one flattened side (a partly collapsed lumen)."""
+    fold_profile: str = "gaussian"
+    """A fold's cross-section along the colon: ``gaussian`` (a rounded ridge), ``skewed`` (a
+    steep side and a long gentle one, toward either end), ``plateau`` (flat-topped, steep-sided:
+    a thick fold), or ``mixed`` (each fold one of those two). Only ``gaussian`` was ever used to
+    choose a setting; the others are a shape the hole finder was not fitted to."""
     diverticula_per_100mm: float = 0.0
     """Side pockets (5-15 mm across) per 100 mm of colon."""
     ring_spacing_mm: float = 0.4
@@ -155,7 +160,7 @@ def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np
         width = cfg.fold_width_mm * rng.uniform(0.8, 1.3)
         # Each fold undulates a little along the colon as it goes round.
         wobble = 2.0 * np.sin(TH + rng.uniform(0, 2 * np.pi))[0]
-        profile = np.exp(-0.5 * ((S_ - pos - wobble[None, :]) / width) ** 2)
+        profile = fold_section(S_ - pos - wobble[None, :], width, cfg.fold_profile, extra)
         around = np.clip(0.55 + 0.45 * lobe_shape, 0.0, 1.0) ** 0.7
         if cfg.fold_extent != (1.0, 1.0):  # an incomplete, asymmetric fold: a smooth arc of the circumference
             share, centre = extra.uniform(*cfg.fold_extent), extra.uniform(0, 2 * np.pi)
@@ -187,6 +192,24 @@ def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np
         pocket = np.exp(-0.5 * (((S_ - s0) ** 2 + arc**2) / (size / 3.0) ** 2) ** 2)  # flat-bottomed, steep-sided
         r = r + 0.8 * size * pocket
     return r, lean
+
+
+FOLD_PROFILES = ("gaussian", "skewed", "plateau", "mixed")
+
+
+def fold_section(x: np.ndarray, width: float, kind: str, extra: np.random.Generator) -> np.ndarray:
+    """A fold's height along the colon (1 at its crest) at offsets ``x`` (mm) from the crest."""
+    if kind not in FOLD_PROFILES:
+        raise ValueError(f"unknown fold_profile {kind!r}; choose from {', '.join(FOLD_PROFILES)}")
+    if kind == "gaussian":  # draws nothing, so the classic colons keep their shape
+        return np.exp(-0.5 * (x / width) ** 2)
+    if kind == "mixed":
+        kind = str(extra.choice(["skewed", "plateau"]))
+    if kind == "skewed":
+        steep = extra.choice([-1.0, 1.0])  # which side of the crest falls steeply
+        w = np.where(x * steep > 0, 0.45 * width, 1.8 * width)
+        return np.exp(-0.5 * (x / w) ** 2)
+    return np.exp(-0.5 * (x / (1.4 * width)) ** 4)  # plateau
 
 
 def build_colon(cfg: ColonConfig, seed: int, min_length_mm: float = 0.0) -> Colon:

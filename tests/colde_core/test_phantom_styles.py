@@ -7,7 +7,7 @@ import pytest
 
 from colde_core.phantom import PhantomConfig, simulate
 from colde_core.phantom.camera_path import PathConfig, build_path
-from colde_core.phantom.colon import ColonConfig, build_colon
+from colde_core.phantom.colon import ColonConfig, build_colon, fold_section
 from colde_core.phantom.simulate import build_phantom
 from colde_core.phantom.style import FAMILIES, NAMED, random_style, resolve_style
 from colde_core.readers import ColdeSequence
@@ -88,6 +88,30 @@ def test_leaning_folds_overhang_and_classic_folds_do_not():
     # the same radii: leaning moves the wall along the axis only
     assert np.allclose(np.linalg.norm(plain.vertices - np.repeat(plain.centreline, plain.segments_around, 0), axis=1).mean(),
                        np.linalg.norm(leaning.vertices - np.repeat(leaning.centreline, leaning.segments_around, 0), axis=1).mean(), rtol=0.02)
+
+
+def test_fold_profiles_change_a_folds_section_not_where_it_stands():
+    x = np.linspace(-12.0, 12.0, 4801)
+    reach = lambda p, level, side: np.abs(x[side * x >= 0][p[side * x >= 0] >= level]).max()  # crest to where it falls below
+    gauss = fold_section(x, 2.0, "gaussian", np.random.default_rng(0))
+    assert reach(gauss, 0.5, 1) == pytest.approx(reach(gauss, 0.5, -1), abs=0.01)
+    for seed in range(4):  # skewed: one flank about 4x the other, toward either end
+        skew = fold_section(x, 2.0, "skewed", np.random.default_rng(seed))
+        ratio = reach(skew, 0.5, 1) / reach(skew, 0.5, -1)
+        assert max(ratio, 1 / ratio) > 3.5
+    flat = fold_section(x, 2.0, "plateau", np.random.default_rng(0))
+    assert reach(flat, 0.9, 1) > 2.0 * reach(gauss, 0.9, 1)  # a flat top
+    assert reach(flat, 0.1, 1) < 1.5 * reach(gauss, 0.1, 1)  # and steep sides
+    with pytest.raises(ValueError, match="fold_profile"):
+        fold_section(x, 2.0, "sawtooth", np.random.default_rng(0))
+    # in a colon: the folds stand where the classic ones do, with another section
+    radius = lambda c: np.linalg.norm(c.vertices.reshape(c.rings, c.segments_around, 3) - c.centreline[:, None], axis=-1).min(axis=1)
+    plain, mixed = (build_colon(ColonConfig(length_mm=200, fold_profile=k), seed=4) for k in ("gaussian", "mixed"))
+    crests = lambda r: np.nonzero((r[1:-1] < r[:-2]) & (r[1:-1] <= r[2:]) & (r[1:-1] < 0.8 * np.median(r)))[0]
+    a, b = crests(radius(plain)), crests(radius(mixed))
+    assert len(a) >= 5
+    assert np.abs(a[:, None] - b[None, :]).min(axis=1).max() * plain.ring_spacing_mm < 3.0
+    assert np.abs(radius(plain) - radius(mixed)).max() > 1.0
 
 
 def test_geometry_knobs_shape_the_lumen():
