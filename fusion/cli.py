@@ -55,6 +55,7 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
     from colde_core.inference import ModelFolder
     from colde_core.readers import open_sequence
     from fusion.config import config_from_dict
+    from fusion.holes import coverage_text
     from fusion.run import reconstruct_sequence
 
     try:
@@ -78,7 +79,7 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
         print(f"skipped {s['frames']} frames: {why} (frames {', '.join(map(str, s['first']))}{', ...' if s['frames'] > len(s['first']) else ''})")
     print(
         f"{args.out}: {summary['frames']} frames ({c['tracked']} tracked, {c['lost']} lost, {c['rejected']} rejected, {c.get('skipped', 0)} skipped) at {summary['fps']:.1f} fps; "
-        f"coverage {100 * summary['coverage']['fraction']:.1f}%, {summary['holes']} holes; picture {args.out}/picture.png"
+        f"coverage {coverage_text(summary['coverage'], 1)}, {summary['holes']} holes; picture {args.out}/picture.png"
     )
     return 0
 

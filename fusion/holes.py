@@ -30,6 +30,13 @@ from fusion.config import HoleConfig
 OUT_OF_RANGE, SEEN, UNSEEN = 0, 1, 2
 
 
+def coverage_text(coverage: dict, digits: int = 0) -> str:
+    """A report's coverage for a person: ``73%``, or why there is no figure yet."""
+    if coverage.get("judged", True) is False:
+        return "not judged yet (the path is shorter than its two open ends)"
+    return f"{100 * coverage.get('fraction', 0.0):.{digits}f}%"
+
+
 
 @dataclass
 class Hole:
@@ -87,7 +94,9 @@ class HoleReport:
 
     @classmethod
     def empty(cls) -> HoleReport:
-        return cls([], {"fraction": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
+        """No travelled segment yet: the path is shorter than the two open ends' margins, so no
+        wall is judged and ``fraction`` (0) means nothing (``judged`` false)."""
+        return cls([], {"fraction": 0.0, "judged": False, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
 
 
 def travelled(positions: np.ndarray, back: int = 5, resume: tuple[int, list[int]] | None = None) -> np.ndarray:
@@ -483,6 +492,7 @@ class HoleFinder:
         hole_area = float(sum(h.area for h in holes))
         coverage = {
             "fraction": float((cells == SEEN).sum() / max(1, judged.sum())),
+            "judged": True,
             "holes": len(holes),
             "hole_area": hole_area,
             "wall_area": float(wall_area),
@@ -550,6 +560,7 @@ class HoleFinder:
             unseen_area = float(np.sum((unseen & ~looked) * cell_area))
         coverage = {
             "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
+            "judged": True,
             "seen_area": seen_area,
             "unseen_area": unseen_area,
             "holes": len(holes),

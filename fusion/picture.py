@@ -9,7 +9,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from fusion.holes import OUT_OF_RANGE, SEEN, UNSEEN, HoleReport
+from fusion.holes import OUT_OF_RANGE, SEEN, UNSEEN, HoleReport, coverage_text
 
 HOLE = (230, 40, 40)
 PATH = (250, 210, 40)
@@ -89,7 +89,7 @@ def picture(vertices, triangles, colors, poses, report: HoleReport, title: str =
     right = render_unrolled(report, height=left.shape[0])
     img = np.concatenate([left, right], axis=1)
     cov = report.coverage
-    caption = f"{title}  coverage {100 * cov.get('fraction', 0):.0f}%  holes {cov.get('holes', 0)}  (red: unsurveyed wall, yellow: camera path)"
+    caption = f"{title}  coverage {coverage_text(cov)}  holes {cov.get('holes', 0)}  (red: unsurveyed wall, yellow: camera path)"
     bar = np.full((28, img.shape[1], 3), 12, np.uint8)
     cv2.putText(bar, caption.strip(), (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (235, 235, 235), 1, cv2.LINE_AA)
     return np.concatenate([bar, img], axis=0)

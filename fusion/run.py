@@ -16,6 +16,7 @@ from colde_core import tum
 from colde_core.fovmask import field_of_view
 from colde_core.meshio import write_mesh
 from fusion.config import ReconConfig
+from fusion.holes import coverage_text
 from fusion.picture import picture
 from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
 
@@ -51,7 +52,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
             elif r.status == SKIPPED:
                 skipped.setdefault(r.error.split(" (")[0].split(":")[0], []).append(r.index)
             cov = recon.latest.report.coverage
-            bar.set_postfix(state=r.status, coverage=f"{100 * cov['fraction']:.0f}%", holes=cov["holes"], refresh=False)
+            bar.set_postfix(state=r.status, coverage=coverage_text(cov), holes=cov["holes"], refresh=False)
         elapsed = time.perf_counter() - t0
         update = recon.finish()
         frames, poses = recon.trajectory()

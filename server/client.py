@@ -173,6 +173,7 @@ def stream_main(argv: list[str] | None = None) -> int:
     from colde_core.camera import camera_to_json
     from colde_core.fovmask import field_of_view, mask_json
     from colde_core.readers import DatasetError, open_sequence
+    from fusion.holes import coverage_text
 
     token = args.token or os.environ.get("COLDE_API_TOKEN")
     try:
@@ -202,7 +203,7 @@ def stream_main(argv: list[str] | None = None) -> int:
             elif msg["status"] == "skipped":
                 skipped.setdefault(str(msg.get("reason", "")).split(" (")[0].split(":")[0], []).append(msg["index"])
         cov = msg.get("coverage") or {}
-        bar.set_postfix(coverage=f"{100 * cov.get('fraction', 0):.0f}%", holes=cov.get("holes", 0), lost=status["lost"], dropped=status["dropped"], refresh=False)
+        bar.set_postfix(coverage=coverage_text(cov), holes=cov.get("holes", 0), lost=status["lost"], dropped=status["dropped"], refresh=False)
 
     try:
         end = asyncio.run(client.stream(sid, encode_frames(seq), fps=fps, on_message=on_message))
@@ -214,7 +215,7 @@ def stream_main(argv: list[str] | None = None) -> int:
     cov = end.get("coverage", {})
     for why, ix in skipped.items():
         print(f"skipped {len(ix)} frames: {why} (frames {', '.join(map(str, ix[:20]))}{', ...' if len(ix) > 20 else ''})")
-    print(f"session {sid}: {end.get('frames')} frames ({status['tracked']} tracked, {status['lost']} lost, {status['dropped']} dropped, {status['rejected']} rejected, {status['skipped']} skipped); coverage {100 * cov.get('fraction', 0):.1f}%, {end.get('holes')} holes")
+    print(f"session {sid}: {end.get('frames')} frames ({status['tracked']} tracked, {status['lost']} lost, {status['dropped']} dropped, {status['rejected']} rejected, {status['skipped']} skipped); coverage {coverage_text(cov, 1)}, {end.get('holes')} holes")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -215,8 +215,11 @@ function showStatus(s) {
   $('dropped').textContent = f.received ? `${f.dropped} (${((100 * f.dropped) / f.received).toFixed(0)}%)` : '0';
   $('frames').textContent = String(f.received);
   $('skipped').textContent = String(f.skipped || 0);
-  const pct = Math.round(100 * (s.coverage.fraction || 0));
-  $('coverage-text').textContent = `${pct}%`;
+  // no figure until the path is longer than its two open ends (coverage.judged false)
+  const judged = s.coverage.judged !== false;
+  const pct = judged ? Math.round(100 * (s.coverage.fraction || 0)) : 0;
+  $('coverage-text').textContent = judged ? `${pct}%` : '\u2014';
+  $('coverage-text').title = judged ? 'share of the travelled wall seen' : 'not judged yet: the path is still shorter than its two open ends';
   $('coverage-fill').style.width = `${pct}%`;
   $('coverage-bar').setAttribute('aria-valuenow', String(pct));
   state.scale = s.depth_scale || state.scale;

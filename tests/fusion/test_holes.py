@@ -166,6 +166,20 @@ def test_complete_tube_has_no_holes_and_full_coverage():
     assert report.coverage["fraction"] == pytest.approx(1.0)
 
 
+def test_a_path_shorter_than_its_two_open_ends_is_not_judged_and_says_so():
+    from fusion.holes import coverage_text
+
+    finder = HoleFinder(HoleConfig(), scale=20.0)  # the ends' margins: 2 x 0.8 x 20 = 32 mm
+    short = straight_path(n=10, length=30.0)
+    report = finder.find(tube_points(length=30.0), 1.0, short, np.arange(len(short)))
+    assert report.coverage["judged"] is False and report.holes == []
+    assert coverage_text(report.coverage).startswith("not judged yet")
+    poses = straight_path()
+    report = finder.find(tube_points(missing=[(60, 80, 60, 120)]), 1.0, poses, np.arange(len(poses)))
+    assert report.coverage["judged"] is True
+    assert coverage_text(report.coverage) == f"{100 * report.coverage['fraction']:.0f}%"
+
+
 def test_travelled_walked_on_from_an_earlier_call_gives_the_same_path():
     from fusion.holes import travelled
 

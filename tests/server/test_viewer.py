@@ -74,7 +74,8 @@ def test_viewer_shows_mesh_holes_coverage_and_lost_banner(clips, tmp_path):
             # the stream's end is not the test's: a slow machine maps its last frames after it
             while time.time() < deadline and not (done.is_set() and banner_seen and max(coverage, default=0) >= 20 and holes_seen >= 1):
                 time.sleep(0.5)
-                coverage.append(int(page.inner_text("#coverage-text").rstrip("%")))
+                text = page.inner_text("#coverage-text")  # a dash until the path is long enough to judge
+                coverage.append(0 if text == "\u2014" else int(text.rstrip("%")))
                 spreads.append(page.evaluate(CANVAS_SPREAD))
                 holes_seen = max(holes_seen, page.locator("#holes li").count())
                 banner = page.locator("#banner")
