@@ -173,7 +173,7 @@ def scores(ev: dict) -> dict:
 
     return {"ate_pct": 100 * ev["trajectory"]["ate_fraction_of_path"], "accuracy_mm": ev["surface"]["accuracy_median_mm"],
             "completeness": ev["surface"]["completeness"], "holes_1cm2": rp(ev["holes_1cm2"]), "holes_20mm2": rp(ev["holes"]),
-            "coverage": (ev["coverage"]["reported"], ev["coverage"]["true"]), "tracked": (ev["frames_tracked"], ev["frames_total"])}
+            "coverage": (None if ev["coverage"].get("note") else ev["coverage"]["reported"], ev["coverage"]["true"]), "tracked": (ev["frames_tracked"], ev["frames_total"])}
 
 
 def pooled(rows: list[dict]) -> dict:
@@ -186,7 +186,7 @@ def pooled(rows: list[dict]) -> dict:
 
     return {"ate_pct": float(np.mean([r["ate_pct"] for r in rows])), "accuracy_mm": float(np.mean([r["accuracy_mm"] for r in rows])),
             "completeness": float(np.mean([r["completeness"] for r in rows])), "holes_1cm2": pool("holes_1cm2"), "holes_20mm2": pool("holes_20mm2"),
-            "coverage_error": float(np.mean([abs(r["coverage"][0] - r["coverage"][1]) * 100 for r in rows if r["coverage"][1] is not None])),
+            "coverage_error": float(np.mean([abs(r["coverage"][0] - r["coverage"][1]) * 100 for r in rows if None not in r["coverage"]] or [float("nan")])),
             "tracked": (sum(r["tracked"][0] for r in rows), sum(r["tracked"][1] for r in rows))}
 
 
@@ -265,7 +265,7 @@ def main() -> None:
         for kind in ("live", "offline"):
             r = rows[kind][i]
             cov = r["coverage"]
-            covs = f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}%" if cov[1] is not None else "-"
+            covs = f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}%" if None not in cov else "not judged" if cov[1] is not None else "-"
             print(f"| {seq_path.name} | {kind} | {r['tracked'][0]}/{r['tracked'][1]} | {r['ate_pct']:.2f} | {r['accuracy_mm']:.3f} | {100 * r['completeness']:.1f}% | "
                   f"{fmt_rp(r['holes_1cm2'])} | {fmt_rp(r['holes_20mm2'])} | {covs} |")
     pools = {k: pooled(v) for k, v in rows.items()}

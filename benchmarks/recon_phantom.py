@@ -58,7 +58,7 @@ def main() -> None:
 
     def coverage(c):
         if c["error_points"] is None:
-            return "path too short to judge"
+            return "path too short to judge" if c["true"] is None else f"not judged (true {100 * c['true']:.1f}%)"
         return f"{100 * c['reported']:.1f}% / {100 * c['true']:.1f}% ({c['error_points']:+.1f})"
 
     for name, e, s in rows:

@@ -120,7 +120,9 @@ def eval_main(argv: list[str] | None = None) -> int:
     if u["reported_mm_per_unit"] is not None:
         print(f"sizes: {u['reported_mm_per_unit']:.4g} mm per map unit ({u['source']}); true {u['true_mm_per_unit']:.4g}: error {100 * u['error']:+.1f}%")
     c = result["coverage"]
-    if c["reported"] is not None and c["true"] is not None:
+    if c.get("note"):
+        print(f"coverage: {c['note']} (true {100 * c['true']:.1f}%)")
+    elif c["reported"] is not None and c["true"] is not None:
         print(f"coverage of the travelled wall: reported {100 * c['reported']:.1f}%, true {100 * c['true']:.1f}% (error {c['error_points']:+.1f} points)")
     if args.json:
         with open(args.json, "w") as f:

@@ -250,6 +250,12 @@ class HoleConfig:
     end_margin_rel: float = 0.8
     """Wall this close (x depth scale, along the path) to either end of the travelled path is
     not judged: the tube is open there."""
+    judged_min_rel: float = 0.8
+    """Coverage is given (``coverage.judged``) once the travelled segment between the two end
+    margins is at least this long (x depth scale; the end margin's own length): over a shorter
+    sliver of wall the figure is mostly where its two cut edges fall (hard-tune colons with
+    segments of 0.3-0.8 margins: errors of +12.8, -4.3 and +8.2 points). Holes are reported
+    either way."""
     min_area_rel: float = 0.05
     """Smallest reported hole, area / depth scale^2 (20 mm^2 at a 20 mm depth scale)."""
     centreline_smooth_rel: float = 2.0

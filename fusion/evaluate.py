@@ -117,7 +117,11 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
     else:
         holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
         holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
-        coverage = {"reported": reported_cov, "true": truth["coverage"], "error_points": None if reported_cov is None else 100 * (reported_cov - truth["coverage"])}
+        judged = report.get("coverage", {}).get("judged", True) is not False  # the report gives no figure over a sliver
+        coverage = {"reported": reported_cov, "true": truth["coverage"],
+                    "error_points": None if reported_cov is None or not judged else 100 * (reported_cov - truth["coverage"])}
+        if not judged:
+            coverage["note"] = "the report judged no coverage: too little of its path lies between the two end margins"
         # the two areas behind each, in mm^2 (the report's after the Sim(3) scale): which side is off
         cov = report.get("coverage", {})
         for key, true in (("seen", truth["seen_mm2"]), ("unseen", truth["unseen_mm2"])):

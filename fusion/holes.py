@@ -33,7 +33,7 @@ OUT_OF_RANGE, SEEN, UNSEEN = 0, 1, 2
 def coverage_text(coverage: dict, digits: int = 0) -> str:
     """A report's coverage for a person: ``73%``, or why there is no figure yet."""
     if coverage.get("judged", True) is False:
-        return "not judged yet (the path is shorter than its two open ends)"
+        return "not judged yet (too little of the path lies between its two open ends)"
     return f"{100 * coverage.get('fraction', 0.0):.{digits}f}%"
 
 
@@ -96,7 +96,7 @@ class HoleReport:
     def empty(cls) -> HoleReport:
         """No travelled segment yet: the path is shorter than the two open ends' margins, so no
         wall is judged and ``fraction`` (0) means nothing (``judged`` false)."""
-        return cls([], {"fraction": 0.0, "judged": False, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
+        return cls([], {"fraction": 0.0, "judged": False, "judged_length": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
 
 
 def travelled(positions: np.ndarray, back: int = 5, resume: tuple[int, list[int]] | None = None) -> np.ndarray:
@@ -492,7 +492,7 @@ class HoleFinder:
         hole_area = float(sum(h.area for h in holes))
         coverage = {
             "fraction": float((cells == SEEN).sum() / max(1, judged.sum())),
-            "judged": True,
+            **self._judged(grid),
             "holes": len(holes),
             "hole_area": hole_area,
             "wall_area": float(wall_area),
@@ -560,7 +560,7 @@ class HoleFinder:
             unseen_area = float(np.sum((unseen & ~looked) * cell_area))
         coverage = {
             "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
-            "judged": True,
+            **self._judged(grid),
             "seen_area": seen_area,
             "unseen_area": unseen_area,
             "holes": len(holes),
@@ -570,6 +570,12 @@ class HoleFinder:
         }
         holes.sort(key=lambda h: h.area, reverse=True)
         return HoleReport(holes, coverage, last, cells)
+
+    def _judged(self, grid: UnrolledGrid) -> dict:
+        """``judged``: whether the travelled segment is long enough for a coverage figure
+        (``holes.judged_min_rel``), and its ``judged_length`` (map units)."""
+        length = max(0.0, grid.line.length - 2 * grid.margin)
+        return {"judged": bool(length >= self.cfg.judged_min_rel * self.scale), "judged_length": length}
 
     def _looked(self, grid, space, radius, outer) -> np.ndarray:
         """The unrolled cells (rows, bins) holding wall the camera looked at without fusing it

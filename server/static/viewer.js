@@ -219,7 +219,7 @@ function showStatus(s) {
   const judged = s.coverage.judged !== false;
   const pct = judged ? Math.round(100 * (s.coverage.fraction || 0)) : 0;
   $('coverage-text').textContent = judged ? `${pct}%` : '\u2014';
-  $('coverage-text').title = judged ? 'share of the travelled wall seen' : 'not judged yet: the path is still shorter than its two open ends';
+  $('coverage-text').title = judged ? 'share of the travelled wall seen' : 'not judged yet: too little of the path lies between its two open ends';
   $('coverage-fill').style.width = `${pct}%`;
   $('coverage-bar').setAttribute('aria-valuenow', String(pct));
   state.scale = s.depth_scale || state.scale;

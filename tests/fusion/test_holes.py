@@ -174,9 +174,14 @@ def test_a_path_shorter_than_its_two_open_ends_is_not_judged_and_says_so():
     report = finder.find(tube_points(length=30.0), 1.0, short, np.arange(len(short)))
     assert report.coverage["judged"] is False and report.holes == []
     assert coverage_text(report.coverage).startswith("not judged yet")
+    # a segment shorter than one margin: its holes are reported, its coverage is not a figure
+    sliver = straight_path(n=20, length=44.0)
+    report = finder.find(tube_points(length=44.0, missing=[(19, 25, 60, 120)]), 1.0, sliver, np.arange(len(sliver)))
+    assert report.coverage["judged"] is False and len(report.holes) == 1
+    assert 0.0 < report.coverage["judged_length"] < 0.8 * 20.0
     poses = straight_path()
     report = finder.find(tube_points(missing=[(60, 80, 60, 120)]), 1.0, poses, np.arange(len(poses)))
-    assert report.coverage["judged"] is True
+    assert report.coverage["judged"] is True and report.coverage["judged_length"] == pytest.approx(120.0 - 32.0, abs=3.0)
     assert coverage_text(report.coverage) == f"{100 * report.coverage['fraction']:.0f}%"
 
 

@@ -166,6 +166,11 @@ def test_the_evaluation_gives_the_areas_behind_the_coverage_figure(tmp_path):
     assert seen["true"] / (seen["true"] + unseen["true"]) == pytest.approx(cov["true"], rel=1e-6)
     assert seen["reported"] / (seen["reported"] + unseen["reported"]) == pytest.approx(cov["reported"], rel=1e-3)
     assert seen["reported"] == pytest.approx(seen["true"], rel=0.15)
+    # a 90-frame clip's segment is a sliver: the report gives no coverage figure, so no error
+    report = json.loads((tmp_path / "out" / "holes.json").read_text())
+    scale = json.loads((tmp_path / "out" / "summary.json").read_text())["depth_scale"]
+    assert report["coverage"]["judged"] is False and report["coverage"]["judged_length"] < cfg.holes.judged_min_rel * scale
+    assert cov["error_points"] is None and "no coverage" in cov["note"]
 
 
 def test_the_evaluation_reads_a_run_of_another_version(tmp_path):
