@@ -73,15 +73,17 @@ def _measure(rgb: np.ndarray, mask: np.ndarray | None) -> tuple[dict[str, float]
     view = np.ones(small.shape[:2], bool) if mask is None else np.ascontiguousarray(mask[::f, ::f]).astype(bool)
     if view.sum() < 16:
         return {"brightness": 0.0, "saturated": 0.0, "red": 0.0, "washed": 0.0, "sharpness": 0.0, "usable": 0.0}, None
-    grey = small.mean(axis=2)
-    r, g, b = small[..., 0], small[..., 1], small[..., 2]
-    saturated = small.max(axis=2) >= 250 / 255
+    # per channel, not reductions over the last axis of 3 (numpy's were most of the check's time)
+    r, g, b = cv2.split(small)
+    grey = (r + g + b) / np.float32(3)  # small.mean(axis=2), bit for bit
+    high, low = np.maximum(np.maximum(r, g), b), np.minimum(np.minimum(r, g), b)
+    saturated = high >= 250 / 255
     dark = grey < 0.04
-    smooth = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3)) < 0.01
-    red = (r > 0.5) & (g < 0.35 * r) & (b < 0.35 * r) & smooth
-    washed = (grey > 0.75) & (small.max(axis=2) - small.min(axis=2) < 0.12) & smooth  # water, bubbles: white, flat
-    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     lap = np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3))
+    smooth = lap < 0.01
+    red = (r > 0.5) & (g < 0.35 * r) & (b < 0.35 * r) & smooth
+    washed = (grey > 0.75) & (high - low < 0.12) & smooth  # water, bubbles: white, flat
+    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     inner = cv2.erode(view.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # not the view's edge
     grad = np.hypot(gx, gy)[inner]
     sharp = float(lap[inner].mean() / max(grad.mean(), 1e-6)) if inner.any() else 0.0
