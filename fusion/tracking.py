@@ -76,6 +76,9 @@ class Keyframe:
     depth: np.ndarray | None = None  # the decimated depth (frame method, ``aligner`` odometry)
     normals: np.ndarray | None = None  # image-neighbour normals of the points (``pca_normals`` off)
     colors: np.ndarray | None = None  # the points' colours, uint8 (``photometric``)
+    rgbd: o3d.t.geometry.RGBDImage | None = None
+    """Its image and depth as the odometry reads them, built on first use: every frame aligned to
+    it, in every gain pass, reads the same one."""
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -484,13 +487,16 @@ class FrameTracker(Tracker):
                 # each image's brightness over its median, where its depth is: a light whose gain
                 # swings between frames (flicker, auto-gain) would otherwise read as motion
                 seen = depth > 0
-                level = float(np.median(image[seen].mean(-1))) if seen.any() else 0.0
+                r, g, b = image[..., 0][seen], image[..., 1][seen], image[..., 2][seen]
+                level = float(np.median((r + g + b) / np.float32(3))) if seen.any() else 0.0  # image[seen].mean(-1), bit for bit
                 image = np.clip(image * (0.5 / level), 0, 1) if level > 1e-3 else image
             return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(image))), o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth.astype(np.float32)))))
 
+        if key.rgbd is None:
+            key.rgbd = rgbd(self.small_image(key.rgb), key.depth)
         method = {"intensity": odo.Method.Intensity, "hybrid": odo.Method.Hybrid}[self.cfg.odometry_method]
         result = odo.rgbd_odometry_multi_scale(
-            rgbd(small_rgb, small_depth), rgbd(self.small_image(key.rgb), key.depth), o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
+            rgbd(small_rgb, small_depth), key.rgbd, o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
             1.0, float(self.scale * 10), [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations], method,
             odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale,
                                    depth_huber_delta=self.cfg.odometry_depth_huber_rel * self.scale, intensity_huber_delta=self.cfg.odometry_intensity_huber),
