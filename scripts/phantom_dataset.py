@@ -18,6 +18,9 @@ from pathlib import Path
 
 from colde_core.phantom.simulate import PhantomConfig, simulate
 
+# The path-traced clips: one frame size, 16 samples a pixel (about 1 s a frame on two cores).
+PT = {"camera.width": 224, "camera.height": 176, "pathtrace.spp": 16}
+
 RECIPE = {
     "version": 2,
     "camera": {"width": 288, "height": 224, "hfov_deg": 110.0, "fps": 20.0},
@@ -39,6 +42,11 @@ RECIPE = {
         # a fold shape nothing was fitted to (skewed and flat-topped folds on the hard geometry):
         # a check that the hole finder carries over, run once; never used to choose any setting
         "shapes": {"seeds": [6000, 6001, 6002, 6003, 6004, 6005], "frames": 200, "geometry": "hard", "overrides": {"colon.fold_profile": "mixed"}},
+        # the second image engine (path traced by Mitsuba 3, colde_core/phantom/pathtrace.py) on
+        # randomised styles, the orange family held out: train on one engine, test on the other
+        "train-mitsuba": {"seeds": list(range(4100, 4112)), "frames": 60, "style": "random", "hold_out": "orange", "engine": "mitsuba", "overrides": PT},
+        "val-mitsuba": {"seeds": [2200, 2201], "frames": 60, "style": "random", "hold_out": "orange", "engine": "mitsuba", "overrides": PT},
+        "test-mitsuba": {"seeds": [3200, 3201, 3202], "frames": 80, "style": "random", "hold_out": "orange", "engine": "mitsuba", "overrides": PT},
     },
 }
 
@@ -66,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                 shutil.rmtree(out)  # an interrupted clip: render it again
             cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"],
                                 style=spec.get("style", "classic"), hold_out=spec.get("hold_out"), geometry=spec.get("geometry", "style"),
-                                overrides=dict(spec.get("overrides", {})))
+                                overrides=dict(spec.get("overrides", {})), engine=spec.get("engine", "raycast"))
             summary = simulate(cfg, out, progress=not args.quiet)
             print(f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% of the wall surveyed")
     return 0

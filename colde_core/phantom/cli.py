@@ -7,7 +7,7 @@ import sys
 
 from colde_core import overrides
 from colde_core.phantom.preview import write_preview
-from colde_core.phantom.simulate import PhantomConfig, simulate
+from colde_core.phantom.simulate import ENGINES, PhantomConfig, simulate
 from colde_core.phantom.style import FAMILIES, GEOMETRIES, STYLES
 
 
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--survey-max-depth", type=float, default=d.survey_max_depth_mm, help="wall closer than this counts as surveyed, mm (default %(default)s)")
     p.add_argument("--style", choices=STYLES, default=d.style, help="how the clip looks and its colon's shape: a named style, or random (drawn from the seed; the training data's default); default %(default)s")
     p.add_argument("--geometry", choices=GEOMETRIES, default=d.geometry, help="the colon's shape: as the style gives, or drawn from the seed (random: the training range; hard: deep, leaning, close folds, tight bends); default %(default)s")
+    p.add_argument("--engine", choices=ENGINES, default=d.engine, help="how the image is made: raycast (direct light) or mitsuba (path traced with bounced light, a wet film and subsurface scattering; needs scripts/install.sh render); the truth is the same geometry either way (default %(default)s)")
     p.add_argument("--hold-out", choices=sorted(FAMILIES), help="with --style random: never draw this mucosa family (leave-one-style-out)")
     p.add_argument("--set", action="append", default=[], metavar="PART.KEY=VALUE", help="override any knob after the style, e.g. appearance.gamma=2.0, colon.fold_lean=0.6, texture.mucus=0.2 (JSON values; see colde_core/phantom/*.py)")
     p.add_argument("--preview", action="store_true", help="also write preview.png: frames, depth and normals side by side")
@@ -36,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height, hfov_deg=args.fov, fps=args.fps, survey_max_depth_mm=args.survey_max_depth, style=args.style, hold_out=args.hold_out, geometry=args.geometry)
+    cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height, hfov_deg=args.fov, fps=args.fps, survey_max_depth_mm=args.survey_max_depth, style=args.style, hold_out=args.hold_out, geometry=args.geometry, engine=args.engine)
     cfg.path.speed_mm_s = args.speed
     cfg.appearance.motion_blur = args.motion_blur
     cfg.appearance.flicker = args.flicker
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--hold-out only applies to --style random")
         cfg.overrides = overrides.parse(args.set)
         summary = simulate(cfg, args.out, progress=not args.quiet)
-    except (ValueError, FileExistsError) as e:
+    except (ValueError, FileExistsError, RuntimeError) as e:
         print(f"colde-sim: error: {e}", file=sys.stderr)
         return 2
     print(

@@ -12,12 +12,17 @@ from tqdm import tqdm
 
 from colde_core.phantom.camera_path import PathConfig, build_path, travel_mm
 from colde_core.phantom.colon import ColonConfig, build_colon
+from colde_core.phantom.pathtrace import PathTraceConfig, PathTracedRenderer
 from colde_core.phantom.render import AppearanceConfig, Renderer, artefacts, border_circle
 from colde_core.phantom.style import Style, draw_geometry, resolve_style
 from colde_core.phantom.texture import TextureConfig, build_texture
 from colde_core.meshio import write_mesh
 from colde_core.seqio import SequenceWriter
 from colde_core.types import Distortion, Frame, Intrinsics
+
+
+ENGINES = ("raycast", "mitsuba")
+"""The image engines: the direct-light ray cast, and the path tracer (``pathtrace.py``)."""
 
 
 @dataclass
@@ -46,6 +51,10 @@ class PhantomConfig:
     seed, ``random`` (the training range) or ``hard`` (its harder half); ``style.GEOMETRIES``."""
     overrides: dict = field(default_factory=dict)
     """``{"part.key": value}`` applied after the style (``colde-sim --set``)."""
+    engine: str = "raycast"
+    """How the image is made: ``raycast`` (direct light, Open3D) or ``mitsuba`` (path traced by
+    Mitsuba 3, ``pathtrace.py``); the geometry and its truth are the same either way."""
+    pathtrace: PathTraceConfig = field(default_factory=PathTraceConfig)
 
     def styled(self) -> tuple[PhantomConfig, Style]:
         """This config with its style's overrides applied (a new config), and the style."""
@@ -53,16 +62,16 @@ class PhantomConfig:
         colon, path = draw_geometry(self.geometry, self.seed)
         if colon or path:
             style = replace(style, colon={**style.colon, **colon}, path={**style.path, **path})
-        cfg = PhantomConfig(**{k: getattr(self, k) for k in ("seed", "frames", "width", "height", "hfov_deg", "fps", "survey_max_depth_mm", "style", "hold_out", "geometry", "overrides")})
+        cfg = PhantomConfig(**{k: getattr(self, k) for k in ("seed", "frames", "width", "height", "hfov_deg", "fps", "survey_max_depth_mm", "style", "hold_out", "geometry", "overrides", "engine")})
         for key, value in style.camera.items():
             setattr(cfg, key, value)
         sets: dict[str, dict] = {}
         for key, value in self.overrides.items():
             part, _, leaf = key.partition(".")
             sets.setdefault(part, {})[leaf] = tuple(value) if isinstance(value, list) else value
-        unknown = set(sets) - {"colon", "texture", "path", "appearance", "camera"}
+        unknown = set(sets) - {"colon", "texture", "path", "appearance", "camera", "pathtrace"}
         if unknown:
-            raise ValueError(f"unknown part(s) {sorted(unknown)} in overrides; choose from appearance, camera, colon, path, texture")
+            raise ValueError(f"unknown part(s) {sorted(unknown)} in overrides; choose from appearance, camera, colon, path, pathtrace, texture")
         for key, value in sets.get("camera", {}).items():
             if key not in ("width", "height", "hfov_deg", "fps", "survey_max_depth_mm"):
                 raise ValueError(f"camera.{key}: unknown; choose from width, height, hfov_deg, fps, survey_max_depth_mm")
@@ -75,9 +84,20 @@ class PhantomConfig:
                 raise ValueError(f"{part}: unknown key(s) {sorted(bad)}; known: {sorted(fields)}")
             fields.update(sets.get(part, {}))
             setattr(cfg, part, type(getattr(self, part))(**fields))
+        fields = dict(vars(self.pathtrace))
+        bad = set(sets.get("pathtrace", {})) - set(fields)
+        if bad:
+            raise ValueError(f"pathtrace: unknown key(s) {sorted(bad)}; known: {sorted(fields)}")
+        fields.update(sets.get("pathtrace", {}))
+        cfg.pathtrace = PathTraceConfig(**fields)
+        if cfg.engine == "mitsuba" and cfg.appearance.distortion is not None:
+            # Mitsuba's sensor is a pinhole: a style's lens distortion is dropped, and camera.json says so
+            cfg.appearance = replace(cfg.appearance, distortion=None)
         return cfg, style
 
     def validate(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"unknown engine {self.engine!r}; choose from {', '.join(ENGINES)}")
         if self.frames < 1:
             raise ValueError(f"frames must be at least 1, got {self.frames}")
         if self.width < 16 or self.height < 16:
@@ -137,7 +157,10 @@ def build_phantom(cfg: PhantomConfig) -> Phantom:
     if cfg.appearance.distortion is not None:
         model, coeffs = cfg.appearance.distortion
         intrinsics = Intrinsics(intrinsics.width, intrinsics.height, intrinsics.K, Distortion(model, tuple(coeffs)))
-    renderer = Renderer(colon, texture, intrinsics, cfg.appearance, cfg.seed)
+    if cfg.engine == "mitsuba":
+        renderer: Renderer = PathTracedRenderer(colon, texture, intrinsics, cfg.appearance, cfg.seed, cfg.pathtrace)
+    else:
+        renderer = Renderer(colon, texture, intrinsics, cfg.appearance, cfg.seed)
     path = build_path(cfg.path, colon, duration, cfg.seed)
     return Phantom(cfg, intrinsics, renderer, path)
 
