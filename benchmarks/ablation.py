@@ -1,6 +1,7 @@
 """The paper's Table 3 on our phantom: the same budget for every variant, scored on the test colons.
 
-    .venv/bin/python benchmarks/ablation.py [--steps 1200] [--height 128 --width 160] [--device cpu|cuda] [--precision bf16] [--only NAME ...]
+    .venv/bin/python benchmarks/ablation.py [--steps 1200] [--height 128 --width 160] [--device cpu|cuda] [--precision
+    bf16] [--only NAME ...]
 
 Each variant trains with `colde-train` (the full three-stage schedule, `--max-steps` shared the
 same way) on the training split of scripts/phantom_dataset.py into runs/ablation/<name>/,
@@ -18,7 +19,8 @@ docs/ablation.md with this command line. Variants:
 
 The paper's Table 2 with two seeds:
 
-    .venv/bin/python benchmarks/ablation.py --only photometric photometric-spec photometric-spec-valid --seed S --runs runs/table2-sS --doc out/table2-sS.md
+    .venv/bin/python benchmarks/ablation.py --only photometric photometric-spec photometric-spec-valid --seed S --runs
+    runs/table2-sS --doc out/table2-sS.md
 """
 
 from __future__ import annotations
@@ -52,15 +54,26 @@ def main() -> None:
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--seed", type=int, default=0, help="colde-train --seed: one seed for every variant")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="colde-train --precision (bf16: faster on CPUs with AMX and recent GPUs)")
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="colde-train --precision (bf16: faster on CPUs with AMX and recent GPUs)",
+    )
     p.add_argument("--device", default="auto")
     p.add_argument("--data", default="data/phantom")
     p.add_argument("--runs", default="runs/ablation")
     p.add_argument("--only", nargs="*")
-    p.add_argument("--doc", default="docs/ablation.md", help="where the table goes (its hand-written '## What this shows' section is kept)")
+    p.add_argument(
+        "--doc",
+        default="docs/ablation.md",
+        help="where the table goes (its hand-written '## What this shows' section is kept)",
+    )
     p.add_argument("--every", type=int, default=2, help="evaluate every k-th test frame")
     args = p.parse_args()
-    subprocess.run([sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test"], check=True)
+    subprocess.run(
+        [sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test"], check=True
+    )
     train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
     test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
     results = {}
@@ -69,9 +82,31 @@ def main() -> None:
             continue
         run = Path(args.runs) / name
         if not (run / "model" / "depth_normal.onnx").is_file():
-            cmd = [str(BIN / "colde-train"), "--data", *train, "--out", str(run), "--height", str(args.height), "--width", str(args.width),
-                   "--batch-size", str(args.batch_size), "--max-steps", str(args.steps), "--seed", str(args.seed), "--device", args.device, "--precision", args.precision,
-                   "--set", "frame_gap=3", "--set", "checkpoint_every=100"]
+            cmd = [
+                str(BIN / "colde-train"),
+                "--data",
+                *train,
+                "--out",
+                str(run),
+                "--height",
+                str(args.height),
+                "--width",
+                str(args.width),
+                "--batch-size",
+                str(args.batch_size),
+                "--max-steps",
+                str(args.steps),
+                "--seed",
+                str(args.seed),
+                "--device",
+                args.device,
+                "--precision",
+                args.precision,
+                "--set",
+                "frame_gap=3",
+                "--set",
+                "checkpoint_every=100",
+            ]
             for s in sets:
                 cmd += ["--set", s]
             if (run / "checkpoints" / "last.pt").is_file():
@@ -79,7 +114,20 @@ def main() -> None:
             print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
             subprocess.run(cmd, check=True)
         out = run / "eval.json"
-        subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(run / "model"), *test, "--every", str(args.every), "--json", str(out)], check=True)
+        subprocess.run(
+            [
+                str(BIN / "colde-eval"),
+                "depth",
+                "--model",
+                str(run / "model"),
+                *test,
+                "--every",
+                str(args.every),
+                "--json",
+                str(out),
+            ],
+            check=True,
+        )
         results[name] = json.loads(out.read_text())["overall"]
     lines = [
         "# Ablation on the phantom (the paper's Table 3)",
@@ -88,7 +136,9 @@ def main() -> None:
         "$ " + " ".join(shlex.quote(a) for a in [".venv/bin/python", "benchmarks/ablation.py", *sys.argv[1:]]),
         "```",
         "",
-        f"Every variant: the three-stage schedule capped at {args.steps} steps in all, batch {args.batch_size}, input {args.height} x {args.width},",
+        f"Every variant: the three-stage schedule capped at {args.steps} "
+        f"steps in all, batch {args.batch_size}, input {args.height} x "
+        f"{args.width},",
         f"the 8 training colons, seed {args.seed}; scored on the 3 test colons (every "
         f"{args.every}nd frame) with per-frame median scaling, depth capped at 100 mm.",
         "",
@@ -106,13 +156,17 @@ def main() -> None:
     if "full" in results and "photometric" in results:
         f, ph = results["full"], results["photometric"]
         better = [k for k, lower in (("abs_rel", True), ("a1", False)) if (f[k] < ph[k]) == lower]
-        lines += ["", f"Full ColDE against photometric only: Abs Rel {f['abs_rel']:.4f} vs {ph['abs_rel']:.4f}, "
-                  f"d < 1.25 {f['a1']:.4f} vs {ph['a1']:.4f}: full is better on "
-                  + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither") + "."]
+        lines += [
+            "",
+            f"Full ColDE against photometric only: Abs Rel {f['abs_rel']:.4f} vs {ph['abs_rel']:.4f}, "
+            f"d < 1.25 {f['a1']:.4f} vs {ph['a1']:.4f}: full is better on "
+            + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither")
+            + ".",
+        ]
     doc = Path(args.doc)
     marker = "\n## What this shows"  # the hand-written reading of the table is kept across re-runs
     text = doc.read_text() if doc.is_file() else ""
-    kept = text[text.index(marker):] if marker in text else ""
+    kept = text[text.index(marker) :] if marker in text else ""
     doc.write_text("\n".join(lines) + "\n" + kept)
     print("\n".join(lines))
 

@@ -1,6 +1,7 @@
 """The offline map on phantom clips with each artefact of real video, against the clean clip.
 
-    .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200] [--set KEY=VALUE] [--only CLIP]
+    .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200] [--set
+    KEY=VALUE] [--only CLIP]
         [--render KEY=VALUE --out DIR]
 
 Renders the same colon and withdrawal clean and with one artefact each (colde-sim --set ...):
@@ -59,9 +60,16 @@ def main() -> None:
     p.add_argument("--model", default="models/colde-phantom")
     p.add_argument("--out", default="out/artefacts")
     p.add_argument("--set", action="append", default=[], help="a colde-reconstruct setting, KEY=VALUE (repeatable)")
-    p.add_argument("--render", action="append", default=[], help="a colde-sim setting for every clip, KEY=VALUE (repeatable; its own --out)")
+    p.add_argument(
+        "--render",
+        action="append",
+        default=[],
+        help="a colde-sim setting for every clip, KEY=VALUE (repeatable; its own --out)",
+    )
     p.add_argument("--recon", default="recon", help="the folder under --out for the maps (default %(default)s)")
-    p.add_argument("--only", action="append", choices=list(VARIANTS), help="these clips (and the clean one) only (repeatable)")
+    p.add_argument(
+        "--only", action="append", choices=list(VARIANTS), help="these clips (and the clean one) only (repeatable)"
+    )
     args = p.parse_args()
     out = Path(args.out)
     rows = {}
@@ -75,12 +83,18 @@ def main() -> None:
         if meta.exists():
             m = json.loads(meta.read_text())
             marker = seq / "artefacts.json"  # the --render it was made with (none before it existed)
-            had = {"seed": m.get("seed"), "frames": m.get("frames"), "render": json.loads(marker.read_text())["render"] if marker.exists() else []}
+            had = {
+                "seed": m.get("seed"),
+                "frames": m.get("frames"),
+                "render": json.loads(marker.read_text())["render"] if marker.exists() else [],
+            }
             if had != wanted:
                 raise SystemExit(f"{seq}: rendered as {had}, not {wanted}; give another --out")
         else:
             cmd = [str(BIN / "colde-sim"), str(seq), "--seed", str(args.seed), "--frames", str(args.frames), "--quiet"]
-            subprocess.run(cmd + [a for s in [*args.render, *sets] for a in ("--set", s)], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(
+                cmd + [a for s in [*args.render, *sets] for a in ("--set", s)], check=True, stdout=subprocess.DEVNULL
+            )
             (seq / "artefacts.json").write_text(json.dumps({"render": args.render}))
         source = seq
         if name.endswith("MP4"):
@@ -88,13 +102,37 @@ def main() -> None:
             if not source.exists():
                 write_mp4(seq, source)
         settings = [a for s in args.set for a in ("--set", s)]
-        subprocess.run([str(BIN / "colde-reconstruct"), str(source), "--out", str(rec), "--model", args.model, "--quiet", *settings], check=True, stdout=subprocess.DEVNULL)
-        subprocess.run([str(BIN / "colde-eval"), "recon", str(rec), str(seq), "--json", str(rec / "eval.json")], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [
+                str(BIN / "colde-reconstruct"),
+                str(source),
+                "--out",
+                str(rec),
+                "--model",
+                args.model,
+                "--quiet",
+                *settings,
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+        subprocess.run(
+            [str(BIN / "colde-eval"), "recon", str(rec), str(seq), "--json", str(rec / "eval.json")],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
         rows[name] = (json.loads((rec / "eval.json").read_text()), json.loads((rec / "summary.json").read_text()))
     clean = rows["clean"][0]
-    print(f"colon {args.seed}, {args.frames} frames, model {args.model}" + (f", set {' '.join(args.set)}" if args.set else "")
-          + (f", rendered with {' '.join(args.render)}" if args.render else ""))
-    print("| clip | tracked | skipped | accuracy mm | completeness | recall >= 20 mm^2 | recall >= 1 cm^2 | accuracy / clean | recall 1 cm^2 / clean |")
+    print(
+        f"colon {args.seed}, {args.frames} frames, model {args.model}"
+        + (f", set {' '.join(args.set)}" if args.set else "")
+        + (f", rendered with {' '.join(args.render)}" if args.render else "")
+    )
+    print(
+        "| clip | tracked | skipped | accuracy mm | completeness | recall "
+        ">= 20 mm^2 | recall >= 1 cm^2 | accuracy / clean | recall 1 "
+        "cm^2 / clean |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for name, (e, s) in rows.items():
         h, h1 = e["holes"], e["holes_1cm2"]
@@ -102,8 +140,13 @@ def main() -> None:
         ratio = acc / clean["surface"]["accuracy_median_mm"]
         rr = h1["recall"] / clean["holes_1cm2"]["recall"] if clean["holes_1cm2"]["recall"] else float("nan")
         skipped = sum(v["frames"] for v in s.get("skipped", {}).values())
-        print(f"| {name} | {s['counts']['tracked']}/{s['frames']} | {skipped} | {acc:.3f} | {100 * e['surface']['completeness']:.1f}% | "
-              f"{h['recall']:.2f} ({h['recalled']}/{h['true_holes']}) | {h1['recall']:.2f} ({h1['recalled']}/{h1['true_holes']}) | {ratio:.2f} | {rr:.2f} |")
+        print(
+            f"| {name} | {s['counts']['tracked']}/{s['frames']} | {skipped} "
+            f"| {acc:.3f} | {100 * e['surface']['completeness']:.1f}% | "
+            f"{h['recall']:.2f} ({h['recalled']}/{h['true_holes']}) | {h1['recall']:.2f} "
+            f"({h1['recalled']}/{h1['true_holes']}) | {ratio:.2f} | {rr:.2f} "
+            "|"
+        )
 
 
 if __name__ == "__main__":

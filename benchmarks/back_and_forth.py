@@ -1,6 +1,7 @@
 """Withdrawals that go back over wall already seen, offline: the map, and what it costs over time.
 
-    .venv/bin/python benchmarks/back_and_forth.py [--seeds tune/seed-2002 tune/seed-2003 ...] [--set KEY=VALUE ...] [--out out/back-and-forth]
+    .venv/bin/python benchmarks/back_and_forth.py [--seeds tune/seed-2002 tune/seed-2003 ...] [--set KEY=VALUE ...]
+    [--out out/back-and-forth]
     .venv/bin/python benchmarks/back_and_forth.py --long tune/seed-2002 [--passes 6] [--set ...]
 
 Each phantom clip is replayed two ways, each written as its own phantom sequence (the same colon,
@@ -28,11 +29,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from live_map import offline, scores  # benchmarks/ (the scripts run from this folder)
+from revisit import layering, write_reordered
 
 from colde_core import tum
 from fusion.evaluate import evaluate_reconstruction
-from live_map import offline, scores  # benchmarks/ (the scripts run from this folder)
-from revisit import layering, write_reordered
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "phantom"
 TUNE = ["tune/seed-2002", "tune/seed-2003", "tune/seed-2004"]
@@ -61,7 +62,10 @@ def replay(seq: str, kind: str, out: Path, passes: int = 3) -> Path:
 
 def table(args) -> None:
     out = Path(args.out)
-    print("| clip | frames | accuracy mm | completeness | ATE % | 1 cm^2 recall / precision | layering | placed by the map |")
+    print(
+        "| clip | frames | accuracy mm | completeness | ATE % | 1 cm^2 "
+        "recall / precision | layering | placed by the map |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     acc = []
     for seq in args.seeds:
@@ -74,10 +78,17 @@ def table(args) -> None:
             h = sc["holes_1cm2"]
             placed = s.get("placed_by_map", {})
             acc.append(sc["accuracy_mm"])
-            print(f"| {clip.name} | {s['frames']} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% | {sc['ate_pct']:.2f} | "
-                  f"{h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | {layering(o, clip):.2f} | "
-                  f"{placed.get('revisit', 0)} revisit, {placed.get('relocalised', 0)} relocalised |", flush=True)
-    print(f"mean accuracy over the {len(acc)} clips: {np.mean(acc):.3f} mm" + (f" (set {' '.join(args.set)})" if args.set else ""))
+            print(
+                f"| {clip.name} | {s['frames']} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% "
+                f"| {sc['ate_pct']:.2f} | "
+                f"{h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | {layering(o, clip):.2f} | "
+                f"{placed.get('revisit', 0)} revisit, {placed.get('relocalised', 0)} relocalised |",
+                flush=True,
+            )
+    print(
+        f"mean accuracy over the {len(acc)} clips: {np.mean(acc):.3f} mm"
+        + (f" (set {' '.join(args.set)})" if args.set else "")
+    )
 
 
 def long_run(args) -> None:
@@ -103,12 +114,21 @@ def long_run(args) -> None:
                 rss = int(Path("/proc/self/status").read_text().split("VmRSS:")[1].split()[0]) // 1024
                 ms = 1000 * (time.perf_counter() - t) / (120 if i else 1)
                 t = time.perf_counter()
-                print(f"| {i} | {sum(v.blocks for v in recon.volumes)} | {len(getattr(tr, 'anchors', []))} | {getattr(tr, 'revisits', 0)} | {rss} | {ms:.0f} |", flush=True)
+                print(
+                    f"| {i} | {sum(v.blocks for v in recon.volumes)} | {len(getattr(tr, 'anchors', []))} "
+                    f"| {getattr(tr, 'revisits', 0)} | {rss} | {ms:.0f} |",
+                    flush=True,
+                )
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", nargs="+", default=TUNE, help="phantom sequences under data/phantom (default: tuning colons 2002-2004)")
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        default=TUNE,
+        help="phantom sequences under data/phantom (default: tuning colons 2002-2004)",
+    )
     p.add_argument("--long", help="one sequence under data/phantom: played back and forth in process")
     p.add_argument("--passes", type=int, default=6)
     p.add_argument("--model")

@@ -26,17 +26,17 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
+from colde_core import overrides, tum
 from colde_core.inference import ModelFolder
+from colde_core.meshio import write_mesh
 from colde_core.readers import open_sequence
 from colde_core.types import Frame
-from colde_core import overrides, tum
-from colde_core.meshio import write_mesh
 from fusion.config import ReconConfig, config_from_dict, live_config
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import Reconstruction
 from server.session import frame_message
-from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
 
 def cpu_name() -> str:
@@ -56,7 +56,9 @@ def save_map(out: Path, update, recon: Reconstruction) -> None:
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
     tum.write(out / "trajectory.txt", *recon.trajectory())
-    (out / "summary.json").write_text(json.dumps({"config": dataclasses.asdict(recon.cfg), "counts": recon.counts}, indent=2))
+    (out / "summary.json").write_text(
+        json.dumps({"config": dataclasses.asdict(recon.cfg), "counts": recon.counts}, indent=2)
+    )
 
 
 def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path | None = None) -> dict:
@@ -69,7 +71,9 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
     why = [""] * n
     stages: list[dict] = [None] * n
     updates = []
-    recon = Reconstruction(seq.intrinsics, copy.deepcopy(cfg), model=model, on_update=lambda u: updates.append(u.timings_ms))
+    recon = Reconstruction(
+        seq.intrinsics, copy.deepcopy(cfg), model=model, on_update=lambda u: updates.append(u.timings_ms)
+    )
 
     def prepare(item: Item):
         t0 = time.perf_counter()
@@ -82,7 +86,17 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
     def fuse(item: Item, p) -> None:
         r = recon.fuse(p)
         t0 = time.perf_counter()
-        json.dumps(frame_message(item.index, r.status, r.T_world_cam, 1000 * (t0 - item.received), recon.latest.report.coverage, r.error, r.timings_ms))
+        json.dumps(
+            frame_message(
+                item.index,
+                r.status,
+                r.T_world_cam,
+                1000 * (t0 - item.received),
+                recon.latest.report.coverage,
+                r.error,
+                r.timings_ms,
+            )
+        )
         r.timings_ms["encode"] = 1000 * (time.perf_counter() - t0)
         answers[item.index], arrivals[item.index] = time.perf_counter(), item.received
         status[item.index] = r.status
@@ -107,7 +121,11 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
     update = recon.finish()
     if out is not None:
         save_map(out, update, recon)
-    refiner = {"refined": recon.refiner.refined, "passed_over": recon.refiner.passed_over, "errors": recon.refiner.errors} if recon.refiner else None
+    refiner = (
+        {"refined": recon.refiner.refined, "passed_over": recon.refiner.passed_over, "errors": recon.refiner.errors}
+        if recon.refiner
+        else None
+    )
     map_counts = dict(recon.counts)
     recon.close()
     reasons: dict[str, int] = {}
@@ -122,11 +140,23 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
         v = np.array([stages[i].get(name, 0.0) for i in processed])
         table[name] = {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95))}
     mesh = np.array([u.get("mesh", 0.0) + u.get("holes", 0.0) for u in updates]) if updates else np.zeros(1)
-    table["mesh+holes (mesher process, per update)"] = {"p50": float(np.median(mesh)), "p95": float(np.percentile(mesh, 95))}
+    table["mesh+holes (mesher process, per update)"] = {
+        "p50": float(np.median(mesh)),
+        "p95": float(np.percentile(mesh, 95)),
+    }
     return {
-        "fps": len(processed) / wall, "frames": n, "processed": len(processed), "dropped": status.count("dropped"), "lost": status.count("lost"),
+        "fps": len(processed) / wall,
+        "frames": n,
+        "processed": len(processed),
+        "dropped": status.count("dropped"),
+        "lost": status.count("lost"),
         "latency_ms": {k: float(np.percentile(lat, q)) for k, q in (("p50", 50), ("p95", 95), ("p99", 99))},
-        "stages_ms": table, "mesher_updates": len(updates), "refiner": refiner, "map_counts": map_counts, "lost_reasons": reasons, "dropped_at": ranges([i for i in range(n) if status[i] == "dropped"]),
+        "stages_ms": table,
+        "mesher_updates": len(updates),
+        "refiner": refiner,
+        "map_counts": map_counts,
+        "lost_reasons": reasons,
+        "dropped_at": ranges([i for i in range(n) if status[i] == "dropped"]),
     }
 
 
@@ -151,7 +181,10 @@ def time_torch(height: int, width: int, rgb: np.ndarray, runs: int = 40) -> floa
         return None
     torch.set_num_threads(os.cpu_count() or 1)
     net = DepthNormalNet().eval()
-    x = torch.from_numpy(cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None].float() / 255
+    x = (
+        torch.from_numpy(cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None].float()
+        / 255
+    )
     with torch.inference_mode():
         for _ in range(5):
             net(x, with_normals=True)
@@ -184,6 +217,7 @@ def multiply_adds(height: int, width: int) -> dict[str, float] | None:
             part = name.split(".")[0]
             per_output = module.kernel_size[0] * module.kernel_size[1] * module.in_channels // module.groups
             counts[part] = counts.get(part, 0.0) + output.numel() * per_output
+
         return hook
 
     for name, module in net.named_modules():
@@ -199,37 +233,76 @@ def main() -> None:
     p.add_argument("--model", default="models/colde-phantom")
     p.add_argument("--clip", default="data/phantom/test/seed-3000")
     p.add_argument("--frames", type=int, default=200)
-    p.add_argument("--fp32-model", help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate")
+    p.add_argument(
+        "--fp32-model",
+        help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate",
+    )
     p.add_argument("--provider", action="append")
     p.add_argument("--threads", type=int)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fusion/config.py setting, e.g. deferred=false (default: the live service's config)")
-    p.add_argument("--out", help="write the paced run's map here (mesh.ply, holes.json, trajectory.txt) for colde-eval recon")
-    p.add_argument("--fusion-threads", type=int, default=1, help="Open3D's threads, as colde-serve --fusion-threads (default 1, the server's; 0: Open3D's choice)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="fusion/config.py setting, e.g. deferred=false (default: the live service's config)",
+    )
+    p.add_argument(
+        "--out", help="write the paced run's map here (mesh.ply, holes.json, trajectory.txt) for colde-eval recon"
+    )
+    p.add_argument(
+        "--fusion-threads",
+        type=int,
+        default=1,
+        help="Open3D's threads, as colde-serve --fusion-threads (default 1, the server's; 0: Open3D's choice)",
+    )
     p.add_argument("--json")
     args = p.parse_args()
     import open3d as o3d
 
     o3d.utility.set_max_threads(args.fusion_threads)  # as the server sets it
     seq = open_sequence(args.clip)
-    jpegs = [cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in range(min(args.frames, len(seq)))]
+    jpegs = [
+        cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+        for i in range(min(args.frames, len(seq)))
+    ]
     model = ModelFolder(args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads)
-    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} ({model.runtime_precision}, input {model.height} x {model.width}); providers {model.providers}")
+    print(
+        f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} "
+        f"({model.runtime_precision}, input {model.height} x {model.width}); "
+        f"providers {model.providers}"
+    )
     print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
     cfg = live_config(config_from_dict(overrides.nested(overrides.parse(args.set))))  # as the service runs it
     print(f"tracker: {cfg.tracker.method}" + (f" ({', '.join(args.set)})" if args.set else ""))
-    out = {"machine": cpu_name(), "cores": os.cpu_count(), "model": args.model, "precision": model.runtime_precision, "providers": model.providers, "tracker": cfg.tracker.method, "set": args.set}
+    out = {
+        "machine": cpu_name(),
+        "cores": os.cpu_count(),
+        "model": args.model,
+        "precision": model.runtime_precision,
+        "providers": model.providers,
+        "tracker": cfg.tracker.method,
+        "set": args.set,
+    }
     for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
         r = run(model, seq, jpegs, fps, cfg, Path(args.out) if args.out and fps else None)
         out[label] = r
         lat = r["latency_ms"]
-        print(f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} / p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, lost {r['lost']}")
+        print(
+            f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} "
+            f"/ p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, "
+            f"lost {r['lost']}"
+        )
         if r["dropped"]:
             print(f"   dropped frames: {r['dropped_at']}")
         if r["lost_reasons"]:
             print(f"   lost: {r['lost_reasons']}")
         if r["refiner"]:
             f = r["refiner"]
-            print(f"   refined behind the answers: {f['refined']} frames, {f['passed_over']} passed over, {f['errors']} errors; in the map {r['map_counts']['tracked']} tracked, {r['map_counts']['lost']} lost")
+            print(
+                f"   refined behind the answers: {f['refined']} frames, {f['passed_over']} "
+                f"passed over, {f['errors']} errors; in the map {r['map_counts']['tracked']} "
+                f"tracked, {r['map_counts']['lost']} lost"
+            )
         print("   stage                                   p50 ms    p95 ms")
         for name, v in r["stages_ms"].items():
             print(f"   {name:<38}{v['p50']:8.2f}  {v['p95']:8.2f}")
@@ -261,17 +334,24 @@ def main() -> None:
         macs = multiply_adds(model.height, model.width)
         total = sum(macs.values())
         out["net_multiply_adds"] = macs
-        print(f"   the network is {total / 1e9:.2f} G multiply-adds a frame ({', '.join(f'{k} {v / 1e9:.2f}' for k, v in macs.items())}): "
-              f"{total / used / 1e6:.0f} G a second at {used:.2f} ms; 8 ms would need {total / 8 / 1e6:.0f}")
+        print(
+            f"   the network is {total / 1e9:.2f} G multiply-adds a frame "
+            f"({', '.join(f'{k} {v / 1e9:.2f}' for k, v in macs.items())}): "
+            f"{total / used / 1e6:.0f} G a second at {used:.2f} ms; 8 ms would need {total / 8 / 1e6:.0f}"
+        )
     else:
         print("   PyTorch eager: torch is not installed (the [train] extra)")
     if args.fp32_model:
         from colde_core.evaluate import GATE_ABS_REL, GATE_NORMAL_DEG, evaluate_depth, precision_gate
 
         test = [str(p) for p in sorted(Path(args.clip).parent.glob("seed-*"))]
-        ref = evaluate_depth(ModelFolder(args.fp32_model, providers=["CPUExecutionProvider"]), test, every=4, progress=False)["overall"]
-        print(f"\n== accuracy gate on {len(test)} test colons (every 4th frame), against fp32 on ONNX Runtime CPU: "
-              f"Abs Rel {ref['abs_rel']:.4f}, normals median {ref.get('normal_median_deg', float('nan')):.2f} deg")
+        ref = evaluate_depth(
+            ModelFolder(args.fp32_model, providers=["CPUExecutionProvider"]), test, every=4, progress=False
+        )["overall"]
+        print(
+            f"\n== accuracy gate on {len(test)} test colons (every 4th frame), against fp32 on ONNX Runtime CPU: "
+            f"Abs Rel {ref['abs_rel']:.4f}, normals median {ref.get('normal_median_deg', float('nan')):.2f} deg"
+        )
         out["gate"] = {"fp32 reference": ref}
         for label, m in variants.items():
             if m.runtime_precision == "fp32":
@@ -279,8 +359,12 @@ def main() -> None:
             r = evaluate_depth(m, test, every=4, progress=False)["overall"]
             g = precision_gate(ref, r)
             out["gate"][label] = {**r, "pass": g["pass"]}
-            print(f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({g['diff_abs_rel']:+.4f}, allowed {GATE_ABS_REL}); normals {r.get('normal_median_deg', float('nan')):.2f} deg "
-                  f"({g['diff_normal_deg']:+.2f}, allowed {GATE_NORMAL_DEG:g}): {'PASS' if g['pass'] else 'FAIL'}")
+            print(
+                f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({g['diff_abs_rel']:+.4f}, "
+                f"allowed {GATE_ABS_REL}); normals {r.get('normal_median_deg', float('nan')):.2f} "
+                "deg "
+                f"({g['diff_normal_deg']:+.2f}, allowed {GATE_NORMAL_DEG:g}): {'PASS' if g['pass'] else 'FAIL'}"
+            )
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory of the frame process: {peak:.0f} MiB")
     out["peak_mib"] = peak

@@ -30,10 +30,18 @@ import time
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
-SUPERVISED = '[{"name": "0-supervised", "epochs": 1000, "lr": 2e-4, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"], "supervised": true, "augment": true}]'
-AFTER = ('[{"name": "1-depth-pose", "epochs": 0.25, "lr": 2e-5, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", "depth_decoder", "pose"]},'
-         ' {"name": "2-normal", "epochs": 0.1, "lr": 2e-5, "lambdas": [0.1, 0.1, 0.1, 0.5, 0.01], "train": ["normal_decoder"]},'
-         ' {"name": "3-finetune", "epochs": 0.1, "lr": 1e-5, "lambdas": [0.1, 0.1, 0.005, 0.001, 0.01], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"]}]')
+SUPERVISED = (
+    '[{"name": "0-supervised", "epochs": 1000, "lr": 2e-4, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", '
+    '"depth_decoder", "normal_decoder", "pose"], "supervised": true, "augment": true}]'
+)
+AFTER = (
+    '[{"name": "1-depth-pose", "epochs": 0.25, "lr": 2e-5, "lambdas": [0.1, 0.1, 0, 0, 0.01], "train": ["encoder", '
+    '"depth_decoder", "pose"]},'
+    ' {"name": "2-normal", "epochs": 0.1, "lr": 2e-5, "lambdas": [0.1, 0.1, 0.1, 0.5, 0.01], "train": '
+    '["normal_decoder"]},'
+    ' {"name": "3-finetune", "epochs": 0.1, "lr": 1e-5, "lambdas": [0.1, 0.1, 0.005, 0.001, 0.01], "train": '
+    '["encoder", "depth_decoder", "normal_decoder", "pose"]}]'
+)
 METRICS = ("abs_rel", "a1", "normal_median_deg")
 
 
@@ -51,30 +59,75 @@ def train(common: list[str], out: Path, extra: list[str], seconds: float) -> flo
         proc.wait()
     took = time.perf_counter() - t0
     if not (out / "model" / "depth_normal.onnx").is_file() or proc.returncode != 0:
-        subprocess.run([str(BIN / "colde-train"), *common, "--out", str(out), *extra, "--export-only"], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [str(BIN / "colde-train"), *common, "--out", str(out), *extra, "--export-only"],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
     return took
 
 
 def score(model: Path, seqs: list[str], every: int, out: Path) -> dict:
-    subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(model), *seqs, "--every", str(every), "--json", str(out)], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [str(BIN / "colde-eval"), "depth", "--model", str(model), *seqs, "--every", str(every), "--json", str(out)],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     return json.loads(out.read_text())["overall"]
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--minutes", type=float, default=6.0)
-    p.add_argument("--steps-per-s", type=float, default=1.19, help="the paper's stages' speed here, to size their steps to the budget")
+    p.add_argument(
+        "--steps-per-s",
+        type=float,
+        default=1.19,
+        help="the paper's stages' speed here, to size their steps to the budget",
+    )
     p.add_argument("--data", default="data/phantom")
     p.add_argument("--runs", default="runs/budget")
     p.add_argument("--doc", default="out/budget-ablation.md")
     args = p.parse_args()
     root = Path(args.data)
-    subprocess.run([sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test", "--split", "style-test", "--quiet"], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "scripts/phantom_dataset.py",
+            args.data,
+            "--split",
+            "train",
+            "--split",
+            "test",
+            "--split",
+            "style-test",
+            "--quiet",
+        ],
+        check=True,
+    )
     train_seqs = sorted(str(x) for x in (root / "train").glob("seed-*"))
     test = sorted(str(x) for x in (root / "test").glob("seed-*"))
     style = sorted(str(x) for x in (root / "style-test").glob("seed-*"))
-    common = ["--data", *train_seqs, "--height", "96", "--width", "128", "--batch-size", "4", "--seed", "0", "--device", "cpu",
-              "--precision", "bf16", "--set", "frame_gap=3", "--set", "checkpoint_every=25"]
+    common = [
+        "--data",
+        *train_seqs,
+        "--height",
+        "96",
+        "--width",
+        "128",
+        "--batch-size",
+        "4",
+        "--seed",
+        "0",
+        "--device",
+        "cpu",
+        "--precision",
+        "bf16",
+        "--set",
+        "frame_gap=3",
+        "--set",
+        "checkpoint_every=25",
+    ]
     budget = 60 * args.minutes
     runs = Path(args.runs)
     steps = lambda seconds: str(max(3, round(seconds * args.steps_per_s)))
@@ -83,15 +136,36 @@ def main() -> None:
         "supervised": train(common, runs / "supervised", ["--set", f"stages={SUPERVISED}"], budget),
     }
     half = train(common, runs / "supervised-half", ["--set", f"stages={SUPERVISED}"], budget / 2)
-    took["supervised+paper"] = half + train(common, runs / "supervised+paper", ["--init", str(runs / "supervised-half" / "checkpoints" / "last.pt"),
-                                                                                 "--set", f"stages={AFTER}", "--max-steps", steps(budget / 2)], budget / 2)
-    lines = [f"Equal wall-clock training, {args.minutes:g} minutes an arm on this 2-core CPU (`benchmarks/budget_ablation.py --minutes {args.minutes:g}`):", "",
-             "| arm | minutes | test Abs Rel | test d < 1.25 | test normals deg | style-test Abs Rel | style-test d < 1.25 |", "|---|---|---|---|---|---|---|"]
+    took["supervised+paper"] = half + train(
+        common,
+        runs / "supervised+paper",
+        [
+            "--init",
+            str(runs / "supervised-half" / "checkpoints" / "last.pt"),
+            "--set",
+            f"stages={AFTER}",
+            "--max-steps",
+            steps(budget / 2),
+        ],
+        budget / 2,
+    )
+    lines = [
+        f"Equal wall-clock training, {args.minutes:g} minutes an arm on "
+        f"this 2-core CPU (`benchmarks/budget_ablation.py --minutes {args.minutes:g}`):",
+        "",
+        "| arm | minutes | test Abs Rel | test d < 1.25 | test normals "
+        "deg | style-test Abs Rel | style-test d < 1.25 |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for arm, seconds in took.items():
         model = runs / arm / "model"
         t = score(model, test, 2, runs / arm / "eval-test.json")
         s = score(model, style, 4, runs / arm / "eval-style.json")
-        lines.append(f"| {arm} | {seconds / 60:.1f} | {t['abs_rel']:.4f} | {t['a1']:.4f} | {t.get('normal_median_deg', float('nan')):.1f} | {s['abs_rel']:.4f} | {s['a1']:.4f} |")
+        lines.append(
+            f"| {arm} | {seconds / 60:.1f} | {t['abs_rel']:.4f} | {t['a1']:.4f} "
+            f"| {t.get('normal_median_deg', float('nan')):.1f} | {s['abs_rel']:.4f} "
+            f"| {s['a1']:.4f} |"
+        )
     Path(args.doc).parent.mkdir(parents=True, exist_ok=True)
     Path(args.doc).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

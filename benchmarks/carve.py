@@ -33,9 +33,15 @@ def main() -> None:
     n = holes.ray_stride
     K = seq.intrinsics.K.copy()
     K[:2] /= n
-    views = [(f.T_world_cam, f.depth_mm[::n, ::n].astype(np.float32)) for f in (seq[i] for i in range(0, len(seq), args.every))]
-    print(f"{args.seq}: {len(views)} views of {views[0][1].shape[1]} x {views[0][1].shape[0]} rays, depth scale {scale:.1f} mm, "
-          f"cell {holes.space_cell_rel * scale:.2f} mm, carved to {volume.depth_max(scale, 1.0):.0f} mm")
+    views = [
+        (f.T_world_cam, f.depth_mm[::n, ::n].astype(np.float32))
+        for f in (seq[i] for i in range(0, len(seq), args.every))
+    ]
+    print(
+        f"{args.seq}: {len(views)} views of {views[0][1].shape[1]} x {views[0][1].shape[0]} "
+        f"rays, depth scale {scale:.1f} mm, "
+        f"cell {holes.space_cell_rel * scale:.2f} mm, carved to {volume.depth_max(scale, 1.0):.0f} mm"
+    )
     for fill in (0, 1, 2, 4, 8):
         space = FreeSpace(holes.space_cell_rel * scale, volume.depth_max(scale, 1.0), fill=fill)
         ms = []
@@ -43,8 +49,10 @@ def main() -> None:
             t0 = time.perf_counter()
             space.carve(T, depth, K)
             ms.append(1000 * (time.perf_counter() - t0))
-        print(f"ray_fill {fill}: {np.median(ms):6.1f} ms a view (p95 {np.percentile(ms, 95):.1f}); "
-              f"{int((space.grid == FREE).sum())} cells free of {space.grid.size}")
+        print(
+            f"ray_fill {fill}: {np.median(ms):6.1f} ms a view (p95 {np.percentile(ms, 95):.1f}); "
+            f"{int((space.grid == FREE).sum())} cells free of {space.grid.size}"
+        )
 
 
 if __name__ == "__main__":

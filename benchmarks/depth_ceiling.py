@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 import fusion.run
+from colde_core import overrides
 from colde_core.inference import ModelFolder
 from colde_core.readers import open_sequence
-from colde_core import overrides
 from fusion.config import config_from_dict
 from fusion.evaluate import evaluate_reconstruction
 
@@ -34,7 +34,14 @@ def main() -> None:
     rows = []
     for path in [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]:
         # the oracle: each frame's network depth put in mm by its own truth (gt_scale "frame")
-        cfg = config_from_dict({**overrides.nested(overrides.parse(args.set)), "depth_source": "model", "pose_source": "gt", "gt_scale": "frame"})
+        cfg = config_from_dict(
+            {
+                **overrides.nested(overrides.parse(args.set)),
+                "depth_source": "model",
+                "pose_source": "gt",
+                "gt_scale": "frame",
+            }
+        )
         out = Path(args.out) / path.name
         fusion.run.reconstruct_sequence(open_sequence(path), out, cfg, model=model, progress=False)
         e = evaluate_reconstruction(out, path)["surface"]

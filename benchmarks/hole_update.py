@@ -52,7 +52,11 @@ def main() -> None:
                 prof.disable()
             cpu = time.process_time() - t
             stages = ", ".join(f"{k} {v:.0f} ms" for k, v in u.timings_ms.items())
-            print(f"update at frame {n + 20 * (rep + 1)}: {cpu:.2f} s CPU ({stages}); {len(u.triangles)} triangles, {len(u.report.holes)} holes", flush=True)
+            print(
+                f"update at frame {n + 20 * (rep + 1)}: {cpu:.2f} s CPU ({stages}); "
+                f"{len(u.triangles)} triangles, {len(u.report.holes)} holes",
+                flush=True,
+            )
         if args.profile:
             pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
 

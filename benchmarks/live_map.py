@@ -34,14 +34,14 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from report import ranges  # benchmarks/ (the scripts run from this folder)
+from stream_load import free_port, tree_rss_mib
 
 from colde_core import overrides
 from colde_core.camera import camera_to_json
 from colde_core.readers import open_sequence
 from fusion.evaluate import evaluate_reconstruction
 from server.client import ColdeClient, encode_frames
-from report import ranges  # benchmarks/ (the scripts run from this folder)
-from stream_load import free_port, tree_rss_mib
 
 BIN = Path(sys.executable).parent
 POLL_S, HOLES_S = 0.5, 1.0  # the viewer page's own rates
@@ -106,7 +106,9 @@ class BrowserViewer(threading.Thread):
 
         chromium = shutil.which("chromium") or "/usr/bin/chromium"
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])
+            browser = p.chromium.launch(
+                executable_path=chromium, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
+            )
             page = browser.new_page(viewport={"width": 1400, "height": 850})
             page.on("request", lambda r: setattr(self, "requests", self.requests + 1))
             page.on("requestfailed", lambda r: setattr(self, "errors", self.errors + 1))
@@ -147,12 +149,18 @@ def stream_live(client: ColdeClient, url: str, seq, fps: float, viewer: bool | s
     lat = np.array([m["latency_ms"] for m in msgs if m["status"] in ("tracked", "lost")])
     n = len(msgs)
     return {
-        "frames": n, "wall_s": wall, "fps": (sum(m["status"] in ("tracked", "lost") for m in msgs) - 1) / (seen[-1] - seen[0]) if n > 1 else 0.0,
+        "frames": n,
+        "wall_s": wall,
+        "fps": (sum(m["status"] in ("tracked", "lost") for m in msgs) - 1) / (seen[-1] - seen[0]) if n > 1 else 0.0,
         "dropped_at": ranges([m["index"] for m in msgs if m["status"] == "dropped"]),
         "latency_ms": {q: float(np.percentile(lat, int(q[1:]))) for q in ("p50", "p95", "p99")} if len(lat) else None,
-        "dropped": sum(m["status"] == "dropped" for m in msgs), "lost": sum(m["status"] == "lost" for m in msgs),
-        "viewer_requests": poller.requests if poller else 0, "viewer_errors": poller.errors if poller else 0,
-        "end": end, "tracker": state.get("tracker"), "refiner": state.get("refiner"),
+        "dropped": sum(m["status"] == "dropped" for m in msgs),
+        "lost": sum(m["status"] == "lost" for m in msgs),
+        "viewer_requests": poller.requests if poller else 0,
+        "viewer_errors": poller.errors if poller else 0,
+        "end": end,
+        "tracker": state.get("tracker"),
+        "refiner": state.get("refiner"),
     }
 
 
@@ -171,9 +179,15 @@ def scores(ev: dict) -> dict:
             return (None, None, 0, 0, 0, 0)
         return (h["recall"], h["precision"], h["recalled"], h["true_holes"], h["correct"], h["reported_in_range"])
 
-    return {"ate_pct": 100 * ev["trajectory"]["ate_fraction_of_path"], "accuracy_mm": ev["surface"]["accuracy_median_mm"],
-            "completeness": ev["surface"]["completeness"], "holes_1cm2": rp(ev["holes_1cm2"]), "holes_20mm2": rp(ev["holes"]),
-            "coverage": (None if ev["coverage"].get("note") else ev["coverage"]["reported"], ev["coverage"]["true"]), "tracked": (ev["frames_tracked"], ev["frames_total"])}
+    return {
+        "ate_pct": 100 * ev["trajectory"]["ate_fraction_of_path"],
+        "accuracy_mm": ev["surface"]["accuracy_median_mm"],
+        "completeness": ev["surface"]["completeness"],
+        "holes_1cm2": rp(ev["holes_1cm2"]),
+        "holes_20mm2": rp(ev["holes"]),
+        "coverage": (None if ev["coverage"].get("note") else ev["coverage"]["reported"], ev["coverage"]["true"]),
+        "tracked": (ev["frames_tracked"], ev["frames_total"]),
+    }
 
 
 def pooled(rows: list[dict]) -> dict:
@@ -184,10 +198,20 @@ def pooled(rows: list[dict]) -> dict:
         rep = sum(r[key][5] or 0 for r in rows)
         return (tf / t if t else None, rm / rep if rep else None, tf, t, rm, rep)
 
-    return {"ate_pct": float(np.mean([r["ate_pct"] for r in rows])), "accuracy_mm": float(np.mean([r["accuracy_mm"] for r in rows])),
-            "completeness": float(np.mean([r["completeness"] for r in rows])), "holes_1cm2": pool("holes_1cm2"), "holes_20mm2": pool("holes_20mm2"),
-            "coverage_error": float(np.mean([abs(r["coverage"][0] - r["coverage"][1]) * 100 for r in rows if None not in r["coverage"]] or [float("nan")])),
-            "tracked": (sum(r["tracked"][0] for r in rows), sum(r["tracked"][1] for r in rows))}
+    return {
+        "ate_pct": float(np.mean([r["ate_pct"] for r in rows])),
+        "accuracy_mm": float(np.mean([r["accuracy_mm"] for r in rows])),
+        "completeness": float(np.mean([r["completeness"] for r in rows])),
+        "holes_1cm2": pool("holes_1cm2"),
+        "holes_20mm2": pool("holes_20mm2"),
+        "coverage_error": float(
+            np.mean(
+                [abs(r["coverage"][0] - r["coverage"][1]) * 100 for r in rows if None not in r["coverage"]]
+                or [float("nan")]
+            )
+        ),
+        "tracked": (sum(r["tracked"][0] for r in rows), sum(r["tracked"][1] for r in rows)),
+    }
 
 
 def fmt_rp(h) -> str:
@@ -199,14 +223,28 @@ def fmt_rp(h) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", action="append", help="folder of seed-* phantom sequences; repeatable (default data/phantom/test)")
+    p.add_argument(
+        "--root", action="append", help="folder of seed-* phantom sequences; repeatable (default data/phantom/test)"
+    )
     p.add_argument("--model", help="model folder (default: the shipped one)")
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--no-viewer", action="store_true", help="no client polling the viewer's routes")
-    p.add_argument("--browser", action="store_true", help="the viewer page in headless Chromium instead of the poller (Debian's chromium; scripts/install.sh dev)")
+    p.add_argument(
+        "--browser",
+        action="store_true",
+        help="the viewer page in headless Chromium instead of the poller (Debian's chromium; scripts/install.sh dev)",
+    )
     p.add_argument("--threads", type=int, help="colde-serve --threads (the network runtime's)")
-    p.add_argument("--live-only", action="store_true", help="score the live maps against the offline maps already in --out")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fusion/config.py setting for both maps (JSON values)")
+    p.add_argument(
+        "--live-only", action="store_true", help="score the live maps against the offline maps already in --out"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="fusion/config.py setting for both maps (JSON values)",
+    )
     p.add_argument("--out", default="out/live-map")
     p.add_argument("--json")
     args = p.parse_args()
@@ -237,18 +275,33 @@ def main() -> None:
     try:
         client = ColdeClient(url)
         health = client.wait_until_up()
-        print(f"server: model {health['model']}, runtime {health['providers'][0]} {health.get('inference_precision')}; "
-              f"viewer {'off' if args.no_viewer else ('Chromium' if args.browser else 'poller')}; {args.fps:g} fps" + (f"; set {' '.join(args.set)}" if args.set else ""), flush=True)
+        print(
+            f"server: model {health['model']}, runtime {health['providers'][0]} {health.get('inference_precision')}; "
+            f"viewer {'off' if args.no_viewer else ('Chromium' if args.browser else 'poller')}; {args.fps:g} fps"
+            + (f"; set {' '.join(args.set)}" if args.set else ""),
+            flush=True,
+        )
         threading.Thread(target=sample, daemon=True).start()
         for seq_path in seqs:
             seq = open_sequence(seq_path)
             live_out = out / "live" / seq_path.name
-            s = stream_live(client, url, seq, args.fps, False if args.no_viewer else ("browser" if args.browser else True), live_out)
+            s = stream_live(
+                client, url, seq, args.fps, False if args.no_viewer else ("browser" if args.browser else True), live_out
+            )
             streams.append(s)
             rows["live"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(live_out, seq_path))})
-            print(f"{seq_path.name} live: {s['fps']:.1f} fps, p95 {s['latency_ms']['p95']:.1f} ms, dropped {s['dropped']} ({s['dropped_at'] or 'none'}), lost {s['lost']}, "
-                  f"viewer requests {s['viewer_requests']} ({s['viewer_errors']} failed); tracker {s['tracker']}"
-                  + (f", refined {s['refiner']['refined']}, passed over {s['refiner']['passed_over']}" if s["refiner"] else ""), flush=True)
+            print(
+                f"{seq_path.name} live: {s['fps']:.1f} fps, p95 {s['latency_ms']['p95']:.1f} "
+                f"ms, dropped {s['dropped']} ({s['dropped_at'] or 'none'}), lost "
+                f"{s['lost']}, "
+                f"viewer requests {s['viewer_requests']} ({s['viewer_errors']} failed); tracker {s['tracker']}"
+                + (
+                    f", refined {s['refiner']['refined']}, passed over {s['refiner']['passed_over']}"
+                    if s["refiner"]
+                    else ""
+                ),
+                flush=True,
+            )
     finally:
         stop.set()
         proc.terminate()
@@ -256,37 +309,73 @@ def main() -> None:
     for seq_path in seqs:  # offline after the server is gone: nothing else on the cores
         off_out = out / "offline" / seq_path.name
         if not (args.live_only and (off_out / "mesh.ply").is_file()):
-            offline(seq_path, off_out, args.model, [kv for kv in args.set if not kv.startswith("deferred") and not kv.startswith("refiner")])
+            offline(
+                seq_path,
+                off_out,
+                args.model,
+                [kv for kv in args.set if not kv.startswith("deferred") and not kv.startswith("refiner")],
+            )
         rows["offline"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(off_out, seq_path))})
 
-    print("\n| clip | map | tracked | ATE % | accuracy mm | completeness | 1 cm^2 recall / precision | 20 mm^2 recall / precision | coverage shown / true |")
+    print(
+        "\n| clip | map | tracked | ATE % | accuracy mm | completeness "
+        "| 1 cm^2 recall / precision | 20 mm^2 recall / precision | coverage "
+        "shown / true |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for i, seq_path in enumerate(seqs):
         for kind in ("live", "offline"):
             r = rows[kind][i]
             cov = r["coverage"]
-            covs = f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}%" if None not in cov else "not judged" if cov[1] is not None else "-"
-            print(f"| {seq_path.name} | {kind} | {r['tracked'][0]}/{r['tracked'][1]} | {r['ate_pct']:.2f} | {r['accuracy_mm']:.3f} | {100 * r['completeness']:.1f}% | "
-                  f"{fmt_rp(r['holes_1cm2'])} | {fmt_rp(r['holes_20mm2'])} | {covs} |")
+            covs = (
+                f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}%"
+                if None not in cov
+                else "not judged"
+                if cov[1] is not None
+                else "-"
+            )
+            print(
+                f"| {seq_path.name} | {kind} | {r['tracked'][0]}/{r['tracked'][1]} "
+                f"| {r['ate_pct']:.2f} | {r['accuracy_mm']:.3f} | {100 * r['completeness']:.1f}% "
+                "| "
+                f"{fmt_rp(r['holes_1cm2'])} | {fmt_rp(r['holes_20mm2'])} | {covs} |"
+            )
     pools = {k: pooled(v) for k, v in rows.items()}
     for kind in ("live", "offline"):
         r = pools[kind]
-        print(f"| **all {len(seqs)}** | {kind} | {r['tracked'][0]}/{r['tracked'][1]} | {r['ate_pct']:.2f} | {r['accuracy_mm']:.3f} | {100 * r['completeness']:.1f}% | "
-              f"{fmt_rp(r['holes_1cm2'])} | {fmt_rp(r['holes_20mm2'])} | mean abs error {r['coverage_error']:.1f} points |")
+        print(
+            f"| **all {len(seqs)}** | {kind} | {r['tracked'][0]}/{r['tracked'][1]} "
+            f"| {r['ate_pct']:.2f} | {r['accuracy_mm']:.3f} | {100 * r['completeness']:.1f}% "
+            "| "
+            f"{fmt_rp(r['holes_1cm2'])} | {fmt_rp(r['holes_20mm2'])} | mean "
+            f"abs error {r['coverage_error']:.1f} points |"
+        )
     lv, of = pools["live"], pools["offline"]
     acc = lv["accuracy_mm"] / of["accuracy_mm"] - 1
     comp = lv["completeness"] / of["completeness"] - 1
     rec = (lv["holes_1cm2"][0] or 0) / (of["holes_1cm2"][0] or 1) - 1
-    print(f"\nlive against offline: accuracy {100 * acc:+.1f}% (worse if +), completeness {100 * comp:+.1f}%, 1 cm^2 hole recall {100 * rec:+.1f}% "
-          f"(bar: within 15%); live 1 cm^2 precision {lv['holes_1cm2'][1] or 0:.2f} (bar 0.6)")
+    print(
+        f"\nlive against offline: accuracy {100 * acc:+.1f}% (worse if "
+        f"+), completeness {100 * comp:+.1f}%, 1 cm^2 hole recall {100 * rec:+.1f}% "
+        f"(bar: within 15%); live 1 cm^2 precision {lv['holes_1cm2'][1] or 0:.2f} (bar 0.6)"
+    )
     lat = np.array([s["latency_ms"]["p95"] for s in streams])
     frames = sum(s["frames"] for s in streams)
-    print(f"live stream: {np.mean([s['fps'] for s in streams]):.1f} fps, latency p50 / p95 / p99 "
-          + " / ".join(f"{np.median([s['latency_ms'][q] for s in streams]):.1f}" for q in ("p50", "p95", "p99"))
-          + f" ms (median over clips; worst clip p95 {lat.max():.1f}), dropped {sum(s['dropped'] for s in streams)}/{frames}, "
-          f"lost {sum(s['lost'] for s in streams)}/{frames}; server peak {peak[0]:.0f} MiB")
+    print(
+        f"live stream: {np.mean([s['fps'] for s in streams]):.1f} fps, latency p50 / p95 / p99 "
+        + " / ".join(f"{np.median([s['latency_ms'][q] for s in streams]):.1f}" for q in ("p50", "p95", "p99"))
+        + f" ms (median over clips; worst clip p95 {lat.max():.1f}), dropped "
+        f"{sum(s['dropped'] for s in streams)}/{frames}, "
+        f"lost {sum(s['lost'] for s in streams)}/{frames}; server peak {peak[0]:.0f} MiB"
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "pooled": pools, "streams": streams, "peak_mib": peak[0], "set": args.set}, indent=2, default=str))
+        Path(args.json).write_text(
+            json.dumps(
+                {"rows": rows, "pooled": pools, "streams": streams, "peak_mib": peak[0], "set": args.set},
+                indent=2,
+                default=str,
+            )
+        )
 
 
 if __name__ == "__main__":

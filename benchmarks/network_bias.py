@@ -40,8 +40,18 @@ def main() -> None:
     p.add_argument("--model", default="models/colde-phantom")
     p.add_argument("--every", type=int, default=3, help="every n-th frame pair / frame")
     p.add_argument("--kept", action="store_true", help="also run the frame tracker and print its kept scale")
-    p.add_argument("--chain", type=float, nargs="+", metavar="P", help="also chain depth ratios along the true motion, depth raised to each power P")
-    p.add_argument("--before", action="store_true", help="with --kept: also the tracker as it was before the depth power (depth_power 1, scale_anchor 0)")
+    p.add_argument(
+        "--chain",
+        type=float,
+        nargs="+",
+        metavar="P",
+        help="also chain depth ratios along the true motion, depth raised to each power P",
+    )
+    p.add_argument(
+        "--before",
+        action="store_true",
+        help="with --kept: also the tracker as it was before the depth power (depth_power 1, scale_anchor 0)",
+    )
     p.add_argument("--plot", metavar="PNG", help="draw every kept-scale curve, a panel per sequence")
     args = p.parse_args()
     model = ModelFolder(args.model)
@@ -63,8 +73,13 @@ def main() -> None:
                 ratios[k].append(r[(rel >= BINS[k]) & (rel < BINS[k + 1])])
         e = np.array(errors)
         print(f"{path}: {len(e)} frame pairs")
-        print(f"  PoseNet rotation error, deg per pair (x, y, z=roll): mean {np.round(e.mean(0), 3).tolist()}, std {np.round(e.std(0), 3).tolist()}")
-        row = "  ".join(f"{BINS[k]}-{BINS[k + 1]}: {np.median(np.concatenate(ratios[k])):.3f}" for k in range(len(BINS) - 1))
+        print(
+            "  PoseNet rotation error, deg per pair (x, y, z=roll): mean "
+            f"{np.round(e.mean(0), 3).tolist()}, std {np.round(e.std(0), 3).tolist()}"
+        )
+        row = "  ".join(
+            f"{BINS[k]}-{BINS[k + 1]}: {np.median(np.concatenate(ratios[k])):.3f}" for k in range(len(BINS) - 1)
+        )
         print(f"  depth / truth (median-scaled) by depth / median depth:  {row}")
         runs = [("frame tracker, now (the defaults)", ReconConfig())] if args.kept else []
         if args.kept and args.before:
@@ -73,10 +88,17 @@ def main() -> None:
             runs.append(("frame tracker, before (depth as predicted, no anchor)", before))
         for label, cfg in runs:
             kept = curves[label] = tracker_kept_scale(seq, model, cfg)
-            print(f"  {label}: kept scale / first frame's: min {kept.min():.3f}, max {kept.max():.3f}; every 30th frame: {' '.join(f'{k:.3f}' for k in kept[::30])}")
+            print(
+                f"  {label}: kept scale / first frame's: min {kept.min():.3f}, "
+                f"max {kept.max():.3f}; every 30th frame: {' '.join(f'{k:.3f}' for k in kept[::30])}"
+            )
         for power in args.chain or []:
             kept = curves[f"true motion, depth ^ {power}"] = true_motion_chain(seq, model, power)
-            print(f"  depth ratios chained along the true motion, depth ^ {power}: kept scale min {kept.min():.3f}, max {kept.max():.3f}, last {kept[-1]:.3f}")
+            print(
+                f"  depth ratios chained along the true motion, depth ^ {power}: "
+                f"kept scale min {kept.min():.3f}, max {kept.max():.3f}, last "
+                f"{kept[-1]:.3f}"
+            )
         panels.append(plot_panel(f"{path}: kept depth scale / first frame's", curves))
     if args.plot and panels:
         cv2.imwrite(args.plot, np.vstack(panels))
@@ -99,7 +121,9 @@ def tracker_kept_scale(seq, model: ModelFolder, cfg: ReconConfig) -> np.ndarray:
 COLOURS = [(40, 40, 220), (150, 150, 150), (200, 120, 30), (60, 170, 60), (160, 60, 160)]  # BGR
 
 
-def plot_panel(title: str, curves: dict[str, np.ndarray], w: int = 760, h: int = 300, lo: float = 0.7, hi: float = 1.7) -> np.ndarray:
+def plot_panel(
+    title: str, curves: dict[str, np.ndarray], w: int = 760, h: int = 300, lo: float = 0.7, hi: float = 1.7
+) -> np.ndarray:
     """One white panel (h, w, 3) BGR: each curve against the frame index, y from lo to hi, 1.0 marked."""
     img = np.full((h, w, 3), 255, np.uint8)
     left, right, top, bottom = 50, w - 10, 28, h - 25
@@ -145,6 +169,7 @@ def true_motion_chain(seq, model: ModelFolder, power: float, n: int = 4) -> np.n
         kept.append(np.median(d[ok] * gain / truth[ok]))
         prev = (d * np.float32(gain), f.T_world_cam)
     return np.array(kept) / kept[0]
+
 
 if __name__ == "__main__":
     main()

@@ -34,7 +34,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     cfg = PhantomConfig(seed=args.seed, frames=args.frames, width=args.width, height=args.height)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {args.width} x {args.height}, {args.frames} frames, seed {args.seed}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
+        f"cores; {args.width} x {args.height}, {args.frames} frames, seed "
+        f"{args.seed}"
+    )
 
     phantom = build_phantom(cfg)
     phantom.render_frame(0)
@@ -49,8 +53,10 @@ def main() -> None:
         t0 = time.perf_counter()
         summary = simulate(cfg, out, progress=False)
         total = time.perf_counter() - t0
-        print(f"colde-sim end to end: frame loop {summary['render_fps']:.1f} fps (writing PNGs); "
-              f"whole run {total:.1f} s including {summary['build_s']:.1f} s to build the colon and path")
+        print(
+            f"colde-sim end to end: frame loop {summary['render_fps']:.1f} fps (writing PNGs); "
+            f"whole run {total:.1f} s including {summary['build_s']:.1f} s to build the colon and path"
+        )
         consistency(out)
 
 
@@ -82,8 +88,11 @@ def consistency(root: Path) -> None:
         ans = scene.cast_rays(o3d.core.Tensor(rays))
         t, ids = ans["t_hit"].numpy(), ans["primitive_ids"].numpy().astype(np.int64)
         hit[ids[np.isfinite(t) & (t < seq.survey_max_depth_mm)]] = True
-    print(f"surveyed.npy vs an independent ray cast from poses.txt: {100 * np.mean(hit == surveyed):.3f}% of triangles agree; "
-          f"{100 * surveyed.mean():.1f}% of the wall surveyed")
+    print(
+        f"surveyed.npy vs an independent ray cast from poses.txt: {100 * np.mean(hit == surveyed):.3f}% "
+        "of triangles agree; "
+        f"{100 * surveyed.mean():.1f}% of the wall surveyed"
+    )
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ def main() -> None:
     picks = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[: 4 * args.batches].tolist()
     rows: dict[str, list[float]] = {}
     for k in range(0, len(picks), 4):
-        batch = collate([data[i] for i in picks[k:k + 4]])
+        batch = collate([data[i] for i in picks[k : k + 4]])
         S = batch.sources.shape[1]
         depth = batch.truth.depth_mm / 10.0  # the network's units
         depth = torch.where(depth > 0, depth, depth[depth > 0].median())
@@ -49,8 +49,12 @@ def main() -> None:
         def true_pose(target, source):
             return T.reshape(-1, 4, 4)
 
-        arms = {"true depth, true pose": (true_depth, true_pose), "its depth, its pose": (trainer.depth_net, trainer.pose_net),
-                "its depth, true pose": (trainer.depth_net, true_pose), "true depth, its pose": (true_depth, trainer.pose_net)}
+        arms = {
+            "true depth, true pose": (true_depth, true_pose),
+            "its depth, its pose": (trainer.depth_net, trainer.pose_net),
+            "its depth, true pose": (trainer.depth_net, true_pose),
+            "true depth, its pose": (true_depth, trainer.pose_net),
+        }
         with torch.no_grad():
             for name, (d, q) in arms.items():
                 rows.setdefault(name, []).append(colde_loss(d, q, batch, cfg.loss, (0, 0, 0, 0, 0), 0)[1]["photo"])

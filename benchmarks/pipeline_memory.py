@@ -12,6 +12,7 @@ threads than that limit) or, with ``--network-threads N``, for N threads whateve
 runtime's own choice, as the server did before). Every 300 frames: this process's memory, its
 threads and the map's voxel blocks. Findings in docs/service.md (memory over 5000 frames).
 """
+
 import argparse
 import time
 from pathlib import Path
@@ -24,17 +25,23 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("frames", type=int)
     p.add_argument("open3d_threads", type=int)
-    p.add_argument("--network-threads", type=int, help="compile the network for this many threads, ignoring the limit (0: the runtime's choice)")
+    p.add_argument(
+        "--network-threads",
+        type=int,
+        help="compile the network for this many threads, ignoring the limit (0: the runtime's choice)",
+    )
     args = p.parse_args()
-    from colde_core.readers import open_sequence
+    from stream_load import pingpong  # benchmarks/ (the scripts run from this folder)
+
     from colde_core.inference import ModelFolder
+    from colde_core.readers import open_sequence
     from colde_core.types import Frame
     from fusion.cli import default_model_path
     from fusion.config import ReconConfig, live_config
-    from fusion.reconstruction import Reconstruction
     from fusion.pipeline import FramePipeline
-    from stream_load import pingpong  # benchmarks/ (the scripts run from this folder)
+    from fusion.reconstruction import Reconstruction
     from server.client import encode_frames
+
     seq = open_sequence(Path(__file__).resolve().parents[1] / "data" / "phantom" / "test" / "seed-3000")
     frames = list(encode_frames(seq))
     import open3d as o3d
@@ -58,7 +65,11 @@ def main():
 
     pipe = FramePipeline(prepare, fuse, lambda item: None)
     t0 = time.perf_counter()
-    network = "as the server compiles it" if args.network_threads is None else f"compiled for {args.network_threads or 'the runtime’s choice of'} threads"
+    network = (
+        "as the server compiles it"
+        if args.network_threads is None
+        else f"compiled for {args.network_threads or 'the runtime’s choice of'} threads"
+    )
     print(f"{args.frames} frames, Open3D threads {args.open3d_threads}, network {network} ({model.providers[0]})")
     for i in range(args.frames):
         pipe.submit(i, frames[pingpong(i, len(frames))])
@@ -66,7 +77,11 @@ def main():
         if wait > 0:
             time.sleep(wait)
         if i % 300 == 0:
-            print(f"  frame {i}: RSS {status('VmRSS') // 1024} MiB, {status('Threads')} threads, {sum(v.blocks for v in recon.volumes)} voxel blocks", flush=True)
+            print(
+                f"  frame {i}: RSS {status('VmRSS') // 1024} MiB, {status('Threads')} "
+                f"threads, {sum(v.blocks for v in recon.volumes)} voxel blocks",
+                flush=True,
+            )
     pipe.drain()
     recon.close()
 

@@ -23,14 +23,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from live_map import offline, scores, stream_live  # benchmarks/ (the scripts run from this folder)
+from stream_load import free_port
 
 from colde_core import tum
 from colde_core.geometry import umeyama_sim3
 from colde_core.meshio import read_mesh
 from fusion.evaluate import distances_to_mesh, evaluate_reconstruction
-from live_map import offline, scores, stream_live  # benchmarks/ (the scripts run from this folder)
 from server.client import ColdeClient
-from stream_load import free_port
 
 BIN = Path(sys.executable).parent
 
@@ -104,10 +104,18 @@ def main() -> None:
     order, a, b = turn_back_order(np.array([T[:3, 3] for T in poses]), args.back_mm)
     back = out / f"{src.name}-back"
     write_reordered(src, back, order)
-    print(f"{src}: forward to frame {a}, back to frame {b} ({args.back_mm:g} mm of path), forward to {len(poses) - 1}: {len(order)} frames", flush=True)
+    print(
+        f"{src}: forward to frame {a}, back to frame {b} ({args.back_mm:g} "
+        f"mm of path), forward to {len(poses) - 1}: {len(order)} frames",
+        flush=True,
+    )
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     rows = []
     try:
         client = ColdeClient(url)
@@ -125,7 +133,11 @@ def main() -> None:
         off_out = out / "offline" / clip.name
         offline(clip, off_out, None, [])
         rows.append((clip, "offline", off_out, None))
-    print("\n| clip | map | accuracy mm | completeness | 1 cm^2 recall / precision | coverage shown / true | layering | live p95 ms, dropped |")
+    print(
+        "\n| clip | map | accuracy mm | completeness | 1 cm^2 recall "
+        "/ precision | coverage shown / true | layering | live p95 ms, "
+        "dropped |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     result = []
     for clip, kind, o, s in sorted(rows, key=lambda r: (r[1], str(r[0]))):
@@ -134,8 +146,12 @@ def main() -> None:
         h = sc["holes_1cm2"]
         cov = sc["coverage"]
         speed = f"{s['latency_ms']['p95']:.1f}, {s['dropped']}/{s['frames']}" if s else "-"
-        print(f"| {clip.name} | {kind} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% | {h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | "
-              f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}% | {lay:.2f} | {speed} |", flush=True)
+        print(
+            f"| {clip.name} | {kind} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% "
+            f"| {h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | "
+            f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}% | {lay:.2f} | {speed} |",
+            flush=True,
+        )
         result.append({"clip": str(clip), "map": kind, **sc, "layering": lay})
     (out / "revisit.json").write_text(json.dumps(result, indent=2, default=str))
 

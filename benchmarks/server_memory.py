@@ -45,20 +45,29 @@ def main() -> None:
     p.add_argument("--clip", default="data/phantom/test/seed-3000")
     args = p.parse_args()
     import uvicorn
+    from stream_load import free_port  # benchmarks/ (the scripts run from this folder)
 
     import server.session as S
     from server.app import create_app
     from server.settings import Settings
-    from stream_load import free_port  # benchmarks/ (the scripts run from this folder)
 
     if args.mode == "nosubmit":
         S.Session.submit = lambda self, data: None
     port = free_port()
     settings = Settings.from_env(port=port, log_level="warning")
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
-                                           ws_max_size=settings.max_frame_bytes * 2 + 1024))
+    server = uvicorn.Server(
+        uvicorn.Config(
+            create_app(settings),
+            host="127.0.0.1",
+            port=port,
+            log_level="warning",
+            ws_max_size=settings.max_frame_bytes * 2 + 1024,
+        )
+    )
     threading.Thread(target=server.run, daemon=True).start()
-    code = CLIENT.format(bench=str(Path(__file__).resolve().parent), clip=str(Path(args.clip).resolve()), port=port, n=args.frames)
+    code = CLIENT.format(
+        bench=str(Path(__file__).resolve().parent), clip=str(Path(args.clip).resolve()), port=port, n=args.frames
+    )
     client = subprocess.Popen([sys.executable, "-c", code])
     t0 = time.time()
     print(f"mode {args.mode}: {args.frames} frames of {args.clip} at 20 fps")

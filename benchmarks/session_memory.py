@@ -29,8 +29,8 @@ sys.path.insert(0, str(ROOT / "tests" / "server"))
 
 from serving import AUTH, Server  # noqa: E402  (the tests' real-subprocess server)
 
-from colde_core.readers import open_sequence  # noqa: E402
 from colde_core.camera import camera_to_json  # noqa: E402
+from colde_core.readers import open_sequence  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -58,7 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="write the figures here")
     args = p.parse_args(argv)
     seq = open_sequence(args.clip)
-    frames = [cv2.imencode(".jpg", cv2.cvtColor(seq.rgb(i), cv2.COLOR_RGB2BGR))[1].tobytes() for i in range(args.frames)]
+    frames = [
+        cv2.imencode(".jpg", cv2.cvtColor(seq.rgb(i), cv2.COLOR_RGB2BGR))[1].tobytes() for i in range(args.frames)
+    ]
     camera = camera_to_json(seq.intrinsics)
     data = Path("out/session_memory")
     data.mkdir(parents=True, exist_ok=True)
@@ -70,12 +72,18 @@ def main(argv: list[str] | None = None) -> int:
         idle = settle(pid, 4.0)
         httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
         after_idle = settle(pid)
-        print(f"server alone {base:.0f} MB; with one idle session {idle:.0f} MB (+{idle - base:.0f} MB); after its DELETE {after_idle:.0f} MB")
+        print(
+            f"server alone {base:.0f} MB; with one idle session {idle:.0f} "
+            f"MB (+{idle - base:.0f} MB); after its DELETE {after_idle:.0f} "
+            "MB"
+        )
         rows = []
         t0 = time.perf_counter()
         for cycle in range(1, args.cycles + 1):
             sid = httpx.post(server.url + "/v1/sessions", json={"camera": camera}, headers=AUTH).json()["session_id"]
-            with connect(server.url.replace("http", "ws") + f"/v1/sessions/{sid}/stream", additional_headers=AUTH) as ws:
+            with connect(
+                server.url.replace("http", "ws") + f"/v1/sessions/{sid}/stream", additional_headers=AUTH
+            ) as ws:
                 for f in frames:
                     ws.send(f)
                 ws.send(json.dumps({"type": "end"}))
@@ -86,9 +94,23 @@ def main(argv: list[str] | None = None) -> int:
             if cycle == 1 or cycle % 10 == 0:
                 print(f"cycle {cycle:3d}: {rows[-1]:.0f} MB ({time.perf_counter() - t0:.0f} s)", flush=True)
         first, last = rows[0], rows[-1]
-        print(f"after cycle 1 {first:.0f} MB, after cycle {len(rows)} {last:.0f} MB: {100 * (last - first) / first:+.1f}% (bar: within 10%); peak {max(rows):.0f} MB")
+        print(
+            f"after cycle 1 {first:.0f} MB, after cycle {len(rows)} {last:.0f} "
+            f"MB: {100 * (last - first) / first:+.1f}% (bar: within 10%); "
+            f"peak {max(rows):.0f} MB"
+        )
         if args.json:
-            Path(args.json).write_text(json.dumps({"base_mb": base, "idle_session_mb": idle - base, "after_idle_delete_mb": after_idle, "cycles_mb": rows}, indent=2))
+            Path(args.json).write_text(
+                json.dumps(
+                    {
+                        "base_mb": base,
+                        "idle_session_mb": idle - base,
+                        "after_idle_delete_mb": after_idle,
+                        "cycles_mb": rows,
+                    },
+                    indent=2,
+                )
+            )
     finally:
         server.stop()
     return 0

@@ -21,7 +21,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -30,11 +29,11 @@ from pathlib import Path
 import cv2
 import httpx
 import numpy as np
+from stream_load import BIN, free_port, pingpong, tree_rss_mib  # benchmarks/ (the scripts run from this folder)
 
+from colde_core.camera import camera_to_json
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.camera import camera_to_json
-from stream_load import BIN, free_port, pingpong, tree_rss_mib  # benchmarks/ (the scripts run from this folder)
 
 
 def own_rss_mib(pid: int) -> float:
@@ -46,7 +45,11 @@ def own_rss_mib(pid: int) -> float:
 
 
 def start(port: int, *flags: str) -> subprocess.Popen:
-    proc = subprocess.Popen([str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", *flags], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", *flags],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     ColdeClient(f"http://127.0.0.1:{port}").wait_until_up()
     return proc
 
@@ -68,7 +71,9 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
             if sids:
                 try:
                     mesh = client.state(sids[0])["mesh"]
-                    maps.append((time.perf_counter() - t0, own_rss_mib(proc.pid), mesh.get("blocks", 0), mesh["triangles"]))
+                    maps.append(
+                        (time.perf_counter() - t0, own_rss_mib(proc.pid), mesh.get("blocks", 0), mesh["triangles"])
+                    )
                 except Exception:  # the session is going away at the end of the run
                     pass
             time.sleep(2.0)
@@ -94,25 +99,48 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
         proc.wait(timeout=60)
     window = 30.0
     rows = []
-    print(f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps: {len(answers)} answers of {n * args.k} frames sent")
-    print("  window s   answered   p50 ms   p95 ms   p99 ms   dropped   RSS MiB   frame process MiB   blocks   triangles (the first session)")
+    print(
+        f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps: "
+        f"{len(answers)} answers of {n * args.k} frames sent"
+    )
+    print(
+        "  window s   answered   p50 ms   p95 ms   p99 ms   dropped  "
+        " RSS MiB   frame process MiB   blocks   triangles (the first "
+        "session)"
+    )
     for w0 in np.arange(0, max(t for t, _ in answers) + 1e-9, window):
         inside = [m for t, m in answers if w0 <= t < w0 + window]
         lat = np.array([m["latency_ms"] for m in inside if m["status"] in ("tracked", "lost")])
         rss = [r for t, r in samples if w0 <= t < w0 + window]
         if not inside or not len(lat):
             continue
-        row = {"t0": float(w0), "answered": len(inside), "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)), "p99": float(np.percentile(lat, 99)),
-               "dropped": sum(m["status"] == "dropped" for m in inside) / len(inside), "rss": float(max(rss) if rss else np.nan)}
+        row = {
+            "t0": float(w0),
+            "answered": len(inside),
+            "p50": float(np.percentile(lat, 50)),
+            "p95": float(np.percentile(lat, 95)),
+            "p99": float(np.percentile(lat, 99)),
+            "dropped": sum(m["status"] == "dropped" for m in inside) / len(inside),
+            "rss": float(max(rss) if rss else np.nan),
+        }
         here = [m for m in maps if w0 <= m[0] < w0 + window]
         if here:  # the last sample of the window
             row.update(frame_process=here[-1][1], blocks=here[-1][2], triangles=here[-1][3])
         rows.append(row)
-        print(f"  {w0:5.0f}-{w0 + window:<5.0f} {row['answered']:8d} {row['p50']:8.1f} {row['p95']:8.1f} {row['p99']:8.1f} {100 * row['dropped']:8.1f}% {row['rss']:9.0f}"
-              + (f" {row['frame_process']:19.0f} {row['blocks']:8d} {row['triangles']:11d}" if here else ""))
+        print(
+            f"  {w0:5.0f}-{w0 + window:<5.0f} {row['answered']:8d} {row['p50']:8.1f} "
+            f"{row['p95']:8.1f} {row['p99']:8.1f} {100 * row['dropped']:8.1f}% "
+            f"{row['rss']:9.0f}"
+            + (f" {row['frame_process']:19.0f} {row['blocks']:8d} {row['triangles']:11d}" if here else "")
+        )
     lat = np.array([m["latency_ms"] for _, m in answers if m["status"] in ("tracked", "lost")])
-    print(f"all: p50 {np.percentile(lat, 50):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms; "
-          f"dropped {100 * np.mean([m['status'] == 'dropped' for _, m in answers]):.1f}%; RSS first window {rows[0]['rss']:.0f} MiB, last {rows[-1]['rss']:.0f} MiB, peak {max(r for _, r in samples):.0f} MiB")
+    print(
+        f"all: p50 {np.percentile(lat, 50):.1f} ms, p95 {np.percentile(lat, 95):.1f} "
+        f"ms, p99 {np.percentile(lat, 99):.1f} ms; "
+        f"dropped {100 * np.mean([m['status'] == 'dropped' for _, m in answers]):.1f}%; "
+        f"RSS first window {rows[0]['rss']:.0f} MiB, last {rows[-1]['rss']:.0f} "
+        f"MiB, peak {max(r for _, r in samples):.0f} MiB"
+    )
     if args.plot:
         draw(rows, samples, args.plot, f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps")
         print(f"picture: {args.plot}")
@@ -131,9 +159,21 @@ def draw(rows: list[dict], samples, path: str, title: str) -> None:
         cv2.rectangle(img, (x0 + pad, 40), (x0 + half - 20, H - pad), (0, 0, 0), 1)
         for k in range(5):
             y = H - pad - k * (H - pad - 40) / 4
-            cv2.putText(img, f"{y_max * k / 4:.0f}", (x0 + 5, int(y) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                f"{y_max * k / 4:.0f}",
+                (x0 + 5, int(y) + 4),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (0, 0, 0),
+                1,
+                cv2.LINE_AA,
+            )
         for pts, c in zip(series, colours):
-            xy = [(int(x0 + pad + t / t_max * (half - 20 - pad)), int(H - pad - v / y_max * (H - pad - 40))) for t, v in pts]
+            xy = [
+                (int(x0 + pad + t / t_max * (half - 20 - pad)), int(H - pad - v / y_max * (H - pad - 40)))
+                for t, v in pts
+            ]
             cv2.polylines(img, [np.array(xy, np.int32)], False, c, 2, cv2.LINE_AA)
         cv2.putText(img, label, (x0 + pad, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         for j, (n, c) in enumerate(zip(names, colours)):
@@ -142,8 +182,22 @@ def draw(rows: list[dict], samples, path: str, title: str) -> None:
 
     mid = lambda r: r["t0"] + 15
     lat = [[(mid(r), r[k]) for r in rows] for k in ("p50", "p95", "p99")]
-    panel(0, lat, max(100.0, 1.1 * max(r["p99"] for r in rows)), f"latency ms ({title})", [(200, 120, 0), (0, 140, 255), (0, 0, 200)], ["p50", "p95", "p99"])
-    panel(half, [samples], 1.2 * max(r for _, r in samples), "server RSS MiB (with mesher processes)", [(60, 60, 60)], ["RSS"])
+    panel(
+        0,
+        lat,
+        max(100.0, 1.1 * max(r["p99"] for r in rows)),
+        f"latency ms ({title})",
+        [(200, 120, 0), (0, 140, 255), (0, 0, 200)],
+        ["p50", "p95", "p99"],
+    )
+    panel(
+        half,
+        [samples],
+        1.2 * max(r for _, r in samples),
+        "server RSS MiB (with mesher processes)",
+        [(60, 60, 60)],
+        ["RSS"],
+    )
     cv2.imwrite(path, img)
 
 
@@ -172,7 +226,11 @@ def kill(args, frames: list[bytes], camera: dict) -> None:
     proc = start(port, "--data-dir", str(data), "--snapshot-interval", str(args.snapshot))
     restart_s = time.perf_counter() - t_restart
     try:
-        state = client.session(sid) if hasattr(client, "session") else httpx.get(f"http://127.0.0.1:{port}/v1/sessions/{sid}").json()
+        state = (
+            client.session(sid)
+            if hasattr(client, "session")
+            else httpx.get(f"http://127.0.0.1:{port}/v1/sessions/{sid}").json()
+        )
         kept = state["frames"]["received"]
         rest = clip[kept:]
         end = asyncio.run(client.stream(sid, rest, fps=args.fps))
@@ -181,9 +239,12 @@ def kill(args, frames: list[bytes], camera: dict) -> None:
         proc.terminate()
         proc.wait(timeout=60)
     lost = before - kept
-    print(f"kill -9 after {before} answered frames; restarted in {restart_s:.1f} s with the session at {kept} frames "
-          f"(snapshots every {args.snapshot:g} s): {lost} frames = {lost / args.fps:.1f} s of map lost; "
-          f"the client resent from frame {kept} and the session ended with {final['frames']['received']} frames, {end.get('holes')} holes")
+    print(
+        f"kill -9 after {before} answered frames; restarted in {restart_s:.1f} s with the session at {kept} frames "
+        f"(snapshots every {args.snapshot:g} s): {lost} frames = {lost / args.fps:.1f} s of map lost; "
+        f"the client resent from frame {kept} and the session ended with "
+        f"{final['frames']['received']} frames, {end.get('holes')} holes"
+    )
 
 
 def slow_reader(args, frames: list[bytes], camera: dict) -> None:
@@ -207,14 +268,26 @@ def slow_reader(args, frames: list[bytes], camera: dict) -> None:
             sent += 1
             if sent % int(10 * args.fps) == 0:
                 rows.append((time.perf_counter() - t0, tree_rss_mib(proc.pid)))
-                print(f"  {rows[-1][0]:5.0f} s: {sent} frames sent, none read; server RSS {rows[-1][1]:.0f} MiB", flush=True)
+                print(
+                    f"  {rows[-1][0]:5.0f} s: {sent} frames sent, none read; server RSS {rows[-1][1]:.0f} MiB",
+                    flush=True,
+                )
             time.sleep(max(0.0, sent / args.fps - (time.perf_counter() - t0)))
         time.sleep(2.0)
         rows.append((time.perf_counter() - t0, tree_rss_mib(proc.pid)))
         state = httpx.get(f"http://127.0.0.1:{port}/v1/sessions/{sid}").json()
-        how = f"the server closed the connection after {closed[0]:.0f} s ({closed[1]})" if closed else "the connection stayed open"
-        print(f"slow reader: {sent} frames sent without reading; {how}; the session answered {state['frames']['processed']} "
-              f"(dropped {state['frames']['dropped']}) and lives on; server RSS {rows[0][1]:.0f} -> {max(r for _, r in rows):.0f} (peak) -> {rows[-1][1]:.0f} MiB")
+        how = (
+            f"the server closed the connection after {closed[0]:.0f} s ({closed[1]})"
+            if closed
+            else "the connection stayed open"
+        )
+        print(
+            f"slow reader: {sent} frames sent without reading; {how}; the "
+            f"session answered {state['frames']['processed']} "
+            f"(dropped {state['frames']['dropped']}) and lives on; server "
+            f"RSS {rows[0][1]:.0f} -> {max(r for _, r in rows):.0f} (peak) "
+            f"-> {rows[-1][1]:.0f} MiB"
+        )
         ws.close()
     finally:
         proc.terminate()

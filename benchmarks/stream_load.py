@@ -22,11 +22,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
+from colde_core.camera import camera_to_json
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.camera import camera_to_json
-from report import ranges  # benchmarks/report.py (the scripts run from this folder)
 
 BIN = Path(sys.executable).parent
 
@@ -62,7 +62,9 @@ def tree_rss_mib(pid: int) -> float:
 def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict, model: str | None) -> dict:
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--max-sessions", str(k), "--log-level", "warning"] + (["--model", model] if model else [])
+    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--max-sessions", str(k), "--log-level", "warning"] + (
+        ["--model", model] if model else []
+    )
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         client = ColdeClient(url)
@@ -83,7 +85,17 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         results: list[list[dict]] = [[] for _ in range(k)]
 
         async def all_streams():
-            await asyncio.gather(*(client.stream(sid, clip, fps=fps, on_message=(lambda m, j=j: results[j].append(m) if m["type"] == "frame" else None)) for j, sid in enumerate(sids)))
+            await asyncio.gather(
+                *(
+                    client.stream(
+                        sid,
+                        clip,
+                        fps=fps,
+                        on_message=(lambda m, j=j: results[j].append(m) if m["type"] == "frame" else None),
+                    )
+                    for j, sid in enumerate(sids)
+                )
+            )
 
         t0 = time.perf_counter()
         asyncio.run(all_streams())
@@ -97,8 +109,12 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
     lat = np.array([m["latency_ms"] for m in msgs if m["status"] in ("tracked", "lost")])
     dropped = sum(m["status"] == "dropped" for m in msgs)
     return {
-        "runtime": f"{health['providers'][0]}, {health.get('inference_precision', health.get('precision'))}", "model": health["model"],
-        "k": k, "frames_sent": n * k, "answered": len(msgs), "wall_s": wall,
+        "runtime": f"{health['providers'][0]}, {health.get('inference_precision', health.get('precision'))}",
+        "model": health["model"],
+        "k": k,
+        "frames_sent": n * k,
+        "answered": len(msgs),
+        "wall_s": wall,
         "p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "p95_ms": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
         "p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
@@ -106,8 +122,17 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         "lost_rate": sum(m["status"] == "lost" for m in msgs) / max(1, len(msgs)),
         "peak_mib": peak[0],
         "dropped_at": [ranges(sorted(m["index"] for m in r if m["status"] == "dropped")) for r in results],
-        "slowest": [sorted(({"index": m["index"], "latency_ms": m["latency_ms"], "stages_ms": m.get("stages_ms", {})} for m in r if "latency_ms" in m),
-                           key=lambda x: -x["latency_ms"])[:5] for r in results],
+        "slowest": [
+            sorted(
+                (
+                    {"index": m["index"], "latency_ms": m["latency_ms"], "stages_ms": m.get("stages_ms", {})}
+                    for m in r
+                    if "latency_ms" in m
+                ),
+                key=lambda x: -x["latency_ms"],
+            )[:5]
+            for r in results
+        ],
     }
 
 
@@ -119,12 +144,18 @@ def main() -> None:
     p.add_argument("--model", help="model folder (default: the server's, the shipped model)")
     p.add_argument("--clip", default="data/phantom/test/seed-3000", help="sequence to stream (played forward and back)")
     p.add_argument("--json")
-    p.add_argument("--verbose", action="store_true", help="per stream: the dropped frames and the slowest frames' stages")
+    p.add_argument(
+        "--verbose", action="store_true", help="per stream: the dropped frames and the slowest frames' stages"
+    )
     args = p.parse_args()
     seq = open_sequence(args.clip)
     frames = list(encode_frames(seq))
     camera = camera_to_json(seq.intrinsics)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; clip {args.clip} ({seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90), {args.fps:g} fps for {args.seconds:g} s per stream")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} "
+        f"cores; clip {args.clip} ({seq.intrinsics.width} x {seq.intrinsics.height}, "
+        f"JPEG q90), {args.fps:g} fps for {args.seconds:g} s per stream"
+    )
     print("  K   sent  answered   p50 ms   p95 ms   p99 ms   dropped   lost   peak MiB")
     rows = []
     for k in args.k:
@@ -132,11 +163,22 @@ def main() -> None:
         rows.append(r)
         if len(rows) == 1:
             print(f"  (server: model {r['model']}, runtime {r['runtime']})")
-        print(f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['p50_ms']:8.1f} {r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% {100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}", flush=True)
+        print(
+            f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['p50_ms']:8.1f} "
+            f"{r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% "
+            f"{100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}",
+            flush=True,
+        )
         if args.verbose:
             for j, (d, slow) in enumerate(zip(r["dropped_at"], r["slowest"])):
-                print(f"      stream {j}: dropped {d or 'none'}; slowest: " + "; ".join(
-                    f"#{x['index']} {x['latency_ms']:.0f} ms ({', '.join(f'{k} {v:.0f}' for k, v in x['stages_ms'].items() if v >= 5)})" for x in slow[:3]))
+                print(
+                    f"      stream {j}: dropped {d or 'none'}; slowest: "
+                    + "; ".join(
+                        f"#{x['index']} {x['latency_ms']:.0f} ms "
+                        f"({', '.join(f'{k} {v:.0f}' for k, v in x['stages_ms'].items() if v >= 5)})"
+                        for x in slow[:3]
+                    )
+                )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 

@@ -1,6 +1,7 @@
 """Tracker comparison on ground-truth depth: camera-centre error against the truth.
 
-    .venv/bin/python benchmarks/trackers.py [--seq data/phantom/test/seed-3000] [--frames 60] [keyframe model_icp model_odometry]
+    .venv/bin/python benchmarks/trackers.py [--seq data/phantom/test/seed-3000] [--frames 60] [keyframe model_icp
+    model_odometry]
 
 No PoseNet (the guess is "no motion"), so the figures isolate the refinement.
 """
@@ -41,7 +42,10 @@ def main() -> None:
                 if r.T_world_cam is not None:
                     errors[i] = float(np.linalg.norm(r.T_world_cam[:3, 3] - truth[i][:3, 3]))
         at = lambda k: errors.get(k, float("nan"))
-        print(f"{method:<16} {at(min(20, args.frames - 1)):9.3f}  {at(args.frames - 1):10.3f}  {lost:4d}  {np.median(ms):8.1f}")
+        print(
+            f"{method:<16} {at(min(20, args.frames - 1)):9.3f}  {at(args.frames - 1):10.3f} "
+            f" {lost:4d}  {np.median(ms):8.1f}"
+        )
 
 
 if __name__ == "__main__":

@@ -62,7 +62,15 @@ def main() -> None:
 
     stages = paper_stages()[:2]
     stages = [StageConfig(s.name, n, s.lr, s.lambdas, s.train) for s, n in zip(stages, (args.steps1, args.steps2))]
-    cfg = load_config(overrides={"height": args.height, "width": args.width, "batch_size": args.batch, "max_steps": args.steps1 + args.steps2, "checkpoint_every": 100})
+    cfg = load_config(
+        overrides={
+            "height": args.height,
+            "width": args.width,
+            "batch_size": args.batch,
+            "max_steps": args.steps1 + args.steps2,
+            "checkpoint_every": 100,
+        }
+    )
     cfg.stages = stages
     out = work / "run"
     log = out / "train_log.jsonl"
@@ -72,12 +80,23 @@ def main() -> None:
     trainer.stage_steps = [args.steps1, args.steps2]
     t0 = time.perf_counter()
     trainer.run()
-    print(f"trained {args.steps1} + {args.steps2} steps in {time.perf_counter() - t0:.0f} s at {args.height} x {args.width}")
+    print(
+        f"trained {args.steps1} + {args.steps2} steps in {time.perf_counter() - t0:.0f} "
+        f"s at {args.height} x {args.width}"
+    )
     rows = [json.loads(line) for line in log.read_text().splitlines()]
-    for name, keys in (("1-depth-pose", ("loss", "photo", "feat", "depth", "smooth")), ("2-normal", ("loss", "norm", "orth"))):
+    for name, keys in (
+        ("1-depth-pose", ("loss", "photo", "feat", "depth", "smooth")),
+        ("2-normal", ("loss", "norm", "orth")),
+    ):
         r = [x for x in rows if x["stage"] == name]
         first, last = r[:20], r[-20:]
-        print(f"stage {name}: " + "; ".join(f"{k} {np.mean([x[k] for x in first]):.4f} -> {np.mean([x[k] for x in last]):.4f}" for k in keys))
+        print(
+            f"stage {name}: "
+            + "; ".join(
+                f"{k} {np.mean([x[k] for x in first]):.4f} -> {np.mean([x[k] for x in last]):.4f}" for k in keys
+            )
+        )
     print(f"peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

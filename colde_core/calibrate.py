@@ -38,7 +38,9 @@ def frames_of(path: str | Path, every: int = 1, limit: int | None = None):
     """(index, BGR image) of a video file or a folder of images, every ``every``-th."""
     path = Path(path)
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"))
+        files = sorted(
+            p for p in path.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+        )
         if not files:
             raise CalibrationError(f"{path}: no images")
         for i, f in enumerate(files[::every]):
@@ -88,8 +90,12 @@ def find_corners(images, board: tuple[int, int]) -> tuple[list[np.ndarray], list
         if size is None:
             size = (grey.shape[1], grey.shape[0])
         elif (grey.shape[1], grey.shape[0]) != size:
-            raise CalibrationError(f"frame {index} is {grey.shape[1]}x{grey.shape[0]}, the first was {size[0]}x{size[1]}")
-        ok, corners = cv2.findChessboardCorners(grey, board, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+            raise CalibrationError(
+                f"frame {index} is {grey.shape[1]}x{grey.shape[0]}, the first was {size[0]}x{size[1]}"
+            )
+        ok, corners = cv2.findChessboardCorners(
+            grey, board, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        )
         if not ok:
             continue
         found.append(cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), criteria))
@@ -99,19 +105,31 @@ def find_corners(images, board: tuple[int, int]) -> tuple[list[np.ndarray], list
     return found, used, size
 
 
-def calibrate(corners: list[np.ndarray], board: tuple[int, int], square_mm: float, size: tuple[int, int], model: str = "pinhole") -> tuple[Intrinsics, float, list[float]]:
+def calibrate(
+    corners: list[np.ndarray], board: tuple[int, int], square_mm: float, size: tuple[int, int], model: str = "pinhole"
+) -> tuple[Intrinsics, float, list[float]]:
     """(camera, RMS reprojection error px, per-view RMS px) from the views' corners."""
     if len(corners) < 4:
-        raise CalibrationError(f"the board was found in {len(corners)} frames; at least 4 are needed (tilt it, fill the view, keep it sharp)")
+        raise CalibrationError(
+            f"the board was found in {len(corners)} frames; at least 4 are "
+            "needed (tilt it, fill the view, keep it sharp)"
+        )
     grid = np.zeros((board[0] * board[1], 3), np.float32)
-    grid[:, :2] = np.mgrid[0:board[0], 0:board[1]].T.reshape(-1, 2) * square_mm
+    grid[:, :2] = np.mgrid[0 : board[0], 0 : board[1]].T.reshape(-1, 2) * square_mm
     if model == "fisheye":
         objects = [grid.reshape(-1, 1, 3).astype(np.float64) for _ in corners]
         images = [c.reshape(-1, 1, 2).astype(np.float64) for c in corners]
         K, D = np.zeros((3, 3)), np.zeros((4, 1))
         flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-        rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(objects, images, size, K, D, flags=flags,
-                                                        criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-9))
+        rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
+            objects,
+            images,
+            size,
+            K,
+            D,
+            flags=flags,
+            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-9),
+        )
         distortion = Distortion("fisheye", tuple(float(x) for x in D.ravel()))
         views = []
         for obj, img, r, t in zip(objects, images, rvecs, tvecs):
@@ -147,16 +165,29 @@ def guess_camera(images, fov_deg: float) -> tuple[Intrinsics, dict]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="colde-calibrate", description="Write camera.json from a checkerboard clip (OpenCV), or guess one from a clip's field of view.")
+    p = argparse.ArgumentParser(
+        prog="colde-calibrate",
+        description="Write camera.json from a checkerboard clip (OpenCV), or guess one from a clip's field of view.",
+    )
     p.add_argument("input", help="video file or folder of images")
     p.add_argument("--out", required=True, help="camera.json to write")
     p.add_argument("--board", default="9x6", help="inner corners of the checkerboard, COLSxROWS (default %(default)s)")
     p.add_argument("--square-mm", type=float, default=5.0, help="checker square size in mm (default %(default)s)")
-    p.add_argument("--model", choices=("pinhole", "fisheye"), default="pinhole", help="pinhole with OpenCV's k1 k2 p1 p2 k3, or fisheye k1..k4 (wide scopes, 140 degrees and over)")
+    p.add_argument(
+        "--model",
+        choices=("pinhole", "fisheye"),
+        default="pinhole",
+        help="pinhole with OpenCV's k1 k2 p1 p2 k3, or fisheye k1..k4 (wide scopes, 140 degrees and over)",
+    )
     p.add_argument("--every", type=int, default=5, help="look at every n-th frame (default %(default)s)")
     p.add_argument("--max-views", type=int, default=40, help="views used, spread over the clip (default %(default)s)")
     p.add_argument("--guess", action="store_true", help="no board: guess from the clip's round field of view and --fov")
-    p.add_argument("--fov", type=float, default=140.0, help="with --guess: the lens's full field of view, degrees (default %(default)s)")
+    p.add_argument(
+        "--fov",
+        type=float,
+        default=140.0,
+        help="with --guess: the lens's full field of view, degrees (default %(default)s)",
+    )
     return p
 
 
@@ -169,21 +200,40 @@ def main(argv: list[str] | None = None) -> int:
         if args.guess:
             cam, mask = guess_camera(frames_of(args.input, args.every, limit=60), args.fov)
             extra = {"calibration": {"method": "guess", "fov_deg": args.fov}}
-            print(f"guessed: equidistant fisheye, {args.fov:g} degrees over the {'circle' if mask else 'frame diagonal'}: f = {cam.K[0, 0]:.1f} px, centre ({cam.K[0, 2]:.1f}, {cam.K[1, 2]:.1f})")
+            print(
+                f"guessed: equidistant fisheye, {args.fov:g} degrees over the "
+                f"{'circle' if mask else 'frame diagonal'}: f = {cam.K[0, 0]:.1f} "
+                f"px, centre ({cam.K[0, 2]:.1f}, {cam.K[1, 2]:.1f})"
+            )
         else:
             try:
                 cols, rows = (int(x) for x in args.board.lower().split("x"))
             except ValueError:
-                raise CalibrationError(f"--board {args.board!r}: expected inner corners as COLSxROWS, e.g. 9x6") from None
+                raise CalibrationError(
+                    f"--board {args.board!r}: expected inner corners as COLSxROWS, e.g. 9x6"
+                ) from None
             corners, used, size = find_corners(frames_of(args.input, args.every), (cols, rows))
             if len(corners) > args.max_views:
                 pick = np.linspace(0, len(corners) - 1, args.max_views).round().astype(int)
                 corners, used = [corners[i] for i in pick], [used[i] for i in pick]
             cam, rms, views = calibrate(corners, (cols, rows), args.square_mm, size, args.model)
             mask = None
-            extra = {"calibration": {"method": f"checkerboard ({args.model})", "views": len(corners), "rms_px": rms, "frames": used}}
-            print(f"{len(corners)} views; RMS reprojection error {rms:.3f} px (worst view {max(views):.3f} px, frame {used[int(np.argmax(views))]})")
-            print(f"f = ({cam.K[0, 0]:.2f}, {cam.K[1, 1]:.2f}) px, centre ({cam.K[0, 2]:.2f}, {cam.K[1, 2]:.2f}), {cam.distortion.model} {['%.4f' % c for c in cam.distortion.coeffs]}")
+            extra = {
+                "calibration": {
+                    "method": f"checkerboard ({args.model})",
+                    "views": len(corners),
+                    "rms_px": rms,
+                    "frames": used,
+                }
+            }
+            print(
+                f"{len(corners)} views; RMS reprojection error {rms:.3f} px (worst "
+                f"view {max(views):.3f} px, frame {used[int(np.argmax(views))]})"
+            )
+            print(
+                f"f = ({cam.K[0, 0]:.2f}, {cam.K[1, 1]:.2f}) px, centre ({cam.K[0, 2]:.2f}, "
+                f"{cam.K[1, 2]:.2f}), {cam.distortion.model} {['%.4f' % c for c in cam.distortion.coeffs]}"
+            )
     except CalibrationError as e:
         print(f"colde-calibrate: error: {e}", file=sys.stderr)
         return 2

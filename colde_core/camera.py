@@ -26,7 +26,10 @@ CAMERA_FIELDS = ("width", "height", "K", "distortion", "mask")
 
 def _size(value, key: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"camera.{key}: expected a whole number of pixels, got {json.dumps(value) if _jsonable(value) else type(value).__name__}")
+        raise ValueError(
+            f"camera.{key}: expected a whole number of pixels, got "
+            f"{json.dumps(value) if _jsonable(value) else type(value).__name__}"
+        )
     if not 16 <= value <= MAX_CAMERA_SIDE:
         raise ValueError(f"camera.{key}: must be within 16 and {MAX_CAMERA_SIDE} pixels, got {value}")
     return value
@@ -77,7 +80,7 @@ def camera_from_json(value: dict) -> Intrinsics:
     distortion = value.get("distortion")
     if distortion is not None:
         if not isinstance(distortion, dict) or not isinstance(distortion.get("coeffs"), list):
-            raise ValueError("camera.distortion: expected null or {\"model\": \"opencv\" | \"fisheye\", \"coeffs\": [numbers]}")
+            raise ValueError('camera.distortion: expected null or {"model": "opencv" | "fisheye", "coeffs": [numbers]}')
         for i, c in enumerate(distortion["coeffs"]):
             _number(c, f"camera.distortion.coeffs[{i}]")
     try:
@@ -100,7 +103,12 @@ def check_mask(mask, width: int, height: int) -> dict | None:
     if isinstance(mask, dict) and set(mask) == {"png"}:
         mask_pixels(mask, width, height)
         return mask
-    if not isinstance(mask, dict) or set(mask) != {"circle"} or not isinstance(mask["circle"], list) or len(mask["circle"]) != 3:
+    if (
+        not isinstance(mask, dict)
+        or set(mask) != {"circle"}
+        or not isinstance(mask["circle"], list)
+        or len(mask["circle"]) != 3
+    ):
         raise ValueError('camera.mask: expected {"circle": [cx, cy, r]} in pixels or {"png": "<base64 PNG>"}')
     cx, cy, r = (_number(x, "camera.mask.circle") for x in mask["circle"])
     if not (0 <= cx <= width and 0 <= cy <= height and 0 < r <= 2 * max(width, height)):
@@ -131,7 +139,10 @@ def mask_pixels(mask: dict | None, width: int, height: int) -> np.ndarray | None
     except HeaderError as e:
         raise ValueError(f"camera.mask.png: {e}") from None
     if (header.format, header.width, header.height) != ("png", width, height):
-        raise ValueError(f"camera.mask.png: expected a {width}x{height} PNG, got a {header.width}x{header.height} {header.format.upper()}")
+        raise ValueError(
+            f"camera.mask.png: expected a {width}x{height} PNG, got a {header.width}x{header.height} "
+            f"{header.format.upper()}"
+        )
     pixels = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_GRAYSCALE)
     if pixels is None:
         raise ValueError("camera.mask.png: undecodable PNG")
@@ -142,7 +153,12 @@ def mask_pixels(mask: dict | None, width: int, height: int) -> np.ndarray | None
 
 def camera_to_json(cam: Intrinsics, mask: dict | None = None) -> dict:
     """The camera object; ``mask``, when given, is written as it came (circle or PNG)."""
-    out = {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None}
+    out = {
+        "width": cam.width,
+        "height": cam.height,
+        "K": cam.K.tolist(),
+        "distortion": cam.distortion.to_json() if cam.distortion else None,
+    }
     if mask is not None:
         out["mask"] = mask
     return out
@@ -167,7 +183,9 @@ def read_camera_json(path: str | Path) -> tuple[Intrinsics, dict]:
     if not isinstance(meta, dict):
         raise ValueError(f"{path}: expected a JSON object")
     if meta.get("format", FORMAT) != FORMAT or meta.get("version", VERSION) != VERSION:
-        raise ValueError(f"{path}: format {meta.get('format')!r} version {meta.get('version')!r} is not {FORMAT!r} version {VERSION}")
+        raise ValueError(
+            f"{path}: format {meta.get('format')!r} version {meta.get('version')!r} is not {FORMAT!r} version {VERSION}"
+        )
     fields = {k: meta[k] for k in CAMERA_FIELDS if k in meta}
     mask = fields.get("mask")
     if isinstance(mask, dict) and isinstance(mask.get("png"), str) and mask["png"].lower().endswith(".png"):

@@ -4,7 +4,8 @@ reconstruction's settings) and ``colde_core.train.config`` (training's).
 Each value is checked against its field's annotation, and an error names the dotted key:
 a nested dataclass takes an object, a list of dataclasses a list of objects, a tuple a list,
 ``float`` any number (JSON ``4`` for ``4.0``), ``int`` a whole number, ``bool`` and ``str``
-only themselves, and ``None`` (JSON null) only a field annotated ``X | None``.
+only themselves, a ``Literal[...]`` one of its choices, and ``None`` (JSON null) only a field
+annotated ``X | None``. :func:`check_choices` checks the ``Literal`` fields of a config built in code.
 """
 
 from __future__ import annotations
@@ -50,6 +51,10 @@ def _value(tp, value, where: str):
         (tp,) = options
         origin, args = typing.get_origin(tp), typing.get_args(tp)
         null = " or null"
+    if origin is typing.Literal:
+        if isinstance(value, bool) or value not in args:
+            raise ValueError(f"{where}: expected one of {', '.join(map(repr, args))}{null}, got {value!r}")
+        return value
     if dataclasses.is_dataclass(tp):
         return from_dict(tp, value, where)
     if origin in (list, tuple):
@@ -61,7 +66,14 @@ def _value(tp, value, where: str):
         if origin is tuple and len(args) > 1 and args[1] is not Ellipsis and len(args) != len(value):
             raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
         if item is not None and item in (int, float, str, bool):
-            value = [_value(args[i] if origin is tuple and len(args) > 1 and args[1] is not Ellipsis else item, v, f"{where}[{i}]") for i, v in enumerate(value)]
+            value = [
+                _value(
+                    args[i] if origin is tuple and len(args) > 1 and args[1] is not Ellipsis else item,
+                    v,
+                    f"{where}[{i}]",
+                )
+                for i, v in enumerate(value)
+            ]
         return origin(value)
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -74,6 +86,27 @@ def _value(tp, value, where: str):
     if tp in (bool, str) and not isinstance(value, tp):
         raise ValueError(f"{where}: expected {tp.__name__}{null}, got {value!r}")
     return value
+
+
+def check_choices(obj, where: str = "config") -> None:
+    """Every ``Literal`` field of the dataclass ``obj`` and of the dataclasses inside it holds one of
+    its choices (for configs built in code, which :func:`from_dict` did not see)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value, tp = getattr(obj, f.name), hints[f.name]
+        if dataclasses.is_dataclass(value):
+            check_choices(value, f"{where}.{f.name}")
+            continue
+        options = typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)
+        literals = [o for o in options if typing.get_origin(o) is typing.Literal]
+        if not literals or value is None and type(None) in options:
+            continue
+        others = [o for o in options if o not in literals and o is not type(None)]
+        if any(isinstance(value, o) and not isinstance(value, bool) for o in others if isinstance(o, type)):
+            continue
+        choices = [c for lit in literals for c in typing.get_args(lit)]
+        if value not in choices:
+            raise ValueError(f"{where}.{f.name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
 
 
 def read_json(path: str | Path) -> dict:

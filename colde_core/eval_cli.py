@@ -24,7 +24,13 @@ def add_depth_parser(sub) -> None:
     d.add_argument("--every", type=int, default=1, help="evaluate every k-th frame (default %(default)s)")
     d.add_argument("--json", help="also write the results here")
     d.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
-    d.add_argument("--provider", action="append", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")
+    d.add_argument(
+        "--provider",
+        action="append",
+        help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, "
+        "CPUExecutionProvider, ...) or OpenVINO (default: the first of "
+        "TensorRT, CUDA, OpenVINO, CPU installed here)",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,9 @@ def normal_errors_deg(pred: np.ndarray, gt: np.ndarray, depth_mm: np.ndarray, ma
     return np.degrees(np.arccos(cos))
 
 
-def evaluate_depth(model: ModelFolder, paths: list[str], max_depth: float = 100.0, every: int = 1, progress: bool = True) -> dict:
+def evaluate_depth(
+    model: ModelFolder, paths: list[str], max_depth: float = 100.0, every: int = 1, progress: bool = True
+) -> dict:
     """Per-sequence and overall metrics (per-frame median scaling) and inference speed."""
     per_sequence, all_rows, times, all_angles = {}, [], [], []
     for path in paths:
@@ -57,7 +59,11 @@ def evaluate_depth(model: ModelFolder, paths: list[str], max_depth: float = 100.
         "max_depth": max_depth,
         "median_scaling": "per frame",
         "sequences": per_sequence,
-        "overall": {**mean_metrics(all_rows), "frames": len(all_rows), **({"normal_median_deg": float(np.median(np.concatenate(all_angles)))} if all_angles else {})},
+        "overall": {
+            **mean_metrics(all_rows),
+            "frames": len(all_rows),
+            **({"normal_median_deg": float(np.median(np.concatenate(all_angles)))} if all_angles else {}),
+        },
         "speed_ms": {"mean": float(ms.mean()), "p50": float(np.median(ms)), "p95": float(np.percentile(ms, 95))},
     }
 
@@ -72,7 +78,11 @@ def precision_gate(fp32: dict, other: dict) -> dict:
     and whether they are within ``GATE_ABS_REL`` and ``GATE_NORMAL_DEG``."""
     d_abs = other["abs_rel"] - fp32["abs_rel"]
     d_n = other.get("normal_median_deg", 0.0) - fp32.get("normal_median_deg", 0.0)
-    return {"diff_abs_rel": d_abs, "diff_normal_deg": d_n, "pass": abs(d_abs) <= GATE_ABS_REL and abs(d_n) <= GATE_NORMAL_DEG}
+    return {
+        "diff_abs_rel": d_abs,
+        "diff_normal_deg": d_n,
+        "pass": abs(d_abs) <= GATE_ABS_REL and abs(d_n) <= GATE_NORMAL_DEG,
+    }
 
 
 def format_table(result: dict) -> str:
@@ -82,6 +92,8 @@ def format_table(result: dict) -> str:
         normal = f"{row['normal_median_deg']:>9.2f}" if "normal_median_deg" in row else f"{'-':>9}"
         lines.append(f"{name:<24}" + "".join(f"{row[m]:>10.4f}" for m in METRICS) + normal + f"{row['frames']:>8d}")
     s = result["speed_ms"]
-    lines.append(f"depth+normal net on {', '.join(result['providers'])}, input {result['input'][0]} x {result['input'][1]}, "
-                 f"resize included: mean {s['mean']:.1f} ms, p50 {s['p50']:.1f} ms, p95 {s['p95']:.1f} ms per frame")
+    lines.append(
+        f"depth+normal net on {', '.join(result['providers'])}, input {result['input'][0]} x {result['input'][1]}, "
+        f"resize included: mean {s['mean']:.1f} ms, p50 {s['p50']:.1f} ms, p95 {s['p95']:.1f} ms per frame"
+    )
     return "\n".join(lines)

@@ -33,7 +33,11 @@ class FieldOfView:
     def to_json(self) -> dict | None:
         """camera.json's ``mask``: the circle when the view is round and has no overlay, else None
         (a PNG mask is written by the caller when it needs one)."""
-        return {"circle": [float(c) for c in self.circle]} if self.circle is not None and self.overlay_fraction == 0 else None
+        return (
+            {"circle": [float(c) for c in self.circle]}
+            if self.circle is not None and self.overlay_fraction == 0
+            else None
+        )
 
 
 def fit_circle(points: np.ndarray) -> tuple[float, float, float] | None:
@@ -87,7 +91,9 @@ def detect_fov(frames: list[np.ndarray]) -> FieldOfView:
     mask = view & ~overlay
     if circle is not None:  # nothing outside the circle (an overlay's edge can touch the view)
         v, u = np.mgrid[0:h, 0:w]
-        mask &= (u - circle[0]) ** 2 + (v - circle[1]) ** 2 <= (circle[2] - 1.5) ** 2  # a pixel and a half of slack for the fit
+        mask &= (u - circle[0]) ** 2 + (v - circle[1]) ** 2 <= (
+            circle[2] - 1.5
+        ) ** 2  # a pixel and a half of slack for the fit
     return FieldOfView(mask, circle, float(overlay.mean()))
 
 

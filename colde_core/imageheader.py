@@ -37,7 +37,9 @@ def read_header(data: bytes) -> ImageHeader:
         return _png(data)
     if data[:2] == b"\xff\xd8":
         return _jpeg(data)
-    raise HeaderError(f"not a JPEG or PNG image (first bytes {data[:4].hex()}): send one JPEG or PNG per binary message")
+    raise HeaderError(
+        f"not a JPEG or PNG image (first bytes {data[:4].hex()}): send one JPEG or PNG per binary message"
+    )
 
 
 def _png(data: bytes) -> ImageHeader:

@@ -22,7 +22,13 @@ import numpy as np
 
 OPENVINO = "OpenVINO"
 """The OpenVINO runtime directly (not an ONNX Runtime provider): CPU only here."""
-PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "OpenVINOExecutionProvider", OPENVINO, "CPUExecutionProvider")
+PREFERRED_PROVIDERS = (
+    "TensorrtExecutionProvider",
+    "CUDAExecutionProvider",
+    "OpenVINOExecutionProvider",
+    OPENVINO,
+    "CPUExecutionProvider",
+)
 """Chosen automatically in this order from what is installed here; override with ``providers``."""
 
 
@@ -66,7 +72,9 @@ class _OpenVinoRunner:
             config["INFERENCE_NUM_THREADS"] = threads
         model = core.read_model(str(path))
         # Batch 1, as the pipeline runs it: a static shape lets OpenVINO plan its kernels once.
-        model.reshape({i.get_any_name(): [1, *[d.get_length() for d in i.get_partial_shape()[1:]]] for i in model.inputs})
+        model.reshape(
+            {i.get_any_name(): [1, *[d.get_length() for d in i.get_partial_shape()[1:]]] for i in model.inputs}
+        )
         self.compiled = core.compile_model(model, "CPU", config)
         self.request = self.compiled.create_infer_request()
         self.input_shape = list(self.compiled.inputs[0].get_shape())
@@ -103,8 +111,14 @@ class ModelFolder:
     is every core) under a limit of one, each inference left about 75 KB behind and the server grew
     by 70 KB a frame (docs/service.md, "Memory"); compiled for the limit it stays flat, as fast."""
 
-    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None, openvino_precision: str | None = None,
-                 thread_limit: int | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        providers: list[str] | None = None,
+        threads: int | None = None,
+        openvino_precision: str | None = None,
+        thread_limit: int | None = None,
+    ) -> None:
         self.path = Path(path)
         meta_path = self.path / "model.json"
         if not (self.path / "depth_normal.onnx").is_file():
@@ -137,7 +151,9 @@ class ModelFolder:
                     return _OpenVinoRunner(p, ov_threads, hint)
                 except RuntimeError as e:  # an operator OpenVINO cannot compile: that file on ONNX Runtime
                     first = str(e).strip().splitlines()[-1][:200] if str(e).strip() else type(e).__name__
-                    warnings.warn(f"{p.name}: OpenVINO could not compile it ({first}); running it on ONNX Runtime's CPU provider")
+                    warnings.warn(
+                        f"{p.name}: OpenVINO could not compile it ({first}); running it on ONNX Runtime's CPU provider"
+                    )
                     self.fallbacks[p.name] = "CPUExecutionProvider"
                     return _OrtRunner(p, ["CPUExecutionProvider"], threads)
         else:
@@ -163,7 +179,9 @@ class ModelFolder:
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
         return (rgb.astype(np.float32) / np.float32(255.0)).transpose(2, 0, 1)[None]
 
-    def predict(self, rgb: np.ndarray, timings: dict[str, float] | None = None, normals: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict(
+        self, rgb: np.ndarray, timings: dict[str, float] | None = None, normals: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """(H, W, 3) uint8 RGB -> depth (H, W) float32 (relative units) and normals (H, W, 3)
         (None with ``normals=False``: the depth alone, without resizing the normals; fusion's case).
 

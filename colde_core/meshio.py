@@ -11,16 +11,29 @@ import trimesh
 MESH_FORMATS = {"ply": "application/octet-stream", "obj": "text/plain", "glb": "model/gltf-binary"}
 
 
-def mesh_bytes(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None = None, fmt: str = "ply", normals: np.ndarray | None = None) -> bytes:
+def mesh_bytes(
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    colors: np.ndarray | None = None,
+    fmt: str = "ply",
+    normals: np.ndarray | None = None,
+) -> bytes:
     """Binary PLY (default), OBJ or GLB of a triangle mesh, with vertex colours (0..1) and
     normals when given."""
     if fmt not in MESH_FORMATS:
         raise ValueError(f"mesh format {fmt!r} is not one of {sorted(MESH_FORMATS)}")
     vc = None
     if colors is not None and len(colors) == len(vertices) and len(vertices):
-        vc = np.concatenate([np.clip(colors * 255, 0, 255).astype(np.uint8), np.full((len(vertices), 1), 255, np.uint8)], axis=1)
-    mesh = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64), faces=np.asarray(triangles, np.int64), vertex_colors=vc,
-                           vertex_normals=None if normals is None else np.asarray(normals, np.float64), process=False)
+        vc = np.concatenate(
+            [np.clip(colors * 255, 0, 255).astype(np.uint8), np.full((len(vertices), 1), 255, np.uint8)], axis=1
+        )
+    mesh = trimesh.Trimesh(
+        vertices=np.asarray(vertices, np.float64),
+        faces=np.asarray(triangles, np.int64),
+        vertex_colors=vc,
+        vertex_normals=None if normals is None else np.asarray(normals, np.float64),
+        process=False,
+    )
     if fmt == "ply":
         return mesh.export(file_type="ply", encoding="binary", vertex_normal=normals is not None)
     if fmt == "obj":
@@ -29,7 +42,13 @@ def mesh_bytes(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray |
     return trimesh.Scene(mesh).export(file_type="glb")
 
 
-def write_mesh(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None = None, normals: np.ndarray | None = None) -> None:
+def write_mesh(
+    path: str | Path,
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    colors: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+) -> None:
     """A binary PLY file (the format of colde-reconstruct's and the phantom's mesh.ply)."""
     Path(path).write_bytes(mesh_bytes(vertices, triangles, colors, "ply", normals))
 
@@ -50,5 +69,9 @@ def read_coloured_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.nda
     if len(getattr(mesh, "vertices", ())) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
     colors = getattr(getattr(mesh, "visual", None), "vertex_colors", None)
-    c = np.asarray(colors[:, :3], np.float32) / 255 if colors is not None and len(colors) == len(mesh.vertices) else None
+    c = (
+        np.asarray(colors[:, :3], np.float32) / 255
+        if colors is not None and len(colors) == len(mesh.vertices)
+        else None
+    )
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), c

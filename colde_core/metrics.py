@@ -7,7 +7,9 @@ import numpy as np
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
-def depth_metrics(pred: np.ndarray, gt: np.ndarray, max_depth: float = 100.0, min_depth: float = 1e-3, median_scaling: bool = True) -> dict[str, float]:
+def depth_metrics(
+    pred: np.ndarray, gt: np.ndarray, max_depth: float = 100.0, min_depth: float = 1e-3, median_scaling: bool = True
+) -> dict[str, float]:
     """The seven metrics for one frame over pixels with ground truth in (min_depth, max_depth].
 
     With ``median_scaling`` the prediction is first multiplied by median(gt) / median(pred),

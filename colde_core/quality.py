@@ -41,12 +41,8 @@ class QualityConfig:
     min_usable: float = 0.25
     """Share of the view neither too dark, blown out, red nor washed white below this: covered."""
     max_washed: float = 0.05
-    """Share of the view washed white and flat (water, bubbles) above this: under water, skipped
-    (1: not checked; below it the washed pixels alone are left out, ``mask_pixels``). The rest
-    of such a frame is seen through the water, and its alignment led the tracker astray: water
-    clips of tuning colons 2002 / 2003, accuracy against the clean clip's, 1.18 / 1.62 (15 and 29
-    frames lost) -> 0.98 / 1.11 (the 18 water frames skipped, none lost). Their frames are 11-22%
-    washed; clean, flicker and 305 frames of the randomised styles (pale, wet) at most 2.5%."""
+    """Share of the view washed white and flat (water, bubbles) above this: under water, skipped (1: not checked;
+    below it the washed pixels alone are left out, ``mask_pixels``). History: 2026-12-21-settings-history.md."""
     mask_pixels: bool = True
     """In a frame that passes, leave out the pixels that show no wall: washed white (water,
     bubbles) and red-out; highlights stay (the network reads depth through them)."""
@@ -110,13 +106,21 @@ def check_frame(rgb: np.ndarray, mask: np.ndarray | None, cfg: QualityConfig) ->
     if m["brightness"] < cfg.min_brightness:
         return Verdict(False, f"too dark (mean brightness {m['brightness']:.3f} < {cfg.min_brightness})", m)
     if m["red"] > cfg.max_red:
-        return Verdict(False, f"red-out: the tip is against the wall ({100 * m['red']:.0f}% of the view saturated red, no texture)", m)
+        return Verdict(
+            False,
+            f"red-out: the tip is against the wall ({100 * m['red']:.0f}% of the view saturated red, no texture)",
+            m,
+        )
     if m["saturated"] > cfg.max_saturated:
-        return Verdict(False, f"blown out ({100 * m['saturated']:.0f}% of the view saturated > {100 * cfg.max_saturated:.0f}%)", m)
+        return Verdict(
+            False, f"blown out ({100 * m['saturated']:.0f}% of the view saturated > {100 * cfg.max_saturated:.0f}%)", m
+        )
     if m["usable"] < cfg.min_usable:
         return Verdict(False, f"covered: {100 * m['usable']:.0f}% of the view usable < {100 * cfg.min_usable:.0f}%", m)
     if m["washed"] > cfg.max_washed:
-        return Verdict(False, f"under water: {100 * m['washed']:.0f}% of the view washed white > {100 * cfg.max_washed:.0f}%", m)
+        return Verdict(
+            False, f"under water: {100 * m['washed']:.0f}% of the view washed white > {100 * cfg.max_washed:.0f}%", m
+        )
     if cfg.min_sharpness > 0 and m["sharpness"] < cfg.min_sharpness:
         return Verdict(False, f"blurred (sharpness {m['sharpness']:.3f} < {cfg.min_sharpness})", m)
     return Verdict(True, "", m, bad if cfg.mask_pixels else None)

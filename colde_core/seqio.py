@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from colde_core import tum
-from colde_core.camera import FORMAT, VERSION, camera_file_json
+from colde_core.camera import camera_file_json
 from colde_core.types import Frame, Intrinsics
 
 DEPTH_MAX_MM = 100.0
@@ -82,7 +82,9 @@ class SequenceWriter:
             raise ValueError(f"frames must be written in order without gaps: expected {self._count}, got {frame.index}")
         h, w = self.intrinsics.height, self.intrinsics.width
         if frame.rgb.shape != (h, w, 3) or frame.rgb.dtype != np.uint8:
-            raise ValueError(f"frame {frame.index}: rgb must be ({h}, {w}, 3) uint8, got {frame.rgb.shape} {frame.rgb.dtype}")
+            raise ValueError(
+                f"frame {frame.index}: rgb must be ({h}, {w}, 3) uint8, got {frame.rgb.shape} {frame.rgb.dtype}"
+            )
         if len(self._pending) > 8:  # bound the queue: keep memory flat on long clips
             self._pending.pop(0).result()
         self._pending.append(self._pool.submit(self._write_images, frame))

@@ -69,12 +69,20 @@ def quantize_model(model_dir: str | Path, out_dir: str | Path, sequences: list[s
         # (axis-angle to a rotation matrix), which int8 would coarsen and OpenVINO cannot fuse.
         ops = ["Conv"] if name == "pose.onnx" else None
         quantize_static(
-            str(pre), str(out_dir / name), _Frames(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
+            str(pre),
+            str(out_dir / name),
+            _Frames(feeds),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax,
             op_types_to_quantize=ops,
         )
         pre.unlink()
-    meta["precision"] = "int8 (static QDQ: per-channel int8 weights, uint8 activations, MinMax calibration; PoseNet convolutions only)"
+    meta["precision"] = (
+        "int8 (static QDQ: per-channel int8 weights, uint8 activations, MinMax calibration; PoseNet convolutions only)"
+    )
     meta["quantized_from"] = str(model_dir)
     meta["calibration"] = {"sequences": [str(s) for s in sequences], "frames": len(images)}
     (out_dir / "model.json").write_text(json.dumps(meta, indent=2))

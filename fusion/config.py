@@ -8,8 +8,10 @@ relative, scale-consistent depth alike.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from colde_core import configio
 from colde_core.quality import QualityConfig
@@ -20,19 +22,18 @@ class VolumeConfig:
     voxel_rel: float = 0.025
     """Voxel edge / depth scale (0.5 mm at a 20 mm median depth)."""
     trunc_voxels: float = 2.5
-    """TSDF truncation, in voxels. Wider bands smear surface past occluding edges (fold
-    crests) and hide small holes; 2.5 was best on the phantom test colons (docs/experiments/2026-11-reconstruction-tuning.md)."""
+    """TSDF truncation, in voxels: wider bands smear surface past fold crests and hide small holes.
+    Chosen in docs/experiments/2026-11-reconstruction-tuning.md."""
     depth_min_rel: float = 0.05
     """Depth nearer than this (x depth scale) is not integrated."""
     depth_max_rel: float = 2.5
     """Depth farther than this (x depth scale) is not integrated: far wall is noisy and dim.
     Used when the map has no metric scale (network depth, no calibration)."""
     depth_max_mm: float | None = 50.0
-    """When the map is in known mm (ground-truth depth or poses, or ``mm_per_unit``): depth
-    farther than this is not integrated, nor carved as seen, instead of ``depth_max_rel``. Wall
-    seen from more than 5 cm is not surveyed (the phantom counts it so). A scale taken from a
-    first frame that looks at a near fold (16 mm on hard colon 5000) made the relative limit
-    40 mm, and the wall between 40 and 50 mm was never mapped. None: always relative."""
+    """When the map is in known mm (ground-truth depth or poses, or ``mm_per_unit``): depth farther than this is not
+    integrated, nor carved as seen, instead of ``depth_max_rel``. Wall seen from more than 5 cm is not surveyed (the
+    phantom counts it so). History: 2026-12-21-settings-history.md."""
+
     def depth_max(self, scale: float, mm_per_unit: float | None = None) -> float:
         """The far limit in map units (``depth_max_mm`` when the map's mm are known)."""
         if mm_per_unit is not None and self.depth_max_mm is not None:
@@ -47,111 +48,64 @@ class VolumeConfig:
     """At most this many changed blocks go to the mesher per update (about 30 MB, ~15 ms of copying
     on the frame path); a larger backlog (after a slow update) goes over the next updates."""
     preallocate: bool = True
-    """The first map segment allocates its whole block budget up front (about 600 MiB at 60 000
-    blocks, ~0.3 s) at the session's first frame (not at its creation: an idle session stays small). Open3D doubles a full hash map in one
-    go, and that stalls the frame that triggers it: 280 ms at 4096 -> 8192 blocks, 1.2 s at
-    16 384 -> 32 768 and 2.4 s at 32 768 -> 65 536 on this 2-core machine, all within a few
-    hundred frames of network depth. Later segments (after tracking was lost) start at 4096
-    blocks and grow. False: every segment starts small (tests, many small sessions)."""
+    """The first map segment allocates its whole block budget up front (about 600 MiB at 60 000 blocks, ~0.3 s) at the
+    session's first frame (not at its creation: an idle session stays small). History: 2026-12-21-settings-
+    history.md."""
     weight_threshold: float = 1.0
     """Minimum fused weight for a voxel to produce surface."""
     max_view_angle_deg: float | None = 45.0
-    """Network depth only: a pixel whose surface (the depth's own slope over ``slope_px`` pixels)
-    the view ray meets more obliquely than this is not fused. The network draws a smooth slope
-    from a fold's crest to the wall behind it, over the pocket the fold hides, and that slope
-    would mark the pocket as seen: on the 6 tuning colons hole recall 0.32 -> 0.75, accuracy
-    2.12 -> 1.92 mm, completeness 49.0 -> 42.6% (docs/experiments/2026-11-reconstruction-tuning.md). Ground-truth depth is
-    fused whole. None: every pixel is fused."""
+    """Network depth only: a pixel whose surface (the depth's own slope over ``slope_px`` pixels) the view ray meets
+    more obliquely than this is not fused. History: 2026-12-21-settings-history.md."""
     slope_px: int = 8
     """Pixel spacing of the slope ``max_view_angle_deg`` reads (8 at 288 x 224: about 4 pixels of
     the shipped model's 160 x 128 output; 4 and 12 did no better)."""
 
 
-TRACKERS = ("auto", "frame", "keyframe", "model_icp", "model_odometry", "none")
+Tracker = Literal["auto", "frame", "keyframe", "model_icp", "model_odometry", "none"]
+TRACKERS = typing.get_args(Tracker)
 
 
 @dataclass
 class TrackerConfig:
-    method: str = "auto"
-    """keyframe (coloured point-to-plane ICP against the last keyframe's depth), frame (against
-    the previous frame's depth, this frame's depth first scaled to it), model_icp (against the
-    TSDF ray-cast), model_odometry (Open3D projective odometry against the ray-cast), none
-    (PoseNet alone, with a plausibility check), or auto: keyframe on ground-truth depth, frame
-    on network depth (whose scale wobbles from frame to frame; docs/experiments/2026-11-reconstruction-tuning.md)."""
+    method: Tracker = "auto"
+    """keyframe (ICP against the last keyframe), frame (against the previous frame, depth rescaled to it), model_icp,
+    model_odometry (against the TSDF ray-cast), none (PoseNet alone), or auto (keyframe on true depth, else frame)."""
     icp_every: int = 1
     """frame method: ICP on every n-th frame only; the frames between take PoseNet's guess, with
     their depth still rescaled to the last ICP frame (a cheaper frame tracker for live use)."""
     scale_anchor: float = 0.02
-    """frame method: each frame's depth gain is the ratio to the previous frame's raised to
-    (1 - this), pulling the map's scale towards the network's own instead of letting it wander
-    with the chain of ratios. The shipped model (v6), odometry, six val/tune colons: one gain
-    pass, 0.02 1.356 mm / 59.0% against 0.05 1.396 / 58.7%; two passes, 0.02 1.199 / 62.2% (the
-    default; 0.05 1.466 / 54.8% with the depth Huber at 0.0025). Before, v3 with ICP and ``depth_power`` (1.07), six tuning colons:
-    1.915 -> 1.772 mm, completeness 42.6 -> 48.8% against 0 (0.03: 1.857 mm / 46.4%, 0.08:
-    1.786 / 49.1%). Without the depth power it was a trade (2.128 mm / 47.6%; on the test colons,
-    before the view-angle limit, 2.11 -> 2.80 mm); docs/experiments/2026-11-reconstruction-tuning.md."""
+    """frame method: each frame's depth gain is the ratio to the previous frame's raised to (1 - this), pulling the
+    map's scale towards the network's own instead of letting it wander with the chain of ratios. History:
+    2026-12-21-settings-history.md."""
     gain_passes: int = 2
-    """Frame tracker: how many times the depth gain is read and the frame aligned, each pass
-    reading the gain at the pose the previous pass found (1: the gain at PoseNet's guess only).
-    The shipped model (v6), odometry, six val/tune colons: 2 passes 1.199 mm / 62.2% against
-    1.356 / 59.0% for 1 (``scale_anchor`` 0.02, ``odometry_depth_huber_rel`` 0.01), 13.3 against
-    14.4 fps offline. Before, v3 with ICP: 2 passes 1.770 mm / 48.1% against 1.857 / 47.2%."""
+    """Frame tracker: how many times the depth gain is read and the frame aligned, each pass reading the gain at the
+    pose the previous pass found (1: the gain at PoseNet's guess only). History: 2026-12-21-settings-history.md."""
     retry_from_keyframe: bool = True
-    """Frame tracker: when ICP from PoseNet's guess fails, align once more from the last tracked
-    pose (the keyframe's) and keep that if it passes the checks. PoseNet's motion is read from
-    frame pairs, and a frame it could not read (water, a glare) leaves the next guesses far off:
-    on the water clip of tuning colon 2002 frames 33-45 were lost after three frames of water,
-    each ICP from the drifted guess stuck at 0.043 x scale of residual; from the keyframe's pose
-    they align at 0.012. Costs one ICP on a lost frame only; the six clean val/tune colons lose
-    none, so their maps are unchanged."""
+    """Frame tracker: when ICP from PoseNet's guess fails, align once more from the last tracked pose (the keyframe's)
+    and keep that if it passes the checks. History: 2026-12-21-settings-history.md."""
     rekey_on_loss: bool = True
-    """Frame tracker: a frame that could not be aligned becomes the next frames' target at its
-    guessed pose (PoseNet's motion chained on the last tracked pose), not fused, when that guess
-    lies within a frame's plausible motion of the target (``max_jump_rel``, ``max_jump_deg``; a guess
-    further off would re-key the tracker somewhere else in the colon). Otherwise every
-    later frame aligns to the last tracked one, further behind each time, and once the gap has
-    grown past what the alignment reaches every next frame fails its overlap check too, until a
-    new segment starts. Every 5th frame of tuning colon 2002 (what a slow CPU keeps live):
-    28.187 mm / 0.3% with 25 of 40 frames tracked, with it 1.879 / 38.3%, 40 of 40."""
+    """Frame tracker: a frame that could not be aligned becomes the next frames' target at its guessed pose, when
+    that guess lies within a frame's plausible motion of the target. History: 2026-12-21-settings-history.md."""
     fov_margin_rel: float = 0.04
-    """With a field-of-view mask, the tracker leaves out a band this wide (x the frame's width)
-    along its edge and the overlays' (the map still fuses it): there the image is the border's
-    dark blend and, from a video, its compression ringing, whose edges the odometry's image
-    gradients lock onto as though they were wall, and the border holds still while the wall moves.
-    Border + overlay clips as MP4 with no camera.json, tuning colons 2002 / 2003, accuracy against
-    the clean clip's: 0 0.95 / 8.54 (184 and 152 of 200 frames tracked), 4 px 2.09 on 2003, 8 px
-    (0.028) 1.04 / 1.15, 12 px (0.042) 1.03 / 1.12, all frames tracked."""
+    """With a field-of-view mask, the tracker leaves out a band this wide (x the frame's width) along its edge and
+    the overlays' (the map still fuses it). History: 2026-12-21-settings-history.md."""
     keyframe_every: int = 2
-    """Frame tracker: an aligned frame becomes the keyframe, the next frames' target, only every
-    n-th time (1: every one): the steps whose small errors add up along the path are fewer. The
-    shipped model (v6), six val/tune colons, accuracy / completeness / ATE: 1 1.306 mm / 62.1% /
-    1.31%, 2 1.213 / 64.6% / 1.16%, 3 1.268 / 63.8% / 1.21% (one 1 cm^2 hole missed)."""
+    """Frame tracker: an aligned frame becomes the keyframe, the next frames' target, only every n-th time (1: every
+    one): the steps whose small errors add up along the path are fewer. History: 2026-12-21-settings-history.md."""
     keyframe_min_points: float = 0.9
-    """Frame tracker: a tracked frame replaces the keyframe only with at least this share of the
-    keyframe's valid points (0: always), so a frame half hidden by water or bubbles, though it
-    aligned, does not become what the next frames align to. With ``retry_from_keyframe`` it took
-    the water clip of tuning colon 2002 from 2.624 mm / 27.7% (31 frames lost, two map segments)
-    to 1.487 / 47.1% (16 lost, the water frames themselves; the clean clip: 1.418 / 49.4%);
-    either alone did not (0.75 let a frame of 79% through)."""
+    """Frame tracker: a tracked frame replaces the keyframe only with at least this share of the keyframe's valid
+    points (0: always), so a frame half hidden by water or bubbles, though it aligned, does not become what the next
+    frames align to. History: 2026-12-21-settings-history.md."""
     revisit: bool = True
-    """Frame tracker: keep anchors (keyframes spread along the path, ``anchor_spacing_rel``
-    apart) and, when the camera comes back near one it left long ago (``revisit_path_rel``), align
-    the frame to that anchor as well and take its pose and depth scale: the map's old wall, not the
-    chain of frame-to-frame steps since, places a revisit, so drift does not map it twice (and, with
-    ``relocalise``, a frame lost from the guess and the keyframe is tried against the nearest anchors).
-    Tuning colons 2002-2004 played forward, back 30 mm and forward, and back and forth three
-    times over 60% of the clip (six clips): mean accuracy 5.615 mm -> 2.064 mm; the six plain
-    val/tune clips unchanged (1.857 mm / 47.2%): going forward it never fires."""
+    """Frame tracker: keep anchors along the path and, when the camera comes back near one it left long ago, align
+    the frame to that anchor too and take its pose and scale. History: 2026-12-21-settings-history.md."""
     relocalise: bool = False
-    """Revisit: a frame lost from the guess and the keyframe is tried against the two nearest
-    anchors. Off: on the flicker clips of tuning colons 2002 and 2003 (the only artefact clips where
-    it fired) it placed 12 and 7 frames and made the maps worse, 4.737 -> 5.257 mm and 2.708 ->
-    4.537 mm; on the back-and-forth clips it never fired."""
+    """Revisit: a frame lost from the guess and the keyframe is tried against the two nearest anchors. Off: on the
+    flicker clips of tuning colons 2002 and 2003 (the only artefact clips where it fired) it placed 12 and 7 frames
+    and made the maps worse, 4.737 -> 5.257 mm and 2.708 -> 4.537 mm; on the back-and-forth clips it never fired."""
     anchor_spacing_rel: float = 0.2
-    """Revisit: a new anchor only where none lies this close (x depth scale) looking the same way
-    (within ``revisit_max_deg``); so a pass over wall already anchored adds none. On the six
-    clips above: 0.4 apart 3.220 mm, 0.2 2.064, 0.1 2.096 (0.4 left anchors too far from the
-    frames coming back for ICP to meet them: residual over ``max_residual_rel``)."""
+    """Revisit: a new anchor only where none lies this close (x depth scale) looking the same way (within
+    ``revisit_max_deg``); so a pass over wall already anchored adds none. History: 2026-12-21-settings-history.md."""
     revisit_path_rel: float = 1.5
     """Revisit: an anchor counts as left long ago when the path travelled since it is longer than
     this (x depth scale) and three times the distance to it (a forward withdrawal never qualifies)."""
@@ -162,42 +116,26 @@ class TrackerConfig:
     revisit_every: int = 4
     """Revisit: at most every n-th tracked frame tries an anchor (one ICP each)."""
     stride: int | None = None
-    """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. None:
-    the largest stride that keeps as many pixels inside the field of view as 72 columns over the
-    whole frame (``fusion.tracking.tracking_stride``: 4 at the 288-pixel frames it was tuned on; 2
-    at 160 pixels, where every 4th pixel left too few points and the frame tracker lost a quarter
-    of a clip; 3 at 288 pixels behind a border that shows 81% of the frame)."""
-    aligner: str = "odometry"
-    """Frame tracker: odometry (Open3D's RGB-D odometry of the frame's image and scaled depth
-    against the keyframe's, ``odometry_method``; falls back to ICP for a frame where its system is
-    singular) or icp (coloured point-to-plane ICP of the points). Six val/tune colons
-    (``benchmarks/recon_phantom.py --root data/phantom/val --root data/phantom/tune``): the shipped
-    model (v6) 1.482 mm / 54.8% with odometry, 2.616 / 37.2% with ICP; v5's PoseNet 1.586 / 57.4%
-    (gain_passes 2) against 5.647 / 25.6%; v3 (ICP was tuned on its compressed depth) 1.928 / 49.2%
-    (gain_passes 2) against 1.857 / 47.2% with ICP."""
-    odometry_method: str = "hybrid"
+    """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. History:
+    2026-12-21-settings-history.md."""
+    aligner: Literal["icp", "odometry"] = "odometry"
+    """Frame tracker: odometry (Open3D's RGB-D odometry of the frame's image and scaled depth against the keyframe's,
+    ``odometry_method``; falls back to ICP for a frame where its system is singular) or icp (coloured point-to-plane
+    ICP of the points). History: 2026-12-21-settings-history.md."""
+    odometry_method: Literal["hybrid", "intensity"] = "hybrid"
     """aligner odometry: hybrid (intensity and depth) or intensity."""
     odometry_iterations: tuple[int, ...] = (10, 5)
     """aligner odometry: iterations per pyramid level (Open3D's criteria list; one level each)."""
     odometry_depth_huber_rel: float = 0.01
-    """aligner odometry: the Huber threshold of its depth residuals (x depth scale). It sets how
-    far the odometry moves from PoseNet's guess: at 0.05 it converges on exact depth (from 1 mm
-    off to 0.06 mm) but follows the network's depth errors; six val/tune colons, v6, one gain pass:
-    0.0025 (about Open3D's default 0.05 at our scale) 1.482 mm / 54.8%, 0.01 1.396 / 58.7%, 0.02
-    1.460 / 55.2%, 0.05 1.687 / 47.9%."""
+    """aligner odometry: the Huber threshold of its depth residuals (x depth scale). History: 2026-12-21-settings-
+    history.md."""
     odometry_gain: bool = True
-    """aligner odometry: scale each image's brightness to a median of 0.5 before aligning (and
-    before the frame tracker's photometric check), so a global change of the light's gain between
-    frames neither reads as motion nor fails the check. Flicker clips of tuning colons 2002 / 2003
-    (`benchmarks/artefacts.py`): 4.386 -> 1.436 mm (102 -> 192 frames tracked), 2.875 -> 1.475 mm
-    (112 -> 196); their clean clips 1.324 -> 1.316, 1.312 -> 1.215 mm."""
+    """aligner odometry: scale each image's brightness to a median of 0.5 before aligning (and before the frame
+    tracker's photometric check), so a global change of the light's gain between frames neither reads as motion nor
+    fails the check. History: 2026-12-21-settings-history.md."""
     odometry_intensity_huber: float = 0.4
-    """aligner odometry: the Huber threshold of its intensity residuals (grey, 0..1, after each
-    image's median is brought to 0.5 by ``odometry_gain``). The shipped model (v6), six val/tune
-    colons (2026-12-18, with ``steady_exposure``), accuracy / completeness / ATE: 0.05 1.402 mm /
-    58.6% / 1.52%, 0.1 (Open3D's default, before) 1.224 / 64.2% / 1.14%, 0.2 1.147 / 66.7% / 0.92%,
-    0.4 1.136 / 66.9% / 0.89% (0.2 with ``odometry_iterations`` (20, 10): 1.119 / 67.1%, twice
-    the iterations). Chosen with the artefact clips of tuning colons 2002 / 2003 (docs/real-video.md)."""
+    """aligner odometry: the Huber threshold of its intensity residuals (grey, 0..1, after each image's median is
+    brought to 0.5 by ``odometry_gain``). History: 2026-12-21-settings-history.md."""
     max_correspondence_rel: float = 0.08
     """ICP correspondence distance (x depth scale)."""
     iterations: int = 10
@@ -225,10 +163,9 @@ class TrackerConfig:
     keyframe_distance_rel: float = 0.15
     """... as does one this far (x depth scale) from it."""
     max_photometric: float = 0.08
-    """Methods none and frame: lost when the previous frame, warped by this frame's depth and
-    the motion (PoseNet's, or the refined one), differs from it by more than this mean grey level
-    (0..1). On the phantom test colons consecutive frames gave 0.026-0.046 with PoseNet's motion,
-    frames of two colons 0.12-0.26."""
+    """Methods none and frame: lost when the previous frame, warped by this frame's depth and the motion (PoseNet's,
+    or the refined one), differs from it by more than this mean grey level (0..1). On the phantom test colons
+    consecutive frames gave 0.026-0.046 with PoseNet's motion, frames of two colons 0.12-0.26."""
     min_model_pixels: float = 0.1
     """Below this share of the view rendered from the model, the guess is taken unrefined."""
     max_lost: int = 15
@@ -251,11 +188,9 @@ class HoleConfig:
     """Wall this close (x depth scale, along the path) to either end of the travelled path is
     not judged: the tube is open there."""
     judged_min_rel: float = 0.8
-    """Coverage is given (``coverage.judged``) once the travelled segment between the two end
-    margins is at least this long (x depth scale; the end margin's own length): over a shorter
-    sliver of wall the figure is mostly where its two cut edges fall (hard-tune colons with
-    segments of 0.3-0.8 margins: errors of +12.8, -4.3 and +8.2 points). Holes are reported
-    either way."""
+    """Coverage is given (``coverage.judged``) once the travelled segment between the two end margins is at least this
+    long (x depth scale; the end margin's own length): over a shorter sliver of wall the figure is mostly where its
+    two cut edges fall (hard-tune colons with segments of 0.3-0.8 margins: errors of +12.8, -4.3 and +8.2 points)."""
     min_area_rel: float = 0.05
     """Smallest reported hole, area / depth scale^2 (20 mm^2 at a 20 mm depth scale)."""
     centreline_smooth_rel: float = 2.0
@@ -263,11 +198,10 @@ class HoleConfig:
     scope wobbles, and a wobbly centreline leaves cells that no wall maps to."""
     closing: int = 1
     """Morphological closing radius, cells, before hole components are taken."""
-    method: str = "frontier"
-    """frontier: holes are where unknown space meets the free space the rays carved
-    (``fusion.freespace``, 3D; finds pockets behind overhanging folds); unrolled: unseen cells of
-    the (path, angle) map of the wall (folds that do not overhang only). The unrolled map is the
-    picture either way."""
+    method: Literal["frontier", "unrolled"] = "frontier"
+    """frontier: holes are where unknown space meets the free space the rays carved (``fusion.freespace``, 3D; finds
+    pockets behind overhanging folds); unrolled: unseen cells of the (path, angle) map of the wall (folds that do not
+    overhang only). The unrolled map is the picture either way."""
     space_cell_rel: float = 0.05
     """Free-space grid cell (x depth scale; 1 mm at a 20 mm scale). At 0.1 the cells at a hole's
     rim held seen wall and sealed narrow pockets (two hard-tune colons: recall 0.38 at 20 mm^2)."""
@@ -276,13 +210,9 @@ class HoleConfig:
     the same holes and coverage at 4 and 8; 8 costs a quarter). The rays are far apart at depth:
     ``ray_fill`` carves between them."""
     ray_fill: int = 4
-    """Carve the beams between neighbouring rays too (``fusion.freespace.FreeSpace.carve``): past
-    a depth of ``space_cell_rel x f / ray_stride`` the decimated rays are more than a cell apart,
-    and the unknown cells between them, beside free ones, read as unseen wall. Each view carves
-    every ``ray_fill``-th of the beams' sub-rays, the next view the next share (1: all of them,
-    5x the cost of the rays alone; 0: none). Twelve hard-tune colons, true depth and poses:
-    coverage error 5.4 (none) -> 4.2 (4) / 4.0 (1) points, the same 1 cm^2 recall; at 4 a view
-    costs a third of what carving did before the change (``benchmarks/carve.py``)."""
+    """Carve the beams between neighbouring rays too (``fusion.freespace.FreeSpace.carve``): past a depth of
+    ``space_cell_rel x f / ray_stride`` the decimated rays are more than a cell apart, and the unknown cells between
+    them, beside free ones, read as unseen wall. History: 2026-12-21-settings-history.md."""
     radial_min: float = 0.5
     """Frontier cells nearer the centreline than this share of the wall's radius are open lumen
     (the tube's far end, gaps between rays), not unseen wall."""
@@ -290,46 +220,22 @@ class HoleConfig:
     """From the frontier, the unseen space is followed this far (x depth scale, through unknown
     cells) toward the wall it hides: about the deepest fold. 0: the frontier alone."""
     lumen_diameter_mm: float = 50.0
-    """The prior that gives sizes in cm when the map's metric scale is unknown (network depth, no
-    calibration): the lumen measured on the map is taken to be this wide. Adult colons run from
-    about 25 mm (sigmoid, collapsed) to 70 mm (caecum); the phantom spans the same range, so a
-    single prior is off by up to about +-40% on any one colon (docs/reconstruction.md)."""
-    unseen_area: str = "auto"
-    """How coverage counts the unseen wall of the travelled segment: ``frontier``, the surface
-    where seen free space meets unseen space (cell faces, inside the segment and toward the
-    wall); ``footprint``, the holes' footprint on the unrolled wall at its outer radius (misses
-    the back faces of folds); ``auto`` (``resolve_unseen_area``): ``frontier`` where every pixel
-    carves free space (no view-angle limit: ground-truth depth), ``footprint`` where only the
-    fused pixels do (network depth: its frontier then also runs along the wall the camera saw but
-    the map did not fuse; ``looked`` then counts that wall as seen). Mean coverage error,
-    frontier / footprint: true depth and poses, val, tune and hard-tune colons 4.9 / 7.4 points;
-    the model shipped before v6, val and tune 32.4 / 6.4."""
-    looked: str = "wall"
-    """With ``unseen_area`` ``footprint``, wall the camera looked at within range but did not fuse
-    (seen more obliquely than ``volume.max_view_angle_deg``) counts as seen, not unseen:
-    ``wall``, the unseen footprint cells such a ray ends in at the wall's outer radius; ``any``,
-    those it ends in anywhere toward the wall (fold flanks too); ``off``, not counted (the map's
-    wall alone is seen). The shipped model (v6) on the six val/tune colons, mean coverage error
-    (signed mean): wall 6.6 (+6.6), any 16.7 (+16.7), off 9.6 (-9.1) points; with ``off`` the seen
-    wall came out 9-23% short of the truth's (the map leaves out what it saw obliquely), with
-    ``wall`` within -10..+16%."""
-    hole_points: str = "auto"
-    """Where a hole's ``points`` (drawing and scoring) lie: ``footprint``, its cells on the
-    unrolled wall at the wall's outer radius; ``space``, the unseen cells themselves (in 3D, in
-    the pocket the unseen wall bounds); ``auto`` (``resolve_unseen_area``): ``space`` where every
-    pixel carves free space (true depth: the unseen cells are then the pocket itself),
-    ``footprint`` where only the fused pixels do (network depth: unseen cells also fill wall that
-    was seen but not fused). True depth and poses, six hard-tune and six val/tune colons, holes of
-    1 cm^2: space recall 1.00 (47/47) / precision 0.96 (52/54), footprint 0.98 (46/47) / 0.93
-    (50/54); the shipped model on the val/tune colons: space 1.00 / 0.75 (24/32), footprint 1.00 /
-    0.84 (27/32)."""
+    """The prior that gives sizes in cm when the map's metric scale is unknown (network depth, no calibration): the
+    lumen measured on the map is taken to be this wide. History: 2026-12-21-settings-history.md."""
+    unseen_area: Literal["auto", "frontier", "footprint"] = "auto"
+    """How coverage counts the unseen wall of the travelled segment. History: 2026-12-21-settings-history.md."""
+    looked: Literal["wall", "any", "off"] = "wall"
+    """With ``unseen_area`` ``footprint``, wall the camera looked at within range but did not fuse. History:
+    2026-12-21-settings-history.md."""
+    hole_points: Literal["auto", "footprint", "space"] = "auto"
+    """Where a hole's ``points`` lie: ``footprint`` (its cells on the unrolled wall), ``space`` (the unseen cells in
+    3D), ``auto`` (``space`` where every pixel carves free space, else ``footprint``)."""
     frontier_link: float = 1.8
     """Frontier cells this close (x cell; 26-neighbours are 1.73) form one hole."""
     max_samples: int | None = 300_000
-    """The hole finder reads at most this many wall samples, an even share of them (the wall's
-    radius along the path, the seen share beside it, the picture): at frame 5000 of a long run the
-    map held about 1.2 M and reading them all took most of a second an update. The 200-frame
-    phantom colons hold fewer. None: all of them."""
+    """The hole finder reads at most this many wall samples, an even share of them (the wall's radius along the path,
+    the seen share beside it, the picture): at frame 5000 of a long run the map held about 1.2 M and reading them all
+    took most of a second an update. The 200-frame phantom colons hold fewer. None: all of them."""
     sample_rel: float | None = 0.025
     """The hole finder reads one mesh vertex per cube of this edge (x depth scale; one voxel),
     not every vertex: 26% fewer points on a test colon, the same hole recall and precision on
@@ -338,9 +244,9 @@ class HoleConfig:
 
 @dataclass
 class ReconConfig:
-    depth_source: str = "model"
+    depth_source: Literal["model", "gt"] = "model"
     """model (ONNX) or gt (the sequence's ground-truth depth and normals)."""
-    pose_source: str = "track"
+    pose_source: Literal["track", "gt"] = "track"
     """track (PoseNet guess refined against the map) or gt."""
     depth_scale: float | None = None
     """Fix the depth scale instead of taking the first frame's median depth."""
@@ -349,62 +255,35 @@ class ReconConfig:
     stereo scope), for hole sizes in cm; None: ground truth on a phantom, else the lumen prior
     (``holes.lumen_diameter_mm``)."""
     depth_power: float | None = None
-    """Network depth only: each frame's depth d becomes m (d / m) ^ this before anything else (m:
-    the model's ``depth_median``, else 1), undoing the network's compression of depth (near wall
-    too far, far wall too near). None: the model's own ``depth_power`` from its model.json, 1 (as
-    predicted) without one. The shipped model's 1.07 was chosen on the six tuning colons' maps,
-    with ``tracker.scale_anchor``: fitted to the training colons' true depth it would be 1.148,
-    which holds the scale with the true poses but not with the frame tracker (docs/experiments/2026-11-reconstruction-tuning.md)."""
-    gt_scale: str = "session"
+    """Network depth only: each frame's depth d becomes m (d / m) ^ this before anything else (m: the model's
+    ``depth_median``, else 1), undoing the network's compression of depth (near wall too far, far wall too near).
+    None: the model's own ``depth_power`` from its model.json, 1 (as predicted) without one."""
+    gt_scale: Literal["session", "frame"] = "session"
     """Network depth with ground-truth poses: the factor that puts the relative depth in mm is the
     first frame's median ratio to its truth (session), or re-fitted to every frame's truth (frame:
     an oracle, for benchmarks/depth_ceiling.py's bound on what the network's depth allows)."""
     steady_exposure: float | None = 0.2
-    """Each frame's brightness scaled to a running mean of the frames before it (exponential, this
-    much weight on the newest, in log brightness), before the networks, the tracker and the fusion
-    see it: a light whose gain swings from frame to frame (flicker, an auto-gain hunting) reads as
-    a steady one; None: off. On since 2026-12-18, when frames under water had come to be skipped
-    (``quality.max_washed``, so the jets no longer move the running level): the flicker clips of
-    tuning colons 2002 / 2003 (`benchmarks/artefacts.py`) 1.484 -> 1.389 mm and 1.387 -> 1.161 mm
-    (1.09x / 1.37x the clean clip -> 1.04x / 1.07x); the clean val/tune colons 1.218 mm / 64.1% ->
-    1.224 / 64.2%; the other artefact clips within a few per cent (water 1.324 -> 1.337 and
-    1.100 -> 1.194 mm, the border MP4 1.359 -> 1.368 and 1.292 -> 1.310). Off until then: it had
-    taken the water clip of colon 2002 from 2.70 to 9.99 mm (docs/real-video.md). Weights 0.1,
-    0.3, 0.5 on the flicker clip of 2002 (before): 2.97, 2.10, 3.02 mm against 1.92 at 0.2."""
-    max_fov_deg: float | str | None = "model"
-    """The widest horizontal field of view the undistorted frame keeps: a lens wider than this is
-    undistorted to a pinhole of this field of view (the centre of the view; the rim is left out),
-    not to the pinhole of its own K, whose rim a 140-degree lens stretches past anything the
-    network saw. ``model``: the field of view of the model's training camera (model.json's
-    ``camera``; 110 degrees for the shipped model), none on ground-truth depth; a number; None:
-    every lens to the pinhole of its own K."""
+    """Each frame's brightness scaled to a running mean of the frames before it (exponential, this much weight on the
+    newest, in log brightness), before the networks, the tracker and the fusion see it: a light whose gain swings from
+    frame to frame (flicker, an auto-gain hunting) reads as a steady one; None: off."""
+    max_fov_deg: float | Literal["model"] | None = "model"
+    """The widest horizontal field of view the undistorted frame keeps: a lens wider than this is undistorted to a
+    pinhole of this field of view (the centre of the view; the rim is left out), not to the pinhole of its own K,
+    whose rim a 140-degree lens stretches past anything the network saw. History: 2026-12-21-settings-history.md."""
     steady_quantile: float = 0.5
-    """``steady_exposure``: the frame's brightness is this quantile of its pixel values inside the
-    field of view (0.5: the median). With the frame tracker's retry (tuning colon 2002, weight
-    0.2): 0.5 gives flicker 1.871 mm, water 3.878, the border MP4 1.397 with 1 cm^2 recall 1.00;
-    0.3 gives flicker 2.071, water 1.632 (bright water and bubbles move a low quantile less),
-    the border MP4 1.516 with recall 0.40; 0.15 flicker 3.801. The clean val/tune colons at 0.3:
-    1.860 mm / 46.6% (off: 1.857 / 47.2%)."""
+    """``steady_exposure``: the frame's brightness is this quantile of its pixel values inside the field of view (0.5:
+    the median). History: 2026-12-21-settings-history.md."""
     deferred: bool | None = None
-    """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest
-    refined pose, its quick checks) and refine and fuse it behind the answer, on a thread of its
-    own, the newest waiting frame first (``fusion.refiner``). None: on in the live service, off
-    offline (where every frame is refined and fused in order)."""
+    """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest refined pose, its quick
+    checks) and refine and fuse it behind the answer, on a thread of its own, the newest waiting frame first
+    (``fusion.refiner``). History: 2026-12-21-settings-history.md."""
     refiner_nice: int = 5
-    """Deferred: the refiner thread's niceness above the frame path's (Linux), so that the answers
-    keep their pace and the refinement takes what the cores have left. Six val/tune colons live
-    (``benchmarks/live_map.py``): 10 refined about 70% of the frames (accuracy +5% against the
-    offline map, completeness -8%), 5 and 0 about 93% (-2% / +2%, -4% / +3%), p95 latency 41 and
-    48 ms."""
+    """Deferred: the refiner thread's niceness above the frame path's (Linux), so that the answers keep their pace and
+    the refinement takes what the cores have left. History: 2026-12-21-settings-history.md."""
     refiner_hold: bool = True
-    """Deferred: no new frame is prepared (decoded, through the networks) while the refiner is
-    busy and another frame waits for it or is on its way (``Reconstruction.behind``); the frames
-    that arrive meanwhile wait, the oldest dropped. Without it, on a CPU that cannot keep up, the
-    networks ran on frames the refiner then passed over, and the refined frames came 4-6 apart in
-    bursts: past about 4 the frame tracker loses its keyframe, and a loss cascades until a new
-    segment starts. Six val/tune colons live with a busy process on one of the two cores
-    (``benchmarks/live_map.py``): 4 of 6 live maps over 3 mm without it (12.0 mm pooled), 2 of 6
-    with it (``docs/service.md``)."""
+    """Deferred: no new frame is prepared (decoded, through the networks) while the refiner is busy and another frame
+    waits for it or is on its way (``Reconstruction.behind``); the frames that arrive meanwhile wait, the oldest
+    dropped. History: 2026-12-21-settings-history.md."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
@@ -414,26 +293,16 @@ class ReconConfig:
     """The per-frame check that keeps frames without geometry out (``colde_core.quality``)."""
 
     def validate(self) -> None:
-        if self.depth_source not in ("model", "gt"):
-            raise ValueError(f"depth_source must be 'model' or 'gt', got {self.depth_source!r}")
-        if self.pose_source not in ("track", "gt"):
-            raise ValueError(f"pose_source must be 'track' or 'gt', got {self.pose_source!r}")
-        if self.holes.method not in ("frontier", "unrolled"):
-            raise ValueError(f"holes.method must be 'frontier' or 'unrolled', got {self.holes.method!r}")
-        if self.holes.hole_points not in ("auto", "footprint", "space"):
-            raise ValueError(f"holes.hole_points must be 'auto', 'footprint' or 'space', got {self.holes.hole_points!r}")
-        if self.holes.looked not in ("wall", "any", "off"):
-            raise ValueError(f"holes.looked must be 'wall', 'any' or 'off', got {self.holes.looked!r}")
-        if self.holes.unseen_area not in ("auto", "frontier", "footprint"):
-            raise ValueError(f"holes.unseen_area must be 'auto', 'frontier' or 'footprint', got {self.holes.unseen_area!r}")
+        configio.check_choices(self, "config")  # every Literal field, from its type
         if self.holes.ray_stride < 1 or not self.holes.space_cell_rel > 0:
-            raise ValueError(f"holes.ray_stride must be at least 1 and holes.space_cell_rel positive, got {self.holes.ray_stride}, {self.holes.space_cell_rel}")
+            raise ValueError(
+                "holes.ray_stride must be at least 1 and holes.space_cell_rel "
+                f"positive, got {self.holes.ray_stride}, {self.holes.space_cell_rel}"
+            )
         if isinstance(self.holes.ray_fill, bool) or not isinstance(self.holes.ray_fill, int) or self.holes.ray_fill < 0:
-            raise ValueError(f"holes.ray_fill must be a whole number, 0 or more (0: no beams carved), got {self.holes.ray_fill!r}")
-        if self.gt_scale not in ("session", "frame"):
-            raise ValueError(f"gt_scale must be 'session' or 'frame', got {self.gt_scale!r}")
-        if self.tracker.method not in TRACKERS:
-            raise ValueError(f"tracker.method must be one of {TRACKERS}, got {self.tracker.method!r}")
+            raise ValueError(
+                f"holes.ray_fill must be a whole number, 0 or more (0: no beams carved), got {self.holes.ray_fill!r}"
+            )
         if self.depth_power is not None and not self.depth_power > 0:
             raise ValueError(f"depth_power must be positive (1: depth as predicted) or null, got {self.depth_power}")
         f = self.max_fov_deg
@@ -445,15 +314,17 @@ class ReconConfig:
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
         if self.tracker.stride is not None and self.tracker.stride < 1:
             raise ValueError(f"tracker.stride must be at least 1 or null, got {self.tracker.stride}")
-        if self.tracker.aligner not in ("icp", "odometry") or self.tracker.odometry_method not in ("hybrid", "intensity"):
-            raise ValueError(f"tracker.aligner must be 'icp' or 'odometry' and tracker.odometry_method 'hybrid' or 'intensity', got {self.tracker.aligner!r}, {self.tracker.odometry_method!r}")
         its = self.tracker.odometry_iterations
         if not its or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in its):
-            raise ValueError(f"tracker.odometry_iterations must be a list of iteration counts of at least 1, got {its!r}")
+            raise ValueError(
+                f"tracker.odometry_iterations must be a list of iteration counts of at least 1, got {its!r}"
+            )
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
         if not isinstance(self.tracker.keyframe_every, int) or self.tracker.keyframe_every < 1:
-            raise ValueError(f"tracker.keyframe_every must be a whole number of at least 1, got {self.tracker.keyframe_every!r}")
+            raise ValueError(
+                f"tracker.keyframe_every must be a whole number of at least 1, got {self.tracker.keyframe_every!r}"
+            )
         a = self.volume.max_view_angle_deg
         if a is not None and not 0 < a <= 90:
             raise ValueError(f"volume.max_view_angle_deg must be in (0, 90] degrees or null, got {a}")

@@ -57,10 +57,23 @@ class DepthScale:
     def to_mm(self, frame: Frame, depth: np.ndarray, truth: np.ndarray | None = None) -> float:
         """The factor that puts the network's depth in the phantom's mm (see the module's text)."""
         if self.mm_per_unit is None or self.cfg.gt_scale == "frame":
-            gt = truth if truth is not None else None if frame.depth_mm is None else np.asarray(frame.depth_mm, np.float32)
-            ok = None if gt is None or gt.shape != depth.shape else (gt > 0) & np.isfinite(gt) & (depth > 0) & np.isfinite(depth)
+            gt = (
+                truth
+                if truth is not None
+                else None
+                if frame.depth_mm is None
+                else np.asarray(frame.depth_mm, np.float32)
+            )
+            ok = (
+                None
+                if gt is None or gt.shape != depth.shape
+                else (gt > 0) & np.isfinite(gt) & (depth > 0) & np.isfinite(depth)
+            )
             if ok is None or not ok.any():
-                raise DepthScaleError("pose_source gt with network depth: the first frame needs ground-truth depth to put the network's relative depth in mm")
+                raise DepthScaleError(
+                    "pose_source gt with network depth: the first frame needs ground-truth "
+                    "depth to put the network's relative depth in mm"
+                )
             self.mm_per_unit = float(np.median(gt[ok]) / np.median(depth[ok]))
         return self.mm_per_unit
 

@@ -73,7 +73,14 @@ MATCH_MM = 5.0
 """A reported hole's point within this of true unsurveyed wall lands on it."""
 
 
-def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: float = 2.0, min_hole_area: float = 20.0, seed: int = 0, match_mm: float = MATCH_MM) -> dict:
+def evaluate_reconstruction(
+    out: str | Path,
+    sequence: str | Path,
+    tolerance: float = 2.0,
+    min_hole_area: float = 20.0,
+    seed: int = 0,
+    match_mm: float = MATCH_MM,
+) -> dict:
     out, seq_path = Path(out), Path(sequence)
     for name in ("mesh.ply", "trajectory.txt", "holes.json"):
         if not (out / name).is_file():
@@ -106,9 +113,19 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
     rng = np.random.default_rng(seed)
     samples, tri = _surface_samples(gv, gtri, per_mm2=8.0, rng=rng)
     seen_samples = samples[surveyed[tri]]
-    complete = _distance(_scene(rv, rtri), seen_samples) <= tolerance if len(rtri) else np.zeros(len(seen_samples), bool)
+    complete = (
+        _distance(_scene(rv, rtri), seen_samples) <= tolerance if len(rtri) else np.zeros(len(seen_samples), bool)
+    )
 
-    truth = true_holes(gv, gtri, surveyed, np.array([gt_by[i] for i in sorted(gt_by)]), _hole_config(out), seq, first_view_depth(seq, out))
+    truth = true_holes(
+        gv,
+        gtri,
+        surveyed,
+        np.array([gt_by[i] for i in sorted(gt_by)]),
+        _hole_config(out),
+        seq,
+        first_view_depth(seq, out),
+    )
     report = json.loads((out / "holes.json").read_text())
     reported_cov = report.get("coverage", {}).get("fraction")
     if truth is None:
@@ -118,8 +135,11 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
         holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
         holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
         judged = report.get("coverage", {}).get("judged", True) is not False  # the report gives no figure over a sliver
-        coverage = {"reported": reported_cov, "true": truth["coverage"],
-                    "error_points": None if reported_cov is None or not judged else 100 * (reported_cov - truth["coverage"])}
+        coverage = {
+            "reported": reported_cov,
+            "true": truth["coverage"],
+            "error_points": None if reported_cov is None or not judged else 100 * (reported_cov - truth["coverage"]),
+        }
         if not judged:
             coverage["note"] = "the report judged no coverage: too little of its path lies between the two end margins"
         # the two areas behind each, in mm^2 (the report's after the Sim(3) scale): which side is off
@@ -128,15 +148,23 @@ def evaluate_reconstruction(out: str | Path, sequence: str | Path, tolerance: fl
             reported = cov.get(f"{key}_area")
             coverage[f"{key}_mm2"] = {"reported": None if reported is None else float(reported) * s * s, "true": true}
     mm = report.get("units", {}).get("mm_per_unit")
-    units = {"reported_mm_per_unit": mm, "source": report.get("units", {}).get("source"), "true_mm_per_unit": s,
-             "error": None if mm is None else mm / s - 1}
+    units = {
+        "reported_mm_per_unit": mm,
+        "source": report.get("units", {}).get("source"),
+        "true_mm_per_unit": s,
+        "error": None if mm is None else mm / s - 1,
+    }
     return {
         "output": str(out),
         "sequence": str(seq_path),
         "frames_tracked": len(common),
         "frames_total": len(gt_by),
         "sim3_scale": s,
-        "trajectory": {"ate_rmse_mm": ate, "path_length_mm": path_len, "ate_fraction_of_path": ate / path_len if path_len > 0 else float("nan")},
+        "trajectory": {
+            "ate_rmse_mm": ate,
+            "path_length_mm": path_len,
+            "ate_fraction_of_path": ate / path_len if path_len > 0 else float("nan"),
+        },
         "surface": {
             "accuracy_median_mm": float(np.median(acc)) if len(acc) else float("nan"),
             "accuracy_mean_mm": float(acc.mean()) if len(acc) else float("nan"),
@@ -159,7 +187,9 @@ def _hole_config(out: Path) -> HoleConfig:
     ran = summary.get("config", {}).get("holes", {})
     unknown = sorted(set(ran) - known)
     if unknown:
-        warnings.warn(f"{out}: summary.json names hole settings this version does not know, left out: {', '.join(unknown)}")
+        warnings.warn(
+            f"{out}: summary.json names hole settings this version does not know, left out: {', '.join(unknown)}"
+        )
     return HoleConfig(**{k: v for k, v in ran.items() if k in known})
 
 
@@ -179,15 +209,24 @@ def first_view_depth(seq, out: Path) -> np.ndarray | None:
     return Camera(seq.intrinsics, None, fov).undistort(d0, nearest=True)
 
 
-def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray, poses: np.ndarray, cfg: HoleConfig, seq,
-               depth0: np.ndarray | None = None) -> dict | None:
+def true_holes(
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    surveyed: np.ndarray,
+    poses: np.ndarray,
+    cfg: HoleConfig,
+    seq,
+    depth0: np.ndarray | None = None,
+) -> dict | None:
     """The phantom's unsurveyed regions of the travelled segment, in 3D (see the module's text);
     None when the path is too short to have a segment. ``depth0``: the first frame's true depth
     in the run's view (``first_view_depth``; default the sequence's raw first frame), which sets
     the finder's depth scale and so the end margin."""
     d0 = seq[0].depth_mm if depth0 is None else depth0
     scale = float(np.median(d0[d0 > 0])) if d0 is not None and (d0 > 0).any() else 20.0
-    grid = HoleFinder(cfg, scale).grid_for(poses[:, :3, 3], -poses[:, :3, 1])  # the finder's travelled path, on the truth
+    grid = HoleFinder(cfg, scale).grid_for(
+        poses[:, :3, 3], -poses[:, :3, 1]
+    )  # the finder's travelled path, on the truth
     if grid is None:
         return None
     line, margin = grid.line, grid.margin
@@ -200,21 +239,30 @@ def true_holes(vertices: np.ndarray, triangles: np.ndarray, surveyed: np.ndarray
     unseen = judged & ~surveyed
     labels = np.full(len(triangles), -1)
     if unseen.any():
-        sub = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles[unseen]))
+        sub = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles[unseen])
+        )
         cluster, _, _ = sub.cluster_connected_triangles()
         labels[unseen] = np.asarray(cluster)
     n = int(labels.max()) + 1
     hole_area = np.bincount(labels[unseen], weights=area[unseen], minlength=n) if n else np.zeros(0)
     centroids = ((a + b + c) / 3)[unseen]
     return {
-        "labels": labels[unseen], "centroids": centroids, "area_mm2": hole_area,
+        "labels": labels[unseen],
+        "centroids": centroids,
+        "area_mm2": hole_area,
         "coverage": float(area[judged & surveyed].sum() / max(area[judged].sum(), 1e-9)),
-        "seen_mm2": float(area[judged & surveyed].sum()), "unseen_mm2": float(area[unseen].sum()),
-        "segment_mm2": float(area[judged].sum()), "path_mm": line.length, "end_margin_mm": margin,
+        "seen_mm2": float(area[judged & surveyed].sum()),
+        "unseen_mm2": float(area[unseen].sum()),
+        "segment_mm2": float(area[judged].sum()),
+        "path_mm": line.length,
+        "end_margin_mm": margin,
     }
 
 
-def score_holes(report: dict, truth: dict, s: float, R: np.ndarray, t: np.ndarray, min_area: float, match_mm: float = MATCH_MM) -> dict:
+def score_holes(
+    report: dict, truth: dict, s: float, R: np.ndarray, t: np.ndarray, min_area: float, match_mm: float = MATCH_MM
+) -> dict:
     """Recall of the true holes of at least ``min_area`` mm^2, precision of the reported holes of
     at least that area (its own, in mm^2 after the Sim(3) scale), both within ``match_mm``."""
     areas = truth["area_mm2"]
@@ -236,7 +284,9 @@ def score_holes(report: dict, truth: dict, s: float, R: np.ndarray, t: np.ndarra
         if area_mm2 >= min_area:
             judged_reported += 1
             correct += bool(labels)
-        details.append({"id": h["id"], "area_mm2": area_mm2, "correct": bool(labels), "true_holes_hit": sorted(labels & big)})
+        details.append(
+            {"id": h["id"], "area_mm2": area_mm2, "correct": bool(labels), "true_holes_hit": sorted(labels & big)}
+        )
     recalled = len(big & hit)
     return {
         "min_hole_area_mm2": min_area,

@@ -88,7 +88,9 @@ class FreeSpace:
         held = self._fit(lo, hi)
         self._set_points(free_cam @ R.T + t, FREE, held)
         self._set_points(occ_cam @ R.T + t, OCCUPIED, held)
-        self._dirty = (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
+        self._dirty = (
+            (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
+        )
         self.views += 1
 
     def _steps(self, z0: float, z1: float) -> np.ndarray:
@@ -143,7 +145,9 @@ class FreeSpace:
         if not seen.any():
             return
         z = np.minimum(-d[seen], self.max_range)
-        cam = np.stack([(u[seen] - K[0, 2]) / K[0, 0] * z, (v[seen] - K[1, 2]) / K[1, 1] * z, z], axis=1).astype(np.float32)
+        cam = np.stack([(u[seen] - K[0, 2]) / K[0, 0] * z, (v[seen] - K[1, 2]) / K[1, 1] * z, z], axis=1).astype(
+            np.float32
+        )
         R, t = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
         self._looked_new.append(np.unique(self._index(cam @ R.T + t), axis=0))
 
@@ -189,13 +193,13 @@ class FreeSpace:
             box0 = np.maximum(self._dirty[0] - self.lo - pad, 0)
             box1 = np.minimum(self._dirty[1] - self.lo + pad + 1, shape)
             previous = self._shadow
-        g = self.grid[box0[0]:box1[0], box0[1]:box1[1], box0[2]:box1[2]]
+        g = self.grid[box0[0] : box1[0], box0[1] : box1[1], box0[2] : box1[2]]
         region = _shadow_in(g, steps)
         trust0 = box0 + np.where(box0 > 0, steps + 2, 0)  # a face inside the grid has unseen neighbours
         trust1 = box1 - np.where(box1 < shape, steps + 2, 0)
         inner = np.zeros(g.shape, bool)
         a, b = trust0 - box0, trust1 - box0
-        inner[a[0]:b[0], a[1]:b[1], a[2]:b[2]] = True
+        inner[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = True
         rel = previous - self.lo
         redone = ((rel >= trust0) & (rel < trust1)).all(axis=1)
         found = np.argwhere(region & inner) + box0 + self.lo
@@ -229,7 +233,9 @@ class FreeSpace:
 
     def _touch(self, idx: np.ndarray) -> None:
         lo, hi = idx.min(axis=0), idx.max(axis=0)
-        self._dirty = (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
+        self._dirty = (
+            (lo, hi) if self._dirty is None else (np.minimum(self._dirty[0], lo), np.maximum(self._dirty[1], hi))
+        )
 
     def _fit(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         """Grow the grid to hold cells lo..hi (inclusive), keeping what it holds, by ``GROW``
@@ -248,9 +254,15 @@ class FreeSpace:
             grid = np.zeros(tuple(int(s) for s in shape), np.uint8)
             if self.grid.size:
                 o = self.lo - lo
-                grid[o[0]:o[0] + self.grid.shape[0], o[1]:o[1] + self.grid.shape[1], o[2]:o[2] + self.grid.shape[2]] = self.grid
+                grid[
+                    o[0] : o[0] + self.grid.shape[0], o[1] : o[1] + self.grid.shape[1], o[2] : o[2] + self.grid.shape[2]
+                ] = self.grid
             self.grid, self.lo = grid, lo
-        return bool(self.grid.size) and (want_lo >= self.lo).all() and (want_hi < self.lo + np.array(self.grid.shape)).all()
+        return (
+            bool(self.grid.size)
+            and (want_lo >= self.lo).all()
+            and (want_hi < self.lo + np.array(self.grid.shape)).all()
+        )
 
     def _set_points(self, points: np.ndarray, bit: np.uint8, held: bool) -> None:
         """``_set`` for the cells of world points (n, 3), by flat index (a view's hundreds of

@@ -37,7 +37,6 @@ def coverage_text(coverage: dict, digits: int = 0) -> str:
     return f"{100 * coverage.get('fraction', 0.0):.{digits}f}%"
 
 
-
 @dataclass
 class Hole:
     id: int
@@ -83,7 +82,12 @@ class HoleReport:
     or the lumen prior), with ``lumen_diameter`` measured on the map (map units)."""
 
     def to_json(self) -> dict:
-        return {"holes": [h.to_json() for h in self.holes], "coverage": self.coverage, "frame": self.frame, "units": self.units}
+        return {
+            "holes": [h.to_json() for h in self.holes],
+            "coverage": self.coverage,
+            "frame": self.frame,
+            "units": self.units,
+        }
 
     @classmethod
     def from_json(cls, value: dict) -> HoleReport:
@@ -96,7 +100,19 @@ class HoleReport:
     def empty(cls) -> HoleReport:
         """No travelled segment yet: the path is shorter than the two open ends' margins, so no
         wall is judged and ``fraction`` (0) means nothing (``judged`` false)."""
-        return cls([], {"fraction": 0.0, "judged": False, "judged_length": 0.0, "holes": 0, "hole_area": 0.0, "wall_area": 0.0, "path_length": 0.0}, -1)
+        return cls(
+            [],
+            {
+                "fraction": 0.0,
+                "judged": False,
+                "judged_length": 0.0,
+                "holes": 0,
+                "hole_area": 0.0,
+                "wall_area": 0.0,
+                "path_length": 0.0,
+            },
+            -1,
+        )
 
 
 def travelled(positions: np.ndarray, back: int = 5, resume: tuple[int, list[int]] | None = None) -> np.ndarray:
@@ -144,7 +160,11 @@ class Centreline:
         # had, so an update can keep what it unrolled against them (``UnrollCache``)
         n = max(2, int(np.ceil(self.length / step)) + 1)
         self.s = np.minimum(np.arange(n) * step, self.length)
-        pts = np.stack([np.interp(self.s, along, positions[:, k]) for k in range(3)], axis=1) if self.length > 0 else np.repeat(positions[:1], n, 0)
+        pts = (
+            np.stack([np.interp(self.s, along, positions[:, k]) for k in range(3)], axis=1)
+            if self.length > 0
+            else np.repeat(positions[:1], n, 0)
+        )
         w = max(1, int(round(smooth / step)))
         if w > 1 and n > 2:
             kernel = np.ones(2 * w + 1) / (2 * w + 1)
@@ -191,7 +211,9 @@ class Centreline:
         """``wall_point`` for many points at once, each at its row's sample (n, 3)."""
         rows = np.asarray(rows, np.int64)
         th = np.asarray(theta, np.float64)[:, None]
-        return self.points[rows] + np.asarray(radius, np.float64)[:, None] * (np.cos(th) * self.u[rows] + np.sin(th) * self.v[rows])
+        return self.points[rows] + np.asarray(radius, np.float64)[:, None] * (
+            np.cos(th) * self.u[rows] + np.sin(th) * self.v[rows]
+        )
 
     def wall_point(self, s: float, theta: float, radius: float) -> np.ndarray:
         k = int(np.argmin(np.abs(self.s - s)))
@@ -222,7 +244,11 @@ class UnrollCache:
         old, n = self._line, 0
         if old is not None:
             m = min(len(old.s), len(line.s))
-            same = (old.points[:m] == line.points[:m]).all(axis=1) & (old.t[:m] == line.t[:m]).all(axis=1) & (old.u[:m] == line.u[:m]).all(axis=1)
+            same = (
+                (old.points[:m] == line.points[:m]).all(axis=1)
+                & (old.t[:m] == line.t[:m]).all(axis=1)
+                & (old.u[:m] == line.u[:m]).all(axis=1)
+            )
             n = int(np.argmin(same)) if not same.all() else m
         self._line, self.stable = line, n
         changed = line.points[n:]
@@ -234,7 +260,9 @@ class UnrollCache:
         if n == 0:
             self._kept.clear()
 
-    def unroll(self, name: str, keys: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def unroll(
+        self, name: str, keys: np.ndarray, points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``Centreline.unroll`` of ``points`` on the rebased line (keys: unique per point)."""
         line = self._line
         n = len(points)
@@ -451,8 +479,15 @@ class HoleFinder:
         self._walked = (positions.copy(), keep.tolist())
         return keep
 
-    def find(self, vertices: np.ndarray, wall_area: float, poses: np.ndarray, frames: np.ndarray, space=None,
-             keys: np.ndarray | None = None) -> HoleReport:
+    def find(
+        self,
+        vertices: np.ndarray,
+        wall_area: float,
+        poses: np.ndarray,
+        frames: np.ndarray,
+        space=None,
+        keys: np.ndarray | None = None,
+    ) -> HoleReport:
         """``poses`` (N, 4, 4) T_world_cam of tracked frames with their ``frames`` indices;
         ``space``: the session's ``fusion.freespace.FreeSpace`` (``holes.method`` frontier);
         ``keys``: an int64 per vertex, the same for the same point in the next update's call
@@ -476,7 +511,11 @@ class HoleFinder:
         self._used: set[int] = set()
         outer = self.outer_radius_by_row(grid, rows_v, radius_v)
         if self.cfg.method == "frontier" and space is not None:
-            return self._in_cm(self._frontier_report(grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last), grid, outer)
+            return self._in_cm(
+                self._frontier_report(grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last),
+                grid,
+                outer,
+            )
         dtheta = 2 * np.pi / grid.bins
         holes, kept = [], []
         for label in range(1, int(labels.max()) + 1):
@@ -501,7 +540,9 @@ class HoleFinder:
         holes.sort(key=lambda h: h.area, reverse=True)
         return self._in_cm(HoleReport(holes, coverage, last, cells), grid, outer)
 
-    def _frontier_report(self, grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last) -> HoleReport:
+    def _frontier_report(
+        self, grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last
+    ) -> HoleReport:
         """Holes as clusters of frontier cells (``fusion.freespace``) inside the travelled segment
         and toward the wall (radius at least ``radial_min`` of the wall's there).
 
@@ -515,7 +556,11 @@ class HoleFinder:
         pts = space.shadow(steps) if steps > 0 else space.frontier()
         keys = cell_keys(np.floor(pts / space.cell))
         s, theta, r, rows = self.unrolls.unroll("space", keys, pts)
-        judged_s = (s >= grid.margin) & (s <= grid.line.length - grid.margin) & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
+        judged_s = (
+            (s >= grid.margin)
+            & (s <= grid.line.length - grid.margin)
+            & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
+        )
         keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
         pts, keys, s, theta, r, rows = pts[keep], keys[keep], s[keep], theta[keep], r[keep], rows[keep]
         at_wall = r >= outer[rows] - 2 * space.cell  # the unseen space where it meets the wall's outer radius
@@ -535,7 +580,9 @@ class HoleFinder:
                 area = float(np.sum(grid.cell * outer[fr] * dtheta))
                 if area < self.cfg.min_area_rel * self.scale**2:
                     continue
-                hole = self._frontier_hole(grid, fr, fc, outer, area, wall_area, poses, frames, set(foot.tolist()), last)
+                hole = self._frontier_hole(
+                    grid, fr, fc, outer, area, wall_area, poses, frames, set(foot.tolist()), last
+                )
                 if self.cfg.hole_points == "space":  # the unseen cells themselves, in the pocket
                     pick = np.linspace(0, len(member) - 1, min(64, len(member))).astype(int)
                     hole.points = pts[member[pick]].astype(np.float64).tolist()
@@ -548,7 +595,9 @@ class HoleFinder:
         s_v, rows_v = unrolled[0], unrolled[3]
         beside = judged[rows_v] & (np.abs(s_v - grid.line.s[rows_v]) <= grid.line.step)
         seen_area = wall_area * (float(beside.mean()) if len(rows_v) else 0.0)
-        if self.cfg.unseen_area == "frontier":  # "auto" is decided by the Reconstruction (fusion.config.resolve_unseen_area)
+        if (
+            self.cfg.unseen_area == "frontier"
+        ):  # "auto" is decided by the Reconstruction (fusion.config.resolve_unseen_area)
             # the frontier's own surface: the faces where seen free space meets unseen space, the
             # opening through which the unseen wall would have been seen
             unseen_area = float(space.free_faces(pts[judged[rows]]).sum()) * space.cell**2 if len(pts) else 0.0
@@ -602,7 +651,9 @@ class HoleFinder:
         in each row (folds stand inside it), filled in along the path where a row has none."""
         if len(r) == 0:
             return np.full(grid.rows, self.scale)
-        order = np.argsort(rows + r / (float(r.max()) * 1.0001 + 1e-30))  # by row, then radius (one sort: lexsort took 4x longer)
+        order = np.argsort(
+            rows + r / (float(r.max()) * 1.0001 + 1e-30)
+        )  # by row, then radius (one sort: lexsort took 4x longer)
         rows_s, r_s = rows[order], r[order]
         starts = np.searchsorted(rows_s, np.arange(grid.rows))
         ends = np.searchsorted(rows_s, np.arange(grid.rows), side="right")
@@ -620,7 +671,10 @@ class HoleFinder:
             mm, source = float(self.mm_per_unit), self.units_source or "calibration"
         else:
             mm = self.cfg.lumen_diameter_mm / diameter if diameter > 0 else float("nan")
-            source = f"lumen prior: the lumen measured {diameter:.4g} units across on the map, taken as {self.cfg.lumen_diameter_mm:g} mm"
+            source = (
+                f"lumen prior: the lumen measured {diameter:.4g} units across "
+                f"on the map, taken as {self.cfg.lumen_diameter_mm:g} mm"
+            )
         for h in report.holes:
             h.area_cm2, h.distance_cm, h.length_cm = h.area * mm**2 / 100, h.distance * mm / 10, h.length * mm / 10
         report.units = {"mm_per_unit": mm, "source": source, "lumen_diameter": diameter}
@@ -654,9 +708,17 @@ class HoleFinder:
         span = np.unique(cc)
         hole_id, first = self._match(flat, last)
         return Hole(
-            id=hole_id, center=center.tolist(), area=area, area_fraction=area / wall_area if wall_area > 0 else 0.0,
-            clock=clock, distance=s_mid, length=float((rr.max() - rr.min() + 1) * grid.cell),
-            arc_deg=float(len(span) * 360.0 / grid.bins), frame=int(frames[k]), first_seen_frame=first, points=points,
+            id=hole_id,
+            center=center.tolist(),
+            area=area,
+            area_fraction=area / wall_area if wall_area > 0 else 0.0,
+            clock=clock,
+            distance=s_mid,
+            length=float((rr.max() - rr.min() + 1) * grid.cell),
+            arc_deg=float(len(span) * 360.0 / grid.bins),
+            frame=int(frames[k]),
+            first_seen_frame=first,
+            points=points,
         )
 
     def _match(self, flat: set[int], last: int) -> tuple[int, int]:

@@ -77,7 +77,11 @@ class MeshState:
             self.scale = h.scale
             self.finder = HoleFinder(self.cfg.holes, h.scale, h.mm_per_unit, h.units_source)
             if self.cfg.holes.method == "frontier":
-                self.space = FreeSpace(self.cfg.holes.space_cell_rel * h.scale, self.cfg.volume.depth_max(h.scale, h.mm_per_unit), fill=self.cfg.holes.ray_fill)
+                self.space = FreeSpace(
+                    self.cfg.holes.space_cell_rel * h.scale,
+                    self.cfg.volume.depth_max(h.scale, h.mm_per_unit),
+                    fill=self.cfg.holes.ray_fill,
+                )
         if self.space is not None:
             for T, depth in h.views:
                 self.space.carve(T, depth, h.K_views)
@@ -88,8 +92,12 @@ class MeshState:
                 # the first segment's mirror holds its whole budget from the start, as the frame
                 # side's map does (VolumeConfig.preallocate): a full hash map grows by rehashing
                 first = segment == 0 and self.cfg.volume.preallocate
-                self.mirrors[segment] = BlockMirror(self.cfg.volume, self.scale, sample_spacing=spacing,
-                                                    capacity=self.cfg.volume.max_blocks if first else 4096)
+                self.mirrors[segment] = BlockMirror(
+                    self.cfg.volume,
+                    self.scale,
+                    sample_spacing=spacing,
+                    capacity=self.cfg.volume.max_blocks if first else 4096,
+                )
             self.mirrors[segment].update(keys, values)
         vertices, triangles, colors = assemble([p for _, m in sorted(self.mirrors.items()) for p in m.parts()])
         t1 = time.perf_counter()
@@ -107,7 +115,14 @@ class MeshState:
         keys = np.concatenate([k[::every] for _, k in parts]) if parts else np.zeros(0, np.int64)
         report = self.finder.find(samples, sum(m.area() for m in mirrors), h.poses, h.frames, self.space, keys=keys)
         t2 = time.perf_counter()
-        return MeshUpdate(vertices, triangles, colors, report, h.version, {"carve": 1000 * (t_carve - t0), "mesh": 1000 * (t1 - t_carve), "holes": 1000 * (t2 - t1)})
+        return MeshUpdate(
+            vertices,
+            triangles,
+            colors,
+            report,
+            h.version,
+            {"carve": 1000 * (t_carve - t0), "mesh": 1000 * (t1 - t_carve), "holes": 1000 * (t2 - t1)},
+        )
 
 
 def send_handover(conn, h: Handover) -> None:

@@ -27,7 +27,9 @@ def _view(points: np.ndarray):
     return centre, eye, up
 
 
-def render_mesh(vertices, triangles, colors, width=640, height=400, poses=None, report: HoleReport | None = None) -> np.ndarray:
+def render_mesh(
+    vertices, triangles, colors, width=640, height=400, poses=None, report: HoleReport | None = None
+) -> np.ndarray:
     img = np.full((height, width, 3), 24, np.uint8)
     if len(triangles) == 0:
         cv2.putText(img, "no surface yet", (20, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (200, 200, 200), 2)
@@ -35,7 +37,9 @@ def render_mesh(vertices, triangles, colors, width=640, height=400, poses=None, 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3c.Tensor(vertices.astype(np.float32)), o3c.Tensor(triangles.astype(np.uint32)))
     centre, eye, up = _view(vertices.astype(np.float64))
-    rays = scene.create_rays_pinhole(fov_deg=40.0, center=centre.tolist(), eye=eye.tolist(), up=up.tolist(), width_px=width, height_px=height)
+    rays = scene.create_rays_pinhole(
+        fov_deg=40.0, center=centre.tolist(), eye=eye.tolist(), up=up.tolist(), width_px=width, height_px=height
+    )
     hit = scene.cast_rays(rays)
     tri = hit["primitive_ids"].numpy().astype(np.int64)
     ok = hit["t_hit"].numpy() < np.inf
@@ -63,9 +67,13 @@ def render_mesh(vertices, triangles, colors, width=640, height=400, poses=None, 
     if report is not None:
         for k, h in enumerate(report.holes[:20], 1):
             u, v = to_px(h.center)
-            radius = int(np.clip(f * np.sqrt(h.area / np.pi) / max(1e-6, (np.asarray(h.center) - eye) @ view_dir), 6, 60))
+            radius = int(
+                np.clip(f * np.sqrt(h.area / np.pi) / max(1e-6, (np.asarray(h.center) - eye) @ view_dir), 6, 60)
+            )
             cv2.circle(img, (int(u), int(v)), radius, HOLE, 2, cv2.LINE_AA)
-            cv2.putText(img, str(h.id), (int(u) + radius + 2, int(v)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, HOLE, 1, cv2.LINE_AA)
+            cv2.putText(
+                img, str(h.id), (int(u) + radius + 2, int(v)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, HOLE, 1, cv2.LINE_AA
+            )
     return img
 
 
@@ -79,7 +87,9 @@ def render_unrolled(report: HoleReport, width=240, height=400) -> np.ndarray:
     top = 40
     img[top:] = cv2.resize(grid, (width, height - top), interpolation=cv2.INTER_NEAREST)
     cv2.putText(img, "unrolled wall", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1, cv2.LINE_AA)
-    cv2.putText(img, "angle ->, path distance v", (6, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 200, 200), 1, cv2.LINE_AA)
+    cv2.putText(
+        img, "angle ->, path distance v", (6, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 200, 200), 1, cv2.LINE_AA
+    )
     return img
 
 
@@ -89,7 +99,10 @@ def picture(vertices, triangles, colors, poses, report: HoleReport, title: str =
     right = render_unrolled(report, height=left.shape[0])
     img = np.concatenate([left, right], axis=1)
     cov = report.coverage
-    caption = f"{title}  coverage {coverage_text(cov)}  holes {cov.get('holes', 0)}  (red: unsurveyed wall, yellow: camera path)"
+    caption = (
+        f"{title}  coverage {coverage_text(cov)}  holes {cov.get('holes', 0)} "
+        " (red: unsurveyed wall, yellow: camera path)"
+    )
     bar = np.full((28, img.shape[1], 3), 12, np.uint8)
     cv2.putText(bar, caption.strip(), (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (235, 235, 235), 1, cv2.LINE_AA)
     return np.concatenate([bar, img], axis=0)

@@ -43,9 +43,17 @@ class Item:
 
 
 class FramePipeline:
-    def __init__(self, prepare: Callable[[Item], Any], fuse: Callable[[Item, Any], None], on_drop: Callable[[Item], None],
-                 queue_frames: int = 2, on_error: Callable[[str, Item | None, Exception], None] | None = None,
-                 on_idle: Callable[[], None] | None = None, hold: Callable[[int], bool] | None = None, name: str = "colde") -> None:
+    def __init__(
+        self,
+        prepare: Callable[[Item], Any],
+        fuse: Callable[[Item, Any], None],
+        on_drop: Callable[[Item], None],
+        queue_frames: int = 2,
+        on_error: Callable[[str, Item | None, Exception], None] | None = None,
+        on_idle: Callable[[], None] | None = None,
+        hold: Callable[[int], bool] | None = None,
+        name: str = "colde",
+    ) -> None:
         if queue_frames < 1:
             raise ValueError(f"queue_frames must be at least 1, got {queue_frames}")
         self._prepare, self._fuse, self._on_drop = prepare, fuse, on_drop
@@ -62,8 +70,10 @@ class FramePipeline:
         self._in_flight = 0  # frames handed to the fuse worker and not yet fused
         self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
         self._closed = False
-        self._threads = [threading.Thread(target=self._supervise, args=(stage, loop), name=f"{name}-{stage}", daemon=True)
-                         for stage, loop in (("prepare", self._prepare_loop), ("fuse", self._fuse_loop))]
+        self._threads = [
+            threading.Thread(target=self._supervise, args=(stage, loop), name=f"{name}-{stage}", daemon=True)
+            for stage, loop in (("prepare", self._prepare_loop), ("fuse", self._fuse_loop))
+        ]
         for t in self._threads:
             t.start()
 

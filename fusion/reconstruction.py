@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 
 from colde_core.camera import camera_fov_deg, horizontal_fov_deg, narrowed_K
-from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
-from colde_core.types import Frame, Intrinsics
 from colde_core.fovmask import fill_outside
+from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.quality import check_frame
+from colde_core.types import Frame, Intrinsics
 from fusion.config import ReconConfig, resolve_tracker, resolve_unseen_area
 from fusion.depthscale import DepthScale, DepthScaleError
 from fusion.mesher import Handover, Mesher, MeshUpdate
@@ -95,7 +95,9 @@ class Camera:
     ``mask``: the scope's field of view, (H, W) bool in the raw image (True = image), or None;
     depth outside it is never tracked or fused."""
 
-    def __init__(self, intrinsics: Intrinsics, mask: np.ndarray | None = None, max_fov_deg: float | None = None) -> None:
+    def __init__(
+        self, intrinsics: Intrinsics, mask: np.ndarray | None = None, max_fov_deg: float | None = None
+    ) -> None:
         self.raw = intrinsics
         K = narrowed_K(intrinsics, max_fov_deg)
         self.intrinsics = Intrinsics(intrinsics.width, intrinsics.height, K)
@@ -115,10 +117,16 @@ class Camera:
         self.mask = None
         if mask is not None:
             if mask.shape != (intrinsics.height, intrinsics.width):
-                raise ValueError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the camera {intrinsics.width}x{intrinsics.height}")
+                raise ValueError(
+                    f"mask is {mask.shape[1]}x{mask.shape[0]}, the camera {intrinsics.width}x{intrinsics.height}"
+                )
             m = mask.astype(np.uint8)
-            if self._maps is not None:  # into the undistorted image; what maps from outside the raw image is outside too
-                m = cv2.remap(m, self._maps[0], self._maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            if (
+                self._maps is not None
+            ):  # into the undistorted image; what maps from outside the raw image is outside too
+                m = cv2.remap(
+                    m, self._maps[0], self._maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+                )
             self.mask = m.astype(bool)
 
     def inner(self, margin_px: int) -> np.ndarray | None:
@@ -179,7 +187,7 @@ class DepthWindow:
             same = (here > 0) & (np.abs(z - here) < 0.1 * here)
             np.add.at(total, (v[same], u[same]), z[same])
             np.add.at(count, (v[same], u[same]), 1.0)
-        self.history = (self.history + [(depth, T_world_cam)])[-(self.size - 1):]
+        self.history = (self.history + [(depth, T_world_cam)])[-(self.size - 1) :]
         return np.where(count > 0, total / np.maximum(count, 1), 0).astype(np.float32)
 
 
@@ -220,7 +228,15 @@ class LivePoses:
 class Reconstruction:
     """One session: frames in order through ``step``; mesh and holes at any time from ``latest``."""
 
-    def __init__(self, intrinsics: Intrinsics, config: ReconConfig | None = None, model=None, background: bool = True, on_update=None, mask: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        intrinsics: Intrinsics,
+        config: ReconConfig | None = None,
+        model=None,
+        background: bool = True,
+        on_update=None,
+        mask: np.ndarray | None = None,
+    ) -> None:
         self.cfg = resolve_tracker(config or ReconConfig())  # 'auto' decided here, once
         self.cfg.validate()
         if self.cfg.depth_source == "gt":  # the view-angle limit is for the network's depth
@@ -279,7 +295,13 @@ class Reconstruction:
                 # so a live session allocates it now, at the depth scale it expects; a first
                 # frame of another scale allocates again then.
                 made: list[TSDFVolume] = []
-                thread = threading.Thread(target=lambda: made.append(TSDFVolume(self.cfg.volume, self.scale, preallocate=True, mm_per_unit=self.units()[0])), name="colde-allocate", daemon=True)
+                thread = threading.Thread(
+                    target=lambda: made.append(
+                        TSDFVolume(self.cfg.volume, self.scale, preallocate=True, mm_per_unit=self.units()[0])
+                    ),
+                    name="colde-allocate",
+                    daemon=True,
+                )
                 thread.start()
                 self._early = (thread, made)
 
@@ -352,15 +374,21 @@ class Reconstruction:
         with timer("track"):
             scale = self.depth_scale.settle(p.depth)
             if self._quick is None:
-                self._quick = GuessTracker(replace(self.cfg.tracker, method="none"), self.camera.intrinsics, scale, self._view())
+                self._quick = GuessTracker(
+                    replace(self.cfg.tracker, method="none"), self.camera.intrinsics, scale, self._view()
+                )
             T = self.live_poses.next(p.frame.index, p.T_cur_prev)
             # the motion alone is judged: a refined pose may have just moved the chain
             T_prev = T @ p.T_cur_prev if p.T_cur_prev is not None else None
-            result = self._quick.track(p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev)
+            result = self._quick.track(
+                p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev
+            )
         self._answer_log.append((p.frame.index, p.T_cur_prev, result.state == TRACKED))
         self.refiner.submit(p)
         pose = T if result.state == TRACKED else None
-        return FrameResult(p.frame.index, result.state, pose, result.reason, timer.ms, max(0, len(self.volumes) - 1), result, p.depth)
+        return FrameResult(
+            p.frame.index, result.state, pose, result.reason, timer.ms, max(0, len(self.volumes) - 1), result, p.depth
+        )
 
     def _refine(self, p: Prepared) -> None:
         """Deferred, the refiner's thread: track and fuse as offline, then re-anchor the answers."""
@@ -434,7 +462,9 @@ class Reconstruction:
         with timer("handover"):
             self._maybe_update()
         pose = track.T_world_cam if track.state == TRACKED else None
-        return FrameResult(p.frame.index, track.state, pose, track.reason, timer.ms, len(self.volumes) - 1, track, depth)
+        return FrameResult(
+            p.frame.index, track.state, pose, track.reason, timer.ms, len(self.volumes) - 1, track, depth
+        )
 
     # -- stages --------------------------------------------------------------------------------
     def _depth(self, frame: Frame, rgb: np.ndarray, timings: dict[str, float] | None = None) -> np.ndarray:
@@ -444,7 +474,9 @@ class Reconstruction:
             depth = np.asarray(frame.depth_mm, np.float32)
             depth = self.camera.undistort(depth, nearest=True)
         else:
-            image = rgb if self.camera.mask is None else fill_outside(rgb, self.camera.mask)  # no black corners for the network
+            image = (
+                rgb if self.camera.mask is None else fill_outside(rgb, self.camera.mask)
+            )  # no black corners for the network
             depth, _ = self.model.predict(image, timings, normals=False)
             try:
                 truth = None  # the true depth, undistorted as the image was (an oracle scale, pose_source gt)
@@ -497,12 +529,22 @@ class Reconstruction:
             return TrackResult(guess, TRACKED, False, 1.0, 0.0, "first frame")
         if self.cfg.pose_source == "gt":
             return TrackResult(guess, TRACKED, False, 1.0, 0.0)
-        result = self.tracker.track(depth, rgb, guess, self.volumes[-1], young=self._segment_frames < 3, T_prev=self._last_pose,
-                                    prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev)
+        result = self.tracker.track(
+            depth,
+            rgb,
+            guess,
+            self.volumes[-1],
+            young=self._segment_frames < 3,
+            T_prev=self._last_pose,
+            prev_rgb=p.prev_rgb,
+            T_cur_prev=p.T_cur_prev,
+        )
         self._lost_run = self._lost_run + 1 if result.state == LOST else 0
         return result
 
-    def _integrate(self, index: int, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, new_segment: bool) -> None:
+    def _integrate(
+        self, index: int, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, new_segment: bool
+    ) -> None:
         if not self.volumes or new_segment:
             # one memory budget for the whole session, shared by its segments
             remaining = self.cfg.volume.max_blocks - sum(v.blocks for v in self.volumes)
@@ -511,8 +553,13 @@ class Reconstruction:
                 return
             volume = self._early_volume() if not self.volumes else None
             if volume is None:
-                volume = TSDFVolume(self.cfg.volume, self.scale, budget=remaining, preallocate=not self.volumes and self.cfg.volume.preallocate,
-                                     mm_per_unit=self.units()[0])
+                volume = TSDFVolume(
+                    self.cfg.volume,
+                    self.scale,
+                    budget=remaining,
+                    preallocate=not self.volumes and self.cfg.volume.preallocate,
+                    mm_per_unit=self.units()[0],
+                )
             self.volumes.append(volume)
             self._lost_run = 0
             self._segment_frames = 0
@@ -556,13 +603,31 @@ class Reconstruction:
                 blocks.append((k, keys, values))
         self._version += 1
         poses = np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
-        views, self._views_sent = self.views[self._views_sent:], len(self.views)
-        return Handover(blocks, poses, np.array(self.frames, np.int64), self._version, self.scale, views, self.views_K, *self.units())
+        views, self._views_sent = self.views[self._views_sent :], len(self.views)
+        return Handover(
+            blocks,
+            poses,
+            np.array(self.frames, np.int64),
+            self._version,
+            self.scale,
+            views,
+            self.views_K,
+            *self.units(),
+        )
 
     def _full_handover(self, latest: Handover) -> Handover:
         with self._map_lock:
             blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
-        return Handover(blocks, latest.poses, latest.frames, latest.version, latest.scale, list(self.views), self.views_K, *self.units())
+        return Handover(
+            blocks,
+            latest.poses,
+            latest.frames,
+            latest.version,
+            latest.scale,
+            list(self.views),
+            self.views_K,
+            *self.units(),
+        )
 
     def units(self) -> tuple[float | None, str]:
         """The map's metric scale and its source: mm itself on ground-truth depth or poses, the
@@ -622,15 +687,21 @@ class Reconstruction:
             "scale": np.array(self.scale if self.scale is not None else np.nan),
             "poses": np.array(self.poses).reshape(-1, 4, 4),
             "frames": np.array(self.frames, np.int64),
-            "counts": np.array([self.counts["tracked"], self.counts["lost"], self.counts["rejected"], self.counts["skipped"]], np.int64),
+            "counts": np.array(
+                [self.counts["tracked"], self.counts["lost"], self.counts["rejected"], self.counts["skipped"]], np.int64
+            ),
             "segments": np.array(len(self.volumes)),
             "view_poses": np.array([T for T, _ in self.views]).reshape(-1, 4, 4),
-            "view_depths": np.array([d for _, d in self.views], np.float16) if self.views else np.zeros((0, 1, 1), np.float16),
+            "view_depths": np.array([d for _, d in self.views], np.float16)
+            if self.views
+            else np.zeros((0, 1, 1), np.float16),
         }
         if self.refiner is not None:  # the answers' poses (``trajectory``)
             log = list(self._answer_log)
             out["answer_frames"] = np.array([i for i, _, _ in log], np.int64)
-            out["answer_motions"] = np.array([m if m is not None else np.full((4, 4), np.nan) for _, m, _ in log]).reshape(-1, 4, 4)
+            out["answer_motions"] = np.array(
+                [m if m is not None else np.full((4, 4), np.nan) for _, m, _ in log]
+            ).reshape(-1, 4, 4)
             out["answer_tracked"] = np.array([t for _, _, t in log], bool)
             out["refined_frames"] = np.array(list(self._refined), np.int64)
             out["refined_poses"] = np.array(list(self._refined.values())).reshape(-1, 4, 4)
@@ -662,15 +733,23 @@ class Reconstruction:
         for k in range(count):
             # the last segment goes on growing: it gets the rest of the budget up front, as a first one does
             last = k == count - 1 and self.cfg.volume.preallocate
-            vol = TSDFVolume(self.cfg.volume, scale, budget=self.cfg.volume.max_blocks - used + len(state[f"seg{k}_keys"]) if last else None, preallocate=last,
-                             mm_per_unit=self.units()[0])
+            vol = TSDFVolume(
+                self.cfg.volume,
+                scale,
+                budget=self.cfg.volume.max_blocks - used + len(state[f"seg{k}_keys"]) if last else None,
+                preallocate=last,
+                mm_per_unit=self.units()[0],
+            )
             vol.load_blocks(state[f"seg{k}_keys"], [state[f"seg{k}_{n}"] for n in ("tsdf", "weight", "color")])
             self.volumes.append(vol)
         self.tracker = self._new_tracker()
         self._segment_frames = 3
         if "answer_frames" in state:
             motions = np.asarray(state["answer_motions"])
-            self._answer_log = [(int(i), None if np.isnan(m).any() else m, bool(t)) for i, m, t in zip(state["answer_frames"], motions, state["answer_tracked"])]
+            self._answer_log = [
+                (int(i), None if np.isnan(m).any() else m, bool(t))
+                for i, m, t in zip(state["answer_frames"], motions, state["answer_tracked"])
+            ]
             self._refined = {int(i): T for i, T in zip(state["refined_frames"], np.asarray(state["refined_poses"]))}
         else:  # a snapshot of a session that fused every frame in order
             self._answer_log = [(i, None, True) for i in self.frames]

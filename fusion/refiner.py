@@ -91,7 +91,11 @@ class Refiner:
     def _loop(self) -> None:
         if self.nice:  # Linux: a thread has its own niceness; the frame path comes first
             try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + self.nice))
+                os.setpriority(
+                    os.PRIO_PROCESS,
+                    threading.get_native_id(),
+                    min(19, os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + self.nice),
+                )
             except (OSError, AttributeError):
                 log.warning("could not lower the refiner thread's priority")
         while True:

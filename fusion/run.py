@@ -26,7 +26,11 @@ def percentile_table(results) -> dict[str, dict[str, float]]:
     out = {}
     for name in stages:
         values = np.array([r.timings_ms[name] for r in results if name in r.timings_ms])
-        out[name] = {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95)), "max": float(values.max())}
+        out[name] = {
+            "p50": float(np.percentile(values, 50)),
+            "p95": float(np.percentile(values, 95)),
+            "max": float(values.max()),
+        }
     return out
 
 
@@ -42,7 +46,12 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
     skipped: dict[str, list[int]] = {}
     with Reconstruction(seq.intrinsics, cfg, model=model, mask=mask) as recon:
         if recon.camera.narrowed:
-            tqdm.write(f"{seq.name}: the lens is wider than max_fov_deg: undistorted to a pinhole of {recon.camera.fov_deg:.0f} degrees across (the centre of the view)", file=sys.stderr)
+            tqdm.write(
+                f"{seq.name}: the lens is wider than max_fov_deg: undistorted "
+                f"to a pinhole of {recon.camera.fov_deg:.0f} degrees across (the "
+                "centre of the view)",
+                file=sys.stderr,
+            )
         bar = tqdm(range(len(seq)), desc="colde-reconstruct", unit="frame", disable=not progress)
         for i in bar:
             r = recon.step(seq[i])
@@ -57,14 +66,25 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         update = recon.finish()
         frames, poses = recon.trajectory()
         scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
-        ran = {"tracker": recon.cfg.tracker.method, "unseen_area": recon.cfg.holes.unseen_area, "hole_points": recon.cfg.holes.hole_points,  # what each "auto" became
-               "undistorted_fov_deg": round(recon.camera.fov_deg, 1), "fov_narrowed": recon.camera.narrowed}
+        ran = {
+            "tracker": recon.cfg.tracker.method,
+            "unseen_area": recon.cfg.holes.unseen_area,
+            "hole_points": recon.cfg.holes.hole_points,  # what each "auto" became
+            "undistorted_fov_deg": round(recon.camera.fov_deg, 1),
+            "fov_narrowed": recon.camera.narrowed,
+        }
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
 
-
     tum.write(out / "trajectory.txt", frames, poses)
-    img = picture(update.vertices, update.triangles, update.colors, np.array(poses) if poses else None, update.report, title=seq.name)
+    img = picture(
+        update.vertices,
+        update.triangles,
+        update.colors,
+        np.array(poses) if poses else None,
+        update.report,
+        title=seq.name,
+    )
     cv2.imwrite(str(out / "picture.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     summary = {
         "frames": len(results),
@@ -78,8 +98,10 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         "holes": len(update.report.holes),
         "skipped": {why: {"frames": len(ix), "first": ix[:20]} for why, ix in skipped.items()},
         # frames the frame tracker placed against an anchor of the map (tracker.revisit)
-        "placed_by_map": {kind: sum(1 for r in results if r.track is not None and r.track.reason.startswith(prefix))
-                          for kind, prefix in (("revisit", "revisit"), ("relocalised", "relocalised"))},
+        "placed_by_map": {
+            kind: sum(1 for r in results if r.track is not None and r.track.reason.startswith(prefix))
+            for kind, prefix in (("revisit", "revisit"), ("relocalised", "relocalised"))
+        },
         "field_of_view": mask_source,
         "config": dataclasses.asdict(cfg),
         "resolved": ran,

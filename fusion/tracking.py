@@ -66,10 +66,8 @@ class TrackResult:
 class Keyframe:
     T_world_cam: np.ndarray
     cloud: o3d.geometry.PointCloud | None
-    """Camera frame, with normals (and colours): Open3D's legacy cloud, whose ICP is about twice
-    as fast as the tensor API's at these sizes (a few thousand points) on the CPU. None until ICP
-    needs it (``Tracker.cloud``): the frame tracker's odometry aligns images, and the normals of
-    a keyframe cost more than its alignment (44 ms at every 2nd pixel of 288 x 224)."""
+    """Camera frame, with normals (and colours): Open3D's legacy cloud, whose ICP is about twice as fast as the tensor
+    API's at these sizes (a few thousand points) on the CPU. History: 2026-12-21-settings-history.md."""
     points: np.ndarray
     """The same points, (n, 3) float32."""
     rgb: np.ndarray | None = None  # the frame (frame method: its photometric check)
@@ -107,8 +105,14 @@ def depth_gain(points: np.ndarray, T_cam_key: np.ndarray, depth: np.ndarray, K: 
     n = len(uv)
     maps = np.full((2, -(-n // 1024) * 1024), -1.0, np.float32)
     maps[:, :n] = uv.T
-    here = cv2.remap(depth.astype(np.float32), maps[0].reshape(-1, 1024), maps[1].reshape(-1, 1024),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()[:n]
+    here = cv2.remap(
+        depth.astype(np.float32),
+        maps[0].reshape(-1, 1024),
+        maps[1].reshape(-1, 1024),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    ).ravel()[:n]
     ok = (here > 0) & (z > 0)
     ratio = z[ok] / here[ok]
     ratio = ratio[np.abs(np.log(ratio)) < 0.3]
@@ -148,8 +152,17 @@ class Tracker:
         return backproject(small, self.small.K).astype(np.float32), valid
 
     # -- the interface ---------------------------------------------------------------------------
-    def track(self, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray, volume: TSDFVolume, young: bool = False,
-              T_prev: np.ndarray | None = None, prev_rgb: np.ndarray | None = None, T_cur_prev: np.ndarray | None = None) -> TrackResult:
+    def track(
+        self,
+        depth: np.ndarray,
+        rgb: np.ndarray,
+        T_guess: np.ndarray,
+        volume: TSDFVolume,
+        young: bool = False,
+        T_prev: np.ndarray | None = None,
+        prev_rgb: np.ndarray | None = None,
+        T_cur_prev: np.ndarray | None = None,
+    ) -> TrackResult:
         """Refine ``T_guess`` (T_world_cam) for a frame (depth (H, W), rgb (H, W, 3) uint8).
 
         ``young``: the segment has only just started, so a view the model does not cover yet
@@ -162,7 +175,9 @@ class Tracker:
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
         raise NotImplementedError
 
-    def accept(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume) -> None:
+    def accept(
+        self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, result: TrackResult, volume: TSDFVolume
+    ) -> None:
         """After a frame was tracked (and integrated); methods with keyframes take one here."""
 
     def gap(self) -> None:
@@ -173,7 +188,9 @@ class Tracker:
         self.keyframe = None
 
     # -- checks shared by the methods ------------------------------------------------------------
-    def photometric_residual(self, depth: np.ndarray, rgb: np.ndarray, prev_rgb: np.ndarray, T_cur_prev: np.ndarray) -> float:
+    def photometric_residual(
+        self, depth: np.ndarray, rgb: np.ndarray, prev_rgb: np.ndarray, T_cur_prev: np.ndarray
+    ) -> float:
         """Mean |grey difference| (0..1) between this frame and the previous one warped into it
         by this frame's depth and the motion (the self-supervised signal, every n-th pixel)."""
         d = self.small_image(depth)
@@ -202,7 +219,14 @@ class Tracker:
             step = invert_pose(T_prev) @ T_guess
             moved, turned = float(np.linalg.norm(step[:3, 3])), rotation_deg(step[:3, :3])
             if moved > self.cfg.max_jump_rel * self.scale or turned > self.cfg.max_jump_deg:
-                return TrackResult(T_guess, LOST, False, 0.0, 0.0, f"implausible motion ({moved / self.scale:.2f} x scale, {turned:.1f} deg in one frame)")
+                return TrackResult(
+                    T_guess,
+                    LOST,
+                    False,
+                    0.0,
+                    0.0,
+                    f"implausible motion ({moved / self.scale:.2f} x scale, {turned:.1f} deg in one frame)",
+                )
         return TrackResult(T_guess, TRACKED, False, 1.0, 0.0)
 
     def _judge(self, T, T_guess, overlap, residual) -> TrackResult:
@@ -237,14 +261,17 @@ class Tracker:
         if key.cloud is None:
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(key.points.astype(np.float64)))
             if key.normals is None:
-                cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.cfg.max_correspondence_rel * self.scale, max_nn=16))
+                cloud.estimate_normals(
+                    o3d.geometry.KDTreeSearchParamHybrid(
+                        radius=2 * self.cfg.max_correspondence_rel * self.scale, max_nn=16
+                    )
+                )
             else:
                 cloud.normals = o3d.utility.Vector3dVector(key.normals.astype(np.float64))
             if key.colors is not None:  # coloured ICP computes the colour gradients of its target itself
                 cloud.colors = o3d.utility.Vector3dVector(key.colors.astype(np.float64) / 255)
             key.cloud = cloud
         return key.cloud
-
 
     # -- aligners ---------------------------------------------------------------------------------
     def _icp(self, points: np.ndarray, target, init: np.ndarray, colors: np.ndarray | None = None):
@@ -260,29 +287,48 @@ class Tracker:
         T = o3c.Tensor(init)
         # optionally coarse to fine: a wide correspondence radius first, then the narrow one
         fine = self.cfg.max_correspondence_rel * self.scale
-        for radius in ((self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,)):
+        for radius in (self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,):
             result = REG.icp(
-                source, target, radius, T, estimation,
-                REG.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations),
+                source,
+                target,
+                radius,
+                T,
+                estimation,
+                REG.ICPConvergenceCriteria(
+                    relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations
+                ),
             )
             T = result.transformation
         return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
 
-    def _icp_legacy(self, points: np.ndarray, target: o3d.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None):
+    def _icp_legacy(
+        self, points: np.ndarray, target: o3d.geometry.PointCloud, init: np.ndarray, colors: np.ndarray | None = None
+    ):
         """``_icp`` against a keyframe's legacy cloud: the same point-to-plane or coloured ICP
         (Park et al.), in Open3D's legacy pipeline."""
         legacy = o3d.pipelines.registration
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
         fine = self.cfg.max_correspondence_rel * self.scale
         T = np.asarray(init, np.float64)
-        for radius in ((self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,)):
-            criteria = legacy.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations)
+        for radius in (self.cfg.coarse_factor * fine, fine) if self.cfg.coarse_factor > 1 else (fine,):
+            criteria = legacy.ICPConvergenceCriteria(
+                relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.cfg.iterations
+            )
             try:
                 if colors is not None:
                     source.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64))
-                    result = legacy.registration_colored_icp(source, target, radius, T, legacy.TransformationEstimationForColoredICP(self.cfg.geometric_weight), criteria)
+                    result = legacy.registration_colored_icp(
+                        source,
+                        target,
+                        radius,
+                        T,
+                        legacy.TransformationEstimationForColoredICP(self.cfg.geometric_weight),
+                        criteria,
+                    )
                 else:
-                    result = legacy.registration_icp(source, target, radius, T, legacy.TransformationEstimationPointToPlane(), criteria)
+                    result = legacy.registration_icp(
+                        source, target, radius, T, legacy.TransformationEstimationPointToPlane(), criteria
+                    )
             except RuntimeError as e:  # coloured ICP raises when no point is within the radius
                 if "correspondence" not in str(e).lower():
                     raise
@@ -292,11 +338,23 @@ class Tracker:
 
     def _odometry(self, small_depth, small_rgb, model, T_guess):
         odo = o3d.t.pipelines.odometry
-        src = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(small_rgb.astype(np.float32) / 255)), o3d.t.geometry.Image(o3c.Tensor(small_depth.astype(np.float32))))
-        tgt = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(model.color.astype(np.float32)))), o3d.t.geometry.Image(o3c.Tensor(model.depth.astype(np.float32))))
+        src = o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(o3c.Tensor(small_rgb.astype(np.float32) / 255)),
+            o3d.t.geometry.Image(o3c.Tensor(small_depth.astype(np.float32))),
+        )
+        tgt = o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(model.color.astype(np.float32)))),
+            o3d.t.geometry.Image(o3c.Tensor(model.depth.astype(np.float32))),
+        )
         result = odo.rgbd_odometry_multi_scale(
-            src, tgt, o3c.Tensor(self.small.K), o3c.Tensor(np.eye(4)), 1.0, float(self.scale * 10),
-            [odo.OdometryConvergenceCriteria(20), odo.OdometryConvergenceCriteria(10)], odo.Method.PointToPlane,
+            src,
+            tgt,
+            o3c.Tensor(self.small.K),
+            o3c.Tensor(np.eye(4)),
+            1.0,
+            float(self.scale * 10),
+            [odo.OdometryConvergenceCriteria(20), odo.OdometryConvergenceCriteria(10)],
+            odo.Method.PointToPlane,
             odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale),
         )
         T_guess_cam = result.transformation.numpy().astype(np.float64)  # this frame -> the view rendered at the guess
@@ -309,13 +367,23 @@ class GuessTracker(Tracker):
 
     method = "none"
 
-    def track(self, depth, rgb, T_guess, volume, young=False, T_prev=None, prev_rgb=None, T_cur_prev=None) -> TrackResult:
+    def track(
+        self, depth, rgb, T_guess, volume, young=False, T_prev=None, prev_rgb=None, T_cur_prev=None
+    ) -> TrackResult:
         result = self._plausible(T_guess, T_prev)
         if result.state == TRACKED and prev_rgb is not None and T_cur_prev is not None:
             residual = self.photometric_residual(depth, rgb, prev_rgb, T_cur_prev)
             result.residual = residual
             if residual > self.cfg.max_photometric:
-                return TrackResult(T_guess, LOST, False, 0.0, residual, f"the motion does not explain the image (photometric error {residual:.3f} > {self.cfg.max_photometric})")
+                return TrackResult(
+                    T_guess,
+                    LOST,
+                    False,
+                    0.0,
+                    residual,
+                    f"the motion does not explain the image (photometric error {residual:.3f} "
+                    f"> {self.cfg.max_photometric})",
+                )
         return result
 
 
@@ -401,7 +469,12 @@ class FrameTracker(Tracker):
             result.depth_gain = gain if result.state == TRACKED else 1.0
         if self.cfg.revisit and result.refined:
             result = self._revisit(result, depth, rgb, points, valid, T_guess)
-        if result.state != TRACKED and result.refined and self.cfg.rekey_on_loss and self._plausible(T_guess, self.keyframe.T_world_cam).state == TRACKED:
+        if (
+            result.state != TRACKED
+            and result.refined
+            and self.cfg.rekey_on_loss
+            and self._plausible(T_guess, self.keyframe.T_world_cam).state == TRACKED
+        ):
             # the next frames align to this one where it was guessed to be (tracker.rekey_on_loss),
             # unless the guess is further from the target than a frame can move
             self._make_keyframe(depth, rgb, T_guess, volume)
@@ -451,15 +524,22 @@ class FrameTracker(Tracker):
         colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
         for _, a in sorted(found, key=lambda f: f[0])[: 2 if lost else 1]:
             T_a_cam = invert_pose(a.key.T_world_cam) @ T
-            gain = depth_gain(a.key.points, invert_pose(T_a_cam), self.small_image(depth), self.small.K) ** (1 - self.cfg.scale_anchor)
+            gain = depth_gain(a.key.points, invert_pose(T_a_cam), self.small_image(depth), self.small.K) ** (
+                1 - self.cfg.scale_anchor
+            )
             T_a_cam, overlap, residual = self._icp(gain * points[valid], self.cloud(a.key), T_a_cam, colors)
             placed = self._judge(a.key.T_world_cam @ T_a_cam, T, overlap, residual)
             if placed.state != TRACKED or overlap < self.cfg.keyframe_overlap:
                 continue
-            photometric = self.photometric_residual(gain * depth, rgb, a.key.rgb, invert_pose(placed.T_world_cam) @ a.key.T_world_cam)
+            photometric = self.photometric_residual(
+                gain * depth, rgb, a.key.rgb, invert_pose(placed.T_world_cam) @ a.key.T_world_cam
+            )
             if photometric > self.cfg.max_photometric:
                 continue
-            placed.depth_gain, placed.reason = gain, "relocalised against the map" if lost else "revisit: aligned to the map"
+            placed.depth_gain, placed.reason = (
+                gain,
+                "relocalised against the map" if lost else "revisit: aligned to the map",
+            )
             self.revisits += 1
             return placed
         return result
@@ -469,8 +549,12 @@ class FrameTracker(Tracker):
         of the points, or RGB-D odometry of the images (``aligner``)."""
         if self.cfg.aligner == "odometry":
             try:
-                return self._frame_odometry(gain * np.where(valid, self.small_image(depth), 0), self.small_image(rgb), T_key_cam)
-            except RuntimeError as e:  # "Singular 6x6 linear system": too little texture or depth met; the points may still align
+                return self._frame_odometry(
+                    gain * np.where(valid, self.small_image(depth), 0), self.small_image(rgb), T_key_cam
+                )
+            except (
+                RuntimeError
+            ) as e:  # "Singular 6x6 linear system": too little texture or depth met; the points may still align
                 if "singular" not in str(e).lower():
                     raise
                 self.odometry_failures += 1
@@ -488,18 +572,32 @@ class FrameTracker(Tracker):
                 # swings between frames (flicker, auto-gain) would otherwise read as motion
                 seen = depth > 0
                 r, g, b = image[..., 0][seen], image[..., 1][seen], image[..., 2][seen]
-                level = float(np.median((r + g + b) / np.float32(3))) if seen.any() else 0.0  # image[seen].mean(-1), bit for bit
+                level = (
+                    float(np.median((r + g + b) / np.float32(3))) if seen.any() else 0.0
+                )  # image[seen].mean(-1), bit for bit
                 image = np.clip(image * (0.5 / level), 0, 1) if level > 1e-3 else image
-            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(image))), o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth.astype(np.float32)))))
+            return o3d.t.geometry.RGBDImage(
+                o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(image))),
+                o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth.astype(np.float32)))),
+            )
 
         if key.rgbd is None:
             key.rgbd = rgbd(self.small_image(key.rgb), key.depth)
         method = {"intensity": odo.Method.Intensity, "hybrid": odo.Method.Hybrid}[self.cfg.odometry_method]
         result = odo.rgbd_odometry_multi_scale(
-            rgbd(small_rgb, small_depth), key.rgbd, o3c.Tensor(self.small.K), o3c.Tensor(np.ascontiguousarray(T_key_cam)),
-            1.0, float(self.scale * 10), [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations], method,
-            odo.OdometryLossParams(depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale,
-                                   depth_huber_delta=self.cfg.odometry_depth_huber_rel * self.scale, intensity_huber_delta=self.cfg.odometry_intensity_huber),
+            rgbd(small_rgb, small_depth),
+            key.rgbd,
+            o3c.Tensor(self.small.K),
+            o3c.Tensor(np.ascontiguousarray(T_key_cam)),
+            1.0,
+            float(self.scale * 10),
+            [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations],
+            method,
+            odo.OdometryLossParams(
+                depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale,
+                depth_huber_delta=self.cfg.odometry_depth_huber_rel * self.scale,
+                intensity_huber_delta=self.cfg.odometry_intensity_huber,
+            ),
         )
         return result.transformation.numpy().astype(np.float64), float(result.fitness), float(result.inlier_rmse)
 
@@ -510,13 +608,19 @@ class FrameTracker(Tracker):
         validation colons, more than rigid ICP can absorb. 1 when too few pixels overlap."""
         return depth_gain(self.keyframe.points, invert_pose(T_key_cam), small_depth, self.small.K)
 
-    def _image_agrees(self, result: TrackResult, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray) -> TrackResult:
+    def _image_agrees(
+        self, result: TrackResult, depth: np.ndarray, rgb: np.ndarray, T_guess: np.ndarray
+    ) -> TrackResult:
         """``result``, or lost (at the guess) when the keyframe's image, warped into this frame by
         its (scaled) depth and the result's pose, differs from it by more than ``max_photometric``."""
-        photometric = self.photometric_residual(depth, rgb, self.keyframe.rgb, invert_pose(result.T_world_cam) @ self.keyframe.T_world_cam)
+        photometric = self.photometric_residual(
+            depth, rgb, self.keyframe.rgb, invert_pose(result.T_world_cam) @ self.keyframe.T_world_cam
+        )
         if photometric <= self.cfg.max_photometric:
             return result
-        reason = f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})"
+        reason = (
+            f"the motion does not explain the image (photometric error {photometric:.3f} > {self.cfg.max_photometric})"
+        )
         return TrackResult(T_guess, LOST, result.refined, result.overlap, result.residual, reason)
 
     def accept(self, depth, rgb, T_world_cam, result, volume) -> None:
@@ -589,13 +693,17 @@ class OdometryTracker(ModelTracker):
             return super().align(depth, rgb, points, valid, model, have, T_guess)
 
 
-TRACKER_CLASSES: dict[str, type[Tracker]] = {c.method: c for c in (FrameTracker, KeyframeTracker, ModelTracker, OdometryTracker, GuessTracker)}
+TRACKER_CLASSES: dict[str, type[Tracker]] = {
+    c.method: c for c in (FrameTracker, KeyframeTracker, ModelTracker, OdometryTracker, GuessTracker)
+}
 
 
 def make_tracker(cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view: float = 1.0) -> Tracker:
     """The tracker of ``cfg.method`` (already resolved: ``fusion.config.resolve_tracker``)."""
     if cfg.method not in TRACKER_CLASSES:
-        raise ValueError(f"tracker.method {cfg.method!r} is not one of {sorted(TRACKER_CLASSES)} (resolve 'auto' first)")
+        raise ValueError(
+            f"tracker.method {cfg.method!r} is not one of {sorted(TRACKER_CLASSES)} (resolve 'auto' first)"
+        )
     return TRACKER_CLASSES[cfg.method](cfg, intrinsics, scale, view)
 
 

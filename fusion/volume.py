@@ -26,7 +26,9 @@ DEVICE = o3c.Device("CPU:0")
 
 
 def _grid(voxel: float, resolution: int, capacity: int) -> o3d.t.geometry.VoxelBlockGrid:
-    return o3d.t.geometry.VoxelBlockGrid(ATTRS, (o3c.float32, o3c.float32, o3c.float32), ((1), (1), (3)), voxel, resolution, capacity, DEVICE)
+    return o3d.t.geometry.VoxelBlockGrid(
+        ATTRS, (o3c.float32, o3c.float32, o3c.float32), ((1), (1), (3)), voxel, resolution, capacity, DEVICE
+    )
 
 
 def _tensor(a: np.ndarray) -> o3c.Tensor:
@@ -47,8 +49,14 @@ class Rendered:
 class TSDFVolume:
     """One map segment. Lengths in depth units; ``scale`` is the session's depth scale."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float, budget: int | None = None, preallocate: bool = False,
-                 mm_per_unit: float | None = None) -> None:
+    def __init__(
+        self,
+        cfg: VolumeConfig,
+        scale: float,
+        budget: int | None = None,
+        preallocate: bool = False,
+        mm_per_unit: float | None = None,
+    ) -> None:
         """``mm_per_unit``: the map's metric scale when known (the far limit is then in mm)."""
         self.cfg, self.scale = cfg, float(scale)
         self.last_fused: np.ndarray | None = None
@@ -59,7 +67,9 @@ class TSDFVolume:
         self.depth_min = cfg.depth_min_rel * self.scale
         self.depth_max = cfg.depth_max(self.scale, mm_per_unit)
         # preallocate: the whole budget now, so the hash map never doubles mid-stream (VolumeConfig.preallocate)
-        self.grid = _grid(self.voxel, cfg.block_resolution, max(1, self.budget if preallocate else min(4096, self.budget)))
+        self.grid = _grid(
+            self.voxel, cfg.block_resolution, max(1, self.budget if preallocate else min(4096, self.budget))
+        )
         self._touched: list[o3c.Tensor] = []
         self._warm = False
         self.full = False
@@ -73,7 +83,14 @@ class TSDFVolume:
 
     def frustum_blocks(self, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> o3c.Tensor:
         d, _ = self._images(depth, None)
-        return self.grid.compute_unique_block_coordinates(d, _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam)), 1.0, self.depth_max, self.cfg.trunc_voxels)
+        return self.grid.compute_unique_block_coordinates(
+            d,
+            _tensor(K.astype(np.float64)),
+            _tensor(invert_pose(T_world_cam)),
+            1.0,
+            self.depth_max,
+            self.cfg.trunc_voxels,
+        )
 
     def integrable(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         """The pixels a frame may fuse: depth within range and, with a view-angle limit, surface
@@ -94,7 +111,9 @@ class TSDFVolume:
         self.last_fused = depth  # what this frame fused (out of range, too oblique: 0), for the free-space grid
         d, c = self._images(depth, rgb)
         K64, T_cam_world = _tensor(K.astype(np.float64)), _tensor(invert_pose(T_world_cam))
-        blocks = self.grid.compute_unique_block_coordinates(d, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
+        blocks = self.grid.compute_unique_block_coordinates(
+            d, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels
+        )
         size = self.grid.hashmap().size()
         if size + blocks.shape[0] > self.budget:
             # Budget spent: integrate only into blocks that already exist.
@@ -115,9 +134,18 @@ class TSDFVolume:
         z = np.arange(1, 16)
         coords = np.stack(np.meshgrid(r, r, z, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
         self.grid.ray_cast(
-            block_coords=_tensor(coords), intrinsic=_tensor(K.astype(np.float64)), extrinsic=_tensor(np.eye(4)),
-            width=width, height=height, render_attributes=["depth"], depth_scale=1.0, depth_min=self.depth_min,
-            depth_max=self.depth_max * 1.2, weight_threshold=self.cfg.weight_threshold, trunc_voxel_multiplier=self.cfg.trunc_voxels, range_map_down_factor=8,
+            block_coords=_tensor(coords),
+            intrinsic=_tensor(K.astype(np.float64)),
+            extrinsic=_tensor(np.eye(4)),
+            width=width,
+            height=height,
+            render_attributes=["depth"],
+            depth_scale=1.0,
+            depth_min=self.depth_min,
+            depth_max=self.depth_max * 1.2,
+            weight_threshold=self.cfg.weight_threshold,
+            trunc_voxel_multiplier=self.cfg.trunc_voxels,
+            range_map_down_factor=8,
         )
         self._warm = True
 
@@ -129,10 +157,18 @@ class TSDFVolume:
         if not self._warm:
             self._warm_up(K, width, height)
         out = self.grid.ray_cast(
-            block_coords=blocks, intrinsic=_tensor(K.astype(np.float64)), extrinsic=_tensor(invert_pose(T_world_cam)),
-            width=width, height=height, render_attributes=["depth", "vertex", "normal", "color"], depth_scale=1.0,
-            depth_min=self.depth_min, depth_max=self.depth_max * 1.2, weight_threshold=self.cfg.weight_threshold,
-            trunc_voxel_multiplier=self.cfg.trunc_voxels, range_map_down_factor=8,
+            block_coords=blocks,
+            intrinsic=_tensor(K.astype(np.float64)),
+            extrinsic=_tensor(invert_pose(T_world_cam)),
+            width=width,
+            height=height,
+            render_attributes=["depth", "vertex", "normal", "color"],
+            depth_scale=1.0,
+            depth_min=self.depth_min,
+            depth_max=self.depth_max * 1.2,
+            weight_threshold=self.cfg.weight_threshold,
+            trunc_voxel_multiplier=self.cfg.trunc_voxels,
+            range_map_down_factor=8,
         )
         depth = out["depth"].numpy()[..., 0]
         R, t = T_world_cam[:3, :3].astype(np.float32), T_world_cam[:3, 3].astype(np.float32)
@@ -189,8 +225,8 @@ def _facing(depth: np.ndarray, K: np.ndarray, s: int) -> np.ndarray:
         return np.ones(depth.shape, np.float32)  # too small a frame to read a slope: all facing
     p = np.moveaxis(backproject(depth.astype(np.float32), K), -1, 0)  # (3, h, w)
     c = p[:, s:-s, s:-s]
-    ax, ay, az = p[:, s:-s, 2 * s:] - p[:, s:-s, : -2 * s]  # along the row
-    bx, by, bz = p[:, 2 * s:, s:-s] - p[:, : -2 * s, s:-s]  # along the column
+    ax, ay, az = p[:, s:-s, 2 * s :] - p[:, s:-s, : -2 * s]  # along the row
+    bx, by, bz = p[:, 2 * s :, s:-s] - p[:, : -2 * s, s:-s]  # along the column
     nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
     dot = np.abs(nx * c[0] + ny * c[1] + nz * c[2])
     cos = dot / (np.sqrt((nx * nx + ny * ny + nz * nz) * (c * c).sum(0)) + 1e-12)
@@ -234,7 +270,9 @@ class BlockMirror:
     re-extracts only the chunks whose blocks (or the blocks just past their far faces, which
     marching cubes reads) changed: the cost follows the camera, not the size of the map."""
 
-    def __init__(self, cfg: VolumeConfig, scale: float, chunk: int = 4, sample_spacing: float | None = None, capacity: int = 4096) -> None:
+    def __init__(
+        self, cfg: VolumeConfig, scale: float, chunk: int = 4, sample_spacing: float | None = None, capacity: int = 4096
+    ) -> None:
         """``capacity``: blocks the hash map holds before it grows. Open3D grows a full map by
         rehashing all of it (4.3 s at 38 000 blocks on this machine, in the mesher's update), so
         the first segment's mirror is made with the segment's whole budget (``MeshState``)."""
@@ -365,9 +403,9 @@ def assemble(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np
     triangles = np.empty((nt, 3), np.int32)
     v0 = t0 = 0
     for v, t, c in parts:
-        vertices[v0:v0 + len(v)] = v
-        colors[v0:v0 + len(v)] = c
-        np.add(t, np.int32(v0), out=triangles[t0:t0 + len(t)], casting="unsafe")
+        vertices[v0 : v0 + len(v)] = v
+        colors[v0 : v0 + len(v)] = c
+        np.add(t, np.int32(v0), out=triangles[t0 : t0 + len(t)], casting="unsafe")
         v0, t0 = v0 + len(v), t0 + len(t)
     return vertices, triangles, colors
 
@@ -391,5 +429,7 @@ def _extract(grid, weight_threshold: float) -> tuple[np.ndarray, np.ndarray, np.
     m = grid.extract_triangle_mesh(weight_threshold=weight_threshold)
     if "positions" not in m.vertex or m.vertex.positions.shape[0] == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
-    colors = m.vertex.colors.numpy() if "colors" in m.vertex else np.full((m.vertex.positions.shape[0], 3), 0.7, np.float32)
+    colors = (
+        m.vertex.colors.numpy() if "colors" in m.vertex else np.full((m.vertex.positions.shape[0], 3), 0.7, np.float32)
+    )
     return m.vertex.positions.numpy(), m.triangle.indices.numpy().astype(np.int32), np.clip(colors, 0, 1)

@@ -41,12 +41,38 @@ RECIPE = {
         "hard-tune": {"seeds": list(range(5100, 5112)), "frames": 200, "geometry": "hard"},
         # a fold shape nothing was fitted to (skewed and flat-topped folds on the hard geometry):
         # a check that the hole finder carries over, run once; never used to choose any setting
-        "shapes": {"seeds": [6000, 6001, 6002, 6003, 6004, 6005], "frames": 200, "geometry": "hard", "overrides": {"colon.fold_profile": "mixed"}},
+        "shapes": {
+            "seeds": [6000, 6001, 6002, 6003, 6004, 6005],
+            "frames": 200,
+            "geometry": "hard",
+            "overrides": {"colon.fold_profile": "mixed"},
+        },
         # the second image engine (path traced by Mitsuba 3, colde_core/phantom/pathtrace.py) on
         # randomised styles, the orange family held out: train on one engine, test on the other
-        "train-mitsuba": {"seeds": list(range(4100, 4112)), "frames": 60, "style": "random", "hold_out": "orange", "engine": "mitsuba", "overrides": PT},
-        "val-mitsuba": {"seeds": [2200, 2201], "frames": 60, "style": "random", "hold_out": "orange", "engine": "mitsuba", "overrides": PT},
-        "test-mitsuba": {"seeds": [3200, 3201, 3202], "frames": 80, "style": "random", "hold_out": "orange", "engine": "mitsuba", "overrides": PT},
+        "train-mitsuba": {
+            "seeds": list(range(4100, 4112)),
+            "frames": 60,
+            "style": "random",
+            "hold_out": "orange",
+            "engine": "mitsuba",
+            "overrides": PT,
+        },
+        "val-mitsuba": {
+            "seeds": [2200, 2201],
+            "frames": 60,
+            "style": "random",
+            "hold_out": "orange",
+            "engine": "mitsuba",
+            "overrides": PT,
+        },
+        "test-mitsuba": {
+            "seeds": [3200, 3201, 3202],
+            "frames": 80,
+            "style": "random",
+            "hold_out": "orange",
+            "engine": "mitsuba",
+            "overrides": PT,
+        },
     },
 }
 
@@ -58,7 +84,9 @@ def sequences(root: Path, split: str) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", help="output folder (e.g. data/phantom)")
-    p.add_argument("--split", choices=sorted(RECIPE["splits"]), action="append", help="only these splits (default: all)")
+    p.add_argument(
+        "--split", choices=sorted(RECIPE["splits"]), action="append", help="only these splits (default: all)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar per clip")
     args = p.parse_args(argv)
     root = Path(args.root)
@@ -72,11 +100,24 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             if out.exists():
                 shutil.rmtree(out)  # an interrupted clip: render it again
-            cfg = PhantomConfig(seed=seed, frames=spec["frames"], width=cam["width"], height=cam["height"], hfov_deg=cam["hfov_deg"], fps=cam["fps"],
-                                style=spec.get("style", "classic"), hold_out=spec.get("hold_out"), geometry=spec.get("geometry", "style"),
-                                overrides=dict(spec.get("overrides", {})), engine=spec.get("engine", "raycast"))
+            cfg = PhantomConfig(
+                seed=seed,
+                frames=spec["frames"],
+                width=cam["width"],
+                height=cam["height"],
+                hfov_deg=cam["hfov_deg"],
+                fps=cam["fps"],
+                style=spec.get("style", "classic"),
+                hold_out=spec.get("hold_out"),
+                geometry=spec.get("geometry", "style"),
+                overrides=dict(spec.get("overrides", {})),
+                engine=spec.get("engine", "raycast"),
+            )
             summary = simulate(cfg, out, progress=not args.quiet)
-            print(f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% of the wall surveyed")
+            print(
+                f"{split} {out}: {summary['frames']} frames, {100 * summary['surveyed_fraction']:.1f}% "
+                "of the wall surveyed"
+            )
     return 0
 
 

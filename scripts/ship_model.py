@@ -1,6 +1,7 @@
 """Turn the default model's training run into the shipped model folder, with its measurements.
 
-    .venv/bin/python scripts/ship_model.py [--run runs/colde-phantom] [--dest models/colde-phantom] [--camera CAMERA_JSON]
+    .venv/bin/python scripts/ship_model.py [--run runs/colde-phantom] [--dest models/colde-phantom] [--camera
+    CAMERA_JSON]
 
 1. the run's fp32 model folder (``colde-train`` wrote it at the end of the run);
 2. an int8 QDQ copy calibrated on training frames, eight of each clip of ``--calibration``'s
@@ -30,7 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def evaluate(model: Path, test: list[str], out: Path, provider: str) -> dict:
-    subprocess.run([str(BIN / "colde-eval"), "depth", "--model", str(model), *test, "--provider", provider, "--json", str(out)], check=True)
+    subprocess.run(
+        [str(BIN / "colde-eval"), "depth", "--model", str(model), *test, "--provider", provider, "--json", str(out)],
+        check=True,
+    )
     return json.loads(out.read_text())
 
 
@@ -66,61 +70,103 @@ def main() -> int:
     p.add_argument("--run", default="runs/colde-phantom")
     p.add_argument("--dest", default="models/colde-phantom")
     p.add_argument("--data", default="data/phantom")
-    p.add_argument("--camera", help="a camera.json written to model.json as the default camera (a session that names none gets it); "
-                   "otherwise the first training clip's, which for randomised styles is an arbitrary one (e.g. data/phantom/test/seed-3000/camera.json: the phantom's usual 288 x 224, 110 degrees)")
-    p.add_argument("--calibration", default="train,train-random",
-                   help="the --data splits whose frames calibrate the int8 copy's activations, comma-separated (default %(default)s: "
-                        "the training data, the randomised renders too; on the classic colons alone the wide-lens clip of colon 2002 "
-                        "mapped at 1.692 mm against 1.436, docs/model-card.md)")
-    p.add_argument("--depth-power", type=float, help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)")
+    p.add_argument(
+        "--camera",
+        help="a camera.json written to model.json as the default camera (a session that names none gets it); "
+        "otherwise the first training clip's, which for randomised styles "
+        "is an arbitrary one (e.g. data/phantom/test/seed-3000/camera.json: "
+        "the phantom's usual 288 x 224, 110 degrees)",
+    )
+    p.add_argument(
+        "--calibration",
+        default="train,train-random",
+        help="the --data splits whose frames calibrate the int8 copy's activations, "
+        "comma-separated (default %(default)s: "
+        "the training data, the randomised renders too; on the classic colons alone the wide-lens clip of colon 2002 "
+        "mapped at 1.692 mm against 1.436, docs/model-card.md)",
+    )
+    p.add_argument(
+        "--depth-power",
+        type=float,
+        help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)",
+    )
     args = p.parse_args()
     run, dest = Path(args.run), Path(args.dest)
     fp32 = run / "model"
     if not (fp32 / "depth_normal.onnx").is_file():
-        print(f"{fp32}: no model yet (has the training run finished? colde-train --export-only exports a checkpoint)", file=sys.stderr)
+        print(
+            f"{fp32}: no model yet (has the training run finished? colde-train --export-only exports a checkpoint)",
+            file=sys.stderr,
+        )
         return 2
     train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
     test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
     int8 = run / "model-int8"
     if int8.exists():
         shutil.rmtree(int8)
-    calibration = sorted(str(x) for split in args.calibration.split(",") for x in (Path(args.data) / split.strip()).glob("seed-*"))
+    calibration = sorted(
+        str(x) for split in args.calibration.split(",") for x in (Path(args.data) / split.strip()).glob("seed-*")
+    )
     if not calibration:
         print(f"--calibration {args.calibration}: no seed-* sequences under {args.data}", file=sys.stderr)
         return 2
     frames = 8 * len(calibration)  # eight frames of each clip (96 of the classic colons alone, before)
-    subprocess.run([sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *calibration, "--frames", str(frames)], check=True, cwd=ROOT)
+    subprocess.run(
+        [sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *calibration, "--frames", str(frames)],
+        check=True,
+        cwd=ROOT,
+    )
     from colde_core.evaluate import precision_gate
     from colde_core.inference import OPENVINO, available_providers
 
     a = evaluate(fp32, test, run / "eval-fp32.json", "CPUExecutionProvider")
     runtimes = ["CPUExecutionProvider"] + ([OPENVINO] if OPENVINO in available_providers() else [])
-    gate = {"abs_rel_fp32": a["overall"]["abs_rel"], "normal_deg_fp32": a["overall"].get("normal_median_deg"),
-            "rule": "int8 within 0.005 Abs Rel and 1 degree median normal error of fp32 (ONNX Runtime CPU), on every runtime", "runtimes": {}}
+    gate = {
+        "abs_rel_fp32": a["overall"]["abs_rel"],
+        "normal_deg_fp32": a["overall"].get("normal_median_deg"),
+        "rule": "int8 within 0.005 Abs Rel and 1 degree median normal error of "
+        "fp32 (ONNX Runtime CPU), on every runtime",
+        "runtimes": {},
+    }
     results = {}
     for rt in runtimes:
         b = results[rt] = evaluate(int8, test, run / f"eval-int8-{rt}.json", rt)
-        gate["runtimes"][rt] = {"abs_rel_int8": b["overall"]["abs_rel"], "normal_deg_int8": b["overall"].get("normal_median_deg"),
-                                **precision_gate(a["overall"], b["overall"])}
+        gate["runtimes"][rt] = {
+            "abs_rel_int8": b["overall"]["abs_rel"],
+            "normal_deg_int8": b["overall"].get("normal_median_deg"),
+            **precision_gate(a["overall"], b["overall"]),
+        }
     gate["pass"] = all(g["pass"] for g in gate["runtimes"].values())
     b = results[runtimes[-1]]  # the runtime the service picks here by default
     chosen, result = (int8, b) if gate["pass"] else (fp32, a)
     if dest.exists():
         shutil.rmtree(dest)
-    shutil.copytree(chosen, dest, ignore=shutil.ignore_patterns("weights.pt"))  # the shipped folder: ONNX and model.json only
+    shutil.copytree(
+        chosen, dest, ignore=shutil.ignore_patterns("weights.pt")
+    )  # the shipped folder: ONNX and model.json only
     meta = json.loads((dest / "model.json").read_text())
     log = run / "train_log.jsonl"
     if log.is_file():
         meta["stages_run"] = stages_run(log)
-        meta["stages_note"] = "stages[].steps: the step cap of the run's last invocation; stages_run: the steps that ran"
+        meta["stages_note"] = (
+            "stages[].steps: the step cap of the run's last invocation; stages_run: the steps that ran"
+        )
     init_log = Path(meta["init"]).parents[1] / "train_log.jsonl" if meta.get("init") else None
-    if init_log is not None and init_log.is_file():  # a run started from another's weights (--init): that run's schedule first
+    if (
+        init_log is not None and init_log.is_file()
+    ):  # a run started from another's weights (--init): that run's schedule first
         meta["init_stages_run"] = stages_run(init_log)
         meta["stages_note"] += "; init_stages_run: the run whose weights it started from (init)"
     meta["evaluation"] = {
-        "test_split": test, "command": f"colde-eval depth --model {dest} " + " ".join(test),
-        "overall": result["overall"], "sequences": result["sequences"], "speed_ms": result["speed_ms"], "providers": result["providers"],
-        "fp32_speed_ms": a["speed_ms"], "int8_speed_ms": {rt: r["speed_ms"] for rt, r in results.items()}, "gate": gate,
+        "test_split": test,
+        "command": f"colde-eval depth --model {dest} " + " ".join(test),
+        "overall": result["overall"],
+        "sequences": result["sequences"],
+        "speed_ms": result["speed_ms"],
+        "providers": result["providers"],
+        "fp32_speed_ms": a["speed_ms"],
+        "int8_speed_ms": {rt: r["speed_ms"] for rt, r in results.items()},
+        "gate": gate,
     }
     meta["depth_median"] = typical_depth(dest, train)
     if args.depth_power is not None:
@@ -129,13 +175,22 @@ def main() -> int:
         from colde_core.camera import camera_from_json
 
         raw = json.loads(Path(args.camera).read_text())
-        cam = {k: raw[k] for k in ("width", "height", "K", "distortion") if k in raw}  # a sequence's camera.json carries more
+        cam = {
+            k: raw[k] for k in ("width", "height", "K", "distortion") if k in raw
+        }  # a sequence's camera.json carries more
         camera_from_json(cam)  # a clear error for a bad file before anything is written
         meta["camera"] = cam
     (dest / "model.json").write_text(json.dumps(meta, indent=2))
     size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
-    diffs = "; ".join(f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg" for rt, g in gate["runtimes"].items())
-    print(f"shipped {chosen.name} -> {dest} ({size:.1f} MiB); Abs Rel {result['overall']['abs_rel']:.4f}; gate {'passed' if gate['pass'] else 'failed'} (int8 - fp32, {diffs})")
+    diffs = "; ".join(
+        f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg"
+        for rt, g in gate["runtimes"].items()
+    )
+    print(
+        f"shipped {chosen.name} -> {dest} ({size:.1f} MiB); Abs Rel {result['overall']['abs_rel']:.4f}; "
+        f"gate {'passed' if gate['pass'] else 'failed'} (int8 - fp32, "
+        f"{diffs})"
+    )
     return 0
 
 

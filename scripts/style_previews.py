@@ -37,7 +37,11 @@ def row(cfg: PhantomConfig, name: str, frames=(10, 40, 70), size=(192, 150)) -> 
     tiles = []
     for k, i in enumerate(frames):
         f, _ = phantom.render_frame(i)
-        tiles.append(cv2.resize(label(f.rgb, f"{name}: frame {i}" if k == 0 else f"frame {i}"), size, interpolation=cv2.INTER_AREA))
+        tiles.append(
+            cv2.resize(
+                label(f.rgb, f"{name}: frame {i}" if k == 0 else f"frame {i}"), size, interpolation=cv2.INTER_AREA
+            )
+        )
         if i == frames[1]:
             depth = cv2.resize(colorize_depth(f.depth_mm), size, interpolation=cv2.INTER_NEAREST)
     tiles.append(label(depth, "depth, frame %d" % frames[1]))
@@ -65,19 +69,33 @@ def profiles(width_px: int, height_px: int = 150) -> np.ndarray:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="docs")
-    p.add_argument("--only", choices=["styles", "geometry", "hard", "shapes"], action="append", help="only these pictures (default: all)")
+    p.add_argument(
+        "--only",
+        choices=["styles", "geometry", "hard", "shapes"],
+        action="append",
+        help="only these pictures (default: all)",
+    )
     args = p.parse_args()
     out = Path(args.out)
     only = set(args.only or ["styles", "geometry", "hard", "shapes"])
     if "shapes" in only:
-        rows = [row(PhantomConfig(seed=s, frames=200, geometry="hard", overrides={"colon.fold_profile": k}), f"{k} folds (seed {s})", frames=(20, 90, 160))
-                for s, k in ((6100, "skewed"), (6101, "plateau"))]
+        rows = [
+            row(
+                PhantomConfig(seed=s, frames=200, geometry="hard", overrides={"colon.fold_profile": k}),
+                f"{k} folds (seed {s})",
+                frames=(20, 90, 160),
+            )
+            for s, k in ((6100, "skewed"), (6101, "plateau"))
+        ]
         rows.insert(0, profiles(rows[0].shape[1]))
         cv2.imwrite(str(out / "shapes.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
         print(f"wrote {out / 'shapes.png'}")
     if "styles" in only:
         rows = [row(PhantomConfig(seed=3000, frames=80, style=name), name) for name in NAMED]
-        rows += [row(PhantomConfig(seed=s, frames=80, style="random", hold_out="orange"), f"random (seed {s})") for s in (4001, 4005, 4010)]
+        rows += [
+            row(PhantomConfig(seed=s, frames=80, style="random", hold_out="orange"), f"random (seed {s})")
+            for s in (4001, 4005, 4010)
+        ]
         cv2.imwrite(str(out / "styles.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
         print(f"wrote {out / 'styles.png'}")
     if "geometry" in only:
@@ -95,9 +113,13 @@ def main() -> None:
         cv2.imwrite(str(out / "geometry.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
         print(f"wrote {out / 'geometry.png'}")
     if "hard" in only:
-        rows = [row(PhantomConfig(seed=s, frames=200, geometry="hard"), f"hard (seed {s})", frames=(20, 90, 160)) for s in (5100, 5101, 5102)]
+        rows = [
+            row(PhantomConfig(seed=s, frames=200, geometry="hard"), f"hard (seed {s})", frames=(20, 90, 160))
+            for s in (5100, 5101, 5102)
+        ]
         cv2.imwrite(str(out / "hard.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
         print(f"wrote {out / 'hard.png'}")
+
 
 if __name__ == "__main__":
     main()

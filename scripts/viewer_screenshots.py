@@ -19,10 +19,9 @@ import threading
 import time
 from pathlib import Path
 
-
+from colde_core.camera import camera_to_json
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.camera import camera_to_json
 
 BIN = Path(sys.executable).parent
 
@@ -40,7 +39,9 @@ def main() -> int:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([str(BIN / "colde-serve"), "--model", args.model, "--port", str(port), "--log-level", "warning"])
+    server = subprocess.Popen(
+        [str(BIN / "colde-serve"), "--model", args.model, "--port", str(port), "--log-level", "warning"]
+    )
     try:
         client = ColdeClient(url)
         client.wait_until_up()
@@ -49,10 +50,14 @@ def main() -> int:
         frames = list(encode_frames(a))
         jump = list(encode_frames(b))[:40]
         sent = threading.Event()
-        threading.Thread(target=lambda: (asyncio.run(client.stream(sid, frames + jump, fps=20, end=False)), sent.set()), daemon=True).start()
+        threading.Thread(
+            target=lambda: (asyncio.run(client.stream(sid, frames + jump, fps=20, end=False)), sent.set()), daemon=True
+        ).start()
         chromium = shutil.which("chromium") or "/usr/bin/chromium"
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])
+            browser = pw.chromium.launch(
+                executable_path=chromium, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
+            )
             page = browser.new_page(viewport={"width": 1500, "height": 860})
             page.goto(url + "/")
             shot = False

@@ -15,6 +15,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated
 
+import open3d as o3d
 from fastapi import (
     Depends,
     FastAPI,
@@ -27,15 +28,14 @@ from fastapi import (
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
-import open3d as o3d
 from pydantic import BaseModel
 
-from colde_core.inference import ModelFolder
 from colde_core import tum
-from colde_core.meshio import MESH_FORMATS, mesh_bytes
-from fusion.config import ReconConfig, live_config, load_config
-from server.metrics import Metrics
 from colde_core.camera import camera_from_json, check_mask
+from colde_core.inference import ModelFolder
+from colde_core.meshio import MESH_FORMATS, mesh_bytes
+from fusion.config import live_config, load_config
+from server.metrics import Metrics
 from server.session import Registry, Session, SessionError
 from server.settings import Settings
 
@@ -59,7 +59,9 @@ def authorized(settings: Settings, header: str | None, query: str | None = None)
 
 def require_token(request: Request) -> None:
     if not authorized(request.app.state.settings, request.headers.get("authorization")):
-        raise HTTPException(401, "missing or wrong API token (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})
+        raise HTTPException(
+            401, "missing or wrong API token (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"}
+        )
 
 
 def get_registry(request: Request) -> Registry:
@@ -81,12 +83,26 @@ def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         o3d.utility.set_max_threads(settings.fusion_threads)  # process-wide, OpenVINO's too (docs/service.md)
-        model = ModelFolder(settings.model, providers=list(settings.providers) or None, threads=settings.threads, thread_limit=settings.fusion_threads)
+        model = ModelFolder(
+            settings.model,
+            providers=list(settings.providers) or None,
+            threads=settings.threads,
+            thread_limit=settings.fusion_threads,
+        )
         cfg = live_config(load_config(settings.recon_config))  # tracked and fused behind the answers (fusion.refiner)
         registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
         restored = registry.restore_all()
         app.state.registry, app.state.model = registry, model
-        log.info(json.dumps({"event": "started", "model": str(model.path), "providers": model.providers, "restored_sessions": restored}))
+        log.info(
+            json.dumps(
+                {
+                    "event": "started",
+                    "model": str(model.path),
+                    "providers": model.providers,
+                    "restored_sessions": restored,
+                }
+            )
+        )
         janitor = asyncio.create_task(_janitor(registry, settings))
         try:
             yield
@@ -96,19 +112,33 @@ def create_app(settings: Settings) -> FastAPI:
             await asyncio.to_thread(registry.close_all)
 
     # /docs and /openapi.json are served by routes of ours below, behind the token unless --open-docs
-    app = FastAPI(title="ColDE reconstruction service", version=str(API_VERSION), lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+    app = FastAPI(
+        title="ColDE reconstruction service",
+        version=str(API_VERSION),
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+    )
     app.state.settings = settings
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
-        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_methods=["*"], allow_headers=["Authorization", "Content-Type"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.cors_origins),
+            allow_methods=["*"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
 
     @app.middleware("http")
     async def limit_body(request: Request, call_next):
         """Refuse a request body over max_body_bytes before reading it (413)."""
         length = request.headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > settings.max_body_bytes):
-            return JSONResponse({"detail": f"request body over the {settings.max_body_bytes}-byte limit"}, status_code=413)
+            return JSONResponse(
+                {"detail": f"request body over the {settings.max_body_bytes}-byte limit"}, status_code=413
+            )
         if length is None and request.headers.get("transfer-encoding"):  # a chunked body of unknown size
             return JSONResponse({"detail": "send the request body with a Content-Length"}, status_code=411)
         return await call_next(request)
@@ -139,7 +169,17 @@ def create_app(settings: Settings) -> FastAPI:
         reg = request.app.state.registry
         model = request.app.state.model
         # the model's folder name only: no file path leaves the server
-        return {"status": "ok", "api_version": API_VERSION, "sessions": len(reg.sessions), "model": Path(model.path).name, "providers": model.providers, "precision": model.precision, "inference_precision": model.runtime_precision, "fallbacks": model.fallbacks, "input": {"height": model.height, "width": model.width}}
+        return {
+            "status": "ok",
+            "api_version": API_VERSION,
+            "sessions": len(reg.sessions),
+            "model": Path(model.path).name,
+            "providers": model.providers,
+            "precision": model.precision,
+            "inference_precision": model.runtime_precision,
+            "fallbacks": model.fallbacks,
+            "input": {"height": model.height, "width": model.width},
+        }
 
     @app.post("/v1/sessions", status_code=201)
     async def create_session(_: Auth, reg: Reg, body: CreateSession | None = None):
@@ -157,7 +197,17 @@ def create_app(settings: Settings) -> FastAPI:
     async def list_sessions(_: Auth, reg: Reg):
         """Extension: every session, most recently active first (the viewer's picker)."""
         items = sorted(reg.sessions.values(), key=lambda s: s.last_activity, reverse=True)
-        return {"sessions": [{"session_id": s.id, "frames": s.counts["received"], "tracking": s.state, "idle_s": round(time.time() - s.last_activity, 1)} for s in items]}
+        return {
+            "sessions": [
+                {
+                    "session_id": s.id,
+                    "frames": s.counts["received"],
+                    "tracking": s.state,
+                    "idle_s": round(time.time() - s.last_activity, 1),
+                }
+                for s in items
+            ]
+        }
 
     @app.get("/v1/sessions/{sid}/frame.jpg")
     async def latest_frame(sid: str, _: Auth, reg: Reg):
@@ -236,7 +286,11 @@ def _mesh(session: Session, fmt: str) -> Response:
         raise HTTPException(422, f"format: must be one of {sorted(MESH_FORMATS)}, got {fmt!r}")
     latest = session.recon.latest
     data = mesh_bytes(latest.vertices, latest.triangles, latest.colors, fmt)
-    return Response(data, media_type=MESH_FORMATS[fmt], headers={"Content-Disposition": f'attachment; filename="colde-{session.id}.{fmt}"'})
+    return Response(
+        data,
+        media_type=MESH_FORMATS[fmt],
+        headers={"Content-Disposition": f'attachment; filename="colde-{session.id}.{fmt}"'},
+    )
 
 
 async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
@@ -273,7 +327,14 @@ async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
                 continue
             if json.loads(text).get("type") == "end":
                 update = await asyncio.to_thread(session.drain)
-                reply({"type": "end", "frames": session.counts["received"], "holes": len(update.report.holes), "coverage": update.report.coverage})
+                reply(
+                    {
+                        "type": "end",
+                        "frames": session.counts["received"],
+                        "holes": len(update.report.holes),
+                        "coverage": update.report.coverage,
+                    }
+                )
                 await _flush(session)
                 await ws.close(code=1000)
                 break
@@ -290,7 +351,9 @@ MAX_JSON_DEPTH = 8
 def text_message_error(text: str, limit: int) -> str:
     """Why a text message is refused ("" if it is the ``end`` message): size, JSON, depth, type."""
     if len(text) > limit:
-        return f"text message of {len(text)} characters is over the {limit}-character limit; frames go as binary messages"
+        return (
+            f"text message of {len(text)} characters is over the {limit}-character limit; frames go as binary messages"
+        )
     depth = 0
     for ch in text:  # bounded nesting, checked before json.loads (which recurses)
         depth += ch in "[{"
@@ -303,7 +366,7 @@ def text_message_error(text: str, limit: int) -> str:
         return f"text message is not JSON ({getattr(e, 'msg', e)}); frames go as binary messages"
     kind = request.get("type") if isinstance(request, dict) else None
     if kind != "end":
-        return f"unknown message type {kind!r}: the only text message is {{\"type\": \"end\"}}"
+        return f'unknown message type {kind!r}: the only text message is {{"type": "end"}}'
     return ""
 
 

@@ -13,7 +13,11 @@ class JsonLogFormatter(logging.Formatter):
     """One JSON object per line; messages that are JSON already are merged in."""
 
     def format(self, record: logging.LogRecord) -> str:
-        entry = {"time": self.formatTime(record, "%Y-%m-%dT%H:%M:%S"), "level": record.levelname.lower(), "logger": record.name}
+        entry = {
+            "time": self.formatTime(record, "%Y-%m-%dT%H:%M:%S"),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+        }
         msg = record.getMessage()
         try:
             parsed = json.loads(msg)
@@ -39,33 +43,85 @@ class RedactSecrets(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.args:
-            record.args = tuple(redact(a) if isinstance(a, str) else a for a in (record.args if isinstance(record.args, tuple) else (record.args,)))
+            record.args = tuple(
+                redact(a) if isinstance(a, str) else a
+                for a in (record.args if isinstance(record.args, tuple) else (record.args,))
+            )
         if isinstance(record.msg, str):
             record.msg = redact(record.msg)
         return True
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="colde-serve", description="Run the ColDE reconstruction service (docs/api.md section 3). Settings also come from COLDE_* environment variables.")
+    p = argparse.ArgumentParser(
+        prog="colde-serve",
+        description="Run the ColDE reconstruction service (docs/api.md section 3). "
+        "Settings also come from COLDE_* environment variables.",
+    )
     p.add_argument("--host", help="bind address (default 127.0.0.1; COLDE_HOST)")
     p.add_argument("--port", type=int, help="port (default 8000; COLDE_PORT)")
     p.add_argument("--model", help="model folder (default: the shipped models/colde-phantom; COLDE_MODEL)")
     p.add_argument("--token", help="API token (or COLDE_API_TOKEN); without one the API is open")
     p.add_argument("--max-sessions", type=int, help="concurrent sessions (default 4)")
     p.add_argument("--data-dir", help="snapshot sessions here and restore them on start")
-    p.add_argument("--snapshot-interval", type=float, dest="snapshot_interval_s", help="seconds between snapshots of a changed session (default 10)")
-    p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s", help="end sessions idle this many seconds (default 1800)")
-    p.add_argument("--queue-frames", type=int, help="frames waiting per session before the oldest is dropped (default 2)")
+    p.add_argument(
+        "--snapshot-interval",
+        type=float,
+        dest="snapshot_interval_s",
+        help="seconds between snapshots of a changed session (default 10)",
+    )
+    p.add_argument(
+        "--idle-timeout", type=float, dest="idle_timeout_s", help="end sessions idle this many seconds (default 1800)"
+    )
+    p.add_argument(
+        "--queue-frames", type=int, help="frames waiting per session before the oldest is dropped (default 2)"
+    )
     p.add_argument("--max-frame-bytes", type=int, help="largest accepted websocket message (default 8 MiB)")
-    p.add_argument("--threads", type=int, help="network runtime threads (ONNX Runtime intra-op; OpenVINO at most --fusion-threads, which is process-wide)")
-    p.add_argument("--fusion-threads", type=int, help="Open3D threads for tracking and fusion in the server process, a process-wide oneTBB limit that OpenVINO shares (default 1; 0: none)")
-    p.add_argument("--provider", action="append", dest="providers", help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, CPUExecutionProvider, ...) or OpenVINO (default: the first of TensorRT, CUDA, OpenVINO, CPU installed here)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="network runtime threads (ONNX Runtime intra-op; OpenVINO at "
+        "most --fusion-threads, which is process-wide)",
+    )
+    p.add_argument(
+        "--fusion-threads",
+        type=int,
+        help="Open3D threads for tracking and fusion in the server process, "
+        "a process-wide oneTBB limit that OpenVINO shares (default 1; "
+        "0: none)",
+    )
+    p.add_argument(
+        "--provider",
+        action="append",
+        dest="providers",
+        help="runtime, in order: an ONNX Runtime execution provider (CUDAExecutionProvider, "
+        "CPUExecutionProvider, ...) or OpenVINO (default: the first of "
+        "TensorRT, CUDA, OpenVINO, CPU installed here)",
+    )
     p.add_argument("--recon-config", help="JSON file of fusion/config.py settings for every session")
-    p.add_argument("--session-memory-mb", type=float, help="per-session memory budget checked when a session is created (default 1536)")
+    p.add_argument(
+        "--session-memory-mb",
+        type=float,
+        help="per-session memory budget checked when a session is created (default 1536)",
+    )
     p.add_argument("--max-body-bytes", type=int, help="largest HTTP request body (default 65536)")
-    p.add_argument("--open-docs", action="store_true", default=None, help="serve /docs, /openapi.json and /metrics without the token")
-    p.add_argument("--cors-origin", action="append", dest="cors_origins", help="a browser origin allowed to call the API (repeat; default none)")
-    p.add_argument("--server-name", help="this server's name when several share --data-dir behind a load balancer (prefixes its session ids; docs/service.md)")
+    p.add_argument(
+        "--open-docs",
+        action="store_true",
+        default=None,
+        help="serve /docs, /openapi.json and /metrics without the token",
+    )
+    p.add_argument(
+        "--cors-origin",
+        action="append",
+        dest="cors_origins",
+        help="a browser origin allowed to call the API (repeat; default none)",
+    )
+    p.add_argument(
+        "--server-name",
+        help="this server's name when several share --data-dir behind a load "
+        "balancer (prefixes its session ids; docs/service.md)",
+    )
     p.add_argument("--log-level", help="debug, info, warning (default info)")
     return p
 
@@ -91,7 +147,13 @@ def main(argv: list[str] | None = None) -> int:
     handler.addFilter(RedactSecrets())
     logging.basicConfig(level=settings.log_level.upper(), handlers=[handler], force=True)
     app = create_app(settings)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level, ws_max_size=settings.max_frame_bytes * 2 + 1024)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        ws_max_size=settings.max_frame_bytes * 2 + 1024,
+    )
     for name in ("uvicorn", "uvicorn.access", "uvicorn.error"):  # uvicorn installs its own handlers
         for h in logging.getLogger(name).handlers:
             h.addFilter(RedactSecrets())

@@ -1,9 +1,9 @@
 """A small client for the service, and ``colde-stream`` on top of it.
 
-    client = ColdeClient("http://127.0.0.1:8000", token=None)
-    sid = client.create_session(camera)["session_id"]
-    summary = asyncio.run(client.stream(sid, jpeg_frames, fps=20, on_message=print))
-    open("mesh.ply", "wb").write(client.mesh(sid))
+client = ColdeClient("http://127.0.0.1:8000", token=None)
+sid = client.create_session(camera)["session_id"]
+summary = asyncio.run(client.stream(sid, jpeg_frames, fps=20, on_message=print))
+open("mesh.ply", "wb").write(client.mesh(sid))
 """
 
 from __future__ import annotations
@@ -76,7 +76,14 @@ class ColdeClient:
     def stream_url(self, sid: str) -> str:
         return self.url.replace("http://", "ws://", 1).replace("https://", "wss://", 1) + f"/v1/sessions/{sid}/stream"
 
-    async def stream(self, sid: str, frames: Iterable[bytes], fps: float | None = None, on_message: Callable[[dict], None] | None = None, end: bool = True) -> dict:
+    async def stream(
+        self,
+        sid: str,
+        frames: Iterable[bytes],
+        fps: float | None = None,
+        on_message: Callable[[dict], None] | None = None,
+        end: bool = True,
+    ) -> dict:
         """Send encoded frames (paced at ``fps`` when given), collect every answer; returns the
         ``end`` message (or a summary when ``end`` is False)."""
         import websockets
@@ -117,7 +124,8 @@ class ColdeClient:
                 else:
                     while sum(answers.values()) < sent and not done.is_set():
                         await asyncio.sleep(0.02)
-            finally:  # the connection may have died under the sender: the reader's error is collected, not left unretrieved
+            finally:
+                # the connection may have died under the sender: the reader's error is collected, not left unretrieved
                 if not reader.done():
                     reader.cancel()
                 await asyncio.gather(reader, return_exceptions=True)
@@ -156,7 +164,10 @@ def write_picture(out: Path, title: str = "") -> Path:
 
 
 def stream_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="colde-stream", description="Stream a video or sequence folder to a running colde-serve, show live coverage, save the results.")
+    p = argparse.ArgumentParser(
+        prog="colde-stream",
+        description="Stream a video or sequence folder to a running colde-serve, show live coverage, save the results.",
+    )
     p.add_argument("input", help="colde-seq / C3VD / SimCol3D folder, image folder or video file")
     p.add_argument("--server", default="http://127.0.0.1:8000", help="service URL (default %(default)s)")
     p.add_argument("--token", help="API token (or COLDE_API_TOKEN)")
@@ -203,7 +214,13 @@ def stream_main(argv: list[str] | None = None) -> int:
             elif msg["status"] == "skipped":
                 skipped.setdefault(str(msg.get("reason", "")).split(" (")[0].split(":")[0], []).append(msg["index"])
         cov = msg.get("coverage") or {}
-        bar.set_postfix(coverage=coverage_text(cov), holes=cov.get("holes", 0), lost=status["lost"], dropped=status["dropped"], refresh=False)
+        bar.set_postfix(
+            coverage=coverage_text(cov),
+            holes=cov.get("holes", 0),
+            lost=status["lost"],
+            dropped=status["dropped"],
+            refresh=False,
+        )
 
     try:
         end = asyncio.run(client.stream(sid, encode_frames(seq), fps=fps, on_message=on_message))
@@ -214,8 +231,15 @@ def stream_main(argv: list[str] | None = None) -> int:
         bar.close()
     cov = end.get("coverage", {})
     for why, ix in skipped.items():
-        print(f"skipped {len(ix)} frames: {why} (frames {', '.join(map(str, ix[:20]))}{', ...' if len(ix) > 20 else ''})")
-    print(f"session {sid}: {end.get('frames')} frames ({status['tracked']} tracked, {status['lost']} lost, {status['dropped']} dropped, {status['rejected']} rejected, {status['skipped']} skipped); coverage {coverage_text(cov, 1)}, {end.get('holes')} holes")
+        print(
+            f"skipped {len(ix)} frames: {why} (frames {', '.join(map(str, ix[:20]))}{', ...' if len(ix) > 20 else ''})"
+        )
+    print(
+        f"session {sid}: {end.get('frames')} frames ({status['tracked']} "
+        f"tracked, {status['lost']} lost, {status['dropped']} dropped, "
+        f"{status['rejected']} rejected, {status['skipped']} skipped); "
+        f"coverage {coverage_text(cov, 1)}, {end.get('holes')} holes"
+    )
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

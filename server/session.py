@@ -23,13 +23,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colde_core.camera import MAX_CAMERA_SIDE, camera_from_json, camera_to_json, mask_pixels, check_mask
+from colde_core.camera import MAX_CAMERA_SIDE, camera_from_json, camera_to_json, check_mask, mask_pixels
+from colde_core.imageheader import HeaderError, read_header
 from colde_core.types import Frame, Intrinsics
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
-from colde_core.imageheader import HeaderError, read_header
 from server.metrics import Metrics
 
 log = logging.getLogger("colde.server")
@@ -56,7 +56,15 @@ def session_memory_mb(camera: Intrinsics, voxel_blocks: int, preallocate: bool =
     return (maps + (2 if preallocate else 1) * voxel_blocks * 512 * 20) / 2**20
 
 
-def frame_message(index: int, status: str, T=None, latency_ms: float | None = None, coverage: dict | None = None, error: str = "", stages: dict | None = None) -> dict:
+def frame_message(
+    index: int,
+    status: str,
+    T=None,
+    latency_ms: float | None = None,
+    coverage: dict | None = None,
+    error: str = "",
+    stages: dict | None = None,
+) -> dict:
     """The ``frame`` message of docs/api.md section 3."""
     msg = {
         "type": "frame",
@@ -124,16 +132,37 @@ class Outbox:
 
 
 class Session:
-    def __init__(self, sid: str, camera: Intrinsics, model, recon_cfg: ReconConfig, settings, metrics: Metrics, loop: asyncio.AbstractEventLoop, data_dir: Path | None, mask: dict | None = None) -> None:
+    def __init__(
+        self,
+        sid: str,
+        camera: Intrinsics,
+        model,
+        recon_cfg: ReconConfig,
+        settings,
+        metrics: Metrics,
+        loop: asyncio.AbstractEventLoop,
+        data_dir: Path | None,
+        mask: dict | None = None,
+    ) -> None:
         self.id, self.camera, self.settings, self.metrics = sid, camera, settings, metrics
         self.mask = mask
         """The field of view as camera.json writes it (circle or PNG), or None (the whole frame)."""
         self.created = time.time()
         self.last_activity = time.time()
         pixels = mask_pixels(mask, camera.width, camera.height)
-        self.recon = Reconstruction(camera, recon_cfg, model=model, background=True, on_update=self._on_update, mask=pixels)
+        self.recon = Reconstruction(
+            camera, recon_cfg, model=model, background=True, on_update=self._on_update, mask=pixels
+        )
         self.outbox = Outbox(loop)
-        self.counts = {"received": 0, "processed": 0, "tracked": 0, "lost": 0, "dropped": 0, "rejected": 0, "skipped": 0}
+        self.counts = {
+            "received": 0,
+            "processed": 0,
+            "tracked": 0,
+            "lost": 0,
+            "dropped": 0,
+            "rejected": 0,
+            "skipped": 0,
+        }
         self.skip_reason = ""
         self.state = "waiting"
         """Tracking state of the latest processed frame: waiting, tracked or lost."""
@@ -152,8 +181,16 @@ class Session:
         """The size of the latest frame that was scaled to the camera's (None: none was)."""
         self.worker_restarts = 0
         # decode + networks overlap the previous frame's tracking + fusion; newest frame wins
-        self.pipeline = FramePipeline(self._prepare, self._fuse, on_drop=lambda item: self._answer(item.index, "dropped", received=item.received),
-                                      queue_frames=settings.queue_frames, on_error=self._worker_failed, on_idle=self._idle, hold=self.recon.behind, name=f"colde-{sid}")
+        self.pipeline = FramePipeline(
+            self._prepare,
+            self._fuse,
+            on_drop=lambda item: self._answer(item.index, "dropped", received=item.received),
+            queue_frames=settings.queue_frames,
+            on_error=self._worker_failed,
+            on_idle=self._idle,
+            hold=self.recon.behind,
+            name=f"colde-{sid}",
+        )
 
     # -- event-loop side ---------------------------------------------------------------------
     def submit(self, data: bytes) -> None:
@@ -164,7 +201,12 @@ class Session:
             index = self.counts["received"]
             self.counts["received"] += 1
         if len(data) > self.settings.max_frame_bytes:
-            self._answer(index, REJECTED, error=f"message of {len(data)} bytes is over the {self.settings.max_frame_bytes}-byte limit", received=time.perf_counter())
+            self._answer(
+                index,
+                REJECTED,
+                error=f"message of {len(data)} bytes is over the {self.settings.max_frame_bytes}-byte limit",
+                received=time.perf_counter(),
+            )
             return
         self.pipeline.submit(index, data)
 
@@ -186,7 +228,13 @@ class Session:
         self.worker_restarts += 1
         if item is not None:
             self._answer(item.index, REJECTED, error=f"internal error: {type(e).__name__}: {e}", received=item.received)
-        self.outbox.other({"type": "error", "error": f"the session's {stage} worker failed ({type(e).__name__}: {e}) and was restarted; the frames after it are processed as usual"})
+        self.outbox.other(
+            {
+                "type": "error",
+                "error": f"the session's {stage} worker failed ({type(e).__name__}: {e}) "
+                "and was restarted; the frames after it are processed as usual",
+            }
+        )
 
     def _prepare(self, item: Item):
         """Check the header, decode, scale to the camera, then the networks; None if answered here."""
@@ -213,12 +261,25 @@ class Session:
             return None, str(e)
         cam = self.camera
         if max(header.width, header.height) > MAX_CAMERA_SIDE:
-            return None, f"frame is {header.width}x{header.height}: larger than {MAX_CAMERA_SIDE} pixels a side; nothing was decoded"
+            return (
+                None,
+                f"frame is {header.width}x{header.height}: larger than {MAX_CAMERA_SIDE} "
+                "pixels a side; nothing was decoded",
+            )
         if abs(header.width / header.height - cam.width / cam.height) > ASPECT_TOLERANCE * cam.width / cam.height:
-            return None, f"frame is {header.width}x{header.height}, the session's camera is {cam.width}x{cam.height}: aspect ratios differ by more than 1%"
+            return (
+                None,
+                f"frame is {header.width}x{header.height}, the session's camera "
+                f"is {cam.width}x{cam.height}: aspect ratios differ by more than "
+                "1%",
+            )
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # gray, 16-bit, alpha, CMYK -> 8-bit BGR
         if bgr is None:
-            return None, f"undecodable {header.format.upper()} ({header.width}x{header.height}): the data is corrupt or truncated"
+            return (
+                None,
+                f"undecodable {header.format.upper()} ({header.width}x{header.height}): "
+                "the data is corrupt or truncated",
+            )
         if bgr.shape[:2] != (cam.height, cam.width):
             self.resized_from = [int(bgr.shape[1]), int(bgr.shape[0])]
             interp = cv2.INTER_AREA if bgr.shape[1] > cam.width else cv2.INTER_LINEAR
@@ -259,7 +320,9 @@ class Session:
         size = (max(1, int(w * scale)), max(1, int(h * scale)))
         if part == "frame":
             small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-            return index, cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+            return index, cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[
+                1
+            ].tobytes()
         if depth is None:
             return None
         d = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
@@ -270,7 +333,9 @@ class Session:
         colour[~ok] = 0
         return index, cv2.imencode(".png", colour)[1].tobytes()
 
-    def _answer(self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None) -> None:
+    def _answer(
+        self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None
+    ) -> None:
         latency = 1000 * (time.perf_counter() - received) if received is not None else None
         if latency is not None and status in ("tracked", "lost"):
             self._recent.append((time.time(), latency))
@@ -289,7 +354,10 @@ class Session:
 
     def _publish_holes(self, update: MeshUpdate, force: bool = False) -> None:
         report = update.report
-        signature = (tuple((h.id, round(h.area, 1)) for h in report.holes), round(report.coverage.get("fraction", 0.0), 3))
+        signature = (
+            tuple((h.id, round(h.area, 1)) for h in report.holes),
+            round(report.coverage.get("fraction", 0.0), 3),
+        )
         if not force and signature == self._holes_signature:
             return
         self._holes_signature = signature
@@ -304,7 +372,12 @@ class Session:
         span = (recent[-1][0] - recent[0][0]) if len(recent) > 1 else 0.0
         return {
             "fps": round((len(recent) - 1) / span, 2) if span > 0 else 0.0,
-            "latency_ms": {"p50": round(float(np.percentile(lat, 50)), 1), "p95": round(float(np.percentile(lat, 95)), 1)} if len(lat) else None,
+            "latency_ms": {
+                "p50": round(float(np.percentile(lat, 50)), 1),
+                "p95": round(float(np.percentile(lat, 95)), 1),
+            }
+            if len(lat)
+            else None,
             "last_frame": self.latest_images[0] if self.latest_images else None,
         }
 
@@ -320,8 +393,12 @@ class Session:
             "segments": len(self.recon.volumes),
             "coverage": latest.report.coverage,
             "holes": len(latest.report.holes),
-            "mesh": {"vertices": len(latest.vertices), "triangles": len(latest.triangles), "version": latest.version,
-                     "blocks": sum(v.blocks for v in list(self.recon.volumes))},
+            "mesh": {
+                "vertices": len(latest.vertices),
+                "triangles": len(latest.triangles),
+                "version": latest.version,
+                "blocks": sum(v.blocks for v in list(self.recon.volumes)),
+            },
             "connected": self.connections,
             "created": self.created,
             "idle_s": round(time.time() - self.last_activity, 1),
@@ -333,7 +410,13 @@ class Session:
             "worker_restarts": self.worker_restarts,
             "tracker": self.recon.cfg.tracker.method,
             "deferred": self.recon.refiner is not None,
-            "refiner": {"refined": self.recon.refiner.refined, "passed_over": self.recon.refiner.passed_over, "waiting": self.recon.refiner.waiting} if self.recon.refiner else None,
+            "refiner": {
+                "refined": self.recon.refiner.refined,
+                "passed_over": self.recon.refiner.passed_over,
+                "waiting": self.recon.refiner.waiting,
+            }
+            if self.recon.refiner
+            else None,
         }
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
@@ -353,7 +436,11 @@ class Session:
     def _maybe_snapshot(self) -> None:
         """From the pipeline's workers when idle: a due snapshot is written on a thread of its own,
         so that the copy and the write (tens of MB) never hold a frame up."""
-        if self.data_dir is not None and self._dirty and time.monotonic() - self._last_snapshot >= self.settings.snapshot_interval_s:
+        if (
+            self.data_dir is not None
+            and self._dirty
+            and time.monotonic() - self._last_snapshot >= self.settings.snapshot_interval_s
+        ):
             if self._snapshot_lock.acquire(blocking=False):  # none in progress
                 self._snapshot_lock.release()
                 self._last_snapshot = time.monotonic()
@@ -380,8 +467,14 @@ class Session:
         folder.mkdir(parents=True, exist_ok=True)
         with self._lock:
             state = self.recon.state()
-            meta = {"session_id": self.id, "camera": camera_to_json(self.camera, self.mask), "counts": dict(self.counts), "created": self.created, "saved": time.time(),
-                    "owner": self.settings.server_name}
+            meta = {
+                "session_id": self.id,
+                "camera": camera_to_json(self.camera, self.mask),
+                "counts": dict(self.counts),
+                "created": self.created,
+                "saved": time.time(),
+                "owner": self.settings.server_name,
+            }
             report = self.recon.latest.report.to_json()
         tmp = folder / "state.tmp.npz"
         np.savez(tmp, **state)
@@ -407,7 +500,11 @@ class Session:
         self.pipeline.close()
         self.recon.close()
         self.latest_images = None
-        if remove and self.data_dir is not None and snapshot_owner(self.data_dir / "sessions" / self.id) in (None, self.settings.server_name):
+        if (
+            remove
+            and self.data_dir is not None
+            and snapshot_owner(self.data_dir / "sessions" / self.id) in (None, self.settings.server_name)
+        ):
             # with a shared --data-dir, a session another server took over keeps its snapshot
             shutil.rmtree(self.data_dir / "sessions" / self.id, ignore_errors=True)
 
@@ -438,7 +535,17 @@ class Registry:
     def _new(self, sid: str, camera: Intrinsics, mask=None) -> Session:
         import copy
 
-        s = Session(sid, camera, self.model, copy.deepcopy(self.recon_cfg), self.settings, self.metrics, self.loop, self.data_dir, mask)
+        s = Session(
+            sid,
+            camera,
+            self.model,
+            copy.deepcopy(self.recon_cfg),
+            self.settings,
+            self.metrics,
+            self.loop,
+            self.data_dir,
+            mask,
+        )
         self.sessions[sid] = s
         self.metrics.sessions_created += 1
         self.metrics.sessions_active = len(self.sessions)
@@ -448,10 +555,18 @@ class Registry:
         camera = camera or self.default_camera()
         need = session_memory_mb(camera, self.recon_cfg.volume.max_blocks, self.recon_cfg.volume.preallocate)
         if need > self.settings.session_memory_mb:
-            raise SessionError(422, f"camera: a {camera.width}x{camera.height} session would need about {need:.0f} MB (undistortion maps, the voxel budget and the mesher's copy of it), over the {self.settings.session_memory_mb:.0f} MB per-session budget (--session-memory-mb)")
+            raise SessionError(
+                422,
+                f"camera: a {camera.width}x{camera.height} session would need "
+                f"about {need:.0f} MB (undistortion maps, the voxel budget and "
+                f"the mesher's copy of it), over the {self.settings.session_memory_mb:.0f} "
+                "MB per-session budget (--session-memory-mb)",
+            )
         with self._lock:
             if len(self.sessions) >= self.settings.max_sessions:
-                raise SessionError(503, f"server is at its limit of {self.settings.max_sessions} sessions: DELETE one or try later")
+                raise SessionError(
+                    503, f"server is at its limit of {self.settings.max_sessions} sessions: DELETE one or try later"
+                )
             prefix = f"{self.settings.server_name}-" if self.settings.server_name else ""
             s = self._new(prefix + secrets.token_hex(8), camera, mask)  # the prefix routes it (docs/service.md)
         log.info(json.dumps({"event": "session_created", "session": s.id, "camera": camera_to_json(s.camera)}))
@@ -494,7 +609,9 @@ class Registry:
             s.restore(folder)
             return s
         except Exception as e:  # one broken snapshot must not stop the server
-            log.error(json.dumps({"event": "restore_failed", "session": folder.name, "error": f"{type(e).__name__}: {e}"}))
+            log.error(
+                json.dumps({"event": "restore_failed", "session": folder.name, "error": f"{type(e).__name__}: {e}"})
+            )
             self.sessions.pop(folder.name, None)
             return None
 
@@ -527,12 +644,18 @@ class Registry:
             s = self._restore(folder)
             if s is not None:
                 restored.append(folder.name)
-                log.info(json.dumps({"event": "session_restored", "session": folder.name, "frames": s.counts["received"]}))
+                log.info(
+                    json.dumps({"event": "session_restored", "session": folder.name, "frames": s.counts["received"]})
+                )
         return restored
 
     def expire_idle(self) -> list[str]:
         now = time.time()
-        stale = [sid for sid, s in self.sessions.items() if s.connections == 0 and now - s.last_activity > self.settings.idle_timeout_s]
+        stale = [
+            sid
+            for sid, s in self.sessions.items()
+            if s.connections == 0 and now - s.last_activity > self.settings.idle_timeout_s
+        ]
         for sid in stale:
             self.delete(sid, reason="expired")
         return stale

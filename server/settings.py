@@ -36,10 +36,9 @@ class Settings:
     """Threads of the network runtime (default: its own choice; OpenVINO at most ``fusion_threads``
     when that is set, since Open3D's limit is oneTBB's for the whole process and OpenVINO runs on it)."""
     fusion_threads: int = 1
-    """Open3D's threads in this process (tracking and fusion; the mesher process has its own).
-    One: each session's refiner then takes one core at its lowered priority and leaves the rest to
-    the networks (at a few thousand points ICP ran as fast on one thread as on two here). 0:
-    Open3D's own choice."""
+    """Open3D's threads in this process (tracking and fusion; the mesher process has its own). One: each session's
+    refiner then takes one core at its lowered priority and leaves the rest to the networks (at a few thousand points
+    ICP ran as fast on one thread as on two here). 0: Open3D's own choice."""
     providers: tuple[str, ...] = ()
     """Runtimes in order: ONNX Runtime execution providers or "OpenVINO" (default: the first of
     TensorRT, CUDA, OpenVINO, CPU installed here; see colde_core/inference.py)."""
@@ -99,6 +98,8 @@ class Settings:
         if self.server_name and not re.fullmatch(r"[a-z0-9]{1,16}", self.server_name):
             raise ValueError(f"server_name must be up to 16 lowercase letters and digits, got {self.server_name!r}")
         if self.session_memory_mb <= 0 or self.max_body_bytes < 1024 or self.max_text_bytes < 64:
-            raise ValueError("session_memory_mb must be positive, max_body_bytes at least 1024, max_text_bytes at least 64")
+            raise ValueError(
+                "session_memory_mb must be positive, max_body_bytes at least 1024, max_text_bytes at least 64"
+            )
         if not (Path(self.model) / "depth_normal.onnx").is_file():
             raise ValueError(f"model {self.model}: no depth_normal.onnx there (not a ColDE model folder)")

@@ -24,8 +24,15 @@ def tiny_seq(tmp_path_factory):
 def tiny_model(tmp_path_factory):
     """An untrained model folder at 64 x 96 (exported through the real exporter)."""
     torch = pytest.importorskip("torch")
-    from colde_core.train.networks import DepthNormalNet, PoseNet
     from colde_core.train.export import export_model
+    from colde_core.train.networks import DepthNormalNet, PoseNet
 
     torch.manual_seed(0)
-    return export_model(DepthNormalNet().eval(), PoseNet().eval(), tmp_path_factory.mktemp("model") / "tiny", 64, 96, {"note": "untrained, for tests"})
+    return export_model(
+        DepthNormalNet().eval(),
+        PoseNet().eval(),
+        tmp_path_factory.mktemp("model") / "tiny",
+        64,
+        96,
+        {"note": "untrained, for tests"},
+    )

@@ -18,7 +18,9 @@ def run(*args):
 
 def test_colde_sim_writes_a_sequence_and_a_preview(tmp_path):
     out = tmp_path / "clip"
-    r = run("colde-sim", str(out), "--seed", "5", "--frames", "6", "--width", "96", "--height", "80", "--preview", "--quiet")
+    r = run(
+        "colde-sim", str(out), "--seed", "5", "--frames", "6", "--width", "96", "--height", "80", "--preview", "--quiet"
+    )
     assert r.returncode == 0, r.stderr
     assert "wrote" in r.stdout and "fps" in r.stdout
     assert len(list((out / "rgb").glob("*.png"))) == 6
@@ -54,7 +56,9 @@ def test_colde_sim_refuses_a_non_empty_folder(tmp_path):
 def test_set_overrides_are_parsed_in_one_place():
     from colde_core import overrides
 
-    flat = overrides.parse(["loss.alpha=0.5", "tracker.method=frame", "volume.max_view_angle_deg=null", "stages=[1, 2]"])
+    flat = overrides.parse(
+        ["loss.alpha=0.5", "tracker.method=frame", "volume.max_view_angle_deg=null", "stages=[1, 2]"]
+    )
     assert flat == {"loss.alpha": 0.5, "tracker.method": "frame", "volume.max_view_angle_deg": None, "stages": [1, 2]}
     assert overrides.nested(flat)["loss"] == {"alpha": 0.5}
     with pytest.raises(ValueError, match="KEY=VALUE"):

@@ -8,12 +8,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def tracked_text_files() -> list[Path]:
     names = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
-    return [ROOT / n for n in names if n.endswith((".py", ".md", ".sh", ".toml", ".json", ".js", ".html", ".yml", ".yaml", ".txt")) or "/" not in n]
+    return [
+        ROOT / n
+        for n in names
+        if n.endswith((".py", ".md", ".sh", ".toml", ".json", ".js", ".html", ".yml", ".yaml", ".txt")) or "/" not in n
+    ]
 
 
 def test_no_file_refers_to_the_shared_contracts_file():
     needle_a, needle_b = "CONTRACTS" + ".md", "../" + "shared"
-    found = [str(p.relative_to(ROOT)) for p in tracked_text_files() if p.is_file() and (needle_a in p.read_text(errors="ignore") or needle_b in p.read_text(errors="ignore"))]
+    found = [
+        str(p.relative_to(ROOT))
+        for p in tracked_text_files()
+        if p.is_file() and (needle_a in p.read_text(errors="ignore") or needle_b in p.read_text(errors="ignore"))
+    ]
     assert found == []
 
 
@@ -30,12 +38,20 @@ def underscore_reaches(paths) -> list[str]:
                 if not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
                     found.append(f"{path.relative_to(ROOT)}:{node.lineno}: .{node.attr}")
             elif isinstance(node, ast.ImportFrom) and node.level == 0:
-                found += [f"{path.relative_to(ROOT)}:{node.lineno}: import {a.name}" for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                found += [
+                    f"{path.relative_to(ROOT)}:{node.lineno}: import {a.name}"
+                    for a in node.names
+                    if a.name.startswith("_") and not a.name.startswith("__")
+                ]
     return found
 
 
 def test_no_module_reaches_into_another_modules_underscore_names():
-    paths = [p for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts") for p in (ROOT / d).rglob("*.py")]
+    paths = [
+        p
+        for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts")
+        for p in (ROOT / d).rglob("*.py")
+    ]
     assert underscore_reaches(paths) == []
 
 

@@ -47,10 +47,9 @@ class ColonConfig:
     collapse: float = 0.0
     """Share of the radius lost on one flattened side (a partly collapsed lumen)."""
     fold_profile: str = "gaussian"
-    """A fold's cross-section along the colon: ``gaussian`` (a rounded ridge), ``skewed`` (a
-    steep side and a long gentle one, toward either end), ``plateau`` (flat-topped, steep-sided:
-    a thick fold), or ``mixed`` (each fold one of those two). Only ``gaussian`` was ever used to
-    choose a setting; the others are a shape the hole finder was not fitted to."""
+    """A fold's cross-section along the colon: ``gaussian`` (a rounded ridge), ``skewed`` (a steep side and a long
+    gentle one, toward either end), ``plateau`` (flat-topped, steep-sided: a thick fold), or ``mixed`` (each fold one
+    of those two). History: 2026-12-21-settings-history.md."""
     diverticula_per_100mm: float = 0.0
     """Side pockets (5-15 mm across) per 100 mm of colon."""
     ring_spacing_mm: float = 0.4
@@ -140,7 +139,14 @@ def _centreline(rng: np.random.Generator, s: np.ndarray, bend_radius_mm: float) 
     return points, frames
 
 
-def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np.ndarray, mean_radius: float, extra: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _radius(
+    rng: np.random.Generator,
+    cfg: ColonConfig,
+    s: np.ndarray,
+    theta: np.ndarray,
+    mean_radius: float,
+    extra: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """Wall distance from the centreline (R, S), and each wall point's shift along it (R, S), mm.
 
     ``extra`` draws what the classic phantom did not have (partial and leaning folds, an oval
@@ -185,7 +191,9 @@ def _radius(rng: np.random.Generator, cfg: ColonConfig, s: np.ndarray, theta: np
     if cfg.collapse > 0:
         side = extra.uniform(0, 2 * np.pi) + 0.5 * smooth_1d(extra, s, (150.0, 400.0))[:, None]
         r = r * (1.0 - cfg.collapse * np.clip(np.cos(TH - side), 0.0, 1.0) ** 2)
-    for _ in range(int(extra.poisson(cfg.diverticula_per_100mm * s[-1] / 100.0)) if cfg.diverticula_per_100mm > 0 else 0):
+    for _ in range(
+        int(extra.poisson(cfg.diverticula_per_100mm * s[-1] / 100.0)) if cfg.diverticula_per_100mm > 0 else 0
+    ):
         size = extra.uniform(5.0, 15.0)
         s0, th0 = extra.uniform(s[0], s[-1]), extra.uniform(0, 2 * np.pi)
         arc = np.angle(np.exp(1j * (TH - th0))) * mean_radius

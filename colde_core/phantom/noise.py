@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def smooth_1d(rng: np.random.Generator, x: np.ndarray, wavelengths: tuple[float, float], n_terms: int = 4) -> np.ndarray:
+def smooth_1d(
+    rng: np.random.Generator, x: np.ndarray, wavelengths: tuple[float, float], n_terms: int = 4
+) -> np.ndarray:
     """A smooth function of ``x`` in [-1, 1]: a sum of sinusoids with wavelengths in the given range."""
     lo, hi = wavelengths
     out = np.zeros_like(x, dtype=np.float64)

@@ -58,7 +58,12 @@ def _llvm_path() -> str | None:
     """A libLLVM new enough for Dr.Jit's LLVM backend (16+), or None."""
     if os.environ.get("DRJIT_LIBLLVM_PATH"):
         return os.environ["DRJIT_LIBLLVM_PATH"]
-    for pattern in ("/usr/lib/x86_64-linux-gnu/libLLVM.so.*", "/usr/lib/*/libLLVM-1[6-9].so", "/usr/lib/*/libLLVM-2[0-9].so", "/usr/lib/llvm-*/lib/libLLVM.so"):
+    for pattern in (
+        "/usr/lib/x86_64-linux-gnu/libLLVM.so.*",
+        "/usr/lib/*/libLLVM-1[6-9].so",
+        "/usr/lib/*/libLLVM-2[0-9].so",
+        "/usr/lib/llvm-*/lib/libLLVM.so",
+    ):
         found = sorted(p for p in glob.glob(pattern) if not any(f"-{v}" in p for v in ("14", "15")))
         if found:
             return found[-1]
@@ -74,9 +79,13 @@ def load_mitsuba(variant: str = "auto"):
     try:
         import mitsuba as mi
     except ImportError as e:  # pragma: no cover - depends on the install
-        raise RuntimeError("the mitsuba engine needs Mitsuba 3: scripts/install.sh render (or pip install 'colde[render]')") from e
+        raise RuntimeError(
+            "the mitsuba engine needs Mitsuba 3: scripts/install.sh render (or pip install 'colde[render]')"
+        ) from e
     if variant == "auto":
-        variant = "llvm_ad_rgb" if os.environ.get("DRJIT_LIBLLVM_PATH") and "llvm_ad_rgb" in mi.variants() else "scalar_rgb"
+        variant = (
+            "llvm_ad_rgb" if os.environ.get("DRJIT_LIBLLVM_PATH") and "llvm_ad_rgb" in mi.variants() else "scalar_rgb"
+        )
     if variant not in mi.variants():
         raise RuntimeError(f"Mitsuba variant {variant!r} is not available; choose from {', '.join(mi.variants())}")
     mi.set_variant(variant)
@@ -110,10 +119,21 @@ def uv_mesh(colon: Colon, texture: Texture) -> tuple[np.ndarray, np.ndarray, np.
 class PathTracedRenderer(Renderer):
     """The ray-cast engine's geometry and truth, with the image path traced by Mitsuba 3."""
 
-    def __init__(self, colon: Colon, texture: Texture, intrinsics: Intrinsics, cfg: AppearanceConfig, seed: int, pt: PathTraceConfig | None = None) -> None:
+    def __init__(
+        self,
+        colon: Colon,
+        texture: Texture,
+        intrinsics: Intrinsics,
+        cfg: AppearanceConfig,
+        seed: int,
+        pt: PathTraceConfig | None = None,
+    ) -> None:
         super().__init__(colon, texture, intrinsics, cfg, seed)
         if intrinsics.distortion is not None:
-            raise ValueError("the mitsuba engine renders a pinhole camera: drop the lens distortion (--set appearance.distortion=null)")
+            raise ValueError(
+                "the mitsuba engine renders a pinhole camera: drop the lens distortion "
+                "(--set appearance.distortion=null)"
+            )
         self.pt = pt or PathTraceConfig()
         self.mi = mi = load_mitsuba(self.pt.variant)
         self.seed = seed
@@ -129,15 +149,29 @@ class PathTracedRenderer(Renderer):
         params.update()
         albedo = mi.Bitmap(np.ascontiguousarray(texture.albedo, dtype=np.float32))
         wet = mi.Bitmap(np.ascontiguousarray(texture.wetness[..., None], dtype=np.float32))
-        bsdf = mi.load_dict({
-            "type": "principled",
-            "base_color": {"type": "bitmap", "bitmap": albedo, "raw": True, "wrap_mode": "repeat", "filter_type": "bilinear"},
-            "roughness": self.pt.roughness,
-            "specular": 0.5,
-            "clearcoat": {"type": "bitmap", "bitmap": wet, "raw": True, "wrap_mode": "repeat", "filter_type": "bilinear"},
-            "clearcoat_gloss": self.pt.clearcoat_gloss,
-            "flatness": self.pt.flatness,
-        })
+        bsdf = mi.load_dict(
+            {
+                "type": "principled",
+                "base_color": {
+                    "type": "bitmap",
+                    "bitmap": albedo,
+                    "raw": True,
+                    "wrap_mode": "repeat",
+                    "filter_type": "bilinear",
+                },
+                "roughness": self.pt.roughness,
+                "specular": 0.5,
+                "clearcoat": {
+                    "type": "bitmap",
+                    "bitmap": wet,
+                    "raw": True,
+                    "wrap_mode": "repeat",
+                    "filter_type": "bilinear",
+                },
+                "clearcoat_gloss": self.pt.clearcoat_gloss,
+                "flatness": self.pt.flatness,
+            }
+        )
         mesh.set_bsdf(bsdf)
         K = intrinsics.K
         w, h = intrinsics.width, intrinsics.height
@@ -170,11 +204,16 @@ class PathTracedRenderer(Renderer):
                 "beam_width": cutoff * 0.6,
                 "to_world": mi.ScalarTransform4f().translate([x, y, z]),
             }
-        self._light_offsets = [np.array([[1, 0, 0, x], [0, 1, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], float) for x, y, z, _ in cfg.lights]
+        self._light_offsets = [
+            np.array([[1, 0, 0, x], [0, 1, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], float) for x, y, z, _ in cfg.lights
+        ]
         self.mi_scene = mi.load_dict(scene)
         self.params = mi.traverse(self.mi_scene)
         self._sensor_key = next(k for k in self.params.keys() if k.startswith("sensor.") and k.endswith("to_world"))
-        self._light_keys = [next(k for k in self.params.keys() if k.startswith(f"light{i}.") and k.endswith("to_world")) for i in range(len(cfg.lights))]
+        self._light_keys = [
+            next(k for k in self.params.keys() if k.startswith(f"light{i}.") and k.endswith("to_world"))
+            for i in range(len(cfg.lights))
+        ]
         self.px_focal = float(K[0, 0])
 
     def cast(self, T_world_cam: np.ndarray) -> Hits:

@@ -88,7 +88,9 @@ class Hits:
 class Renderer:
     """Renders one phantom colon for one camera."""
 
-    def __init__(self, colon: Colon, texture: Texture, intrinsics: Intrinsics, cfg: AppearanceConfig, seed: int) -> None:
+    def __init__(
+        self, colon: Colon, texture: Texture, intrinsics: Intrinsics, cfg: AppearanceConfig, seed: int
+    ) -> None:
         self.colon, self.texture, self.intrinsics, self.cfg = colon, texture, intrinsics, cfg
         mesh = o3d.t.geometry.TriangleMesh()
         mesh.vertex.positions = o3d.core.Tensor(colon.vertices.astype(np.float32))
@@ -105,8 +107,8 @@ class Renderer:
         rr = (u[None, :] ** 2 + v[:, None] ** 2) / (1 + (h / w) ** 2)
         self.vignette = (1.0 - cfg.vignetting * rr).astype(np.float32)
         self.inside = fov_mask(w, h, cfg.border)
-        self.lights = np.array([l[:3] for l in cfg.lights], dtype=np.float32)
-        self.light_gain = np.array([l[3] for l in cfg.lights], dtype=np.float32)
+        self.lights = np.array([light[:3] for light in cfg.lights], dtype=np.float32)
+        self.light_gain = np.array([light[3] for light in cfg.lights], dtype=np.float32)
         self.rng = np.random.default_rng([seed, 5])
         self.gain: float | None = None
 
@@ -124,7 +126,9 @@ class Renderer:
         face = np.where(hit, ans["primitive_ids"].numpy().reshape(h, w).astype(np.int64), 0)
         uv = ans["primitive_uvs"].numpy().reshape(h, w, 2)
         # Work on every pixel (misses use face 0) rather than gather and scatter the hits.
-        normals = (self.colon.interpolate_normals(face.ravel(), uv.reshape(-1, 2)) @ R.astype(np.float32)).reshape(h, w, 3)
+        normals = (self.colon.interpolate_normals(face.ravel(), uv.reshape(-1, 2)) @ R.astype(np.float32)).reshape(
+            h, w, 3
+        )
         normals[~hit] = 0.0  # world -> camera is R^T n; as rows, n @ R
         s, theta = self.colon.face_parameters(face, uv)
         depth = np.where(hit, t_hit, 0.0).astype(np.float32)  # rays have z = 1: t is z-depth
@@ -150,7 +154,9 @@ class Renderer:
                 to_light = vec / np.maximum(dist, 1e-6)[..., None]
             cos = np.clip(np.einsum("hwc,hwc->hw", n, to_light), 0.0, 1.0)
             # falloff 100 / d^2 at exponent 2, as the single light at the lens always had
-            intensity = np.float32(gain) * (np.float32(10.0) / np.maximum(dist, np.float32(1.0))) ** np.float32(cfg.falloff_exponent)
+            intensity = np.float32(gain) * (np.float32(10.0) / np.maximum(dist, np.float32(1.0))) ** np.float32(
+                cfg.falloff_exponent
+            )
             if cfg.spot_exponent > 0:
                 intensity = intensity * np.clip(-to_light[..., 2], 0.0, 1.0) ** np.float32(cfg.spot_exponent)
             half = to_light + self.view
@@ -212,7 +218,9 @@ def artefacts(rgb: np.ndarray, index: int, cfg: AppearanceConfig, rng: np.random
         box = np.zeros((h, w), np.uint8)
         for k, text in enumerate(("12:04:33", "ID 0042  F 3.2")):
             y = int(0.09 * h) + k * int(0.08 * h)
-            cv2.putText(rgb, text, (int(0.04 * w), y), cv2.FONT_HERSHEY_SIMPLEX, 0.0016 * w, (245, 245, 245), 1, cv2.LINE_AA)
+            cv2.putText(
+                rgb, text, (int(0.04 * w), y), cv2.FONT_HERSHEY_SIMPLEX, 0.0016 * w, (245, 245, 245), 1, cv2.LINE_AA
+            )
             cv2.putText(box, text, (int(0.04 * w), y), cv2.FONT_HERSHEY_SIMPLEX, 0.0016 * w, 1, 1, cv2.LINE_AA)
         covered |= cv2.dilate(box, np.ones((3, 3), np.uint8)).astype(bool)
     return covered if covered.any() else None
@@ -243,6 +251,8 @@ def _rays(intrinsics: Intrinsics) -> np.ndarray:
     if intrinsics.distortion.model == "fisheye":
         xy = cv2.fisheye.undistortPoints(pts, intrinsics.K, coeffs)
     else:
-        xy = cv2.undistortPoints(pts, intrinsics.K, coeffs, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-9))
+        xy = cv2.undistortPoints(
+            pts, intrinsics.K, coeffs, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-9)
+        )
     xy = xy.reshape(h, w, 2)
     return np.concatenate([xy, np.ones((h, w, 1))], axis=-1)

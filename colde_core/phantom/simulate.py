@@ -10,16 +10,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from colde_core.meshio import write_mesh
 from colde_core.phantom.camera_path import PathConfig, build_path, travel_mm
 from colde_core.phantom.colon import ColonConfig, build_colon
 from colde_core.phantom.pathtrace import PathTraceConfig, PathTracedRenderer
 from colde_core.phantom.render import AppearanceConfig, Renderer, artefacts, border_circle
 from colde_core.phantom.style import Style, draw_geometry, resolve_style
 from colde_core.phantom.texture import TextureConfig, build_texture
-from colde_core.meshio import write_mesh
 from colde_core.seqio import SequenceWriter
 from colde_core.types import Distortion, Frame, Intrinsics
-
 
 ENGINES = ("raycast", "mitsuba")
 """The image engines: the direct-light ray cast, and the path tracer (``pathtrace.py``)."""
@@ -62,7 +61,25 @@ class PhantomConfig:
         colon, path = draw_geometry(self.geometry, self.seed)
         if colon or path:
             style = replace(style, colon={**style.colon, **colon}, path={**style.path, **path})
-        cfg = PhantomConfig(**{k: getattr(self, k) for k in ("seed", "frames", "width", "height", "hfov_deg", "fps", "survey_max_depth_mm", "style", "hold_out", "geometry", "overrides", "engine")})
+        cfg = PhantomConfig(
+            **{
+                k: getattr(self, k)
+                for k in (
+                    "seed",
+                    "frames",
+                    "width",
+                    "height",
+                    "hfov_deg",
+                    "fps",
+                    "survey_max_depth_mm",
+                    "style",
+                    "hold_out",
+                    "geometry",
+                    "overrides",
+                    "engine",
+                )
+            }
+        )
         for key, value in style.camera.items():
             setattr(cfg, key, value)
         sets: dict[str, dict] = {}
@@ -71,10 +88,15 @@ class PhantomConfig:
             sets.setdefault(part, {})[leaf] = tuple(value) if isinstance(value, list) else value
         unknown = set(sets) - {"colon", "texture", "path", "appearance", "camera", "pathtrace"}
         if unknown:
-            raise ValueError(f"unknown part(s) {sorted(unknown)} in overrides; choose from appearance, camera, colon, path, pathtrace, texture")
+            raise ValueError(
+                f"unknown part(s) {sorted(unknown)} in overrides; choose from "
+                "appearance, camera, colon, path, pathtrace, texture"
+            )
         for key, value in sets.get("camera", {}).items():
             if key not in ("width", "height", "hfov_deg", "fps", "survey_max_depth_mm"):
-                raise ValueError(f"camera.{key}: unknown; choose from width, height, hfov_deg, fps, survey_max_depth_mm")
+                raise ValueError(
+                    f"camera.{key}: unknown; choose from width, height, hfov_deg, fps, survey_max_depth_mm"
+                )
             setattr(cfg, key, value)
         for part in ("colon", "texture", "path", "appearance"):
             fields = dict(vars(getattr(self, part)))
@@ -141,7 +163,11 @@ class Phantom:
         if self.renderer.inside is not None:  # the scope's border is optical: black whatever the lens sees
             rgb[~self.renderer.inside] = 0
         if covered is not None:  # what the artefact hides was not seen
-            depth, normals, faces = np.where(covered, 0, depth), np.where(covered[..., None], 0, normals), np.where(covered, -1, faces)
+            depth, normals, faces = (
+                np.where(covered, 0, depth),
+                np.where(covered[..., None], 0, normals),
+                np.where(covered, -1, faces),
+            )
         frame = Frame(index, rgb, depth, normals, T_world_cam, timestamp_s=self.frame_time(index))
         return frame, faces
 

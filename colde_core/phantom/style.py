@@ -37,7 +37,15 @@ class Style:
     family: str = "pink"
 
     def to_json(self) -> dict:
-        return {"name": self.name, "family": self.family, "camera": self.camera, "appearance": self.appearance, "texture": self.texture, "colon": self.colon, "path": self.path}
+        return {
+            "name": self.name,
+            "family": self.family,
+            "camera": self.camera,
+            "appearance": self.appearance,
+            "texture": self.texture,
+            "colon": self.colon,
+            "path": self.path,
+        }
 
 
 def _named() -> dict[str, Style]:
@@ -47,7 +55,14 @@ def _named() -> dict[str, Style]:
         "pale": Style(
             "pale",
             camera={"hfov_deg": 100.0},
-            appearance={"lights": ((-3.0, 0.0, 0.0, 1.0), (3.0, 0.0, 0.0, 1.0)), "spot_exponent": 2.0, "specular_strength": 1.5, "shininess": 400.0, "gamma": 2.0, "white_balance": (1.0, 1.05, 1.1)},
+            appearance={
+                "lights": ((-3.0, 0.0, 0.0, 1.0), (3.0, 0.0, 0.0, 1.0)),
+                "spot_exponent": 2.0,
+                "specular_strength": 1.5,
+                "shininess": 400.0,
+                "gamma": 2.0,
+                "white_balance": (1.0, 1.05, 1.1),
+            },
             texture={"base_rgb": (0.88, 0.55, 0.47), "vessel_contrast": 0.3, "mottling": 0.06},
             family="pale",
         ),
@@ -65,14 +80,24 @@ def _named() -> dict[str, Style]:
                 "specular_strength": 3.5,
                 "shininess": 120.0,
             },
-            texture={"base_rgb": (0.90, 0.42, 0.13), "vessel_count_per_100mm": 20.0, "vessel_contrast": 0.55, "mottle_scale_mm": 1.2},
+            texture={
+                "base_rgb": (0.90, 0.42, 0.13),
+                "vessel_count_per_100mm": 20.0,
+                "vessel_contrast": 0.55,
+                "mottle_scale_mm": 1.2,
+            },
             family="orange",
         ),
         # A wide-angle scope: 150 degrees of barrel distortion and the round black border.
         "wide": Style(
             "wide",
             camera={"hfov_deg": 150.0},
-            appearance={"distortion": ("opencv", (-0.30, 0.08, 0.0, 0.0, -0.01)), "border": 0.98, "lights": ((0.0, -2.5, 0.0, 1.0), (0.0, 2.5, 0.0, 1.0)), "spot_exponent": 0.5},
+            appearance={
+                "distortion": ("opencv", (-0.30, 0.08, 0.0, 0.0, -0.01)),
+                "border": 0.98,
+                "lights": ((0.0, -2.5, 0.0, 1.0), (0.0, 2.5, 0.0, 1.0)),
+                "spot_exponent": 0.5,
+            },
         ),
     }
 
@@ -131,7 +156,15 @@ def random_style(rng: np.random.Generator, hold_out: str | None = None) -> Style
         "wet_scale_mm": float(rng.uniform(0.6, 3.0)),
         "mucus": float(rng.choice([0.0, rng.uniform(0.0, 0.4)])),
     }
-    return Style(f"random-{family}", {"width": width, "height": height, "hfov_deg": hfov}, appearance, texture, random_geometry(rng), random_path(rng), family)
+    return Style(
+        f"random-{family}",
+        {"width": width, "height": height, "hfov_deg": hfov},
+        appearance,
+        texture,
+        random_geometry(rng),
+        random_path(rng),
+        family,
+    )
 
 
 def random_geometry(rng: np.random.Generator) -> dict:

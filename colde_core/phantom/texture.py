@@ -86,7 +86,9 @@ def build_texture(cfg: TextureConfig, length_mm: float, mean_radius_mm: float, s
     return Texture(np.clip(albedo, 0.0, 1.0).astype(np.float32), wetness.astype(np.float32), px_per_mm)
 
 
-def _draw_vessel(rng: np.random.Generator, canvas: np.ndarray, px_per_mm: float, depth: int, start=None, heading=None) -> None:
+def _draw_vessel(
+    rng: np.random.Generator, canvas: np.ndarray, px_per_mm: float, depth: int, start=None, heading=None
+) -> None:
     rows, cols = canvas.shape
     y, x = start if start is not None else (rng.uniform(0, rows), rng.uniform(0, cols))
     a = heading if heading is not None else rng.uniform(0, 2 * np.pi)

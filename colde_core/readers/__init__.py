@@ -11,7 +11,16 @@ from colde_core.readers.colde_seq import ColdeSequence
 from colde_core.readers.simcol3d import SimCol3DSequence
 from colde_core.readers.video import VIDEO_SUFFIXES, ImageFolderSequence, VideoSequence
 
-__all__ = ["C3VDSequence", "ColdeSequence", "DatasetError", "ImageFolderSequence", "Sequence", "SimCol3DSequence", "VideoSequence", "open_sequence"]
+__all__ = [
+    "C3VDSequence",
+    "ColdeSequence",
+    "DatasetError",
+    "ImageFolderSequence",
+    "Sequence",
+    "SimCol3DSequence",
+    "VideoSequence",
+    "open_sequence",
+]
 
 
 def open_sequence(path: str | Path, camera: str | Path | None = None) -> Sequence:

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from colde_core import tum
+from colde_core import camera, tum
 from colde_core.readers.base import (
     DatasetError,
     Sequence,
@@ -15,7 +14,6 @@ from colde_core.readers.base import (
     read_rgb,
     read_uint16,
 )
-from colde_core import camera
 from colde_core.seqio import decode_depth, decode_normals
 from colde_core.types import Frame, Intrinsics
 
@@ -65,7 +63,10 @@ class ColdeSequence(Sequence):
             except ValueError as e:
                 raise DatasetError(str(e)) from None
             if len(poses) != len(self) or not np.array_equal(indices, np.arange(len(self))):
-                raise DatasetError(f"{poses_path}: has {len(poses)} poses for {len(self)} frames; expected one per frame, indices 0..{len(self) - 1}")
+                raise DatasetError(
+                    f"{poses_path}: has {len(poses)} poses for {len(self)} frames; "
+                    f"expected one per frame, indices 0..{len(self) - 1}"
+                )
             self.poses = poses
         self.has_poses = self.poses is not None
         self.mesh_path = self.root / "mesh.ply" if (self.root / "mesh.ply").is_file() else None

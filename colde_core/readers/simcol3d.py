@@ -81,7 +81,9 @@ class SimCol3DSequence(Sequence):
         if pos_path.is_file() or rot_path.is_file():
             pos, rot = _read_table(pos_path, 3), _read_table(rot_path, 4)
             if len(pos) != len(self.rgb_files) or len(rot) != len(self.rgb_files):
-                raise DatasetError(f"{scene}: {len(pos)} positions and {len(rot)} rotations for {len(self.rgb_files)} frames")
+                raise DatasetError(
+                    f"{scene}: {len(pos)} positions and {len(rot)} rotations for {len(self.rgb_files)} frames"
+                )
             self.poses = np.array([unity_to_opencv(p, q) for p, q in zip(pos, rot)])
         self.has_depth, self.has_poses = self.depth_files is not None, self.poses is not None
 
@@ -102,7 +104,9 @@ class SimCol3DSequence(Sequence):
             if raw.ndim == 3:
                 raw = raw[..., 0]
             if (raw.shape[1], raw.shape[0]) != self.size:
-                raise DatasetError(f"{path}: depth is {raw.shape[1]} x {raw.shape[0]}, frames are {self.size[0]} x {self.size[1]}")
+                raise DatasetError(
+                    f"{path}: depth is {raw.shape[1]} x {raw.shape[0]}, frames are {self.size[0]} x {self.size[1]}"
+                )
             full = 65535.0 if raw.dtype == np.uint16 else 255.0
             depth = (raw.astype(np.float32) * np.float32(DEPTH_MAX_MM / full)).astype(np.float32)
         pose = self.poses[index] if self.poses is not None else None

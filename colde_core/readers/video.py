@@ -22,7 +22,9 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".web
 DEFAULT_HFOV_DEG = 110.0
 
 
-def _camera(camera: str | Path | Intrinsics | None, width: int, height: int, source: Path) -> tuple[Intrinsics, bool, np.ndarray | None]:
+def _camera(
+    camera: str | Path | Intrinsics | None, width: int, height: int, source: Path
+) -> tuple[Intrinsics, bool, np.ndarray | None]:
     """(intrinsics, guessed, field-of-view mask or None)."""
     if camera is None:
         return Intrinsics.from_fov(width, height, DEFAULT_HFOV_DEG), True, None
@@ -35,14 +37,18 @@ def _camera(camera: str | Path | Intrinsics | None, width: int, height: int, sou
         intrinsics, meta = read_camera_json(Path(camera))
         mask = mask_pixels(meta.get("mask"), intrinsics.width, intrinsics.height)
     if (intrinsics.width, intrinsics.height) != (width, height):
-        raise DatasetError(f"{source}: frames are {width} x {height} but the camera says {intrinsics.width} x {intrinsics.height}")
+        raise DatasetError(
+            f"{source}: frames are {width} x {height} but the camera says {intrinsics.width} x {intrinsics.height}"
+        )
     return intrinsics, False, mask
 
 
 class VideoSequence(Sequence):
     """A video file decoded with OpenCV; sequential iteration is the fast path."""
 
-    def __init__(self, path: str | Path, camera: str | Path | Intrinsics | None = None, fps: float | None = None) -> None:
+    def __init__(
+        self, path: str | Path, camera: str | Path | Intrinsics | None = None, fps: float | None = None
+    ) -> None:
         self.path = Path(path)
         self.name = self.path.stem
         if not self.path.is_file():

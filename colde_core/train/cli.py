@@ -12,8 +12,14 @@ from colde_core.readers import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="colde-train", description="Train the ColDE depth, normal and pose networks (the paper's three stages) and export the ONNX model folder.")
-    p.add_argument("--data", nargs="+", required=True, help="sequence folders (colde-seq, C3VD, SimCol3D), videos or image folders")
+    p = argparse.ArgumentParser(
+        prog="colde-train",
+        description="Train the ColDE depth, normal and pose networks (the paper's "
+        "three stages) and export the ONNX model folder.",
+    )
+    p.add_argument(
+        "--data", nargs="+", required=True, help="sequence folders (colde-seq, C3VD, SimCol3D), videos or image folders"
+    )
     p.add_argument("--out", required=True, help="output folder: checkpoints/, train_log.jsonl, model/")
     p.add_argument("--config", help="JSON config file (see colde_core/train/config.py)")
     p.add_argument("--height", type=int, help="network input height (multiple of 32)")
@@ -22,13 +28,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--device", help="auto, cpu, cuda, cuda:N")
-    p.add_argument("--precision", choices=("fp32", "bf16"), help="bf16: the networks under bfloat16 autocast (faster on CPUs with AMX and recent GPUs); default fp32")
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        help="bf16: the networks under bfloat16 autocast (faster on CPUs with AMX and recent GPUs); default fp32",
+    )
     p.add_argument("--encoder-weights", help="local torchvision resnet18 state dict (e.g. ImageNet) for both encoders")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key, e.g. loss.specular_mask=false (JSON values)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any config key, e.g. loss.specular_mask=false (JSON values)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
-    p.add_argument("--init", metavar="CKPT|MODEL", help="start the schedule from another run's weights, not its position: a checkpoint (OUT/checkpoints/last.pt) or a model folder (its weights.pt, or read back from its ONNX files, as for the shipped models/colde-phantom), e.g. to fine-tune on your own video; a model folder also sets the input size unless given; with --resume, a checkpoint in OUT wins")
-    p.add_argument("--camera", help="camera.json for the videos and image folders in --data (their lens, and the field of view the losses keep to)")
-    p.add_argument("--export-only", action="store_true", help="export OUT/checkpoints/last.pt as it is (no training), e.g. to look at a run midway")
+    p.add_argument(
+        "--init",
+        metavar="CKPT|MODEL",
+        help="start the schedule from another run's weights, not its position: "
+        "a checkpoint (OUT/checkpoints/last.pt) or a model folder (its "
+        "weights.pt, or read back from its ONNX files, as for the shipped "
+        "models/colde-phantom), e.g. to fine-tune on your own video; "
+        "a model folder also sets the input size unless given; with --resume, "
+        "a checkpoint in OUT wins",
+    )
+    p.add_argument(
+        "--camera",
+        help="camera.json for the videos and image folders in --data (their "
+        "lens, and the field of view the losses keep to)",
+    )
+    p.add_argument(
+        "--export-only",
+        action="store_true",
+        help="export OUT/checkpoints/last.pt as it is (no training), e.g. to look at a run midway",
+    )
     p.add_argument("--export-to", help="model folder to write (default OUT/model)")
     return p
 
@@ -49,33 +82,56 @@ def _init_size(init: str | None) -> tuple[int | None, int | None]:
 
 def _overrides(args) -> dict:
     height, width = args.height, args.width
-    if height is None and width is None and not args.config and not any(s.split("=")[0] in ("height", "width") for s in args.set):
+    if (
+        height is None
+        and width is None
+        and not args.config
+        and not any(s.split("=")[0] in ("height", "width") for s in args.set)
+    ):
         height, width = _init_size(args.init)  # a model folder fine-tuned at the size it was trained at
-    out = {"height": height, "width": width, "max_steps": args.max_steps, "batch_size": args.batch_size, "seed": args.seed, "device": args.device, "precision": args.precision, "model.encoder_weights": args.encoder_weights}
+    out = {
+        "height": height,
+        "width": width,
+        "max_steps": args.max_steps,
+        "batch_size": args.batch_size,
+        "seed": args.seed,
+        "device": args.device,
+        "precision": args.precision,
+        "model.encoder_weights": args.encoder_weights,
+    }
     out.update(overrides.parse(args.set))
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    import torch
 
     from colde_core.train.config import load_config
-    from colde_core.train.trainer import Trainer
     from colde_core.train.export import ParityError, export_model, record_typical_depth
-    from colde_core.train.trainer import TYPICAL_FRAMES
+    from colde_core.train.trainer import TYPICAL_FRAMES, Trainer
 
     command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:
         cfg = load_config(args.config, _overrides(args))
         if cfg.model.encoder_weights and not os.path.isfile(cfg.model.encoder_weights):
             raise ValueError(f"--encoder-weights {cfg.model.encoder_weights}: no such file")
-        trainer = Trainer(cfg, args.data, args.out, command=command, resume=args.resume or args.export_only, init=args.init, camera=args.camera)
+        trainer = Trainer(
+            cfg,
+            args.data,
+            args.out,
+            command=command,
+            resume=args.resume or args.export_only,
+            init=args.init,
+            camera=args.camera,
+        )
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"colde-train: error: {e}", file=sys.stderr)
         return 2
     if trainer.rank == 0:
-        print(f"{len(trainer.dataset)} training samples; steps per stage {trainer.stage_steps}; device {trainer.device}; world size {trainer.world}")
+        print(
+            f"{len(trainer.dataset)} training samples; steps per stage {trainer.stage_steps}; "
+            f"device {trainer.device}; world size {trainer.world}"
+        )
     if args.export_only:
         if not trainer.ckpt_path.is_file():
             print(f"colde-train: error: --export-only: no checkpoint at {trainer.ckpt_path}", file=sys.stderr)
@@ -84,7 +140,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     if trainer.rank == 0:
         try:
-            model = export_model(trainer.depth_net, trainer.pose_net, args.export_to or trainer.out / "model", cfg.height, cfg.width, trainer.metadata(), weights=True)
+            model = export_model(
+                trainer.depth_net,
+                trainer.pose_net,
+                args.export_to or trainer.out / "model",
+                cfg.height,
+                cfg.width,
+                trainer.metadata(),
+                weights=True,
+            )
         except ParityError as e:
             print(f"colde-train: error: {e} (the checkpoint is kept: {trainer.ckpt_path})", file=sys.stderr)
             return 1

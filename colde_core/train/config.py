@@ -76,14 +76,30 @@ class StageConfig:
 
 def pretrain_stage(epochs: float = 4.0) -> StageConfig:
     """Supervised pre-training on the phantom's truth, every module, with colour jitter."""
-    return StageConfig("0-supervised", epochs, 2e-4, (0.0, 0.0, 0.0, 0.0, 0.0), ("encoder", "depth_decoder", "normal_decoder", "pose"), supervised=True, augment=True)
+    return StageConfig(
+        "0-supervised",
+        epochs,
+        2e-4,
+        (0.0, 0.0, 0.0, 0.0, 0.0),
+        ("encoder", "depth_decoder", "normal_decoder", "pose"),
+        supervised=True,
+        augment=True,
+    )
 
 
 def paper_stages() -> list[StageConfig]:
     return [
-        StageConfig("1-depth-pose", 20, 1e-4, (0.1, 0.1, 0.0, 0.0, 0.01), ("encoder", "depth_decoder", "pose"), warmup=0.5),
+        StageConfig(
+            "1-depth-pose", 20, 1e-4, (0.1, 0.1, 0.0, 0.0, 0.01), ("encoder", "depth_decoder", "pose"), warmup=0.5
+        ),
         StageConfig("2-normal", 20, 1e-4, (0.1, 0.1, 0.1, 0.5, 0.01), ("normal_decoder",)),
-        StageConfig("3-finetune", 10, 1e-5, (0.1, 0.1, 0.005, 0.001, 0.01), ("encoder", "depth_decoder", "normal_decoder", "pose")),
+        StageConfig(
+            "3-finetune",
+            10,
+            1e-5,
+            (0.1, 0.1, 0.005, 0.001, 0.01),
+            ("encoder", "depth_decoder", "normal_decoder", "pose"),
+        ),
     ]
 
 
@@ -95,11 +111,9 @@ class TrainConfig:
     frame_gap: int = 1
     """Source frames are t - gap and t + gap."""
     max_fov_deg: float | None = None
-    """Frames of a lens wider than this (horizontally) are undistorted to a pinhole of this field
-    of view, the centre of their view, as colde-reconstruct and the service undistort them for a
-    model (``fusion.config.ReconConfig.max_fov_deg``); model.json then records that pinhole. None:
-    the field of view of the ``--init`` model folder's training camera when there is one (110
-    degrees for the shipped model), otherwise every lens to the pinhole of its own K."""
+    """Frames of a lens wider than this (horizontally) are undistorted to a pinhole of this field of view, the centre
+    of their view, as colde-reconstruct and the service undistort them for a model
+    (``fusion.config.ReconConfig.max_fov_deg``); model.json then records that pinhole."""
     seed: int = 0
     max_steps: int | None = None
     """Cap on total steps, shared among stages in proportion to their epochs."""

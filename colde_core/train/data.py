@@ -19,7 +19,16 @@ from colde_core.types import Intrinsics
 class TripletDataset(Dataset):
     """Every (t - gap, t, t + gap) triplet of every sequence (any reader's input)."""
 
-    def __init__(self, paths: list[str | Path], height: int, width: int, gap: int = 1, cache_bytes: int = 1 << 30, camera: str | Path | None = None, max_fov_deg: float | None = None) -> None:
+    def __init__(
+        self,
+        paths: list[str | Path],
+        height: int,
+        width: int,
+        gap: int = 1,
+        cache_bytes: int = 1 << 30,
+        camera: str | Path | None = None,
+        max_fov_deg: float | None = None,
+    ) -> None:
         if not paths:
             raise DatasetError("no training data given")
         self.height, self.width, self.gap = height, width, gap
@@ -67,10 +76,21 @@ class TripletDataset(Dataset):
         if k not in self._maps:
             size = (cam.width, cam.height)
             coeffs = np.asarray(cam.distortion.coeffs, dtype=np.float64) if cam.distortion else np.zeros(5)
-            init = cv2.fisheye.initUndistortRectifyMap if cam.distortion and cam.distortion.model == "fisheye" else cv2.initUndistortRectifyMap
+            init = (
+                cv2.fisheye.initUndistortRectifyMap
+                if cam.distortion and cam.distortion.model == "fisheye"
+                else cv2.initUndistortRectifyMap
+            )
             self._maps[k] = init(cam.K, coeffs, np.eye(3), K, size, cv2.CV_32FC1)
         mx, my = self._maps[k]
-        return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return cv2.remap(
+            image,
+            mx,
+            my,
+            cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
 
     def _image(self, k: int, i: int) -> np.ndarray:
         rgb = self._cache.get((k, i))
@@ -90,12 +110,19 @@ class TripletDataset(Dataset):
             return self._truth_cache[key]
         frame = self.sequences[k][t]
         if frame.depth_mm is None or frame.T_world_cam is None:
-            raise DatasetError(f"{self.paths[k]}: frame {t} has no ground-truth depth or pose; a supervised stage needs both (phantom or C3VD/SimCol3D data)")
+            raise DatasetError(
+                f"{self.paths[k]}: frame {t} has no ground-truth depth or pose; "
+                "a supervised stage needs both (phantom or C3VD/SimCol3D data)"
+            )
         size = (self.width, self.height)
         depth = cv2.resize(self._undistort(k, frame.depth_mm, nearest=True), size, interpolation=cv2.INTER_NEAREST)
         normals = frame.normals if frame.normals is not None else np.zeros((*frame.depth_mm.shape, 3), np.float32)
         normals = cv2.resize(self._undistort(k, normals, nearest=True), size, interpolation=cv2.INTER_NEAREST)
-        value = (torch.from_numpy(depth)[None].float(), torch.from_numpy(normals).permute(2, 0, 1).float(), frame.T_world_cam)
+        value = (
+            torch.from_numpy(depth)[None].float(),
+            torch.from_numpy(normals).permute(2, 0, 1).float(),
+            frame.T_world_cam,
+        )
         if len(self._truth_cache) < 6000:  # about 2 GB at 128 x 160
             self._truth_cache[key] = value
         return value
@@ -107,7 +134,6 @@ class TripletDataset(Dataset):
 
     def __getitem__(self, item: int):
         k, t = self.index[item]
-        seq = self.sequences[k]
         frames = [self._image(k, i) for i in (t, t - self.gap, t + self.gap)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
         K = torch.from_numpy(self.pinholes[k].scaled(self.width, self.height).K).float()

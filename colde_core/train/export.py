@@ -56,10 +56,21 @@ def _export(module, inputs, path: Path, input_names, output_names) -> None:
     dynamic = {name: {0: "N"} for name in (*input_names, *output_names)}
     with warnings.catch_warnings():  # the TorchScript exporter's notes on Slice folding are not actionable
         warnings.filterwarnings("ignore", message="Constant folding")
-        torch.onnx.export(module, inputs, str(path), input_names=list(input_names), output_names=list(output_names), dynamic_axes=dynamic, opset_version=17, dynamo=False)
+        torch.onnx.export(
+            module,
+            inputs,
+            str(path),
+            input_names=list(input_names),
+            output_names=list(output_names),
+            dynamic_axes=dynamic,
+            opset_version=17,
+            dynamo=False,
+        )
 
 
-def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, metadata: dict, seed: int = 0, weights: bool = False) -> Path:
+def export_model(
+    depth_net, pose_net, out: str | Path, height: int, width: int, metadata: dict, seed: int = 0, weights: bool = False
+) -> Path:
     """Write depth_normal.onnx, pose.onnx and model.json into ``out``; refuse (and remove the
     folder) if ONNX Runtime's outputs differ from torch's by more than 1e-4 relative."""
     import onnxruntime as ort
@@ -77,8 +88,14 @@ def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, 
         ref_pose = pn(image, image_b).numpy()
     sess = ort.InferenceSession(str(out / "depth_normal.onnx"), providers=["CPUExecutionProvider"])
     depth, normal = sess.run(["depth", "normal"], {"image": image.numpy()})
-    pose = ort.InferenceSession(str(out / "pose.onnx"), providers=["CPUExecutionProvider"]).run(["T_b_a"], {"image_a": image.numpy(), "image_b": image_b.numpy()})[0]
-    errors = {"depth": relative_error(depth, ref_depth), "normal": relative_error(normal, ref_normal), "T_b_a": relative_error(pose, ref_pose)}
+    pose = ort.InferenceSession(str(out / "pose.onnx"), providers=["CPUExecutionProvider"]).run(
+        ["T_b_a"], {"image_a": image.numpy(), "image_b": image_b.numpy()}
+    )[0]
+    errors = {
+        "depth": relative_error(depth, ref_depth),
+        "normal": relative_error(normal, ref_normal),
+        "T_b_a": relative_error(pose, ref_pose),
+    }
     bad = {k: v for k, v in errors.items() if v > PARITY_RTOL}
     if bad:
         shutil.rmtree(out)
@@ -87,13 +104,20 @@ def export_model(depth_net, pose_net, out: str | Path, height: int, width: int, 
         "format": "colde-model",
         "version": 1,
         "input": {"height": height, "width": width, "layout": "NCHW", "range": [0, 1], "color": "RGB"},
-        "outputs": {"depth": "relative units, scale-consistent across frames", "normal": "unit vectors, camera frame", "T_b_a": "camera a to camera b, depth units"},
+        "outputs": {
+            "depth": "relative units, scale-consistent across frames",
+            "normal": "unit vectors, camera frame",
+            "T_b_a": "camera a to camera b, depth units",
+        },
         "onnx_parity_relative_error": errors,
         **metadata,
     }
     (out / "model.json").write_text(json.dumps(info, indent=2))
     if weights:  # fp16 copies of the networks, so colde-train --init DIR can fine-tune from this folder
-        half = lambda net: {k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu() for k, v in net.state_dict().items()}
+        half = lambda net: {
+            k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu()
+            for k, v in net.state_dict().items()
+        }
         torch.save({"depth_net": half(depth_net), "pose_net": half(pose_net), "format": "colde-weights"}, out / WEIGHTS)
     return out
 
@@ -114,4 +138,3 @@ def record_typical_depth(model_dir: str | Path, images) -> float:
     meta["depth_median"] = typical
     meta_path.write_text(json.dumps(meta, indent=2))
     return typical
-

@@ -124,11 +124,17 @@ def load_onnx_weights(net: nn.Module, path: str | Path, *inputs: torch.Tensor) -
     elif len(convs) == len(order):
         targets = [conv for conv, _ in order]
     else:
-        raise ValueError(f"{path}: {len(convs)} convolutions, the networks run {len(order)}, and their names do not match: not a model of these networks")
+        raise ValueError(
+            f"{path}: {len(convs)} convolutions, the networks run {len(order)}, "
+            "and their names do not match: not a model of these networks"
+        )
     with torch.no_grad():
         for k, ((name, w, b), conv) in enumerate(zip(convs, targets)):
             if tuple(w.shape) != tuple(conv.weight.shape):
-                raise ValueError(f"{path}: convolution {k} ({name}) has weights {list(w.shape)}, the networks' {list(conv.weight.shape)}")
+                raise ValueError(
+                    f"{path}: convolution {k} ({name}) has weights {list(w.shape)}, "
+                    f"the networks' {list(conv.weight.shape)}"
+                )
             conv.weight.copy_(torch.from_numpy(w))
             bias = torch.from_numpy(b) if b is not None else torch.zeros(conv.out_channels)
             norm = norm_of.get(id(conv))
@@ -142,7 +148,9 @@ def load_onnx_weights(net: nn.Module, path: str | Path, *inputs: torch.Tensor) -
             elif conv.bias is not None:
                 conv.bias.copy_(bias)
             elif b is not None and np.abs(b).max() > 0:
-                raise ValueError(f"{path}: convolution {k} ({name}) has a bias, the networks' has none and no batch norm follows it")
+                raise ValueError(
+                    f"{path}: convolution {k} ({name}) has a bias, the networks' has none and no batch norm follows it"
+                )
     return len(convs)
 
 

@@ -28,8 +28,11 @@ def pose_from_axis_angle(axis_angle: torch.Tensor, translation: torch.Tensor) ->
 
 
 def homogeneous_pixels(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """(3, H * W) homogeneous pixel coordinates (u, v, 1), torch (the numpy (u, v) grid is colde_core.geometry.pixel_grid)."""
-    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij")
+    """(3, H * W) homogeneous pixel coordinates (u, v, 1), torch (the numpy (u, v) grid is
+    colde_core.geometry.pixel_grid)."""
+    v, u = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij"
+    )
     return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)], 0)
 
 

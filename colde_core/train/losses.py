@@ -63,7 +63,9 @@ def depth_consistency_loss(sampled_source_depth: torch.Tensor, projected_depth: 
     return (sampled_source_depth - projected_depth).abs() / (sampled_source_depth + projected_depth).clamp_min(1e-7)
 
 
-def normal_consistency_loss(sampled_source_normals: torch.Tensor, target_normals: torch.Tensor, R_s_t: torch.Tensor) -> torch.Tensor:
+def normal_consistency_loss(
+    sampled_source_normals: torch.Tensor, target_normals: torch.Tensor, R_s_t: torch.Tensor
+) -> torch.Tensor:
     """Eq. 5: |N_s<p_s> - R_{t->s} N_t|_1, the target's normals rotated into the source frame."""
     b, _, h, w = target_normals.shape
     rotated = (R_s_t @ target_normals.view(b, 3, -1)).view(b, 3, h, w)

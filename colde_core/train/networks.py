@@ -88,10 +88,14 @@ class ResnetEncoder(nn.Module):
             state = state["state_dict"]
         state = {k: v for k, v in state.items() if not k.startswith("fc.")}
         if self.num_input_images > 1 and "conv1.weight" in state:
-            state["conv1.weight"] = torch.cat([state["conv1.weight"]] * self.num_input_images, 1) / self.num_input_images
+            state["conv1.weight"] = (
+                torch.cat([state["conv1.weight"]] * self.num_input_images, 1) / self.num_input_images
+            )
         missing, unexpected = self.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ValueError(f"{path}: not a torchvision resnet18 state dict (missing {missing[:4]}, unexpected {unexpected[:4]})")
+            raise ValueError(
+                f"{path}: not a torchvision resnet18 state dict (missing {missing[:4]}, unexpected {unexpected[:4]})"
+            )
 
 
 class ConvBlock(nn.Module):
@@ -112,7 +116,9 @@ class Decoder(nn.Module):
 
     num_ch_dec = (16, 32, 64, 128, 256)
 
-    def __init__(self, out_channels: int, scales: tuple[int, ...] = (0, 1, 2, 3), num_ch_enc=ResnetEncoder.num_ch_enc) -> None:
+    def __init__(
+        self, out_channels: int, scales: tuple[int, ...] = (0, 1, 2, 3), num_ch_enc=ResnetEncoder.num_ch_enc
+    ) -> None:
         super().__init__()
         self.scales = scales
         self.upconv0 = nn.ModuleList()
@@ -122,7 +128,12 @@ class Decoder(nn.Module):
             self.upconv0.append(ConvBlock(cin, self.num_ch_dec[i]))
             cin = self.num_ch_dec[i] + (num_ch_enc[i - 1] if i > 0 else 0)
             self.upconv1.append(ConvBlock(cin, self.num_ch_dec[i]))
-        self.outconv = nn.ModuleDict({str(s): nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(self.num_ch_dec[s], out_channels, 3)) for s in scales})
+        self.outconv = nn.ModuleDict(
+            {
+                str(s): nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(self.num_ch_dec[s], out_channels, 3))
+                for s in scales
+            }
+        )
 
     def forward(self, features: list[torch.Tensor]) -> dict[int, torch.Tensor]:
         """Raw outputs per scale s, (B, out_channels, H / 2^s, W / 2^s)."""
@@ -148,7 +159,9 @@ def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> tor
 class DepthNormalNet(nn.Module):
     """Shared encoder, depth decoder and normal decoder."""
 
-    def __init__(self, min_depth: float = 0.1, max_depth: float = 100.0, scales: tuple[int, ...] = (0, 1, 2, 3)) -> None:
+    def __init__(
+        self, min_depth: float = 0.1, max_depth: float = 100.0, scales: tuple[int, ...] = (0, 1, 2, 3)
+    ) -> None:
         super().__init__()
         self.min_depth, self.max_depth, self.scales = min_depth, max_depth, scales
         self.encoder = ResnetEncoder(1)
@@ -159,7 +172,10 @@ class DepthNormalNet(nn.Module):
         """image (B, 3, H, W) in [0, 1] -> (depths {s: (B,1,h,w)}, normals {s: (B,3,h,w)} or None, features)."""
         features = self.encoder(image)
         # .float(): under bf16 autocast the convolutions run in bfloat16, the outputs do not
-        depths = {s: disp_to_depth(torch.sigmoid(d.float()), self.min_depth, self.max_depth) for s, d in self.depth_decoder(features).items()}
+        depths = {
+            s: disp_to_depth(torch.sigmoid(d.float()), self.min_depth, self.max_depth)
+            for s, d in self.depth_decoder(features).items()
+        }
         normals = None
         if with_normals:
             normals = {s: unit_normals(n.float()) for s, n in self.normal_decoder(features).items()}

@@ -30,7 +30,9 @@ class Batch:
     def to(self, device) -> Batch:
         truth = self.truth.to(device) if self.truth is not None else None
         view = self.view.to(device, non_blocking=True) if self.view is not None else None
-        return Batch(*(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)), truth, view)
+        return Batch(
+            *(t.to(device, non_blocking=True) for t in (self.target, self.sources, self.K, self.K_inv)), truth, view
+        )
 
 
 TERMS = ("photo", "feat", "depth", "norm", "orth", "smooth")
@@ -40,7 +42,9 @@ def _up(x: torch.Tensor, size) -> torch.Tensor:
     return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
-def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int, bf16: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+def colde_loss(
+    depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int, bf16: bool = False
+) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss (Eq. 9) and each term's value (averaged over scales) for logging.
 
     ``bf16``: the networks' forward passes under bfloat16 autocast (their outputs come back
@@ -111,7 +115,9 @@ def colde_loss(depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feat
         if cfg.use_smoothness and l5 > 0:
             scaled = _up(images, depths[s].shape[-2:])
             smooth = L.smoothness_loss(depths[s], scaled) / (2**s)
-        loss_s = L.total_loss(pick["photo"], pick.get("feat"), pick.get("depth"), pick.get("norm"), orth, smooth, mask, lambdas)
+        loss_s = L.total_loss(
+            pick["photo"], pick.get("feat"), pick.get("depth"), pick.get("norm"), orth, smooth, mask, lambdas
+        )
         total = total + loss_s
         for k, v in pick.items():
             logged[k] += float(L.masked_mean(v.detach(), mask)) / len(depths)

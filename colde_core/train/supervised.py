@@ -83,7 +83,9 @@ def pose_error(pred: torch.Tensor, gt: torch.Tensor, unit_mm: float) -> torch.Te
     return 10.0 * rot + 10.0 * trans
 
 
-def supervised_loss(depth_net, pose_net, target, sources, truth: Truth, w: SupervisedWeights, bf16: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+def supervised_loss(
+    depth_net, pose_net, target, sources, truth: Truth, w: SupervisedWeights, bf16: bool = False
+) -> tuple[torch.Tensor, dict[str, float]]:
     """The pre-training loss on every decoder scale (upsampled to the input), and its terms."""
     B, S, _, H, W = sources.shape
     with torch.autocast(target.device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -106,7 +108,11 @@ def supervised_loss(depth_net, pose_net, target, sources, truth: Truth, w: Super
         loss_s = w.depth * si + w.gradient * gm
         if normals is not None:
             n = normals[s]
-            n = n if n.shape[-2:] == (H, W) else F.normalize(F.interpolate(n, size=(H, W), mode="bilinear", align_corners=False), dim=1, eps=1e-6)
+            n = (
+                n
+                if n.shape[-2:] == (H, W)
+                else F.normalize(F.interpolate(n, size=(H, W), mode="bilinear", align_corners=False), dim=1, eps=1e-6)
+            )
             na = normal_angle(n, truth.normals)
             loss_s = loss_s + w.normal * na
             terms["normal"] += float(na.detach()) / len(depths)

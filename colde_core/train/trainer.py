@@ -17,13 +17,13 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 from colde_core.camera import camera_fov_deg
-from colde_core.types import Intrinsics
 from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
 from colde_core.train.from_onnx import freeze_batch_norm, load_model_folder
 from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.objective import colde_loss
 from colde_core.train.supervised import SupervisedWeights, colour_jitter, supervised_loss
+from colde_core.types import Intrinsics
 
 TYPICAL_FRAMES = 32
 """Training frames the exported model's usual depth (model.json ``depth_median``) is read on."""
@@ -64,7 +64,16 @@ def init_fov_deg(init: str | Path | None) -> float | None:
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, data: list[str], out: str | Path, command: str = "", resume: bool = False, init: str | Path | None = None, camera: str | Path | None = None) -> None:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        data: list[str],
+        out: str | Path,
+        command: str = "",
+        resume: bool = False,
+        init: str | Path | None = None,
+        camera: str | Path | None = None,
+    ) -> None:
         self.cfg, self.out, self.command = cfg, Path(out), command
         self.init = None
         self.frozen_batch_norm = False
@@ -79,11 +88,15 @@ class Trainer:
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.manual_seed(cfg.seed)
         self.max_fov_deg = cfg.max_fov_deg if cfg.max_fov_deg is not None else init_fov_deg(init)
-        self.dataset = TripletDataset(data, cfg.height, cfg.width, cfg.frame_gap, camera=camera, max_fov_deg=self.max_fov_deg)  # errors before any training
+        self.dataset = TripletDataset(
+            data, cfg.height, cfg.width, cfg.frame_gap, camera=camera, max_fov_deg=self.max_fov_deg
+        )  # errors before any training
         if any(s.supervised for s in cfg.stages):
             self.dataset.check_truth()
         self.data = data
-        self.depth_net = DepthNormalNet(cfg.model.min_depth, cfg.model.max_depth, tuple(cfg.model.scales)).to(self.device)
+        self.depth_net = DepthNormalNet(cfg.model.min_depth, cfg.model.max_depth, tuple(cfg.model.scales)).to(
+            self.device
+        )
         self.pose_net = PoseNet().to(self.device)
         if cfg.model.encoder_weights:
             self.depth_net.encoder.load_torchvision_weights(cfg.model.encoder_weights)
@@ -112,7 +125,12 @@ class Trainer:
         return steps
 
     def _modules(self) -> dict[str, torch.nn.Module]:
-        return {"encoder": self.depth_net.encoder, "depth_decoder": self.depth_net.depth_decoder, "normal_decoder": self.depth_net.normal_decoder, "pose": self.pose_net}
+        return {
+            "encoder": self.depth_net.encoder,
+            "depth_decoder": self.depth_net.depth_decoder,
+            "normal_decoder": self.depth_net.normal_decoder,
+            "pose": self.pose_net,
+        }
 
     def enter_stage(self, k: int):
         stage = self.cfg.stages[k]
@@ -181,9 +199,20 @@ class Trainer:
         count = self.stage_steps[k]
         self.dataset.truth = stage.supervised
         weights = SupervisedWeights(*stage.truth) if stage.supervised else None
-        bar = tqdm(total=count, initial=self.position.step, desc=f"stage {stage.name}", unit="step", disable=self.rank != 0, dynamic_ncols=True)
+        bar = tqdm(
+            total=count,
+            initial=self.position.step,
+            desc=f"stage {stage.name}",
+            unit="step",
+            disable=self.rank != 0,
+            dynamic_ncols=True,
+        )
         t_last = time.perf_counter()
-        shown = ("loss", "si_depth", "grad", "normal", "pose") if stage.supervised else ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")
+        shown = (
+            ("loss", "si_depth", "grad", "normal", "pose")
+            if stage.supervised
+            else ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")
+        )
         for step, batch in self.batches(k, self.position.step, count):
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
@@ -193,13 +222,20 @@ class Trainer:
             batch = batch.to(self.device)
             bf16 = self.cfg.precision == "bf16"
             if stage.supervised:
-                loss, terms = supervised_loss(depth_net, pose_net, batch.target, batch.sources, batch.truth, weights, bf16=bf16)
+                loss, terms = supervised_loss(
+                    depth_net, pose_net, batch.target, batch.sources, batch.truth, weights, bf16=bf16
+                )
             else:
-                loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, ramped_lambdas(stage, step, count), channel, bf16=bf16)
+                loss, terms = colde_loss(
+                    depth_net, pose_net, batch, self.cfg.loss, ramped_lambdas(stage, step, count), channel, bf16=bf16
+                )
             if not loss.requires_grad:  # e.g. stage 2 (normal decoder) with every normal term switched off
                 bar.close()
                 if self.rank == 0:
-                    print(f"stage {stage.name}: no enabled loss term depends on {', '.join(stage.train)}; nothing to train, stage skipped")
+                    print(
+                        f"stage {stage.name}: no enabled loss term depends on {', '.join(stage.train)}; "
+                        "nothing to train, stage skipped"
+                    )
                 self.position = Position(k, count, self.position.global_step)
                 return True
             self.optimizer.zero_grad(set_to_none=True)
@@ -208,7 +244,18 @@ class Trainer:
             self.position = Position(k, step + 1, self.position.global_step + 1)
             now = time.perf_counter()
             if log and step % self.cfg.log_every == 0:
-                log.write(json.dumps({"stage": stage.name, "step": step, "global_step": self.position.global_step, "s_per_step": now - t_last, **terms}) + "\n")
+                log.write(
+                    json.dumps(
+                        {
+                            "stage": stage.name,
+                            "step": step,
+                            "global_step": self.position.global_step,
+                            "s_per_step": now - t_last,
+                            **terms,
+                        }
+                    )
+                    + "\n"
+                )
                 log.flush()
             t_last = now
             bar.set_postfix({key: f"{terms[key]:.4f}" for key in shown}, refresh=False)
@@ -253,7 +300,9 @@ class Trainer:
         if path.is_dir():
             if not (path / "weights.pt").is_file():
                 if not (path / "depth_normal.onnx").is_file():
-                    raise FileNotFoundError(f"--init {path}: not a model folder (no weights.pt, no depth_normal.onnx) and not a checkpoint")
+                    raise FileNotFoundError(
+                        f"--init {path}: not a model folder (no weights.pt, no depth_normal.onnx) and not a checkpoint"
+                    )
                 # only the ONNX files (the shipped model): the weights read back from them
                 try:
                     load_model_folder(self.depth_net, self.pose_net, path, self.cfg.height, self.cfg.width)
@@ -303,14 +352,28 @@ class Trainer:
 
     def metadata(self) -> dict:
         cam = self.dataset.sequences[0].intrinsics
-        cam = Intrinsics(cam.width, cam.height, self.dataset.pinholes[0].K, cam.distortion)  # the pinhole the network saw
+        cam = Intrinsics(
+            cam.width, cam.height, self.dataset.pinholes[0].K, cam.distortion
+        )  # the pinhole the network saw
         return {
-            "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion": cam.distortion.to_json() if cam.distortion else None},
+            "camera": {
+                "width": cam.width,
+                "height": cam.height,
+                "K": cam.K.tolist(),
+                "distortion": cam.distortion.to_json() if cam.distortion else None,
+            },
             "training_data": [str(p) for p in self.data],
             "frames": len(self.dataset),
             "losses": {k: v for k, v in config_to_json(self.cfg)["loss"].items()},
             "stages": [{**s, "steps": n} for s, n in zip(config_to_json(self.cfg)["stages"], self.stage_steps)],
-            "pretraining": next(({"supervised": True, "stage": s.name, "steps": n, "unit_mm": SupervisedWeights(*s.truth).unit_mm} for s, n in zip(self.cfg.stages, self.stage_steps) if s.supervised), {"supervised": False}),
+            "pretraining": next(
+                (
+                    {"supervised": True, "stage": s.name, "steps": n, "unit_mm": SupervisedWeights(*s.truth).unit_mm}
+                    for s, n in zip(self.cfg.stages, self.stage_steps)
+                    if s.supervised
+                ),
+                {"supervised": False},
+            ),
             "steps": self.position.global_step,
             "batch_size": self.cfg.batch_size,
             "train_precision": self.cfg.precision,  # not "precision": that key is the weights' (fp32, int8)

@@ -22,12 +22,14 @@ def rotation(rx, ry, rz):
 
 def render_board(R, t, model: str, ss: int = 2) -> np.ndarray:
     """A 10 x 7 checkerboard (9 x 6 inner corners) seen through K and the lens, supersampled."""
-    v, u = np.mgrid[0:H * ss, 0:W * ss]
+    v, u = np.mgrid[0 : H * ss, 0 : W * ss]
     pix = np.stack([(u + 0.5) / ss - 0.5, (v + 0.5) / ss - 0.5], -1).reshape(-1, 1, 2).astype(np.float64)
     if model == "fisheye":
         norm = cv2.fisheye.undistortPoints(pix, K, FISHEYE).reshape(-1, 2)
     else:
-        norm = cv2.undistortPoints(pix, K, PINHOLE, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)).reshape(-1, 2)
+        norm = cv2.undistortPoints(
+            pix, K, PINHOLE, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        ).reshape(-1, 2)
     rays = np.concatenate([norm, np.ones((len(norm), 1))], 1)
     o = -R.T @ t
     d = rays @ R  # R^T ray, row-wise
@@ -59,7 +61,24 @@ def test_calibrate_recovers_the_rendered_camera(tmp_path, model, capsys):
     for k, img in enumerate(board_views(model)):
         cv2.imwrite(str(folder / f"{k:03d}.png"), img)
     out = tmp_path / "camera.json"
-    assert calibrate_main([str(folder), "--out", str(out), "--board", "9x6", "--square-mm", str(SQUARE), "--model", model, "--every", "1"]) == 0
+    assert (
+        calibrate_main(
+            [
+                str(folder),
+                "--out",
+                str(out),
+                "--board",
+                "9x6",
+                "--square-mm",
+                str(SQUARE),
+                "--model",
+                model,
+                "--every",
+                "1",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     cam = json.loads(out.read_text())
     Kc = np.array(cam["K"])

@@ -9,14 +9,16 @@ torch = pytest.importorskip("torch")
 
 from colde_core.eval_cli import main as eval_main
 from colde_core.inference import ModelFolder
-from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.export import export_model
+from colde_core.train.networks import DepthNormalNet, PoseNet
 
 
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory):
     torch.manual_seed(0)
-    return export_model(DepthNormalNet().eval(), PoseNet().eval(), tmp_path_factory.mktemp("m") / "model", 64, 96, {"note": "untrained"})
+    return export_model(
+        DepthNormalNet().eval(), PoseNet().eval(), tmp_path_factory.mktemp("m") / "model", 64, 96, {"note": "untrained"}
+    )
 
 
 def test_predict_resizes_to_and_from_the_model_input(model_dir):
@@ -76,7 +78,10 @@ def test_openvino_is_chosen_when_installed_and_agrees_with_onnx_runtime(model_di
 
 
 def test_a_missing_provider_is_an_error_naming_what_is_there(model_dir):
-    with pytest.raises(ValueError, match=r"provider\(s\) \['NoSuchExecutionProvider'\] not available here; available: \[.*'CPUExecutionProvider'"):
+    with pytest.raises(
+        ValueError,
+        match=r"provider\(s\) \['NoSuchExecutionProvider'\] not available here; available: \[.*'CPUExecutionProvider'",
+    ):
         ModelFolder(model_dir, providers=["NoSuchExecutionProvider"])
     pytest.importorskip("openvino")
     with pytest.raises(ValueError, match="openvino_precision must be bf16 or f32, got 'int4'"):
@@ -99,7 +104,11 @@ def test_a_file_openvino_cannot_compile_runs_on_onnx_runtime(model_dir, monkeypa
         model = ModelFolder(model_dir)
     assert model.providers == ["OpenVINO"] and model.fallbacks == {"pose.onnx": "CPUExecutionProvider"}
     rgb = np.random.default_rng(2).integers(0, 255, (64, 96, 3), dtype=np.uint8)
-    assert np.allclose(model.predict_pose(rgb, rgb), ModelFolder(model_dir, providers=["CPUExecutionProvider"]).predict_pose(rgb, rgb), atol=1e-5)
+    assert np.allclose(
+        model.predict_pose(rgb, rgb),
+        ModelFolder(model_dir, providers=["CPUExecutionProvider"]).predict_pose(rgb, rgb),
+        atol=1e-5,
+    )
 
 
 def test_openvino_is_compiled_for_no_more_threads_than_the_process_limit(model_dir):
@@ -108,7 +117,9 @@ def test_openvino_is_compiled_for_no_more_threads_than_the_process_limit(model_d
     pytest.importorskip("openvino")
 
     def compiled_threads(model):
-        return [int(s.compiled.get_property("INFERENCE_NUM_THREADS")) for s in (model.depth_session, model.pose_session)]
+        return [
+            int(s.compiled.get_property("INFERENCE_NUM_THREADS")) for s in (model.depth_session, model.pose_session)
+        ]
 
     assert compiled_threads(ModelFolder(model_dir, thread_limit=1)) == [1, 1]
     assert compiled_threads(ModelFolder(model_dir, threads=4, thread_limit=1)) == [1, 1]

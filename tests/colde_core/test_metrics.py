@@ -31,7 +31,10 @@ def test_depth_cap_and_errors():
         depth_metrics(pred, gt[:1])
     with pytest.raises(ValueError, match="no pixel"):
         depth_metrics(pred, np.zeros(2))
-    rows = [depth_metrics(gt[:1], gt[:1]), depth_metrics(np.array([20.0, 10.0]), np.array([10.0, 10.0]), median_scaling=False)]
+    rows = [
+        depth_metrics(gt[:1], gt[:1]),
+        depth_metrics(np.array([20.0, 10.0]), np.array([10.0, 10.0]), median_scaling=False),
+    ]
     assert np.isclose(mean_metrics(rows)["abs_rel"], 0.25)
 
 
@@ -40,6 +43,10 @@ def test_the_precision_gate_allows_0_005_abs_rel_and_1_degree():
 
     fp32 = {"abs_rel": 0.1390, "normal_median_deg": 26.44}
     near = precision_gate(fp32, {"abs_rel": 0.1430, "normal_median_deg": 27.3})
-    assert near["pass"] and near["diff_abs_rel"] == pytest.approx(0.004) and near["diff_normal_deg"] == pytest.approx(0.86)
+    assert (
+        near["pass"] and near["diff_abs_rel"] == pytest.approx(0.004) and near["diff_normal_deg"] == pytest.approx(0.86)
+    )
     assert not precision_gate(fp32, {"abs_rel": 0.1450, "normal_median_deg": 26.44})["pass"]  # Abs Rel 0.006 worse
-    assert not precision_gate(fp32, {"abs_rel": 0.1390, "normal_median_deg": 25.2})["pass"]  # normals 1.24 deg off, either way
+    assert not precision_gate(fp32, {"abs_rel": 0.1390, "normal_median_deg": 25.2})[
+        "pass"
+    ]  # normals 1.24 deg off, either way

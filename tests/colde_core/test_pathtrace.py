@@ -13,7 +13,9 @@ SMALL = dict(seed=3, frames=4, width=96, height=80)
 
 def _phantoms(**pathtrace):
     ray, _ = PhantomConfig(**SMALL).styled()
-    pt, _ = PhantomConfig(**SMALL, engine="mitsuba", overrides={f"pathtrace.{k}": v for k, v in pathtrace.items()}).styled()
+    pt, _ = PhantomConfig(
+        **SMALL, engine="mitsuba", overrides={f"pathtrace.{k}": v for k, v in pathtrace.items()}
+    ).styled()
     return build_phantom(ray), build_phantom(pt)
 
 

@@ -24,7 +24,9 @@ def seq(phantom_seq):
 def gt_mesh(phantom_seq):
     mesh = trimesh.load(phantom_seq[0] / "mesh.ply", process=False)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     return mesh, scene
 
 

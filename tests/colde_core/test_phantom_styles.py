@@ -61,7 +61,15 @@ def test_border_blacks_out_the_corners_and_has_no_truth_there(tmp_path):
 
 def test_offset_lights_and_jpeg_change_the_image_not_the_truth():
     base = PhantomConfig(seed=1, **SMALL)
-    lit = PhantomConfig(seed=1, overrides={"appearance.lights": [[-4, 0, 0, 1], [4, 0, 0, 1]], "appearance.spot_exponent": 2.0, "appearance.jpeg_quality": 40}, **SMALL)
+    lit = PhantomConfig(
+        seed=1,
+        overrides={
+            "appearance.lights": [[-4, 0, 0, 1], [4, 0, 0, 1]],
+            "appearance.spot_exponent": 2.0,
+            "appearance.jpeg_quality": 40,
+        },
+        **SMALL,
+    )
     a, _ = _frame(base)
     b, _ = _frame(lit)
     assert np.array_equal(a.depth_mm, b.depth_mm)
@@ -86,13 +94,18 @@ def test_leaning_folds_overhang_and_classic_folds_do_not():
     assert back(plain) == 0.0
     assert back(leaning) > 0.005
     # the same radii: leaning moves the wall along the axis only
-    assert np.allclose(np.linalg.norm(plain.vertices - np.repeat(plain.centreline, plain.segments_around, 0), axis=1).mean(),
-                       np.linalg.norm(leaning.vertices - np.repeat(leaning.centreline, leaning.segments_around, 0), axis=1).mean(), rtol=0.02)
+    assert np.allclose(
+        np.linalg.norm(plain.vertices - np.repeat(plain.centreline, plain.segments_around, 0), axis=1).mean(),
+        np.linalg.norm(leaning.vertices - np.repeat(leaning.centreline, leaning.segments_around, 0), axis=1).mean(),
+        rtol=0.02,
+    )
 
 
 def test_fold_profiles_change_a_folds_section_not_where_it_stands():
     x = np.linspace(-12.0, 12.0, 4801)
-    reach = lambda p, level, side: np.abs(x[side * x >= 0][p[side * x >= 0] >= level]).max()  # crest to where it falls below
+    reach = lambda p, level, side: np.abs(
+        x[side * x >= 0][p[side * x >= 0] >= level]
+    ).max()  # crest to where it falls below
     gauss = fold_section(x, 2.0, "gaussian", np.random.default_rng(0))
     assert reach(gauss, 0.5, 1) == pytest.approx(reach(gauss, 0.5, -1), abs=0.01)
     for seed in range(4):  # skewed: one flank about 4x the other, toward either end
@@ -105,7 +118,9 @@ def test_fold_profiles_change_a_folds_section_not_where_it_stands():
     with pytest.raises(ValueError, match="fold_profile"):
         fold_section(x, 2.0, "sawtooth", np.random.default_rng(0))
     # in a colon: the folds stand where the classic ones do, with another section
-    radius = lambda c: np.linalg.norm(c.vertices.reshape(c.rings, c.segments_around, 3) - c.centreline[:, None], axis=-1).min(axis=1)
+    radius = lambda c: np.linalg.norm(
+        c.vertices.reshape(c.rings, c.segments_around, 3) - c.centreline[:, None], axis=-1
+    ).min(axis=1)
     plain, mixed = (build_colon(ColonConfig(length_mm=200, fold_profile=k), seed=4) for k in ("gaussian", "mixed"))
     crests = lambda r: np.nonzero((r[1:-1] < r[:-2]) & (r[1:-1] <= r[2:]) & (r[1:-1] < 0.8 * np.median(r)))[0]
     a, b = crests(radius(plain)), crests(radius(mixed))
@@ -118,7 +133,9 @@ def test_geometry_knobs_shape_the_lumen():
     plain = build_colon(ColonConfig(length_mm=200), seed=4)
     oval = build_colon(ColonConfig(length_mm=200, ovality=0.3), seed=4)
     pockets = build_colon(ColonConfig(length_mm=200, diverticula_per_100mm=3.0), seed=4)
-    radius = lambda c: np.linalg.norm(c.vertices.reshape(c.rings, c.segments_around, 3) - c.centreline[:, None], axis=-1)
+    radius = lambda c: np.linalg.norm(
+        c.vertices.reshape(c.rings, c.segments_around, 3) - c.centreline[:, None], axis=-1
+    )
     spread = lambda r: np.median(r.max(1) / r.min(1))
     assert spread(radius(oval)) > spread(radius(plain)) * 1.3
     assert (radius(pockets) - radius(plain)).max() > 4.0  # side pockets reach out of the wall

@@ -136,7 +136,9 @@ def test_c3vd_poses_transposed_depth_scaled_calibration_read(tmp_path):
     assert np.isclose(seq.intrinsics.fx, 40.0) and np.isclose(seq.intrinsics.cx, 31.5)
     assert np.allclose(f.depth_mm[5:-5, 5:-5], 25.0, atol=0.002)
     assert np.array_equal(f.rgb[5:-5, 5:-5], rgb_image(64, 48, 0)[5:-5, 5:-5, ::-1])  # written as BGR
-    assert np.array_equal(seq.rgb(2), seq[2].rgb) and np.array_equal(seq.rgb(-1), seq[2].rgb)  # image alone, same pixels
+    assert np.array_equal(seq.rgb(2), seq[2].rgb) and np.array_equal(
+        seq.rgb(-1), seq[2].rgb
+    )  # image alone, same pixels
 
 
 def test_c3vd_omnidirectional_projection_follows_the_polynomial(tmp_path):
@@ -184,7 +186,9 @@ def write_simcol(scene, positions_cm, quats, w=40, h=40, depth_raw=None):
 def test_simcol3d_units_and_handedness(tmp_path):
     q_yaw = matrix_to_quat(axis_angle_to_matrix([0, np.pi / 2, 0]))
     q_pitch = matrix_to_quat(axis_angle_to_matrix([0.3, 0, 0]))
-    frames = write_simcol(tmp_path / "SyntheticColon_I", [[1, 2, 3], [0, 0, 0], [0, 0, 0]], [[0, 0, 0, 1], q_yaw, q_pitch])
+    frames = write_simcol(
+        tmp_path / "SyntheticColon_I", [[1, 2, 3], [0, 0, 0], [0, 0, 0]], [[0, 0, 0, 1], q_yaw, q_pitch]
+    )
     seq = open_sequence(frames)
     assert isinstance(seq, SimCol3DSequence) and len(seq) == 3
     T = seq[0].T_world_cam

@@ -22,7 +22,9 @@ def surface_of_revolution(profile: np.ndarray, segments: int = 180) -> tuple[np.
     v = np.stack([r[:, None] * np.cos(a), r[:, None] * np.sin(a), -s[:, None] * np.ones_like(a)], -1).reshape(-1, 3)
     i, j = np.meshgrid(np.arange(len(profile) - 1), np.arange(segments), indexing="ij")
     p, q = i * segments + j, i * segments + (j + 1) % segments
-    tris = np.concatenate([np.stack([p, q, p + segments], -1), np.stack([q, q + segments, p + segments], -1)]).reshape(-1, 3)
+    tris = np.concatenate([np.stack([p, q, p + segments], -1), np.stack([q, q + segments, p + segments], -1)]).reshape(
+        -1, 3
+    )
     return v, tris
 
 
@@ -73,6 +75,7 @@ def fused(fold: bool, cfg: HoleConfig):
 def test_carving_marks_the_lumen_free_and_the_wall_occupied():
     space, _, _ = fused(False, HoleConfig())
     assert space.views == 50
+
     def cell(p):
         return tuple(np.floor(np.array(p) / space.cell).astype(np.int64) - space.lo)
 
@@ -88,7 +91,9 @@ def test_the_pocket_behind_a_leaning_fold_is_found_in_3d():
     frames = np.arange(len(poses))
     frontier = HoleFinder(cfg, scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, frames, space)
     near = [h for h in frontier.holes if 55 <= h.distance <= 80]
-    assert near and len(near) == len(frontier.holes), [(h.distance, h.area) for h in frontier.holes]  # nothing else along the seen tube
+    assert near and len(near) == len(frontier.holes), [
+        (h.distance, h.area) for h in frontier.holes
+    ]  # nothing else along the seen tube
     for hole in near:
         assert np.hypot(*hole.center[:2]) > 12.0  # out toward the wall, behind the fold's tip
     assert sum(h.area for h in near) > 40.0
@@ -119,7 +124,9 @@ def test_the_grid_grows_and_keeps_what_it_held():
 def test_a_withdrawal_that_turns_back_is_travelled_once():
     from fusion.holes import travelled
 
-    s = np.concatenate([np.linspace(0, 60, 61), np.linspace(59, 30, 30), np.linspace(31, 100, 70)])  # on, back 30 mm, on
+    s = np.concatenate(
+        [np.linspace(0, 60, 61), np.linspace(59, 30, 30), np.linspace(31, 100, 70)]
+    )  # on, back 30 mm, on
     positions = np.stack([np.zeros_like(s), np.zeros_like(s), -s], 1)
     kept = travelled(positions)
     assert np.all(np.diff(-positions[kept, 2]) > 0)  # monotone along the colon
@@ -143,7 +150,9 @@ def test_the_shadow_redone_where_it_changed_equals_the_whole_grid_redone():
     full.grid, full.lo = inc.grid.copy(), inc.lo.copy()
     want = full.shadow(steps)
     assert len(want) > 50
-    assert set(map(tuple, np.round(got / inc.cell).astype(int))) == set(map(tuple, np.round(want / inc.cell).astype(int)))
+    assert set(map(tuple, np.round(got / inc.cell).astype(int))) == set(
+        map(tuple, np.round(want / inc.cell).astype(int))
+    )
 
 
 def test_free_faces_count_the_frontier_surface_of_a_cell():
@@ -161,7 +170,9 @@ def test_coverage_counts_the_frontier_surface_as_unseen_wall():
     cov = report.coverage
     assert cov["unseen_area"] > 40.0  # the pocket behind the fold: its opening is more than 40 mm^2
     assert cov["fraction"] == pytest.approx(cov["seen_area"] / (cov["seen_area"] + cov["unseen_area"]))
-    footprint = HoleFinder(replace(cfg, unseen_area="footprint"), scale=20.0).find(wall, 2 * np.pi * 20 * 150, poses, np.arange(len(poses)), space)
+    footprint = HoleFinder(replace(cfg, unseen_area="footprint"), scale=20.0).find(
+        wall, 2 * np.pi * 20 * 150, poses, np.arange(len(poses)), space
+    )
     assert footprint.coverage["seen_area"] == pytest.approx(cov["seen_area"])
     # hidden: the wall behind the fold (2 pi 20 x 10 mm) and the fold's underside (a cone, about
     # 2 pi 16 x 12.8 mm), 2540 mm^2; the footprint counts the wall under the pocket only
@@ -172,7 +183,9 @@ def test_coverage_counts_the_frontier_surface_as_unseen_wall():
 def test_the_unseen_area_is_the_frontier_only_where_every_pixel_carves():
     from fusion.config import ReconConfig, VolumeConfig, resolve_unseen_area
 
-    assert resolve_unseen_area(ReconConfig(volume=VolumeConfig(max_view_angle_deg=None))).holes.unseen_area == "frontier"
+    assert (
+        resolve_unseen_area(ReconConfig(volume=VolumeConfig(max_view_angle_deg=None))).holes.unseen_area == "frontier"
+    )
     assert resolve_unseen_area(ReconConfig()).holes.unseen_area == "footprint"  # network depth: only fused pixels carve
     kept = ReconConfig(holes=HoleConfig(unseen_area="frontier"))
     assert resolve_unseen_area(kept).holes.unseen_area == "frontier"
@@ -184,7 +197,7 @@ def test_wall_looked_at_too_obliquely_to_fuse_counts_as_seen_not_unseen():
     cfg = HoleConfig(unseen_area="footprint")
     scene, poses = tube_with_pocket(False), poses_along()
     space = FreeSpace(cfg.space_cell_rel * 20.0, max_range=60.0)
-    walls, free_if_fused = [], 0
+    walls = []
     for T in poses:
         depth, K = render(scene, T)
         P = backproject(depth, K) @ T[:3, :3].T + T[:3, 3]
@@ -198,7 +211,11 @@ def test_wall_looked_at_too_obliquely_to_fuse_counts_as_seen_not_unseen():
     cell = lambda p: tuple(np.floor(np.array(p) / space.cell).astype(np.int64) - space.lo)
     assert not space.grid[cell([17.3, 10.0, -75.0])] & OCCUPIED  # the patch's wall: no ray ended in it
     area = 2 * np.pi * 20 * 150 - 20 * np.pi / 3 * 30
-    run = lambda looked: HoleFinder(replace(cfg, looked=looked), scale=20.0).find(wall, area, poses, np.arange(len(poses)), space).coverage
+    run = lambda looked: (
+        HoleFinder(replace(cfg, looked=looked), scale=20.0)
+        .find(wall, area, poses, np.arange(len(poses)), space)
+        .coverage
+    )
     off, on = run("off"), run("wall")
     assert off["fraction"] < 0.97  # the patch (about 6% of the judged wall) read as unseen
     assert on["fraction"] > 0.985

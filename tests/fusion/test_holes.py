@@ -142,7 +142,12 @@ def test_clock_follows_the_camera():
     finder = HoleFinder(HoleConfig(), scale=20.0)
     # a patch straddling world +x (the tube's angle 0) is on the camera's right: 3 o'clock;
     # one at world -y is below it: 6 o'clock (and the patch across the seam is one hole)
-    report = finder.find(tube_points(missing=[(50, 70, 0, 30), (50, 70, 330, 360), (80, 95, 255, 285)]), 1.0, poses, np.arange(len(poses)))
+    report = finder.find(
+        tube_points(missing=[(50, 70, 0, 30), (50, 70, 330, 360), (80, 95, 255, 285)]),
+        1.0,
+        poses,
+        np.arange(len(poses)),
+    )
     assert sorted(h.clock for h in report.holes) == [3, 6]
 
 
@@ -181,7 +186,9 @@ def test_a_path_shorter_than_its_two_open_ends_is_not_judged_and_says_so():
     assert 0.0 < report.coverage["judged_length"] < 0.8 * 20.0
     poses = straight_path()
     report = finder.find(tube_points(missing=[(60, 80, 60, 120)]), 1.0, poses, np.arange(len(poses)))
-    assert report.coverage["judged"] is True and report.coverage["judged_length"] == pytest.approx(120.0 - 32.0, abs=3.0)
+    assert report.coverage["judged"] is True and report.coverage["judged_length"] == pytest.approx(
+        120.0 - 32.0, abs=3.0
+    )
     assert coverage_text(report.coverage) == f"{100 * report.coverage['fraction']:.0f}%"
 
 

@@ -27,8 +27,13 @@ def test_frames_are_fused_in_order_and_the_oldest_waiting_is_dropped():
 def test_while_held_no_frame_is_prepared_and_the_newest_goes_next():
     prepared, dropped, behind = [], [], threading.Event()
     behind.set()
-    p = FramePipeline(lambda item: prepared.append(item.index) or item.index, lambda item, x: None, lambda item: dropped.append(item.index),
-                      queue_frames=2, hold=lambda in_flight: behind.is_set())
+    p = FramePipeline(
+        lambda item: prepared.append(item.index) or item.index,
+        lambda item, x: None,
+        lambda item: dropped.append(item.index),
+        queue_frames=2,
+        hold=lambda in_flight: behind.is_set(),
+    )
     for i in range(5):
         p.submit(i, b"")
         time.sleep(0.02)
@@ -42,7 +47,11 @@ def test_while_held_no_frame_is_prepared_and_the_newest_goes_next():
 
 def test_block_waits_instead_of_dropping():
     fused, dropped = [], []
-    p = FramePipeline(lambda item: (time.sleep(0.01), item.index)[1], lambda item, x: fused.append(x), lambda item: dropped.append(item.index))
+    p = FramePipeline(
+        lambda item: (time.sleep(0.01), item.index)[1],
+        lambda item, x: fused.append(x),
+        lambda item: dropped.append(item.index),
+    )
     for i in range(20):
         p.submit(i, b"", block=True)
     assert p.drain(10)
@@ -58,7 +67,12 @@ def test_a_worker_that_raises_is_restarted_and_told_which_frame_it_held():
             raise RuntimeError("boom")
         fused.append(x)
 
-    p = FramePipeline(lambda item: item.index, fuse, lambda item: None, on_error=lambda stage, item, e: errors.append((stage, item.index, str(e))))
+    p = FramePipeline(
+        lambda item: item.index,
+        fuse,
+        lambda item: None,
+        on_error=lambda stage, item, e: errors.append((stage, item.index, str(e))),
+    )
     for i in range(5):
         p.submit(i, b"", block=True)
     assert p.drain(10)

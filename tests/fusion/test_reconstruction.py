@@ -127,7 +127,22 @@ def test_a_paused_stream_gets_its_last_frames_into_the_mesh_by_refresh(phantom_s
 def test_cli_reconstructs_and_scores_a_phantom(phantom_seq, tmp_path):
     path, _, _ = phantom_seq
     out = tmp_path / "recon"
-    run = subprocess.run([BIN / "colde-reconstruct", str(path), "--out", str(out), "--depth-source", "gt", "--pose-source", "gt", "--quiet"], capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [
+            BIN / "colde-reconstruct",
+            str(path),
+            "--out",
+            str(out),
+            "--depth-source",
+            "gt",
+            "--pose-source",
+            "gt",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     for name in ("mesh.ply", "holes.json", "trajectory.txt", "picture.png", "summary.json"):
         assert (out / name).stat().st_size > 0
@@ -139,7 +154,12 @@ def test_cli_reconstructs_and_scores_a_phantom(phantom_seq, tmp_path):
     assert len(lines) == 30 and len(lines[0].split()) == 8
     holes = json.loads((out / "holes.json").read_text())
     assert {"holes", "coverage", "frame"} <= set(holes)
-    ev = subprocess.run([BIN / "colde-eval", "recon", str(out), str(path), "--json", str(tmp_path / "e.json")], capture_output=True, text=True, timeout=300)
+    ev = subprocess.run(
+        [BIN / "colde-eval", "recon", str(out), str(path), "--json", str(tmp_path / "e.json")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert ev.returncode == 0, ev.stderr
     result = json.loads((tmp_path / "e.json").read_text())
     assert result["trajectory"]["ate_rmse_mm"] < 1e-3
@@ -169,7 +189,9 @@ def test_the_evaluation_gives_the_areas_behind_the_coverage_figure(tmp_path):
     # a 90-frame clip's segment is a sliver: the report gives no coverage figure, so no error
     report = json.loads((tmp_path / "out" / "holes.json").read_text())
     scale = json.loads((tmp_path / "out" / "summary.json").read_text())["depth_scale"]
-    assert report["coverage"]["judged"] is False and report["coverage"]["judged_length"] < cfg.holes.judged_min_rel * scale
+    assert (
+        report["coverage"]["judged"] is False and report["coverage"]["judged_length"] < cfg.holes.judged_min_rel * scale
+    )
     assert cov["error_points"] is None and "no coverage" in cov["note"]
 
 
@@ -178,7 +200,9 @@ def test_the_evaluation_reads_a_run_of_another_version(tmp_path):
     the settings it knows are the run's, the unknown one is left out."""
     from fusion.evaluate import _hole_config
 
-    (tmp_path / "summary.json").write_text(json.dumps({"config": {"holes": {"end_margin_rel": 0.5, "from_the_future": 3}}}))
+    (tmp_path / "summary.json").write_text(
+        json.dumps({"config": {"holes": {"end_margin_rel": 0.5, "from_the_future": 3}}})
+    )
     with pytest.warns(UserWarning, match="from_the_future"):
         cfg = _hole_config(tmp_path)
     assert cfg.end_margin_rel == 0.5
@@ -194,8 +218,18 @@ def test_the_true_holes_end_where_the_finder_ends_on_a_fisheye(tmp_path):
     from fusion.run import reconstruct_sequence
 
     seq = tmp_path / "seq"
-    simulate(PhantomConfig(seed=3, frames=90, width=160, height=128, hfov_deg=108.81,
-                           overrides={"appearance.distortion": ["fisheye", [0.0, 0.0, 0.0, 0.0]]}), seq, progress=False)
+    simulate(
+        PhantomConfig(
+            seed=3,
+            frames=90,
+            width=160,
+            height=128,
+            hfov_deg=108.81,
+            overrides={"appearance.distortion": ["fisheye", [0.0, 0.0, 0.0, 0.0]]},
+        ),
+        seq,
+        progress=False,
+    )
     cfg = gt_config()
     cfg.volume.max_blocks = 8000
     out = tmp_path / "out"
@@ -216,9 +250,28 @@ def test_the_true_holes_end_where_the_finder_ends_on_a_fisheye(tmp_path):
 
 
 def test_cli_errors_are_clear(tmp_path):
-    run = subprocess.run([BIN / "colde-reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--depth-source", "gt", "--pose-source", "gt"], capture_output=True, text=True, timeout=120)
+    run = subprocess.run(
+        [
+            BIN / "colde-reconstruct",
+            str(tmp_path / "nope"),
+            "--out",
+            str(tmp_path / "o"),
+            "--depth-source",
+            "gt",
+            "--pose-source",
+            "gt",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 2 and "colde-reconstruct: error:" in run.stderr
-    bad = subprocess.run([BIN / "colde-reconstruct", str(tmp_path), "--out", str(tmp_path / "o"), "--set", "volume.nope=1"], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [BIN / "colde-reconstruct", str(tmp_path), "--out", str(tmp_path / "o"), "--set", "volume.nope=1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "unknown key" in bad.stderr
 
 
@@ -232,7 +285,11 @@ def test_keyframe_tracker_follows_ground_truth_depth(phantom_seq):
         results = [recon.step(seq[i]) for i in range(15)]
     G0 = seq[0].T_world_cam
     moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
-    errors = [np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results if r.status == "tracked"]
+    errors = [
+        np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3])
+        for r in results
+        if r.status == "tracked"
+    ]
     assert len(errors) == 15
     assert moved > 3.0  # the camera really moved ...
     assert max(errors) < 0.15 * moved  # ... and the tracker followed it
@@ -283,12 +340,16 @@ def test_segments_share_one_block_budget(phantom_seq):
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
         for i in range(len(seq)):
             recon.step(seq[i])
-            recon._integrate(i, seq[i].depth_mm, seq[i].rgb, seq[i].T_world_cam, new_segment=True)  # force a segment a frame
+            recon._integrate(
+                i, seq[i].depth_mm, seq[i].rgb, seq[i].T_world_cam, new_segment=True
+            )  # force a segment a frame
         assert sum(v.blocks for v in recon.volumes) <= 400
 
 
 @pytest.mark.parametrize("ratio, kept", [(1.2, True), (5.0, False)])
-def test_a_models_typical_depth_scale_is_kept_and_the_map_is_allocated_at_the_first_frame(phantom_seq, tiny_model, ratio, kept):
+def test_a_models_typical_depth_scale_is_kept_and_the_map_is_allocated_at_the_first_frame(
+    phantom_seq, tiny_model, ratio, kept
+):
     from colde_core.inference import ModelFolder
 
     path, _, _ = phantom_seq
@@ -335,7 +396,9 @@ def test_network_depth_with_ground_truth_poses_is_put_in_mm_by_one_factor(phanto
     # same (undistorted) pixels, not of the whole raw frame
     from colde_core.types import Distortion, Intrinsics
 
-    lens = Intrinsics(seq.intrinsics.width, seq.intrinsics.height, seq.intrinsics.K, Distortion("opencv", (-0.3, 0.08, 0.0, 0.0, 0.0)))
+    lens = Intrinsics(
+        seq.intrinsics.width, seq.intrinsics.height, seq.intrinsics.K, Distortion("opencv", (-0.3, 0.08, 0.0, 0.0, 0.0))
+    )
     with Reconstruction(lens, replace(cfg, max_fov_deg=70.0), model=model, background=False) as recon:
         recon.step(seq[0])
         truth = recon.camera.undistort(seq[0].depth_mm, nearest=True)
@@ -362,7 +425,9 @@ def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_mod
         cfg = replace(ReconConfig(), **settings)
         cfg.volume = replace(cfg.volume, max_blocks=2000)
         cfg.quality = replace(cfg.quality, mask_pixels=False)  # the depth as computed, every pixel
-        with Reconstruction(seq.intrinsics, cfg, model=model if cfg.depth_source == "model" else None, background=False) as recon:
+        with Reconstruction(
+            seq.intrinsics, cfg, model=model if cfg.depth_source == "model" else None, background=False
+        ) as recon:
             return recon.step(seq[0]).depth
 
     expanded = first_depth()
@@ -378,7 +443,10 @@ def test_network_depth_is_raised_to_the_models_depth_power(phantom_seq, tiny_mod
         first_depth()
     from fusion.config import config_from_dict
 
-    assert config_from_dict({"depth_power": 1}).depth_power == 1.0 and config_from_dict({"depth_power": None}).depth_power is None
+    assert (
+        config_from_dict({"depth_power": 1}).depth_power == 1.0
+        and config_from_dict({"depth_power": None}).depth_power is None
+    )
     for bad in ("1.07", True):  # e.g. --set depth_power=abc, or JSON true: a number or null only
         with pytest.raises(ValueError, match="config.depth_power: expected a number or null"):
             config_from_dict({"depth_power": bad})
@@ -395,9 +463,13 @@ def wobbling_run(phantom_seq, **tracker):
     wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
     frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
     cfg = ReconConfig(depth_source="gt", pose_source="track")
-    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, **tracker)  # stride 2: 80 x 64 points; at 4 ICP itself slid 0.2 mm a frame on this small clip
+    cfg.tracker = replace(
+        cfg.tracker, method="frame", stride=2, **tracker
+    )  # stride 2: 80 x 64 points; at 4 ICP itself slid 0.2 mm a frame on this small clip
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        recon._relative_motion = lambda f, rgb: (
+            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        )
         results = [recon.step(f) for f in frames]
     kept = np.array([np.median(r.depth[r.depth > 0] / seq[r.index].depth_mm[r.depth > 0]) for r in results])
     return results, kept, wobble, seq
@@ -413,7 +485,9 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
     # ICP: on exact depth it holds the path within 5%; the default odometry drifts there (the
     # phantom's light moves with the camera, so the wall's brightness does too; docs/model-card.md)
     # every frame a keyframe, so each frame's scale follows the one before (the recurrence below)
-    results, kept, wobble, seq = wobbling_run(phantom_seq, scale_anchor=anchor, aligner="icp", gain_passes=1, keyframe_every=1)
+    results, kept, wobble, seq = wobbling_run(
+        phantom_seq, scale_anchor=anchor, aligner="icp", gain_passes=1, keyframe_every=1
+    )
     assert [r.status for r in results] == ["tracked"] * 15
     assert np.abs(np.diff(wobble)).max() > 0.1  # the raw depth scale jumps by more than 10% between frames
     assert np.allclose([r.track.depth_gain for r in results], kept / wobble, rtol=1e-3)
@@ -423,11 +497,15 @@ def test_frame_tracker_absorbs_a_wobbling_depth_scale(phantom_seq, anchor):
         assert np.abs(kept - 1).max() < 0.01  # the integrated depth stays within 1% of the first frame's
         G0 = seq[0].T_world_cam
         moved = np.linalg.norm((invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
-        errors = [np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results]
+        errors = [
+            np.linalg.norm(r.T_world_cam[:3, 3] - (invert_pose(G0) @ seq[r.index].T_world_cam)[:3, 3]) for r in results
+        ]
         assert moved > 3.0 and max(errors) < 0.05 * moved
     else:
         assert np.std(np.log(kept)) < 0.5 * np.std(np.log(wobble))  # mostly absorbed, a share let through
-    results, kept, _, _ = wobbling_run(phantom_seq, scale_anchor=anchor)  # the defaults (odometry, two gain passes) absorb it too
+    results, kept, _, _ = wobbling_run(
+        phantom_seq, scale_anchor=anchor
+    )  # the defaults (odometry, two gain passes) absorb it too
     assert [r.status for r in results] == ["tracked"] * 15
     assert np.std(np.log(kept)) < (0.1 if anchor == 0 else 0.5) * np.std(np.log(wobble))
 
@@ -520,7 +598,9 @@ def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_mo
     def blocks(depth_source, limit):
         cfg = ReconConfig(depth_source=depth_source, pose_source="gt")
         cfg.volume = replace(cfg.volume, max_blocks=4000, max_view_angle_deg=limit)
-        with Reconstruction(seq.intrinsics, cfg, model=model if depth_source == "model" else None, background=False) as recon:
+        with Reconstruction(
+            seq.intrinsics, cfg, model=model if depth_source == "model" else None, background=False
+        ) as recon:
             for i in range(3):
                 recon.step(seq[i])
             assert cfg.volume.max_view_angle_deg == limit  # the caller's config is left as it was
@@ -531,9 +611,15 @@ def test_the_view_angle_limit_applies_to_network_depth_only(phantom_seq, tiny_mo
     assert 0 < limited < 0.9 * whole
     from fusion.config import config_from_dict
 
-    assert config_from_dict({"volume": {"max_view_angle_deg": None}}).volume.max_view_angle_deg is None  # JSON null: off
+    assert (
+        config_from_dict({"volume": {"max_view_angle_deg": None}}).volume.max_view_angle_deg is None
+    )  # JSON null: off
     assert config_from_dict({"volume": {"max_view_angle_deg": 60}}).volume.max_view_angle_deg == 60.0
-    for bad, message in (({"max_view_angle_deg": 120}, "in \\(0, 90\\]"), ({"voxel_rel": None}, "expected a number, got None"), ({"slope_px": 0}, "at least 1")):
+    for bad, message in (
+        ({"max_view_angle_deg": 120}, "in \\(0, 90\\]"),
+        ({"voxel_rel": None}, "expected a number, got None"),
+        ({"slope_px": 0}, "at least 1"),
+    ):
         with pytest.raises(ValueError, match=message):
             config_from_dict({"volume": bad})
 
@@ -542,7 +628,7 @@ def test_nothing_outside_the_field_of_view_mask_is_used(phantom_seq):
     path, _, _ = phantom_seq
     seq = open_sequence(path)
     cam = seq.intrinsics
-    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
     inside = (u - cam.cx) ** 2 + (v - cam.cy) ** 2 <= (0.4 * cam.width) ** 2
     cfg = ReconConfig(depth_source="gt", pose_source="gt")
     cfg.volume.max_blocks = 4000
@@ -567,7 +653,7 @@ def test_the_tracker_leaves_out_a_band_along_the_field_of_views_edge(phantom_seq
     aligned to (the map still fuses up to the mask's edge)."""
     path, _, _ = phantom_seq
     cam = open_sequence(path).intrinsics
-    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
     radius = np.hypot(u - cam.cx, v - cam.cy)
     inside = radius <= 0.45 * cam.width
     depth = np.where(inside, np.float32(20.0), np.float32(0.0))
@@ -616,8 +702,18 @@ def test_a_plain_mp4_with_a_border_an_overlay_and_red_outs_runs_and_says_what_it
 
     from colde_core.phantom.simulate import PhantomConfig, build_phantom
 
-    cfg, _ = PhantomConfig(seed=5, frames=24, width=160, height=128, overrides={
-        "appearance.border": 0.9, "appearance.overlay": True, "appearance.contact_every": 12, "appearance.contact_frames": 3}).styled()
+    cfg, _ = PhantomConfig(
+        seed=5,
+        frames=24,
+        width=160,
+        height=128,
+        overrides={
+            "appearance.border": 0.9,
+            "appearance.overlay": True,
+            "appearance.contact_every": 12,
+            "appearance.contact_frames": 3,
+        },
+    ).styled()
     phantom = build_phantom(cfg)
     video = tmp_path / "clip.mp4"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (160, 128))
@@ -625,7 +721,12 @@ def test_a_plain_mp4_with_a_border_an_overlay_and_red_outs_runs_and_says_what_it
         writer.write(cv2.cvtColor(phantom.render_frame(i)[0].rgb, cv2.COLOR_RGB2BGR))
     writer.release()
     out = tmp_path / "recon"
-    run = subprocess.run([BIN / "colde-reconstruct", str(video), "--out", str(out), "--model", str(tiny_model), "--quiet"], capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [BIN / "colde-reconstruct", str(video), "--out", str(out), "--model", str(tiny_model), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     assert "found from the video: circle" in run.stderr
     assert "skipped 3 frames: red-out" in run.stdout and "frames 12, 13, 14" in run.stdout
@@ -650,7 +751,9 @@ def deferred_run(phantom_seq, wait: bool):
     # reductions in Open3D) only to about 0.01 mm, and on exact depth ICP holds the path better
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon._relative_motion = lambda f, rgb: None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        recon._relative_motion = lambda f, rgb: (
+            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        )
         gate = threading.Semaphore(0 if not wait else 1000)
         refine = recon.refiner._fuse
         recon.refiner._fuse = lambda p: (gate.acquire(), refine(p))
@@ -710,8 +813,8 @@ def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(p
 
 
 def test_chain_motions_composes_the_passed_over_frames():
-    from fusion.refiner import chain_motions
     from fusion.reconstruction import Prepared
+    from fusion.refiner import chain_motions
 
     rng = np.random.default_rng(1)
 
@@ -724,7 +827,10 @@ def test_chain_motions_composes_the_passed_over_frames():
         return T
 
     ms = [motion() for _ in range(3)]
-    waiting = [Prepared(frame=None, rgb=None, depth=None, T_cur_prev=m, prev_rgb=np.full((2, 2, 3), k, np.uint8)) for k, m in enumerate(ms)]
+    waiting = [
+        Prepared(frame=None, rgb=None, depth=None, T_cur_prev=m, prev_rgb=np.full((2, 2, 3), k, np.uint8))
+        for k, m in enumerate(ms)
+    ]
     newest = chain_motions(waiting)
     assert np.allclose(newest.T_cur_prev, ms[2] @ ms[1] @ ms[0]) and int(newest.prev_rgb[0, 0, 0]) == 0
     assert chain_motions(waiting[:1]) is waiting[0]
@@ -757,8 +863,8 @@ def test_a_flickering_light_is_steadied_before_anything_reads_the_frame(phantom_
 
 
 def test_the_tracking_stride_keeps_enough_points_inside_the_field_of_view(phantom_seq):
-    from fusion.tracking import ODOMETRY_WIDTH, TRACKING_WIDTH, make_tracker, tracking_stride
     from fusion.config import TrackerConfig
+    from fusion.tracking import ODOMETRY_WIDTH, TRACKING_WIDTH, make_tracker, tracking_stride
 
     assert tracking_stride(288, 224) == 4 and tracking_stride(160, 128) == 2  # the sizes it was tuned at
     assert tracking_stride(288, 224, columns=ODOMETRY_WIDTH) == 2  # the frame tracker's odometry: twice as fine
@@ -774,7 +880,9 @@ def test_the_tracking_stride_keeps_enough_points_inside_the_field_of_view(phanto
     for aligner, columns in (("icp", TRACKING_WIDTH), ("odometry", ODOMETRY_WIDTH)):
         tracker = make_tracker(TrackerConfig(method="frame", aligner=aligner), seq.intrinsics, 20.0, view=0.81)
         assert tracker.stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height, 0.81, columns)
-    assert make_tracker(TrackerConfig(method="keyframe"), seq.intrinsics, 20.0).stride == tracking_stride(seq.intrinsics.width, seq.intrinsics.height)
+    assert make_tracker(TrackerConfig(method="keyframe"), seq.intrinsics, 20.0).stride == tracking_stride(
+        seq.intrinsics.width, seq.intrinsics.height
+    )
 
 
 def test_a_lens_wider_than_the_model_is_undistorted_to_the_centre_of_its_view():
@@ -783,13 +891,19 @@ def test_a_lens_wider_than_the_model_is_undistorted_to_the_centre_of_its_view():
     import cv2
 
     from colde_core.types import Distortion, Intrinsics
-    from fusion.reconstruction import Camera, horizontal_fov_deg, model_fov_deg  # (horizontal_fov_deg: colde_core.camera)
+    from fusion.reconstruction import (
+        Camera,
+        horizontal_fov_deg,
+        model_fov_deg,
+    )  # (horizontal_fov_deg: colde_core.camera)
 
     w, h, f = 288, 224, 52.4
     K = np.array([[f, 0, 143.5], [0, f, 111.5], [0, 0, 1.0]])
     coeffs = (-0.3, 0.08, 0.0, 0.0, 0.0)
     lens = Intrinsics(w, h, K, Distortion("opencv", coeffs))
-    assert horizontal_fov_deg(w, K) == pytest.approx(140.0, abs=0.1)  # the frame edge, half a pixel past the last centre
+    assert horizontal_fov_deg(w, K) == pytest.approx(
+        140.0, abs=0.1
+    )  # the frame edge, half a pixel past the last centre
     cam = Camera(lens, np.ones((h, w), bool), max_fov_deg=110.0)
     assert cam.narrowed and cam.fov_deg == pytest.approx(110.0, abs=1e-6)
     assert cam.intrinsics.K[0, 2] == 143.5 and cam.intrinsics.K[0, 0] == pytest.approx(144.0 / np.tan(np.radians(55)))
@@ -875,7 +989,9 @@ def test_a_frame_whose_guess_is_far_off_is_aligned_again_from_the_last_tracked_p
     assert states == {False: LOST, True: TRACKED}
     # half the view hidden: tracked, but the keyframe stays the fuller frame
     tracker = make_tracker(TrackerConfig(method="frame"), seq.intrinsics, scale)
-    tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+    tracker.accept(
+        seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume
+    )
     kept = tracker.keyframe
     half = seq[1].depth_mm.copy()
     half[:, : half.shape[1] // 2] = 0
@@ -898,7 +1014,10 @@ def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
     from fusion.evaluate import _hole_config, read_mesh, true_holes
     from fusion.run import reconstruct_sequence
 
-    assert resolve_unseen_area(gt_config(volume=replace(ReconConfig().volume, max_view_angle_deg=None))).holes.hole_points == "space"
+    assert (
+        resolve_unseen_area(gt_config(volume=replace(ReconConfig().volume, max_view_angle_deg=None))).holes.hole_points
+        == "space"
+    )
     assert resolve_unseen_area(ReconConfig()).holes.hole_points == "footprint"
     seq = tmp_path / "seq"
     simulate(PhantomConfig(seed=3, frames=90, width=160, height=128), seq, progress=False)
@@ -912,11 +1031,15 @@ def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
         out = tmp_path / how
         summary = reconstruct_sequence(open_sequence(seq), out, cfg, progress=False)
         assert summary["resolved"]["hole_points"] == how
-        truth = true_holes(gv, gtri, np.load(seq / "surveyed.npy"), np.array(poses), _hole_config(out), open_sequence(seq))
+        truth = true_holes(
+            gv, gtri, np.load(seq / "surveyed.npy"), np.array(poses), _hole_config(out), open_sequence(seq)
+        )
         holes = json.loads((out / "holes.json").read_text())["holes"]
         assert holes and truth is not None
         unseen = truth["centroids"]
-        gaps[how] = np.mean([np.linalg.norm(np.array(h["points"])[:, None] - unseen[None], axis=2).min(axis=1).mean() for h in holes])
+        gaps[how] = np.mean(
+            [np.linalg.norm(np.array(h["points"])[:, None] - unseen[None], axis=2).min(axis=1).mean() for h in holes]
+        )
     assert gaps["space"] < gaps["footprint"]
 
 
@@ -937,7 +1060,9 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
     volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
     G0 = invert_pose(seq[0].T_world_cam)
     truth = {i: G0 @ seq[i].T_world_cam for i in range(len(seq))}
-    cfg = TrackerConfig(method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1, aligner="icp")  # exact depth: ICP
+    cfg = TrackerConfig(
+        method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1, aligner="icp"
+    )  # exact depth: ICP
     tracker = make_tracker(cfg, seq.intrinsics, scale)
     n = len(seq)
     order = list(range(n)) + list(range(n - 2, n // 2, -1))
@@ -975,8 +1100,12 @@ def test_a_guess_so_far_off_that_no_point_meets_the_keyframe_is_lost_not_an_erro
     seq = open_sequence(path)
     scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
     volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
-    tracker = make_tracker(TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False), seq.intrinsics, scale)
-    tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+    tracker = make_tracker(
+        TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False), seq.intrinsics, scale
+    )
+    tracker.accept(
+        seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume
+    )
     far = np.eye(4)
     far[:3, 3] = [0.0, 0.0, 20 * scale]  # twenty lumen depths away
     r = tracker.track(seq[1].depth_mm, seq[1].rgb, far, volume)
@@ -1003,16 +1132,28 @@ def test_the_frame_trackers_odometry_pulls_a_wrong_guess_towards_the_true_motion
     volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
     truth = invert_pose(seq[0].T_world_cam) @ seq[2].T_world_cam
     c, s = np.cos(np.radians(1)), np.sin(np.radians(1))
-    guess = truth @ np.array([[c, -s, 0, 0.033 * scale], [s, c, 0, -0.033 * scale], [0, 0, 1, 0.017 * scale], [0, 0, 0, 1]])
+    guess = truth @ np.array(
+        [[c, -s, 0, 0.033 * scale], [s, c, 0, -0.033 * scale], [0, 0, 1, 0.017 * scale], [0, 0, 0, 1]]
+    )
     off = np.linalg.norm(guess[:3, 3] - truth[:3, 3])
 
     def aligned(huber_rel):
-        cfg = TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False, odometry_depth_huber_rel=huber_rel)
+        cfg = TrackerConfig(
+            method="frame", retry_from_keyframe=False, revisit=False, odometry_depth_huber_rel=huber_rel
+        )
         tracker = make_tracker(cfg, seq.intrinsics, scale)
-        tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+        tracker.accept(
+            seq[0].depth_mm,
+            seq[0].rgb,
+            np.eye(4),
+            tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume),
+            volume,
+        )
         r = tracker.track(seq[2].depth_mm, seq[2].rgb, guess, volume)
         assert r.state == TRACKED and r.refined and tracker.odometry_failures == 0
-        return np.linalg.norm(r.T_world_cam[:3, 3] - truth[:3, 3]), rotation_deg(r.T_world_cam[:3, :3].T @ truth[:3, :3])
+        return np.linalg.norm(r.T_world_cam[:3, 3] - truth[:3, 3]), rotation_deg(
+            r.T_world_cam[:3, :3].T @ truth[:3, :3]
+        )
 
     assert TrackerConfig().aligner == "odometry"
     moved, turned = aligned(TrackerConfig().odometry_depth_huber_rel)
@@ -1020,7 +1161,9 @@ def test_the_frame_trackers_odometry_pulls_a_wrong_guess_towards_the_true_motion
     assert aligned(0.05)[0] < 0.15 * off  # a looser threshold converges on exact depth
     # a grey wall at one depth: nothing for the odometry to hold; ICP stands in, no exception
     flat, grey = np.full_like(seq[0].depth_mm, scale), np.full_like(seq[0].rgb, 128)
-    tracker = make_tracker(TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False), seq.intrinsics, scale)
+    tracker = make_tracker(
+        TrackerConfig(method="frame", retry_from_keyframe=False, revisit=False), seq.intrinsics, scale
+    )
     tracker.accept(flat, grey, np.eye(4), tracker.track(flat, grey, np.eye(4), volume), volume)
     tracker.track(flat, grey, np.eye(4), volume)
     assert tracker.odometry_failures == tracker.cfg.gain_passes  # each pass fell back
@@ -1038,9 +1181,12 @@ def test_the_frame_trackers_odometry_pulls_a_wrong_guess_towards_the_true_motion
     assert model_tracker.odometry_failures == 1 and r.state == TRACKED and r.refined  # ICP of the points stood in
     from fusion.config import config_from_dict
 
-    with pytest.raises(ValueError, match="tracker.aligner must be 'icp' or 'odometry'"):
+    with pytest.raises(ValueError, match="config.tracker.aligner: expected one of 'icp', 'odometry', got 'direct'"):
         config_from_dict({"tracker": {"aligner": "direct"}})
-    with pytest.raises(ValueError, match="tracker.odometry_iterations must be a list of iteration counts of at least 1, got \\(10, 0\\)"):
+    with pytest.raises(
+        ValueError,
+        match="tracker.odometry_iterations must be a list of iteration counts of at least 1, got \\(10, 0\\)",
+    ):
         config_from_dict({"tracker": {"odometry_iterations": [10, 0]}})
 
 
@@ -1077,7 +1223,13 @@ def test_a_light_whose_gain_swings_neither_moves_the_odometry_nor_fails_the_chec
     residual, poses = {}, {}
     for gain in (True, False):
         tracker = make_tracker(TrackerConfig(method="frame", odometry_gain=gain, revisit=False), seq.intrinsics, scale)
-        tracker.accept(seq[0].depth_mm, seq[0].rgb, np.eye(4), tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume), volume)
+        tracker.accept(
+            seq[0].depth_mm,
+            seq[0].rgb,
+            np.eye(4),
+            tracker.track(seq[0].depth_mm, seq[0].rgb, np.eye(4), volume),
+            volume,
+        )
         for name, rgb in (("same", seq[1].rgb), ("brighter", brighter)):
             residual[gain, name] = tracker.photometric_residual(seq[1].depth_mm, rgb, seq[0].rgb, invert_pose(truth))
             r = tracker.track(seq[1].depth_mm, rgb, truth, volume)

@@ -194,7 +194,7 @@ def test_assemble_joins_parts_with_their_vertex_offsets():
     for k, (pv, pt, pc) in enumerate(parts):
         o = sum(len(p[0]) for p in parts[:k])
         start = sum(len(p[1]) for p in parts[:k])
-        assert np.array_equal(v[t[start:start + len(pt)]], pv[pt])
-        assert np.array_equal(c[o:o + len(pv)], pc)
+        assert np.array_equal(v[t[start : start + len(pt)]], pv[pt])
+        assert np.array_equal(c[o : o + len(pv)], pc)
     empty = assemble([])
     assert [len(a) for a in empty] == [0, 0, 0]

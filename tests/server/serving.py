@@ -24,7 +24,19 @@ class Server:
     def __init__(self, model, data_dir, **flags):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        args = [str(BIN / "colde-serve"), "--model", str(model), "--port", str(self.port), "--data-dir", str(data_dir), "--token", TOKEN, "--snapshot-interval", "0.5"]
+        args = [
+            str(BIN / "colde-serve"),
+            "--model",
+            str(model),
+            "--port",
+            str(self.port),
+            "--data-dir",
+            str(data_dir),
+            "--token",
+            TOKEN,
+            "--snapshot-interval",
+            "0.5",
+        ]
         for k, v in flags.items():
             args += [f"--{k.replace('_', '-')}", str(v)]
         self.log = open(Path(data_dir) / f"server-{self.port}.log", "w")

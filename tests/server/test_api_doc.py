@@ -11,8 +11,8 @@ import pytest
 from serving import AUTH, Server
 from websockets.sync.client import connect
 
-from colde_core.readers import open_sequence
 from colde_core.camera import camera_to_json
+from colde_core.readers import open_sequence
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "api.md"
 
@@ -56,7 +56,9 @@ def holes_message(seq) -> dict:
     S, A = np.meshgrid(np.arange(0, 120, 0.4), np.radians(np.arange(0, 360, 1.0)), indexing="ij")
     keep = ~((S >= 60) & (S <= 80) & (np.degrees(A) >= 60) & (np.degrees(A) <= 120))
     pts = np.stack([20 * np.cos(A[keep]), 20 * np.sin(A[keep]), -S[keep]], 1)
-    report = HoleFinder(HoleConfig(), scale=20.0).find(pts, wall_area=2 * np.pi * 20 * 120, poses=poses, frames=np.arange(60))
+    report = HoleFinder(HoleConfig(), scale=20.0).find(
+        pts, wall_area=2 * np.pi * 20 * 120, poses=poses, frames=np.arange(60)
+    )
     return {"type": "holes", **report.to_json()}
 
 
@@ -66,7 +68,9 @@ def answers(tiny_model, phantom_seq, tmp_path_factory):
     server = Server(tiny_model, tmp_path_factory.mktemp("api"))
     try:
         out = {"healthz": httpx.get(server.url + "/healthz").json()}
-        out["create"] = httpx.post(server.url + "/v1/sessions", json={"camera": camera_to_json(seq.intrinsics)}, headers=AUTH).json()
+        out["create"] = httpx.post(
+            server.url + "/v1/sessions", json={"camera": camera_to_json(seq.intrinsics)}, headers=AUTH
+        ).json()
         sid = out["create"]["session_id"]
         with connect(server.url.replace("http", "ws") + out["create"]["stream"], additional_headers=AUTH) as ws:
             messages = []

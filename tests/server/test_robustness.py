@@ -41,8 +41,10 @@ def png(img) -> bytes:
 
 def png_claiming(width: int, height: int) -> bytes:
     """A small, valid-looking PNG whose header says width x height (a decompression bomb)."""
+
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     body = zlib.compress(b"\x00" * 200000)
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
@@ -55,7 +57,9 @@ def open_session(server) -> str:
 
 
 def stream(server, sid):
-    return connect(server.url.replace("http", "ws") + f"/v1/sessions/{sid}/stream", additional_headers=AUTH, max_size=None)
+    return connect(
+        server.url.replace("http", "ws") + f"/v1/sessions/{sid}/stream", additional_headers=AUTH, max_size=None
+    )
 
 
 def next_message(ws, kind="frame", timeout=60):
@@ -184,7 +188,10 @@ BAD_CAMERAS = {
     "K not 3x3": (camera(K=[[1, 2], [3, 4]]), "camera.K"),
     "unknown field": (camera(fps=30), "unknown field"),
     "mask as a file path": (camera(mask={"png": "/etc/passwd"}), "mask.png"),
-    "mask PNG of another size": (camera(mask={"png": __import__("base64").b64encode(png(np.full((10, 10), 255, np.uint8))).decode()}), "expected a 96x64 PNG"),
+    "mask PNG of another size": (
+        camera(mask={"png": __import__("base64").b64encode(png(np.full((10, 10), 255, np.uint8))).decode()}),
+        "expected a 96x64 PNG",
+    ),
     "mask of two forms": (camera(mask={"circle": [40, 30, 20], "png": ""}), "mask"),
     "mask circle outside": (camera(mask={"circle": [1000, 10, 5]}), "does not fit"),
     "camera not an object": ([1, 2, 3], "camera"),
@@ -216,14 +223,29 @@ def test_a_field_of_view_mask_is_kept_by_the_session(server):
 def test_a_camera_over_the_memory_budget_is_refused(tiny_model, tmp_path):
     s = Server(tiny_model, tmp_path, session_memory_mb=50)
     try:
-        r = httpx.post(s.url + "/v1/sessions", json={"camera": {"width": 4000, "height": 4000, "K": [[2000, 0, 2000], [0, 2000, 2000], [0, 0, 1]], "distortion": {"model": "opencv", "coeffs": [0.1, 0, 0, 0]}}}, headers=AUTH)
+        r = httpx.post(
+            s.url + "/v1/sessions",
+            json={
+                "camera": {
+                    "width": 4000,
+                    "height": 4000,
+                    "K": [[2000, 0, 2000], [0, 2000, 2000], [0, 0, 1]],
+                    "distortion": {"model": "opencv", "coeffs": [0.1, 0, 0, 0]},
+                }
+            },
+            headers=AUTH,
+        )
         assert r.status_code == 422 and "MB" in r.json()["detail"] and "budget" in r.json()["detail"]
     finally:
         s.stop()
 
 
 def test_a_body_over_the_limit_is_413(server):
-    r = httpx.post(server.url + "/v1/sessions", content=b"{" + b" " * 70000 + b"}", headers={**AUTH, "Content-Type": "application/json"})
+    r = httpx.post(
+        server.url + "/v1/sessions",
+        content=b"{" + b" " * 70000 + b"}",
+        headers={**AUTH, "Content-Type": "application/json"},
+    )
     assert r.status_code == 413
 
 
@@ -272,7 +294,13 @@ def test_docs_schema_and_metrics_need_the_token_and_health_shows_no_path(server,
         assert httpx.get(server.url + route, headers=AUTH).status_code == 200
     health = httpx.get(server.url + "/healthz").text
     assert str(tiny_model) not in health and "/" not in json.loads(health)["model"]
-    assert "access-control-allow-origin" not in httpx.options(server.url + "/v1/sessions", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "POST"}).headers
+    assert (
+        "access-control-allow-origin"
+        not in httpx.options(
+            server.url + "/v1/sessions",
+            headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "POST"},
+        ).headers
+    )
 
 
 def test_the_token_never_reaches_a_log_line(server):

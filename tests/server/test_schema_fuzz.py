@@ -31,7 +31,9 @@ def test_random_requests_from_the_schema_never_get_a_server_error(server):
             nonlocal calls
             calls += 1
             response = case.call(base_url=server.url, headers=AUTH, timeout=30)
-            at_limit = response.status_code == 503 and "at its limit" in response.text  # documented: DELETE one or try later
+            at_limit = (
+                response.status_code == 503 and "at its limit" in response.text
+            )  # documented: DELETE one or try later
             if response.status_code >= 500 and not at_limit:
                 failures.append(f"{case.method} {case.formatted_path}: {response.status_code} {response.text[:200]}")
 

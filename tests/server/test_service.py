@@ -13,8 +13,8 @@ from serving import AUTH, BIN, TOKEN, Server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from colde_core.readers import open_sequence
 from colde_core.camera import camera_to_json
+from colde_core.readers import open_sequence
 
 
 @pytest.fixture
@@ -55,7 +55,17 @@ def test_auth_and_bad_requests(served):
     # the runtime actually chosen is reported: OpenVINO on this CPU (installed with the base deps)
     from colde_core.inference import available_providers
 
-    assert health["providers"][0] == next(p for p in ("TensorrtExecutionProvider", "CUDAExecutionProvider", "OpenVINOExecutionProvider", "OpenVINO", "CPUExecutionProvider") if p in available_providers())
+    assert health["providers"][0] == next(
+        p
+        for p in (
+            "TensorrtExecutionProvider",
+            "CUDAExecutionProvider",
+            "OpenVINOExecutionProvider",
+            "OpenVINO",
+            "CPUExecutionProvider",
+        )
+        if p in available_providers()
+    )
     assert health["inference_precision"] in ("fp32", "bf16", "int8") and health["fallbacks"] == {}
     assert httpx.post(server.url + "/v1/sessions", json={}).status_code == 401
     assert httpx.post(server.url + "/v1/sessions", json={}, headers={"Authorization": "Bearer nope"}).status_code == 401
@@ -84,7 +94,9 @@ def test_stream_with_bad_input_a_reconnect_and_a_restart(served, phantom_seq, tm
     seq = open_sequence(phantom_seq[0])
     frames = [jpeg(seq[i].rgb) for i in range(len(seq))]
     server = served(queue_frames=64, max_frame_bytes=200_000)
-    sid = httpx.post(server.url + "/v1/sessions", json={"camera": camera_to_json(seq.intrinsics)}, headers=AUTH).json()["session_id"]
+    sid = httpx.post(server.url + "/v1/sessions", json={"camera": camera_to_json(seq.intrinsics)}, headers=AUTH).json()[
+        "session_id"
+    ]
     messages: list[dict] = []
     garbage = b"not an image at all"
     wrong_size = cv2.imencode(".png", np.zeros((20, 30, 3), np.uint8) + 100)[1].tobytes()
@@ -147,7 +159,10 @@ def test_stream_with_bad_input_a_reconnect_and_a_restart(served, phantom_seq, tm
     assert restored.status_code == 200 and restored.json()["frames"]["received"] == n
     assert httpx.get(again.url + f"/v1/sessions/{sid}/trajectory", headers=AUTH).text.splitlines() == traj
     deadline = time.time() + 30
-    while time.time() < deadline and httpx.get(again.url + f"/v1/sessions/{sid}", headers=AUTH).json()["mesh"]["triangles"] == 0:
+    while (
+        time.time() < deadline
+        and httpx.get(again.url + f"/v1/sessions/{sid}", headers=AUTH).json()["mesh"]["triangles"] == 0
+    ):
         time.sleep(0.5)
     (tmp_path / "m2.ply").write_bytes(httpx.get(again.url + f"/v1/sessions/{sid}/mesh", headers=AUTH).content)
     mesh2 = trimesh.load(tmp_path / "m2.ply")
@@ -162,12 +177,34 @@ def test_stream_with_bad_input_a_reconnect_and_a_restart(served, phantom_seq, tm
 def test_colde_stream_client_saves_results(served, phantom_seq, tmp_path):
     server = served()
     out = tmp_path / "out"
-    run = subprocess.run([BIN / "colde-stream", str(phantom_seq[0]), "--server", server.url, "--token", TOKEN, "--fps", "0", "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [
+            BIN / "colde-stream",
+            str(phantom_seq[0]),
+            "--server",
+            server.url,
+            "--token",
+            TOKEN,
+            "--fps",
+            "0",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     assert "30 frames" in run.stdout
     for name in ("mesh.ply", "holes.json", "trajectory.txt"):
         assert (out / name).stat().st_size > 0
-    bad = subprocess.run([BIN / "colde-stream", str(phantom_seq[0]), "--server", server.url, "--token", "wrong"], capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [BIN / "colde-stream", str(phantom_seq[0]), "--server", server.url, "--token", "wrong"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "401" in bad.stderr
 
 

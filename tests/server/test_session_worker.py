@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from colde_core.imageheader import HeaderError, read_header
 from colde_core.inference import ModelFolder
 from fusion.config import ReconConfig
-from colde_core.imageheader import HeaderError, read_header
 from server.metrics import Metrics
 from server.session import Session
 from server.settings import Settings
@@ -99,10 +99,16 @@ def test_random_bytes_never_raise_anything_but_a_header_error(data):
     assert h.width > 0 and h.height > 0
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
 @given(st.data())
 def test_mutated_images_are_decoded_or_refused_never_raised(session, data):
-    good = _frame(7) if data.draw(st.booleans()) else cv2.imencode(".png", np.full((64, 96, 3), 120, np.uint8))[1].tobytes()
+    good = (
+        _frame(7)
+        if data.draw(st.booleans())
+        else cv2.imencode(".png", np.full((64, 96, 3), 120, np.uint8))[1].tobytes()
+    )
     b = bytearray(good)
     for _ in range(data.draw(st.integers(1, 8))):
         b[data.draw(st.integers(0, len(b) - 1))] = data.draw(st.integers(0, 255))
@@ -113,11 +119,26 @@ def test_mutated_images_are_decoded_or_refused_never_raised(session, data):
         assert rgb.shape == (64, 96, 3) and rgb.dtype == np.uint8
 
 
-json_values = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=8),
-                           lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4), max_leaves=20)
-camera_like = st.fixed_dictionaries({}, optional={"width": json_values | st.integers(0, 5000), "height": json_values | st.integers(0, 5000),
-                                                  "K": json_values | st.lists(st.lists(st.floats(-1e4, 1e4) | json_values, min_size=3, max_size=3), min_size=3, max_size=3),
-                                                  "distortion": json_values, "mask": json_values})
+json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(10**6), 10**6)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4),
+    max_leaves=20,
+)
+camera_like = st.fixed_dictionaries(
+    {},
+    optional={
+        "width": json_values | st.integers(0, 5000),
+        "height": json_values | st.integers(0, 5000),
+        "K": json_values
+        | st.lists(st.lists(st.floats(-1e4, 1e4) | json_values, min_size=3, max_size=3), min_size=3, max_size=3),
+        "distortion": json_values,
+        "mask": json_values,
+    },
+)
 
 
 @settings(max_examples=400, deadline=None)

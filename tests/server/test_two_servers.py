@@ -14,8 +14,8 @@ import pytest
 from serving import AUTH, Server, free_port
 from websockets.sync.client import connect
 
-from colde_core.readers import open_sequence
 from colde_core.camera import camera_to_json
+from colde_core.readers import open_sequence
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (scripts/install.sh dev installs it)")
@@ -31,9 +31,17 @@ def cluster(tiny_model, tmp_path):
     prefix = tmp_path / "nginx"
     prefix.mkdir()
     port = free_port()
-    conf = CONF.read_text().replace("@LISTEN@", f"127.0.0.1:{port}").replace("@A@", f"127.0.0.1:{a.port}").replace("@B@", f"127.0.0.1:{b.port}").replace("@PREFIX@", str(prefix))
+    conf = (
+        CONF.read_text()
+        .replace("@LISTEN@", f"127.0.0.1:{port}")
+        .replace("@A@", f"127.0.0.1:{a.port}")
+        .replace("@B@", f"127.0.0.1:{b.port}")
+        .replace("@PREFIX@", str(prefix))
+    )
     (prefix / "nginx.conf").write_text(conf)
-    proc = subprocess.Popen([NGINX, "-p", str(prefix), "-c", str(prefix / "nginx.conf"), "-g", "daemon off;"], stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [NGINX, "-p", str(prefix), "-c", str(prefix / "nginx.conf"), "-g", "daemon off;"], stderr=subprocess.PIPE
+    )
     url = f"http://127.0.0.1:{port}"
     for _ in range(100):
         try:
@@ -64,7 +72,9 @@ def test_a_session_whose_server_dies_goes_on_on_the_other(cluster, phantom_seq):
     url, servers = cluster
     seq = open_sequence(phantom_seq[0])
     frames = [cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR))[1].tobytes() for i in range(len(seq))]
-    sid = httpx.post(url + "/v1/sessions", json={"camera": camera_to_json(seq.intrinsics)}, headers=AUTH).json()["session_id"]
+    sid = httpx.post(url + "/v1/sessions", json={"camera": camera_to_json(seq.intrinsics)}, headers=AUTH).json()[
+        "session_id"
+    ]
     owner, other = sid[0], "b" if sid[0] == "a" else "a"
     first = stream(url, sid, frames[:15])
     assert [m["index"] for m in first] == list(range(15))
@@ -81,7 +91,10 @@ def test_a_session_whose_server_dies_goes_on_on_the_other(cluster, phantom_seq):
     assert final["frames"]["received"] == len(frames)
     log = Path(servers[other].log.name).read_text()
     assert "session_taken_over" in log
-    assert json.loads((Path(servers[other].log.name).parent / "sessions" / sid / "session.json").read_text())["owner"] == other
+    assert (
+        json.loads((Path(servers[other].log.name).parent / "sessions" / sid / "session.json").read_text())["owner"]
+        == other
+    )
     # the survivor answers for the dead server's sessions, and its own new ones are routed to it
     new = httpx.post(url + "/v1/sessions", json={}, headers=AUTH).json()["session_id"]
     assert new.startswith(other + "-")

@@ -11,13 +11,15 @@ import httpx
 import pytest
 from serving import AUTH, TOKEN, Server
 
+from colde_core.camera import camera_to_json
 from colde_core.phantom import PhantomConfig, simulate
 from colde_core.readers import open_sequence
 from server.client import ColdeClient, encode_frames
-from colde_core.camera import camera_to_json
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (scripts/install.sh dev installs it)")
+pytestmark = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="needs Debian's chromium (scripts/install.sh dev installs it)"
+)
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "colde-phantom"
 MODEL = Path(os.environ.get("COLDE_TEST_MODEL", SHIPPED))
 
@@ -66,13 +68,17 @@ def test_viewer_shows_mesh_holes_coverage_and_lost_banner(clips, tmp_path):
         sender = threading.Thread(target=stream, daemon=True)
         sender.start()
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
+            )
             page = browser.new_page(viewport={"width": 1400, "height": 850})
             page.goto(f"{server.url}/?token={TOKEN}")
             coverage, spreads, holes_seen, banner_seen = [], [], 0, False
             deadline = time.time() + 240
             # the stream's end is not the test's: a slow machine maps its last frames after it
-            while time.time() < deadline and not (done.is_set() and banner_seen and max(coverage, default=0) >= 20 and holes_seen >= 1):
+            while time.time() < deadline and not (
+                done.is_set() and banner_seen and max(coverage, default=0) >= 20 and holes_seen >= 1
+            ):
                 time.sleep(0.5)
                 text = page.inner_text("#coverage-text")  # a dash until the path is long enough to judge
                 coverage.append(0 if text == "\u2014" else int(text.rstrip("%")))

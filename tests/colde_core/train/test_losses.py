@@ -34,7 +34,11 @@ def test_identical_images_give_zero_appearance_loss():
     assert L.photometric_loss(other, img, 0.85).mean() > 0.02
     # alpha as the paper writes it: (1 - alpha) L1 + alpha / 2 (1 - SSIM); a constant shift keeps SSIM near 1
     flat_a, flat_b = torch.full((1, 3, H, W), 0.5), torch.full((1, 3, H, W), 0.6)
-    assert torch.allclose(L.photometric_loss(flat_a, flat_b, 0.85), torch.full((1, 1, H, W), 0.15 * 0.1 + 0.425 * (1 - (2 * 0.3 + 1e-4) / (0.61 + 1e-4))), atol=2e-4)
+    assert torch.allclose(
+        L.photometric_loss(flat_a, flat_b, 0.85),
+        torch.full((1, 1, H, W), 0.15 * 0.1 + 0.425 * (1 - (2 * 0.3 + 1e-4) / (0.61 + 1e-4))),
+        atol=2e-4,
+    )
 
 
 def test_known_rigid_motion_warps_exactly():
@@ -118,7 +122,9 @@ def test_total_loss_combines_terms_with_mask_and_weights():
     ones = torch.ones(1, 1, 2, 2)
     mask = torch.tensor([[[[1.0, 1.0], [0.0, 0.0]]]])
     photo = torch.tensor([[[[0.2, 0.4], [100.0, 100.0]]]])  # masked pixels must not count
-    loss = L.total_loss(photo, ones, 2 * ones, 3 * ones, torch.tensor(0.5), torch.tensor(0.25), mask, (0.1, 0.1, 0.1, 0.5, 0.01))
+    loss = L.total_loss(
+        photo, ones, 2 * ones, 3 * ones, torch.tensor(0.5), torch.tensor(0.25), mask, (0.1, 0.1, 0.1, 0.5, 0.01)
+    )
     expected = 0.3 + 0.1 * 1 + 0.1 * 2 + 0.1 * 3 + 0.5 * 0.5 + 0.01 * 0.25
     assert torch.isclose(loss, torch.tensor(expected))
     switched_off = L.total_loss(photo, None, None, None, None, None, mask, (0.1, 0.1, 0.1, 0.5, 0.01))

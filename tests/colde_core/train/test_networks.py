@@ -13,7 +13,12 @@ def torchvision_resnet18_keys():
     for layer in range(1, 5):
         for block in range(2):
             p = f"layer{layer}.{block}"
-            keys |= {f"{p}.conv1.weight", f"{p}.conv2.weight", *(f"{p}.bn1.{b}" for b in bn), *(f"{p}.bn2.{b}" for b in bn)}
+            keys |= {
+                f"{p}.conv1.weight",
+                f"{p}.conv2.weight",
+                *(f"{p}.bn1.{b}" for b in bn),
+                *(f"{p}.bn2.{b}" for b in bn),
+            }
             if layer > 1 and block == 0:
                 keys |= {f"{p}.downsample.0.weight", *(f"{p}.downsample.1.{b}" for b in bn)}
     return keys
@@ -59,7 +64,12 @@ def test_config_defaults_are_the_papers_and_errors_are_clear(tmp_path):
     cfg = load_config()
     assert (cfg.height, cfg.width) == (224, 288) and cfg.loss.alpha == 0.85
     s1, s2, s3 = cfg.stages
-    assert s1.lambdas == (0.1, 0.1, 0.0, 0.0, 0.01) and s1.lr == 1e-4 and s1.epochs == 20 and "normal_decoder" not in s1.train
+    assert (
+        s1.lambdas == (0.1, 0.1, 0.0, 0.0, 0.01)
+        and s1.lr == 1e-4
+        and s1.epochs == 20
+        and "normal_decoder" not in s1.train
+    )
     assert s2.train == ("normal_decoder",) and s2.lambdas[2:4] == (0.1, 0.5) and s2.epochs == 20
     assert s3.lr == 1e-5 and s3.lambdas == (0.1, 0.1, 0.005, 0.001, 0.01) and s3.epochs == 10
     assert load_config(overrides={"loss.specular_mask": False, "height": 64}).loss.specular_mask is False
@@ -69,4 +79,8 @@ def test_config_defaults_are_the_papers_and_errors_are_clear(tmp_path):
     with pytest.raises(ValueError, match="height must be a positive multiple of 32"):
         load_config(overrides={"height": 100})
     with pytest.raises(ValueError, match="unknown modules"):
-        load_config(overrides={"stages": [{"name": "x", "epochs": 1, "lr": 1e-4, "lambdas": [0, 0, 0, 0, 0], "train": ["decoder"]}]})
+        load_config(
+            overrides={
+                "stages": [{"name": "x", "epochs": 1, "lr": 1e-4, "lambdas": [0, 0, 0, 0, 0], "train": ["decoder"]}]
+            }
+        )

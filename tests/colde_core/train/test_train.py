@@ -35,7 +35,9 @@ def test_three_stages_write_a_contract_model_folder(trained):
     assert [s["name"] for s in info["stages"]] == ["1-depth-pose", "2-normal", "3-finetune"]
     assert all(s["steps"] >= 1 for s in info["stages"]) and info["steps"] == sum(s["steps"] for s in info["stages"])
     assert info["command"].startswith("colde-train --data")
-    assert info["train_precision"] == "fp32" and "precision" not in info  # "precision" names the weights' (docs/api.md section 2, quantize)
+    assert (
+        info["train_precision"] == "fp32" and "precision" not in info
+    )  # "precision" names the weights' (docs/api.md section 2, quantize)
     assert max(info["onnx_parity_relative_error"].values()) <= PARITY_RTOL
     # the session's depth scale before its first frame: the model's median depth on its training frames
     from colde_core.inference import ModelFolder
@@ -139,8 +141,24 @@ def test_no_frames_found(tmp_path, capsys):
 def test_torchrun_trains_data_parallel_on_two_cpu_processes(tiny_seq, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533", "-m", "colde_core.train.cli",
-           "--data", str(tiny_seq), "--out", str(out), "--device", "cpu", *TINY]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29533",
+        "-m",
+        "colde_core.train.cli",
+        "--data",
+        str(tiny_seq),
+        "--out",
+        str(out),
+        "--device",
+        "cpu",
+        *TINY,
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     info = json.loads((out / "model" / "model.json").read_text())
@@ -155,7 +173,9 @@ def test_resume_with_more_steps_goes_on_with_the_last_stage(tiny_seq, tmp_path):
     assert first.run()
     done = first.stage_steps
     assert first.position.global_step == sum(done)
-    longer = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 10, "checkpoint_every": 100})
+    longer = load_config(
+        overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 10, "checkpoint_every": 100}
+    )
     resumed = Trainer(longer, [str(tiny_seq)], tmp_path, resume=True)
     more = resumed.stage_steps
     assert more[-1] > done[-1]
@@ -171,14 +191,21 @@ def test_resume_with_more_steps_goes_on_with_the_last_stage(tiny_seq, tmp_path):
 
 def test_a_stage_with_nothing_to_train_is_skipped(tiny_seq, tmp_path, capsys):
     off = {"use_feature": False, "use_depth": False, "use_normal": False, "use_orthogonality": False}
-    cfg = load_config(overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 5, "checkpoint_every": 100, "loss": off})
+    cfg = load_config(
+        overrides={"height": 64, "width": 96, "batch_size": 2, "max_steps": 5, "checkpoint_every": 100, "loss": off}
+    )
     trainer = Trainer(cfg, [str(tiny_seq)], tmp_path)
     assert trainer.run()
-    assert "stage 2-normal: no enabled loss term depends on normal_decoder; nothing to train, stage skipped" in capsys.readouterr().out
+    assert (
+        "stage 2-normal: no enabled loss term depends on normal_decoder; nothing to train, stage skipped"
+        in capsys.readouterr().out
+    )
     steps = trainer.stage_steps
     assert trainer.position.global_step == steps[0] + steps[2]
     rows = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
-    assert [r["stage"] for r in rows].count("2-normal") == 0 and [r["stage"] for r in rows].count("3-finetune") == steps[2]
+    assert [r["stage"] for r in rows].count("2-normal") == 0 and [r["stage"] for r in rows].count(
+        "3-finetune"
+    ) == steps[2]
 
 
 def test_init_starts_a_fresh_schedule_from_another_runs_weights(trained, tiny_seq, tmp_path):
@@ -196,7 +223,9 @@ def test_init_starts_a_fresh_schedule_from_another_runs_weights(trained, tiny_se
     assert again.position.global_step == sum(fresh.stage_steps) and again.init == str(source)
 
 
-@pytest.mark.parametrize("content, message", [(None, "no such file"), (b"not a checkpoint", "cannot read it as a checkpoint")])
+@pytest.mark.parametrize(
+    "content, message", [(None, "no such file"), (b"not a checkpoint", "cannot read it as a checkpoint")]
+)
 def test_init_with_a_bad_file_fails_before_training(tiny_seq, tmp_path, capsys, content, message):
     path = tmp_path / "weights.pt"
     if content is not None:
@@ -227,7 +256,9 @@ def test_bf16_autocast_gives_the_fp32_loss_and_float32_outputs(tiny_seq):
     full, terms = colde_loss(depth_net, pose_net, batch, cfg.loss, lambdas, 3)
     half, half_terms = colde_loss(depth_net, pose_net, batch, cfg.loss, lambdas, 3, bf16=True)
     assert float(half) == pytest.approx(float(full), rel=0.02)
-    assert all(half_terms[k] == pytest.approx(terms[k], rel=0.05, abs=1e-4) for k in ("photo", "feat", "depth", "norm", "orth"))
+    assert all(
+        half_terms[k] == pytest.approx(terms[k], rel=0.05, abs=1e-4) for k in ("photo", "feat", "depth", "norm", "orth")
+    )
     half.backward()
     assert all(p.grad is None or torch.isfinite(p.grad).all() for p in depth_net.parameters())
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -261,22 +292,52 @@ def test_warmup_ramps_the_consistency_weights_but_not_smoothness():
     assert after == pytest.approx(stage.lambdas)
     assert ramped_lambdas(StageConfig("3", 1, 1e-5, stage.lambdas, ("encoder",)), 0, 100) == stage.lambdas
     with pytest.raises(ValueError, match="warmup is a share of the stage's steps"):
-        load_config(overrides={"stages": [{"name": "1", "epochs": 1, "lr": 1e-4, "lambdas": [0.1] * 5, "train": ["encoder"], "warmup": 2}]})
+        load_config(
+            overrides={
+                "stages": [
+                    {"name": "1", "epochs": 1, "lr": 1e-4, "lambdas": [0.1] * 5, "train": ["encoder"], "warmup": 2}
+                ]
+            }
+        )
 
 
-SUPERVISED = '[{"name": "0-supervised", "epochs": 10, "lr": 1e-3, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", "depth_decoder", "normal_decoder", "pose"], "supervised": true, "augment": true}]'
+SUPERVISED = (
+    '[{"name": "0-supervised", "epochs": 10, "lr": 1e-3, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", '
+    '"depth_decoder", "normal_decoder", "pose"], "supervised": true, "augment": true}]'
+)
 
 
 def test_supervised_pretraining_learns_the_truth_and_is_recorded(tiny_seq, tmp_path):
     out = tmp_path / "sup"
-    args = ["--data", str(tiny_seq), "--out", str(out), "--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "30", "--set", "checkpoint_every=100", "--set", f"stages={SUPERVISED}"]
+    args = [
+        "--data",
+        str(tiny_seq),
+        "--out",
+        str(out),
+        "--height",
+        "64",
+        "--width",
+        "96",
+        "--batch-size",
+        "2",
+        "--max-steps",
+        "30",
+        "--set",
+        "checkpoint_every=100",
+        "--set",
+        f"stages={SUPERVISED}",
+    ]
     assert train_main(args) == 0
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert {"si_depth", "grad", "normal", "pose"} <= set(log[0])
     first, last = np.mean([e["loss"] for e in log[:5]]), np.mean([e["loss"] for e in log[-5:]])
     assert last < 0.8 * first
     meta = json.loads((out / "model" / "model.json").read_text())
-    assert meta["pretraining"]["supervised"] and meta["pretraining"]["steps"] == 30 and meta["pretraining"]["unit_mm"] == 10.0
+    assert (
+        meta["pretraining"]["supervised"]
+        and meta["pretraining"]["steps"] == 30
+        and meta["pretraining"]["unit_mm"] == 10.0
+    )
 
 
 def test_a_supervised_stage_on_video_without_truth_is_refused(tmp_path, capsys):
@@ -287,7 +348,22 @@ def test_a_supervised_stage_on_video_without_truth_is_refused(tmp_path, capsys):
     for i in range(8):
         writer.write(np.full((64, 96, 3), 40 + 10 * i, np.uint8))
     writer.release()
-    args = ["--data", str(video), "--out", str(tmp_path / "run"), "--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "2", "--set", f"stages={SUPERVISED}"]
+    args = [
+        "--data",
+        str(video),
+        "--out",
+        str(tmp_path / "run"),
+        "--height",
+        "64",
+        "--width",
+        "96",
+        "--batch-size",
+        "2",
+        "--max-steps",
+        "2",
+        "--set",
+        f"stages={SUPERVISED}",
+    ]
     assert train_main(args) == 2
     err = capsys.readouterr().err
     assert "clip.avi" in err and "no ground-truth depth" in err
@@ -326,7 +402,9 @@ def test_fine_tune_a_model_folder_on_a_plain_video_and_serve_it(trained, tiny_se
 
     seq = open_sequence(tiny_seq)
     video = tmp_path / "my_clip.mp4"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (seq.intrinsics.width, seq.intrinsics.height))
+    writer = cv2.VideoWriter(
+        str(video), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (seq.intrinsics.width, seq.intrinsics.height)
+    )
     for i in range(len(seq)):
         writer.write(cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR))
     writer.release()
@@ -334,7 +412,12 @@ def test_fine_tune_a_model_folder_on_a_plain_video_and_serve_it(trained, tiny_se
     camera.write_text((tiny_seq / "camera.json").read_text())
     assert (trained / "model" / "weights.pt").is_file()
     out = tmp_path / "tuned"
-    assert train_main(["--init", str(trained / "model"), "--data", str(video), "--camera", str(camera), "--out", str(out), *TINY]) == 0
+    assert (
+        train_main(
+            ["--init", str(trained / "model"), "--data", str(video), "--camera", str(camera), "--out", str(out), *TINY]
+        )
+        == 0
+    )
     info = json.loads((out / "model" / "model.json").read_text())
     assert info["init"] == str(trained / "model" / "weights.pt")
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
@@ -386,7 +469,12 @@ def test_an_onnx_only_model_folder_is_read_back_into_the_networks(trained, tiny_
         assert np.median(rel) < depth_tol, (folder.name, np.median(rel))
         assert np.abs(T - onnx_model.predict_pose(seq[2].rgb, seq[3].rgb)).max() < pose_tol
     out = tmp_path / "tuned"
-    assert train_main(["--init", str(int8), "--data", str(tiny_seq), "--out", str(out), "--batch-size", "2", "--max-steps", "3"]) == 0
+    assert (
+        train_main(
+            ["--init", str(int8), "--data", str(tiny_seq), "--out", str(out), "--batch-size", "2", "--max-steps", "3"]
+        )
+        == 0
+    )
     info = json.loads((out / "model" / "model.json").read_text())
     assert "read back from its ONNX files" in info["init"]
     assert info["input"]["height"] == 64 and info["input"]["width"] == 96  # the --init folder's size, none given
@@ -405,7 +493,9 @@ def test_the_field_of_view_keeps_the_losses_inside_it(tmp_path):
     from colde_core.train.objective import colde_loss
 
     seq = tmp_path / "round"
-    simulate(PhantomConfig(seed=7, frames=6, width=96, height=64, overrides={"appearance.border": 0.8}), seq, progress=False)
+    simulate(
+        PhantomConfig(seed=7, frames=6, width=96, height=64, overrides={"appearance.border": 0.8}), seq, progress=False
+    )
     data = TripletDataset([str(seq)], 64, 96, 1)
     view = data.views[0]
     assert view is not None and view.shape == (1, 64, 96) and 0.3 < float(view.mean()) < 0.7
@@ -435,19 +525,34 @@ def test_a_wide_lens_is_trained_on_the_centre_of_its_view(tmp_path):
     from colde_core.train.trainer import init_fov_deg
 
     seq = tmp_path / "wide"
-    simulate(PhantomConfig(seed=7, frames=4, width=96, height=64, hfov_deg=140.0, overrides={"appearance.distortion": ["opencv", [-0.3, 0.08, 0.0, 0.0, 0.0]]}), seq, progress=False)
+    simulate(
+        PhantomConfig(
+            seed=7,
+            frames=4,
+            width=96,
+            height=64,
+            hfov_deg=140.0,
+            overrides={"appearance.distortion": ["opencv", [-0.3, 0.08, 0.0, 0.0, 0.0]]},
+        ),
+        seq,
+        progress=False,
+    )
     own = TripletDataset([str(seq)], 64, 96, 1)
     narrow = TripletDataset([str(seq)], 64, 96, 1, max_fov_deg=110.0)
     assert horizontal_fov_deg(96, own.pinholes[0].K) == pytest.approx(140.0, abs=0.5)
     assert horizontal_fov_deg(96, narrow.pinholes[0].K) == pytest.approx(110.0, abs=1e-6)
     b_own, b_narrow = collate([own[0]]), collate([narrow[0]])
-    assert float(b_narrow.K[0, 0, 0]) / float(b_own.K[0, 0, 0]) == pytest.approx(narrow.pinholes[0].K[0, 0] / own.pinholes[0].K[0, 0], rel=1e-5)
+    assert float(b_narrow.K[0, 0, 0]) / float(b_own.K[0, 0, 0]) == pytest.approx(
+        narrow.pinholes[0].K[0, 0] / own.pinholes[0].K[0, 0], rel=1e-5
+    )
     # the 140-degree pinhole of its own K reaches past the raw frame at its corners (black);
     # the 110-degree one lies inside it
     dark = lambda b: float((b.target.sum(dim=1) == 0).float().mean())
     assert dark(b_own) > 0.02 and dark(b_narrow) < 0.002
     folder = tmp_path / "model"
     folder.mkdir()
-    (folder / "model.json").write_text(json.dumps({"camera": {"width": 288, "height": 224, "K": [[100.83, 0, 143.5], [0, 100.83, 111.5], [0, 0, 1]]}}))
+    (folder / "model.json").write_text(
+        json.dumps({"camera": {"width": 288, "height": 224, "K": [[100.83, 0, 143.5], [0, 100.83, 111.5], [0, 0, 1]]}})
+    )
     assert init_fov_deg(folder) == pytest.approx(110.0, abs=0.1)
     assert init_fov_deg(None) is None and init_fov_deg(tmp_path / "nothing") is None
