@@ -467,7 +467,7 @@ def wobbling_run(phantom_seq, **tracker):
         cfg.tracker, method="frame", stride=2, **tracker
     )  # stride 2: 80 x 64 points; at 4 ICP itself slid 0.2 mm a frame on this small clip
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon._relative_motion = lambda f, rgb: (
+        recon.preparer.relative_motion = lambda f, rgb: (
             None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
         )
         results = [recon.step(f) for f in frames]
@@ -751,7 +751,7 @@ def deferred_run(phantom_seq, wait: bool):
     # reductions in Open3D) only to about 0.01 mm, and on exact depth ICP holds the path better
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon._relative_motion = lambda f, rgb: (
+        recon.preparer.relative_motion = lambda f, rgb: (
             None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
         )
         gate = threading.Semaphore(0 if not wait else 1000)
