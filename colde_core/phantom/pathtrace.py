@@ -142,10 +142,14 @@ class PathTracedRenderer(Renderer):
         vertices, normals, uvs, triangles = uv_mesh(colon, texture)
         mesh = mi.Mesh("colon", len(vertices), len(triangles), has_vertex_normals=True, has_vertex_texcoords=True)
         params = mi.traverse(mesh)
-        params["vertex_positions"] = mi.Float(vertices.ravel())
-        params["vertex_normals"] = mi.Float(normals.ravel())
-        params["vertex_texcoords"] = mi.Float(uvs.ravel())
-        params["faces"] = mi.UInt32(triangles.ravel())
+        # each buffer as the variant stores it (a JIT array on LLVM, a dynamic array on scalar)
+        for key, data in (
+            ("vertex_positions", vertices),
+            ("vertex_normals", normals),
+            ("vertex_texcoords", uvs),
+            ("faces", triangles),
+        ):
+            params[key] = type(params[key])(data.ravel())
         params.update()
         albedo = mi.Bitmap(np.ascontiguousarray(texture.albedo, dtype=np.float32))
         wet = mi.Bitmap(np.ascontiguousarray(texture.wetness[..., None], dtype=np.float32))
