@@ -17,6 +17,7 @@ from typing import Annotated
 
 import open3d as o3d
 from fastapi import (
+    APIRouter,
     Depends,
     FastAPI,
     HTTPException,
@@ -77,6 +78,145 @@ def docs_token(request: Request) -> None:
 Auth = Annotated[None, Depends(require_token)]
 Docs = Annotated[None, Depends(docs_token)]
 Reg = Annotated[Registry, Depends(get_registry)]
+
+
+# One router per resource: the service itself (health, metrics, the API's own docs), the viewer,
+# the sessions (state, stream, mesh, holes, trajectory) and the plain /mesh download.
+service_routes = APIRouter()
+viewer_routes = APIRouter()
+sessions_routes = APIRouter(prefix="/v1/sessions")
+downloads_routes = APIRouter()
+
+
+@service_routes.get("/openapi.json", include_in_schema=False)
+async def openapi(request: Request, _: Docs):
+    return JSONResponse(request.app.openapi())
+
+
+@service_routes.get("/docs", include_in_schema=False)
+async def docs(request: Request, _: Docs):
+    from fastapi.openapi.docs import get_swagger_ui_html
+
+    return get_swagger_ui_html(openapi_url="/openapi.json", title=request.app.title)
+
+
+@service_routes.get("/healthz")
+async def healthz(request: Request):
+    reg = request.app.state.registry
+    model = request.app.state.model
+    # the model's folder name only: no file path leaves the server
+    return {
+        "status": "ok",
+        "api_version": API_VERSION,
+        "sessions": len(reg.sessions),
+        "model": Path(model.path).name,
+        "providers": model.providers,
+        "precision": model.precision,
+        "inference_precision": model.runtime_precision,
+        "fallbacks": model.fallbacks,
+        "input": {"height": model.height, "width": model.width},
+    }
+
+
+@sessions_routes.post("", status_code=201)
+async def create_session(_: Auth, reg: Reg, body: CreateSession | None = None):
+    camera, mask = None, None
+    if body is not None and body.camera is not None:
+        try:
+            camera = camera_from_json(body.camera)
+            mask = check_mask(body.camera.get("mask"), camera.width, camera.height)
+        except ValueError as e:
+            raise HTTPException(422, str(e)) from None
+    s = await asyncio.to_thread(reg.create, camera, mask)
+    return {"session_id": s.id, "stream": f"/v1/sessions/{s.id}/stream"}
+
+
+@sessions_routes.get("")
+async def list_sessions(_: Auth, reg: Reg):
+    """Extension: every session, most recently active first (the viewer's picker)."""
+    items = sorted(reg.sessions.values(), key=lambda s: s.last_activity, reverse=True)
+    return {
+        "sessions": [
+            {
+                "session_id": s.id,
+                "frames": s.counts["received"],
+                "tracking": s.state,
+                "idle_s": round(time.time() - s.last_activity, 1),
+            }
+            for s in items
+        ]
+    }
+
+
+@sessions_routes.get("/{sid}/frame.jpg")
+async def latest_frame(sid: str, _: Auth, reg: Reg):
+    """Extension: the newest processed frame, small (memory only, never stored)."""
+    return await asyncio.to_thread(_image, reg.get(sid), "frame", "image/jpeg")
+
+
+@sessions_routes.get("/{sid}/depth.png")
+async def latest_depth(sid: str, _: Auth, reg: Reg):
+    """Extension: the newest predicted depth map, colour-coded (near = red, far = blue)."""
+    return await asyncio.to_thread(_image, reg.get(sid), "depth", "image/png")
+
+
+@viewer_routes.get("/", include_in_schema=False)
+async def viewer():
+    return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+
+@sessions_routes.get("/{sid}")
+async def session_state(sid: str, _: Auth, reg: Reg):
+    return reg.get(sid).describe()
+
+
+@sessions_routes.get("/{sid}/mesh")
+async def session_mesh(sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
+    return await asyncio.to_thread(_mesh, reg.get(sid), format)  # off the event loop: frames keep arriving
+
+
+@sessions_routes.get("/{sid}/holes")
+async def session_holes(sid: str, _: Auth, reg: Reg):
+    return reg.get(sid).recon.latest.report.to_json()
+
+
+@sessions_routes.get("/{sid}/trajectory")
+async def session_trajectory(sid: str, _: Auth, reg: Reg):
+    frames, poses = reg.get(sid).trajectory()
+    return PlainTextResponse(tum.text(frames, poses))
+
+
+@sessions_routes.delete("/{sid}", status_code=204)
+async def delete_session(sid: str, _: Auth, reg: Reg):
+    reg.get(sid)
+    await asyncio.to_thread(reg.delete, sid)
+    return Response(status_code=204)
+
+
+@downloads_routes.get("/mesh")
+async def mesh(_: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
+    return await asyncio.to_thread(_mesh, reg.get(session) if session else reg.latest(), format)
+
+
+@service_routes.get("/metrics")
+async def metrics(_: Docs, reg: Reg):
+    return PlainTextResponse(reg.metrics.render(), media_type="text/plain; version=0.0.4")
+
+
+@sessions_routes.websocket("/{sid}/stream")
+async def stream(ws: WebSocket, sid: str):
+    await ws.accept()
+    settings: Settings = ws.app.state.settings
+    if not authorized(settings, ws.headers.get("authorization"), ws.query_params.get("token")):
+        await ws.close(code=1008, reason="missing or wrong API token")
+        return
+    reg: Registry = ws.app.state.registry
+    session = reg.sessions.get(sid) or await asyncio.to_thread(reg.take_over, sid)
+    if session is None:
+        await ws.send_text(json.dumps({"type": "error", "error": f"no session {sid!r}"}))
+        await ws.close(code=4404, reason="unknown session")
+        return
+    await _stream(ws, session, settings)
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -143,16 +283,6 @@ def create_app(settings: Settings) -> FastAPI:
             return JSONResponse({"detail": "send the request body with a Content-Length"}, status_code=411)
         return await call_next(request)
 
-    @app.get("/openapi.json", include_in_schema=False)
-    async def openapi(_: Docs):
-        return JSONResponse(app.openapi())
-
-    @app.get("/docs", include_in_schema=False)
-    async def docs(_: Docs):
-        from fastapi.openapi.docs import get_swagger_ui_html
-
-        return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
-
     @app.exception_handler(SessionError)
     async def session_error(_: Request, e: SessionError):
         return JSONResponse({"detail": str(e)}, status_code=e.status)
@@ -163,113 +293,9 @@ def create_app(settings: Settings) -> FastAPI:
         where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
         return JSONResponse({"detail": f"{where or 'body'}: {first.get('msg', 'invalid')}"}, status_code=422)
 
-    # -- routes ------------------------------------------------------------------------------
-    @app.get("/healthz")
-    async def healthz(request: Request):
-        reg = request.app.state.registry
-        model = request.app.state.model
-        # the model's folder name only: no file path leaves the server
-        return {
-            "status": "ok",
-            "api_version": API_VERSION,
-            "sessions": len(reg.sessions),
-            "model": Path(model.path).name,
-            "providers": model.providers,
-            "precision": model.precision,
-            "inference_precision": model.runtime_precision,
-            "fallbacks": model.fallbacks,
-            "input": {"height": model.height, "width": model.width},
-        }
-
-    @app.post("/v1/sessions", status_code=201)
-    async def create_session(_: Auth, reg: Reg, body: CreateSession | None = None):
-        camera, mask = None, None
-        if body is not None and body.camera is not None:
-            try:
-                camera = camera_from_json(body.camera)
-                mask = check_mask(body.camera.get("mask"), camera.width, camera.height)
-            except ValueError as e:
-                raise HTTPException(422, str(e)) from None
-        s = await asyncio.to_thread(reg.create, camera, mask)
-        return {"session_id": s.id, "stream": f"/v1/sessions/{s.id}/stream"}
-
-    @app.get("/v1/sessions")
-    async def list_sessions(_: Auth, reg: Reg):
-        """Extension: every session, most recently active first (the viewer's picker)."""
-        items = sorted(reg.sessions.values(), key=lambda s: s.last_activity, reverse=True)
-        return {
-            "sessions": [
-                {
-                    "session_id": s.id,
-                    "frames": s.counts["received"],
-                    "tracking": s.state,
-                    "idle_s": round(time.time() - s.last_activity, 1),
-                }
-                for s in items
-            ]
-        }
-
-    @app.get("/v1/sessions/{sid}/frame.jpg")
-    async def latest_frame(sid: str, _: Auth, reg: Reg):
-        """Extension: the newest processed frame, small (memory only, never stored)."""
-        return await asyncio.to_thread(_image, reg.get(sid), "frame", "image/jpeg")
-
-    @app.get("/v1/sessions/{sid}/depth.png")
-    async def latest_depth(sid: str, _: Auth, reg: Reg):
-        """Extension: the newest predicted depth map, colour-coded (near = red, far = blue)."""
-        return await asyncio.to_thread(_image, reg.get(sid), "depth", "image/png")
-
-    @app.get("/", include_in_schema=False)
-    async def viewer():
-        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
-
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
-
-    @app.get("/v1/sessions/{sid}")
-    async def session_state(sid: str, _: Auth, reg: Reg):
-        return reg.get(sid).describe()
-
-    @app.get("/v1/sessions/{sid}/mesh")
-    async def session_mesh(sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
-        return await asyncio.to_thread(_mesh, reg.get(sid), format)  # off the event loop: frames keep arriving
-
-    @app.get("/v1/sessions/{sid}/holes")
-    async def session_holes(sid: str, _: Auth, reg: Reg):
-        return reg.get(sid).recon.latest.report.to_json()
-
-    @app.get("/v1/sessions/{sid}/trajectory")
-    async def session_trajectory(sid: str, _: Auth, reg: Reg):
-        frames, poses = reg.get(sid).trajectory()
-        return PlainTextResponse(tum.text(frames, poses))
-
-    @app.delete("/v1/sessions/{sid}", status_code=204)
-    async def delete_session(sid: str, _: Auth, reg: Reg):
-        reg.get(sid)
-        await asyncio.to_thread(reg.delete, sid)
-        return Response(status_code=204)
-
-    @app.get("/mesh")
-    async def mesh(_: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
-        return await asyncio.to_thread(_mesh, reg.get(session) if session else reg.latest(), format)
-
-    @app.get("/metrics")
-    async def metrics(_: Docs, reg: Reg):
-        return PlainTextResponse(reg.metrics.render(), media_type="text/plain; version=0.0.4")
-
-    @app.websocket("/v1/sessions/{sid}/stream")
-    async def stream(ws: WebSocket, sid: str):
-        await ws.accept()
-        if not authorized(settings, ws.headers.get("authorization"), ws.query_params.get("token")):
-            await ws.close(code=1008, reason="missing or wrong API token")
-            return
-        reg: Registry = ws.app.state.registry
-        session = reg.sessions.get(sid) or await asyncio.to_thread(reg.take_over, sid)
-        if session is None:
-            await ws.send_text(json.dumps({"type": "error", "error": f"no session {sid!r}"}))
-            await ws.close(code=4404, reason="unknown session")
-            return
-        await _stream(ws, session, settings)
-
+    for router in (service_routes, viewer_routes, sessions_routes, downloads_routes):
+        app.include_router(router)
     return app
 
 
