@@ -26,7 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from report import ranges  # benchmarks/report.py (the scripts run from this folder)
+from report import ranges  # benchmarks/report.py, beside this script
 
 from colde_core import overrides, tum
 from colde_core.inference import ModelFolder
@@ -61,6 +61,21 @@ def save_map(out: Path, update, recon: Reconstruction) -> None:
     )
 
 
+def stage_table(stages: list[dict], updates: list[dict]) -> dict:
+    """Per-stage milliseconds (median, p95) of the processed frames, and the mesher's per update."""
+    names = ["decode", "undistort", "resize", "net", "pose", "track", "integrate", "handover", "encode"]
+    table = {}
+    for name in names:
+        v = np.array([st.get(name, 0.0) for st in stages])
+        table[name] = {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+    mesh = np.array([u.get("mesh", 0.0) + u.get("holes", 0.0) for u in updates]) if updates else np.zeros(1)
+    table["mesh+holes (mesher process, per update)"] = {
+        "p50": float(np.median(mesh)),
+        "p95": float(np.percentile(mesh, 95)),
+    }
+    return table
+
+
 def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path | None = None) -> dict:
     """Stream ``jpegs`` through decode -> prepare -> fuse -> encode on the service's pipeline
     (fusion/pipeline.py: two workers, a queue of 2, the oldest waiting frame dropped)."""
@@ -86,26 +101,18 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
     def fuse(item: Item, p) -> None:
         r = recon.fuse(p)
         t0 = time.perf_counter()
+        latency = 1000 * (t0 - item.received)
         json.dumps(
             frame_message(
-                item.index,
-                r.status,
-                r.T_world_cam,
-                1000 * (t0 - item.received),
-                recon.latest.report.coverage,
-                r.error,
-                r.timings_ms,
+                item.index, r.status, r.T_world_cam, latency, recon.latest.report.coverage, r.error, r.timings_ms
             )
         )
         r.timings_ms["encode"] = 1000 * (time.perf_counter() - t0)
         answers[item.index], arrivals[item.index] = time.perf_counter(), item.received
-        status[item.index] = r.status
-        why[item.index] = r.error
-        stages[item.index] = r.timings_ms
+        status[item.index], why[item.index], stages[item.index] = r.status, r.error, r.timings_ms
 
     def drop(item: Item) -> None:
-        status[item.index] = "dropped"
-        answers[item.index], arrivals[item.index] = time.perf_counter(), item.received
+        status[item.index], answers[item.index], arrivals[item.index] = "dropped", time.perf_counter(), item.received
 
     pipeline = FramePipeline(prepare, fuse, drop, queue_frames=2, name="bench")
     t_start = time.perf_counter()
@@ -121,11 +128,8 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
     update = recon.finish()
     if out is not None:
         save_map(out, update, recon)
-    refiner = (
-        {"refined": recon.refiner.refined, "passed_over": recon.refiner.passed_over, "errors": recon.refiner.errors}
-        if recon.refiner
-        else None
-    )
+    f = recon.refiner
+    refiner = {"refined": f.refined, "passed_over": f.passed_over, "errors": f.errors} if f else None
     map_counts = dict(recon.counts)
     recon.close()
     reasons: dict[str, int] = {}
@@ -134,16 +138,7 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
             reasons[why[i].split(" (")[0]] = reasons.get(why[i].split(" (")[0], 0) + 1
     processed = [i for i in range(n) if status[i] in ("tracked", "lost")]
     lat = 1000 * (answers[processed] - arrivals[processed])
-    names = ["decode", "undistort", "resize", "net", "pose", "track", "integrate", "handover", "encode"]
-    table = {}
-    for name in names:
-        v = np.array([stages[i].get(name, 0.0) for i in processed])
-        table[name] = {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95))}
-    mesh = np.array([u.get("mesh", 0.0) + u.get("holes", 0.0) for u in updates]) if updates else np.zeros(1)
-    table["mesh+holes (mesher process, per update)"] = {
-        "p50": float(np.median(mesh)),
-        "p95": float(np.percentile(mesh, 95)),
-    }
+    table = stage_table([stages[i] for i in processed], updates)
     return {
         "fps": len(processed) / wall,
         "frames": n,
@@ -228,85 +223,34 @@ def multiply_adds(height: int, width: int) -> dict[str, float] | None:
     return counts
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--model", default="models/colde-phantom")
-    p.add_argument("--clip", default="data/phantom/test/seed-3000")
-    p.add_argument("--frames", type=int, default=200)
-    p.add_argument(
-        "--fp32-model",
-        help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate",
-    )
-    p.add_argument("--provider", action="append")
-    p.add_argument("--threads", type=int)
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="fusion/config.py setting, e.g. deferred=false (default: the live service's config)",
-    )
-    p.add_argument(
-        "--out", help="write the paced run's map here (mesh.ply, holes.json, trajectory.txt) for colde-eval recon"
-    )
-    p.add_argument(
-        "--fusion-threads",
-        type=int,
-        default=1,
-        help="Open3D's threads, as colde-serve --fusion-threads (default 1, the server's; 0: Open3D's choice)",
-    )
-    p.add_argument("--json")
-    args = p.parse_args()
-    import open3d as o3d
-
-    o3d.utility.set_max_threads(args.fusion_threads)  # as the server sets it
-    seq = open_sequence(args.clip)
-    jpegs = [
-        cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
-        for i in range(min(args.frames, len(seq)))
-    ]
-    model = ModelFolder(args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads)
+def print_run(label: str, r: dict) -> None:
+    """One pipeline run's figures: fps, latency, drops, the refiner, per-stage times."""
+    lat = r["latency_ms"]
     print(
-        f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} "
-        f"({model.runtime_precision}, input {model.height} x {model.width}); "
-        f"providers {model.providers}"
+        f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} "
+        f"/ p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, "
+        f"lost {r['lost']}"
     )
-    print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
-    cfg = live_config(config_from_dict(overrides.nested(overrides.parse(args.set))))  # as the service runs it
-    print(f"tracker: {cfg.tracker.method}" + (f" ({', '.join(args.set)})" if args.set else ""))
-    out = {
-        "machine": cpu_name(),
-        "cores": os.cpu_count(),
-        "model": args.model,
-        "precision": model.runtime_precision,
-        "providers": model.providers,
-        "tracker": cfg.tracker.method,
-        "set": args.set,
-    }
-    for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
-        r = run(model, seq, jpegs, fps, cfg, Path(args.out) if args.out and fps else None)
-        out[label] = r
-        lat = r["latency_ms"]
+    if r["dropped"]:
+        print(f"   dropped frames: {r['dropped_at']}")
+    if r["lost_reasons"]:
+        print(f"   lost: {r['lost_reasons']}")
+    if r["refiner"]:
+        f = r["refiner"]
         print(
-            f"\n== {label}: {r['fps']:.1f} fps end to end; latency p50 {lat['p50']:.1f} "
-            f"/ p95 {lat['p95']:.1f} / p99 {lat['p99']:.1f} ms; dropped {r['dropped']}/{r['frames']}, "
-            f"lost {r['lost']}"
+            f"   refined behind the answers: {f['refined']} frames, {f['passed_over']} "
+            f"passed over, {f['errors']} errors; in the map {r['map_counts']['tracked']} "
+            f"tracked, {r['map_counts']['lost']} lost"
         )
-        if r["dropped"]:
-            print(f"   dropped frames: {r['dropped_at']}")
-        if r["lost_reasons"]:
-            print(f"   lost: {r['lost_reasons']}")
-        if r["refiner"]:
-            f = r["refiner"]
-            print(
-                f"   refined behind the answers: {f['refined']} frames, {f['passed_over']} "
-                f"passed over, {f['errors']} errors; in the map {r['map_counts']['tracked']} "
-                f"tracked, {r['map_counts']['lost']} lost"
-            )
-        print("   stage                                   p50 ms    p95 ms")
-        for name, v in r["stages_ms"].items():
-            print(f"   {name:<38}{v['p50']:8.2f}  {v['p95']:8.2f}")
-    rgb = seq[0].rgb
+    print("   stage                                   p50 ms    p95 ms")
+    for name, v in r["stages_ms"].items():
+        print(f"   {name:<38}{v['p50']:8.2f}  {v['p95']:8.2f}")
+
+
+def time_networks(args, model, rgb, out: dict) -> dict:
+    """The depth+normal network alone on each runtime installed here (the pipeline's, ONNX
+    Runtime's CPU provider, and the fp32 model when given) against PyTorch eager; into ``out``.
+    The variants timed, by label."""
     torch_ms = time_torch(model.height, model.width, rgb)
     # The same network on each runtime installed here: the one the pipeline ran, ONNX Runtime's
     # CPU provider, and the fp32 model (when given) on each.
@@ -341,30 +285,104 @@ def main() -> None:
         )
     else:
         print("   PyTorch eager: torch is not installed (the [train] extra)")
-    if args.fp32_model:
-        from colde_core.evaluate import GATE_ABS_REL, GATE_NORMAL_DEG, evaluate_depth, precision_gate
+    return variants
 
-        test = [str(p) for p in sorted(Path(args.clip).parent.glob("seed-*"))]
-        ref = evaluate_depth(
-            ModelFolder(args.fp32_model, providers=["CPUExecutionProvider"]), test, every=4, progress=False
-        )["overall"]
+
+def gate_table(args, variants: dict) -> dict:
+    """Each lower-precision variant's depth accuracy against the fp32 model's on ONNX Runtime CPU,
+    on the clip's sibling test colons (every 4th frame), with the gate's verdict."""
+    from colde_core.evaluate import GATE_ABS_REL, GATE_NORMAL_DEG, evaluate_depth, precision_gate
+
+    test = [str(p) for p in sorted(Path(args.clip).parent.glob("seed-*"))]
+    ref = evaluate_depth(
+        ModelFolder(args.fp32_model, providers=["CPUExecutionProvider"]), test, every=4, progress=False
+    )["overall"]
+    print(
+        f"\n== accuracy gate on {len(test)} test colons (every 4th frame), against fp32 on ONNX Runtime CPU: "
+        f"Abs Rel {ref['abs_rel']:.4f}, normals median {ref.get('normal_median_deg', float('nan')):.2f} deg"
+    )
+    gate = {"fp32 reference": ref}
+    for label, m in variants.items():
+        if m.runtime_precision == "fp32":
+            continue
+        r = evaluate_depth(m, test, every=4, progress=False)["overall"]
+        g = precision_gate(ref, r)
+        gate[label] = {**r, "pass": g["pass"]}
         print(
-            f"\n== accuracy gate on {len(test)} test colons (every 4th frame), against fp32 on ONNX Runtime CPU: "
-            f"Abs Rel {ref['abs_rel']:.4f}, normals median {ref.get('normal_median_deg', float('nan')):.2f} deg"
+            f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({g['diff_abs_rel']:+.4f}, "
+            f"allowed {GATE_ABS_REL}); normals {r.get('normal_median_deg', float('nan')):.2f} "
+            "deg "
+            f"({g['diff_normal_deg']:+.2f}, allowed {GATE_NORMAL_DEG:g}): {'PASS' if g['pass'] else 'FAIL'}"
         )
-        out["gate"] = {"fp32 reference": ref}
-        for label, m in variants.items():
-            if m.runtime_precision == "fp32":
-                continue
-            r = evaluate_depth(m, test, every=4, progress=False)["overall"]
-            g = precision_gate(ref, r)
-            out["gate"][label] = {**r, "pass": g["pass"]}
-            print(
-                f"   {label:<58} Abs Rel {r['abs_rel']:.4f} ({g['diff_abs_rel']:+.4f}, "
-                f"allowed {GATE_ABS_REL}); normals {r.get('normal_median_deg', float('nan')):.2f} "
-                "deg "
-                f"({g['diff_normal_deg']:+.2f}, allowed {GATE_NORMAL_DEG:g}): {'PASS' if g['pass'] else 'FAIL'}"
-            )
+    return gate
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser()
+    p.add_argument("--model", default="models/colde-phantom")
+    p.add_argument("--clip", default="data/phantom/test/seed-3000")
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument(
+        "--fp32-model",
+        help="the fp32 model the shipped one was quantized from: time it too and print the accuracy gate",
+    )
+    p.add_argument("--provider", action="append")
+    p.add_argument("--threads", type=int)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="fusion/config.py setting, e.g. deferred=false (default: the live service's config)",
+    )
+    p.add_argument(
+        "--out", help="write the paced run's map here (mesh.ply, holes.json, trajectory.txt) for colde-eval recon"
+    )
+    p.add_argument(
+        "--fusion-threads",
+        type=int,
+        default=1,
+        help="Open3D's threads, as colde-serve --fusion-threads (default 1, the server's; 0: Open3D's choice)",
+    )
+    p.add_argument("--json")
+    return p
+
+
+def main() -> None:
+    args = build_parser().parse_args()
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(args.fusion_threads)  # as the server sets it
+    seq = open_sequence(args.clip)
+    jpegs = [
+        cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+        for i in range(min(args.frames, len(seq)))
+    ]
+    model = ModelFolder(args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads)
+    print(
+        f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} "
+        f"({model.runtime_precision}, input {model.height} x {model.width}); "
+        f"providers {model.providers}"
+    )
+    print(f"clip {args.clip}: {len(jpegs)} frames of {seq.intrinsics.width} x {seq.intrinsics.height}, JPEG q90")
+    cfg = live_config(config_from_dict(overrides.nested(overrides.parse(args.set))))  # as the service runs it
+    print(f"tracker: {cfg.tracker.method}" + (f" ({', '.join(args.set)})" if args.set else ""))
+    out = {
+        "machine": cpu_name(),
+        "cores": os.cpu_count(),
+        "model": args.model,
+        "precision": model.runtime_precision,
+        "providers": model.providers,
+        "tracker": cfg.tracker.method,
+        "set": args.set,
+    }
+    for label, fps in (("as fast as possible", None), ("paced at 20 fps", 20.0)):
+        out[label] = run(model, seq, jpegs, fps, cfg, Path(args.out) if args.out and fps else None)
+        print_run(label, out[label])
+    rgb = seq[0].rgb
+    variants = time_networks(args, model, rgb, out)
+    if args.fp32_model:
+        out["gate"] = gate_table(args, variants)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory of the frame process: {peak:.0f} MiB")
     out["peak_mib"] = peak

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from report import ranges  # benchmarks/ (the scripts run from this folder)
+from report import ranges  # benchmarks/, beside this script
 from stream_load import free_port, tree_rss_mib
 
 from colde_core import overrides
@@ -221,102 +221,8 @@ def fmt_rp(h) -> str:
     return f"{fr} / {fp}"
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument(
-        "--root", action="append", help="folder of seed-* phantom sequences; repeatable (default data/phantom/test)"
-    )
-    p.add_argument("--model", help="model folder (default: the shipped one)")
-    p.add_argument("--fps", type=float, default=20.0)
-    p.add_argument("--no-viewer", action="store_true", help="no client polling the viewer's routes")
-    p.add_argument(
-        "--browser",
-        action="store_true",
-        help="the viewer page in headless Chromium instead of the poller (Debian's chromium; scripts/install.sh dev)",
-    )
-    p.add_argument("--threads", type=int, help="colde-serve --threads (the network runtime's)")
-    p.add_argument(
-        "--live-only", action="store_true", help="score the live maps against the offline maps already in --out"
-    )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="fusion/config.py setting for both maps (JSON values)",
-    )
-    p.add_argument("--out", default="out/live-map")
-    p.add_argument("--json")
-    args = p.parse_args()
-    seqs = [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]
-    if not seqs:
-        sys.exit("live_map: no seed-* sequences under " + ", ".join(args.root or ["data/phantom/test"]))
-    out = Path(args.out)
-    config = None
-    if args.set:
-        config = Path(tempfile.mkdtemp()) / "recon.json"
-        config.write_text(json.dumps(overrides.nested(overrides.parse(args.set))))
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", "--data-dir", str(out / "sessions")]
-    cmd += (["--model", args.model] if args.model else []) + (["--recon-config", str(config)] if config else [])
-    cmd += ["--threads", str(args.threads)] if args.threads else []
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    peak = [0.0]
-    stop = threading.Event()
-
-    def sample():
-        while not stop.is_set():
-            peak[0] = max(peak[0], tree_rss_mib(proc.pid))
-            time.sleep(0.5)
-
-    rows = {"live": [], "offline": []}
-    streams = []
-    try:
-        client = ColdeClient(url)
-        health = client.wait_until_up()
-        print(
-            f"server: model {health['model']}, runtime {health['providers'][0]} {health.get('inference_precision')}; "
-            f"viewer {'off' if args.no_viewer else ('Chromium' if args.browser else 'poller')}; {args.fps:g} fps"
-            + (f"; set {' '.join(args.set)}" if args.set else ""),
-            flush=True,
-        )
-        threading.Thread(target=sample, daemon=True).start()
-        for seq_path in seqs:
-            seq = open_sequence(seq_path)
-            live_out = out / "live" / seq_path.name
-            s = stream_live(
-                client, url, seq, args.fps, False if args.no_viewer else ("browser" if args.browser else True), live_out
-            )
-            streams.append(s)
-            rows["live"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(live_out, seq_path))})
-            print(
-                f"{seq_path.name} live: {s['fps']:.1f} fps, p95 {s['latency_ms']['p95']:.1f} "
-                f"ms, dropped {s['dropped']} ({s['dropped_at'] or 'none'}), lost "
-                f"{s['lost']}, "
-                f"viewer requests {s['viewer_requests']} ({s['viewer_errors']} failed); tracker {s['tracker']}"
-                + (
-                    f", refined {s['refiner']['refined']}, passed over {s['refiner']['passed_over']}"
-                    if s["refiner"]
-                    else ""
-                ),
-                flush=True,
-            )
-    finally:
-        stop.set()
-        proc.terminate()
-        proc.wait(timeout=60)
-    for seq_path in seqs:  # offline after the server is gone: nothing else on the cores
-        off_out = out / "offline" / seq_path.name
-        if not (args.live_only and (off_out / "mesh.ply").is_file()):
-            offline(
-                seq_path,
-                off_out,
-                args.model,
-                [kv for kv in args.set if not kv.startswith("deferred") and not kv.startswith("refiner")],
-            )
-        rows["offline"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(off_out, seq_path))})
-
+def print_tables(seqs: list[Path], rows: dict, streams: list[dict], peak_mib: float) -> None:
+    """The live and offline maps of every clip, pooled, live against offline, and the live speed."""
     print(
         "\n| clip | map | tracked | ATE % | accuracy mm | completeness "
         "| 1 cm^2 recall / precision | 20 mm^2 recall / precision | coverage "
@@ -366,12 +272,121 @@ def main() -> None:
         + " / ".join(f"{np.median([s['latency_ms'][q] for s in streams]):.1f}" for q in ("p50", "p95", "p99"))
         + f" ms (median over clips; worst clip p95 {lat.max():.1f}), dropped "
         f"{sum(s['dropped'] for s in streams)}/{frames}, "
-        f"lost {sum(s['lost'] for s in streams)}/{frames}; server peak {peak[0]:.0f} MiB"
+        f"lost {sum(s['lost'] for s in streams)}/{frames}; server peak {peak_mib:.0f} MiB"
     )
+
+
+def print_stream(name: str, s: dict) -> None:
+    """One clip's live stream: fps, latency, drops, the viewer's requests, the refiner."""
+    refined = f", refined {s['refiner']['refined']}, passed over {s['refiner']['passed_over']}" if s["refiner"] else ""
+    print(
+        f"{name} live: {s['fps']:.1f} fps, p95 {s['latency_ms']['p95']:.1f} ms, dropped {s['dropped']} "
+        f"({s['dropped_at'] or 'none'}), lost {s['lost']}, viewer requests {s['viewer_requests']} "
+        f"({s['viewer_errors']} failed); tracker {s['tracker']}" + refined,
+        flush=True,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--root", action="append", help="folder of seed-* phantom sequences; repeatable (default data/phantom/test)"
+    )
+    p.add_argument("--model", help="model folder (default: the shipped one)")
+    p.add_argument("--fps", type=float, default=20.0)
+    p.add_argument("--no-viewer", action="store_true", help="no client polling the viewer's routes")
+    p.add_argument(
+        "--browser",
+        action="store_true",
+        help="the viewer page in headless Chromium instead of the poller (Debian's chromium; scripts/install.sh dev)",
+    )
+    p.add_argument("--threads", type=int, help="colde-serve --threads (the network runtime's)")
+    p.add_argument(
+        "--live-only", action="store_true", help="score the live maps against the offline maps already in --out"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="fusion/config.py setting for both maps (JSON values)",
+    )
+    p.add_argument("--out", default="out/live-map")
+    p.add_argument("--json")
+    return p
+
+
+def main() -> None:
+    args = build_parser().parse_args()
+    seqs = [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]
+    if not seqs:
+        sys.exit("live_map: no seed-* sequences under " + ", ".join(args.root or ["data/phantom/test"]))
+    out = Path(args.out)
+    config = None
+    if args.set:
+        config = Path(tempfile.mkdtemp()) / "recon.json"
+        config.write_text(json.dumps(overrides.nested(overrides.parse(args.set))))
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", "--data-dir", str(out / "sessions")]
+    cmd += (["--model", args.model] if args.model else []) + (["--recon-config", str(config)] if config else [])
+    cmd += ["--threads", str(args.threads)] if args.threads else []
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peak = [0.0]
+    stop = threading.Event()
+
+    def sample():
+        while not stop.is_set():
+            peak[0] = max(peak[0], tree_rss_mib(proc.pid))
+            time.sleep(0.5)
+
+    rows = {"live": [], "offline": []}
+    streams = []
+    try:
+        client = ColdeClient(url)
+        health = client.wait_until_up()
+        print(
+            f"server: model {health['model']}, runtime {health['providers'][0]} {health.get('inference_precision')}; "
+            f"viewer {'off' if args.no_viewer else ('Chromium' if args.browser else 'poller')}; {args.fps:g} fps"
+            + (f"; set {' '.join(args.set)}" if args.set else ""),
+            flush=True,
+        )
+        threading.Thread(target=sample, daemon=True).start()
+        for seq_path in seqs:
+            seq = open_sequence(seq_path)
+            live_out = out / "live" / seq_path.name
+            s = stream_live(
+                client, url, seq, args.fps, False if args.no_viewer else ("browser" if args.browser else True), live_out
+            )
+            streams.append(s)
+            rows["live"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(live_out, seq_path))})
+            print_stream(seq_path.name, s)
+    finally:
+        stop.set()
+        proc.terminate()
+        proc.wait(timeout=60)
+    for seq_path in seqs:  # offline after the server is gone: nothing else on the cores
+        off_out = out / "offline" / seq_path.name
+        if not (args.live_only and (off_out / "mesh.ply").is_file()):
+            offline(
+                seq_path,
+                off_out,
+                args.model,
+                [kv for kv in args.set if not kv.startswith("deferred") and not kv.startswith("refiner")],
+            )
+        rows["offline"].append({"seq": seq_path.name, **scores(evaluate_reconstruction(off_out, seq_path))})
+
+    print_tables(seqs, rows, streams, peak[0])
     if args.json:
         Path(args.json).write_text(
             json.dumps(
-                {"rows": rows, "pooled": pools, "streams": streams, "peak_mib": peak[0], "set": args.set},
+                {
+                    "rows": rows,
+                    "pooled": {k: pooled(v) for k, v in rows.items()},
+                    "streams": streams,
+                    "peak_mib": peak[0],
+                    "set": args.set,
+                },
                 indent=2,
                 default=str,
             )

@@ -21,7 +21,7 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser()
     p.add_argument("--root", action="append", help="folder of seed-* sequences; repeatable (default data/phantom/test)")
     p.add_argument("--out", default="out/bench-recon")
@@ -30,36 +30,40 @@ def main() -> None:
     p.add_argument("--pose-source", default="track")
     p.add_argument("--tracker")
     p.add_argument("--set", action="append", default=[])
-    args = p.parse_args()
-    rows = []
-    for seq in [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]:
-        out = Path(args.out) / f"{args.depth_source}-{args.pose_source}-{args.tracker or 'default'}" / seq.name
-        cmd = [
-            str(BIN / "colde-reconstruct"),
-            str(seq),
-            "--out",
-            str(out),
-            "--depth-source",
-            args.depth_source,
-            "--pose-source",
-            args.pose_source,
-            "--quiet",
-        ]
-        if args.model:
-            cmd += ["--model", args.model]
-        if args.tracker:
-            cmd += ["--tracker", args.tracker]
-        for s in args.set:
-            cmd += ["--set", s]
-        subprocess.run(cmd, check=True)
-        subprocess.run(
-            [str(BIN / "colde-eval"), "recon", str(out), str(seq), "--json", str(out / "eval.json")],
-            check=True,
-            stdout=subprocess.DEVNULL,
-        )
-        e = json.loads((out / "eval.json").read_text())
-        s = json.loads((out / "summary.json").read_text())
-        rows.append((seq.name, e, s))
+    return p
+
+
+def run_one(seq: Path, args) -> tuple[str, dict, dict]:
+    """colde-reconstruct then colde-eval recon on one sequence: (name, evaluation, summary)."""
+    out = Path(args.out) / f"{args.depth_source}-{args.pose_source}-{args.tracker or 'default'}" / seq.name
+    cmd = [str(BIN / "colde-reconstruct"), str(seq), "--out", str(out), "--depth-source", args.depth_source]
+    cmd += ["--pose-source", args.pose_source, "--quiet"]
+    if args.model:
+        cmd += ["--model", args.model]
+    if args.tracker:
+        cmd += ["--tracker", args.tracker]
+    for s in args.set:
+        cmd += ["--set", s]
+    subprocess.run(cmd, check=True)
+    subprocess.run(
+        [str(BIN / "colde-eval"), "recon", str(out), str(seq), "--json", str(out / "eval.json")],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
+    return seq.name, json.loads((out / "eval.json").read_text()), json.loads((out / "summary.json").read_text())
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    seqs = [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]
+    if not seqs:
+        raise SystemExit(f"no seed-* sequences under {args.root or ['data/phantom/test']}: render them first")
+    rows = [run_one(seq, args) for seq in seqs]
+    print_table(rows, args)
+
+
+def print_table(rows: list[tuple[str, dict, dict]], args) -> None:
+    """One Markdown row per sequence and a pooled row."""
     print(
         f"depth {args.depth_source}, pose {args.pose_source}, tracker {args.tracker or 'default'}, model {args.model}"
         + (f", set {' '.join(args.set)}" if args.set else "")

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from report import ranges  # benchmarks/report.py (the scripts run from this folder)
+from report import ranges  # benchmarks/report.py, beside this script
 
 from colde_core.camera import camera_to_json
 from colde_core.readers import open_sequence

@@ -8,7 +8,7 @@ import numpy as np
 from tqdm import tqdm
 
 from colde_core.inference import ModelFolder
-from colde_core.metrics import METRICS, depth_metrics, mean_metrics
+from colde_core.metrics import METRICS, depth_boundary_errors, depth_metrics, mean_metrics
 from colde_core.readers import DatasetError, open_sequence
 
 
@@ -40,12 +40,13 @@ def evaluate_depth(
             if frame.normals is not None:
                 angles.append(normal_errors_deg(normals, frame.normals, frame.depth_mm, max_depth))
             try:
-                rows.append(depth_metrics(pred, frame.depth_mm, max_depth=max_depth))
+                row = depth_metrics(pred, frame.depth_mm, max_depth=max_depth)
             except ValueError:
                 continue  # a frame without any ground truth in range
+            rows.append({**row, **depth_boundary_errors(pred, frame.depth_mm)})
         if not rows:
             raise DatasetError(f"{path}: no frame has ground-truth depth within {max_depth} mm")
-        per_sequence[seq.name] = {**mean_metrics(rows), "frames": len(rows)}
+        per_sequence[seq.name] = {**mean_metrics(rows), **boundary_means(rows), "frames": len(rows)}
         if angles:
             a = np.concatenate(angles)
             per_sequence[seq.name]["normal_median_deg"] = float(np.median(a))
@@ -61,6 +62,7 @@ def evaluate_depth(
         "sequences": per_sequence,
         "overall": {
             **mean_metrics(all_rows),
+            **boundary_means(all_rows),
             "frames": len(all_rows),
             **({"normal_median_deg": float(np.median(np.concatenate(all_angles)))} if all_angles else {}),
         },
@@ -85,12 +87,25 @@ def precision_gate(fp32: dict, other: dict) -> dict:
     }
 
 
+def boundary_means(rows: list[dict]) -> dict[str, float]:
+    """The depth-boundary errors averaged over the frames that have a true depth edge."""
+    out = {}
+    for key in ("dbe_acc", "dbe_comp"):
+        values = [r[key] for r in rows if key in r and np.isfinite(r[key])]
+        out[key] = float(np.mean(values)) if values else float("nan")
+    return out
+
+
 def format_table(result: dict) -> str:
-    head = f"{'sequence':<24}" + "".join(f"{m:>10}" for m in METRICS) + f"{'normal°':>9}{'frames':>8}"
+    head = f"{'sequence':<24}" + "".join(f"{m:>10}" for m in METRICS) + f"{'normal°':>9}{'DBE acc':>9}{'comp':>7}"
+    head += f"{'frames':>8}"
     lines = [head, "-" * len(head)]
     for name, row in [*result["sequences"].items(), ("overall", result["overall"])]:
         normal = f"{row['normal_median_deg']:>9.2f}" if "normal_median_deg" in row else f"{'-':>9}"
-        lines.append(f"{name:<24}" + "".join(f"{row[m]:>10.4f}" for m in METRICS) + normal + f"{row['frames']:>8d}")
+        dbe = f"{row.get('dbe_acc', float('nan')):>9.2f}{row.get('dbe_comp', float('nan')):>7.2f}"
+        lines.append(
+            f"{name:<24}" + "".join(f"{row[m]:>10.4f}" for m in METRICS) + normal + dbe + f"{row['frames']:>8d}"
+        )
     s = result["speed_ms"]
     lines.append(
         f"depth+normal net on {', '.join(result['providers'])}, input {result['input'][0]} x {result['input'][1]}, "

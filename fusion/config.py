@@ -334,6 +334,43 @@ class ReconConfig:
             raise ValueError(f"volume.max_blocks must be at least 100, got {self.volume.max_blocks}")
 
 
+USER_SETTINGS = (
+    "depth_source",
+    "pose_source",
+    "mm_per_unit",
+    "depth_power",
+    "max_fov_deg",
+    "deferred",
+    "volume.voxel_rel",
+    "volume.depth_max_mm",
+    "volume.max_blocks",
+    "tracker.method",
+    "holes.interval_s",
+    "holes.min_area_rel",
+    "holes.lumen_diameter_mm",
+    "quality.enabled",
+)
+"""The settings a user changes (``docs/reconstruction.md``, "Settings"). Every other field is a tuning
+setting, chosen on the val/tune colons; why each value: docs/experiments/2026-12-21-settings-history.md."""
+
+
+def setting_names(cls=None, prefix: str = "") -> list[str]:
+    """Every setting of ``ReconConfig`` by its dotted name (``volume.voxel_rel``), in field order."""
+    names = []
+    for f in dataclasses.fields(cls or ReconConfig):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            names += setting_names(type(default), f"{prefix}{f.name}.")
+        else:
+            names.append(prefix + f.name)
+    return names
+
+
+def tuning_settings() -> list[str]:
+    """The settings that are not ``USER_SETTINGS``: each was chosen on the val/tune colons."""
+    return [n for n in setting_names() if n not in USER_SETTINGS]
+
+
 def resolve_tracker(cfg: ReconConfig) -> ReconConfig:
     """``cfg`` with ``tracker.method`` made concrete, the one place ``auto`` is decided:
     ``keyframe`` on ground-truth depth and ``frame`` on the network's, live (where it runs
@@ -355,6 +392,26 @@ def resolve_unseen_area(cfg: ReconConfig) -> ReconConfig:
     if holes.hole_points == "auto":  # the same reason: where every pixel carved, unseen space is the pocket
         holes = dataclasses.replace(holes, hole_points="space" if carves_all else "footprint")
     return dataclasses.replace(cfg, holes=holes)
+
+
+def session_config(cfg: ReconConfig) -> ReconConfig:
+    """``cfg`` checked and made concrete for one session: the tracker, no view-angle limit on true
+    depth (it is for the network's), then the unseen area and hole points, which depend on it."""
+    cfg = resolve_tracker(cfg)
+    cfg.validate()
+    if cfg.depth_source == "gt":
+        cfg = dataclasses.replace(cfg, volume=dataclasses.replace(cfg.volume, max_view_angle_deg=None))
+    return resolve_unseen_area(cfg)
+
+
+def map_units(cfg: ReconConfig) -> tuple[float | None, str]:
+    """The map's metric scale and its source: mm itself on ground-truth depth or poses, the
+    config's calibration, or None (the hole finder then uses its lumen prior)."""
+    if cfg.depth_source == "gt" or cfg.pose_source == "gt":
+        return 1.0, "ground truth (the map is in mm)"
+    if cfg.mm_per_unit is not None:
+        return float(cfg.mm_per_unit), "calibration (mm_per_unit)"
+    return None, ""
 
 
 def live_config(cfg: ReconConfig) -> ReconConfig:

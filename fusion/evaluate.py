@@ -73,6 +73,22 @@ MATCH_MM = 5.0
 """A reported hole's point within this of true unsurveyed wall lands on it."""
 
 
+def align_trajectory(gt_by: dict, est_idx, est_poses) -> tuple[list[int], tuple, float, float]:
+    """(the frames both trajectories have, the Sim(3) (s, R, t) of Umeyama that maps the estimated
+    camera centres onto the true ones, the ATE RMSE in mm, the true path's length in mm)."""
+    common = [int(i) for i in est_idx if int(i) in gt_by]
+    if len(common) < 3:
+        raise ValueError(f"only {len(common)} trajectory frames match the sequence's poses: cannot align")
+    est_by = {int(i): T for i, T in zip(est_idx, est_poses)}
+    src = np.array([est_by[i][:3, 3] for i in common])
+    dst = np.array([gt_by[i][:3, 3] for i in common])
+    s, R, t = umeyama_sim3(src, dst)
+    err = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
+    all_gt = np.array([gt_by[int(i)][:3, 3] for i in sorted(gt_by)])
+    path_len = float(np.linalg.norm(np.diff(all_gt, axis=0), axis=1).sum())
+    return common, (s, R, t), float(np.sqrt((err**2).mean())), path_len
+
+
 def evaluate_reconstruction(
     out: str | Path,
     sequence: str | Path,
@@ -90,20 +106,8 @@ def evaluate_reconstruction(
             raise DatasetError(f"{seq_path}: no {name}: recon evaluation needs a phantom sequence")
     seq = open_sequence(seq_path)
     gt_idx, gt_poses = tum.read(seq_path / "poses.txt")
-    est_idx, est_poses = tum.read(out / "trajectory.txt")
     gt_by = {int(i): T for i, T in zip(gt_idx, gt_poses)}
-    common = [int(i) for i in est_idx if int(i) in gt_by]
-    if len(common) < 3:
-        raise ValueError(f"only {len(common)} trajectory frames match the sequence's poses: cannot align")
-    est_by = {int(i): T for i, T in zip(est_idx, est_poses)}
-    src = np.array([est_by[i][:3, 3] for i in common])
-    dst = np.array([gt_by[i][:3, 3] for i in common])
-    s, R, t = umeyama_sim3(src, dst)
-    aligned = (s * (R @ src.T)).T + t
-    err = np.linalg.norm(aligned - dst, axis=1)
-    all_gt = np.array([gt_by[int(i)][:3, 3] for i in sorted(gt_by)])
-    path_len = float(np.linalg.norm(np.diff(all_gt[[i for i in range(len(all_gt))]], axis=0), axis=1).sum())
-    ate = float(np.sqrt((err**2).mean()))
+    common, (s, R, t), ate, path_len = align_trajectory(gt_by, *tum.read(out / "trajectory.txt"))
 
     gv, gtri = read_mesh(seq_path / "mesh.ply")
     surveyed = np.load(seq_path / "surveyed.npy")
@@ -134,19 +138,7 @@ def evaluate_reconstruction(
     else:
         holes = score_holes(report, truth, s, R, t, min_hole_area, match_mm)
         holes_1cm2 = score_holes(report, truth, s, R, t, CLINICAL_HOLE_MM2, match_mm)
-        judged = report.get("coverage", {}).get("judged", True) is not False  # the report gives no figure over a sliver
-        coverage = {
-            "reported": reported_cov,
-            "true": truth["coverage"],
-            "error_points": None if reported_cov is None or not judged else 100 * (reported_cov - truth["coverage"]),
-        }
-        if not judged:
-            coverage["note"] = "the report judged no coverage: too little of its path lies between the two end margins"
-        # the two areas behind each, in mm^2 (the report's after the Sim(3) scale): which side is off
-        cov = report.get("coverage", {})
-        for key, true in (("seen", truth["seen_mm2"]), ("unseen", truth["unseen_mm2"])):
-            reported = cov.get(f"{key}_area")
-            coverage[f"{key}_mm2"] = {"reported": None if reported is None else float(reported) * s * s, "true": true}
+        coverage = score_coverage(report, truth, s)
     mm = report.get("units", {}).get("mm_per_unit")
     units = {
         "reported_mm_per_unit": mm,
@@ -177,6 +169,26 @@ def evaluate_reconstruction(
         "coverage": coverage,
         "units": units,
     }
+
+
+def score_coverage(report: dict, truth: dict, s: float) -> dict:
+    """The report's coverage against the truth's, in points, and the two areas behind each in mm^2
+    (the report's after the Sim(3) scale ``s``): which side is off. No error where the report
+    judged no coverage (too little of its path between the two end margins)."""
+    cov = report.get("coverage", {})
+    reported_cov = cov.get("fraction")
+    judged = cov.get("judged", True) is not False
+    coverage = {
+        "reported": reported_cov,
+        "true": truth["coverage"],
+        "error_points": None if reported_cov is None or not judged else 100 * (reported_cov - truth["coverage"]),
+    }
+    if not judged:
+        coverage["note"] = "the report judged no coverage: too little of its path lies between the two end margins"
+    for key, true in (("seen", truth["seen_mm2"]), ("unseen", truth["unseen_mm2"])):
+        reported = cov.get(f"{key}_area")
+        coverage[f"{key}_mm2"] = {"reported": None if reported is None else float(reported) * s * s, "true": true}
+    return coverage
 
 
 def _hole_config(out: Path) -> HoleConfig:

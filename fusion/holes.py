@@ -439,7 +439,11 @@ def hole_grid(grid: UnrolledGrid, seen_points: np.ndarray, closing: int, unrolle
 
 
 class HoleFinder:
-    """Turns (mesh vertices, trajectory) into a HoleReport; keeps hole ids stable over updates."""
+    """Turns (mesh vertices, trajectory) into a HoleReport; keeps hole ids stable over updates.
+
+    It lays the unrolled grid along the travelled path (a ``Survey``) and hands it to one of the two
+    methods (``holes.method``): ``FrontierHoles`` (unseen space that opens into the lumen, in 3D) or
+    ``UnrolledHoles`` (unseen cells of the unrolled wall)."""
 
     def __init__(self, cfg: HoleConfig, scale: float, mm_per_unit: float | None = None, units_source: str = "") -> None:
         """``mm_per_unit``: the map's metric scale when known (ground truth or a calibration,
@@ -447,14 +451,17 @@ class HoleFinder:
         lumen's diameter measured on the map)."""
         self.cfg, self.scale = cfg, scale
         self.mm_per_unit, self.units_source = mm_per_unit, units_source
-        self._previous: list[tuple[Hole, set[int]]] = []
-        self._index_of: list | None = None  # the ``_previous`` that ``_index`` was made from
+        self.previous: list[tuple[Hole, set[int]]] = []
+        """The last update's holes and their footprint cells (``match`` gives their ids on)."""
+        self.used: set[int] = set()  # ids taken in this update
+        self._index_of: list | None = None  # the ``previous`` that ``_index`` was made from
         self._index: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
         self._next_id = 1
         self._walked: tuple[np.ndarray, list[int]] = (np.zeros((0, 3)), [])
         self.unrolls = UnrollCache()
-        self._clusters: KeptClusters | None = None  # the unseen cells' clusters, kept likewise
         """What the last update unrolled, kept for the next (``find``'s ``keys``, the unseen cells)."""
+        self.frontier = FrontierHoles(self)
+        self.unrolled = UnrolledHoles(self)
 
     def grid_for(self, positions: np.ndarray, ups: np.ndarray) -> UnrolledGrid | None:
         """The unrolled grid along the travelled path (``travelled``: each place once);
@@ -505,146 +512,35 @@ class HoleFinder:
         # once: the nearest-sample search is most of the cost
         unrolled = grid.line.unroll(vertices) if keys is None else self.unrolls.unroll("wall", keys, vertices)
         cells = hole_grid(grid, vertices, self.cfg.closing, unrolled)
-        labels = wrapped_components(cells == UNSEEN)
         _, _, radius_v, rows_v = unrolled
-        radius = self.radius_by_row(grid, rows_v, radius_v)
-        self._used: set[int] = set()
-        outer = self.outer_radius_by_row(grid, rows_v, radius_v)
-        if self.cfg.method == "frontier" and space is not None:
-            return self._in_cm(
-                self._frontier_report(grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last),
-                grid,
-                outer,
-            )
-        dtheta = 2 * np.pi / grid.bins
-        holes, kept = [], []
-        for label in range(1, int(labels.max()) + 1):
-            rr, cc = np.nonzero(labels == label)
-            area = float(np.sum(grid.cell * radius[rr] * dtheta))
-            if area < self.cfg.min_area_rel * self.scale**2:
-                continue
-            flat = set((rr * grid.bins + cc).tolist())
-            holes.append(self._hole(grid, rr, cc, radius, area, wall_area, poses, frames, flat, last))
-            kept.append(flat)
-        self._previous = list(zip(holes, kept))
-        judged = cells != OUT_OF_RANGE
-        hole_area = float(sum(h.area for h in holes))
-        coverage = {
-            "fraction": float((cells == SEEN).sum() / max(1, judged.sum())),
-            **self._judged(grid),
-            "holes": len(holes),
-            "hole_area": hole_area,
-            "wall_area": float(wall_area),
-            "path_length": grid.line.length,
-        }
-        holes.sort(key=lambda h: h.area, reverse=True)
-        return self._in_cm(HoleReport(holes, coverage, last, cells), grid, outer)
-
-    def _frontier_report(
-        self, grid, cells, unrolled, radius, outer, space, wall_area, poses, frames, last
-    ) -> HoleReport:
-        """Holes as clusters of frontier cells (``fusion.freespace``) inside the travelled segment
-        and toward the wall (radius at least ``radial_min`` of the wall's there).
-
-        A frontier lies where the unseen space opens into the lumen, up to a fold's height off the
-        unseen wall itself; each hole is therefore drawn on the wall (its cells' path distance and
-        angle at the wall's outer radius there) and sized by that footprint on the unrolled
-        wall, the area the unseen wall covers whichever way it folds. Coverage is the travelled
-        wall's area in the map against it plus the holes' footprints (every cluster, however small);
-        the unrolled ``cells`` stay the report's picture."""
-        steps = int(np.ceil(self.cfg.shadow_rel * self.scale / space.cell))
-        pts = space.shadow(steps) if steps > 0 else space.frontier()
-        keys = cell_keys(np.floor(pts / space.cell))
-        s, theta, r, rows = self.unrolls.unroll("space", keys, pts)
-        judged_s = (
-            (s >= grid.margin)
-            & (s <= grid.line.length - grid.margin)
-            & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
+        survey = Survey(
+            grid,
+            cells,
+            unrolled,
+            self.radius_by_row(grid, rows_v, radius_v),
+            self.outer_radius_by_row(grid, rows_v, radius_v),
+            float(wall_area),
+            poses,
+            frames,
+            last,
         )
-        keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
-        pts, keys, s, theta, r, rows = pts[keep], keys[keep], s[keep], theta[keep], r[keep], rows[keep]
-        at_wall = r >= outer[rows] - 2 * space.cell  # the unseen space where it meets the wall's outer radius
-        dtheta = 2 * np.pi / grid.bins
-        cols = np.clip((theta / dtheta).astype(np.int64), 0, grid.bins - 1)
-        unseen = np.zeros((grid.rows, grid.bins), bool)
-        holes, kept = [], []
-        if len(pts):
-            if self._clusters is None or self._clusters.cell != space.cell:
-                self._clusters = KeptClusters(self.cfg.frontier_link, space.cell)
-            labels = self._clusters.labels(keys, pts)
-            unseen[rows[at_wall], cols[at_wall]] = True
-            for label in range(int(labels.max()) + 1):
-                member = np.nonzero(labels == label)[0]
-                foot = np.unique(rows[member] * grid.bins + cols[member])
-                fr, fc = foot // grid.bins, foot % grid.bins
-                area = float(np.sum(grid.cell * outer[fr] * dtheta))
-                if area < self.cfg.min_area_rel * self.scale**2:
-                    continue
-                hole = self._frontier_hole(
-                    grid, fr, fc, outer, area, wall_area, poses, frames, set(foot.tolist()), last
-                )
-                if self.cfg.hole_points == "space":  # the unseen cells themselves, in the pocket
-                    pick = np.linspace(0, len(member) - 1, min(64, len(member))).astype(int)
-                    hole.points = pts[member[pick]].astype(np.float64).tolist()
-                holes.append(hole)
-                kept.append(set(foot.tolist()))
-        self._previous = list(zip(holes, kept))
-        # coverage by area, the way the phantom's truth counts it: the seen wall of the travelled
-        # segment (the map's area there) against it plus the unseen wall's footprint
-        judged = grid.judged_rows()
-        s_v, rows_v = unrolled[0], unrolled[3]
-        beside = judged[rows_v] & (np.abs(s_v - grid.line.s[rows_v]) <= grid.line.step)
-        seen_area = wall_area * (float(beside.mean()) if len(rows_v) else 0.0)
-        if (
-            self.cfg.unseen_area == "frontier"
-        ):  # "auto" is decided by the Reconstruction (fusion.config.resolve_unseen_area)
-            # the frontier's own surface: the faces where seen free space meets unseen space, the
-            # opening through which the unseen wall would have been seen
-            unseen_area = float(space.free_faces(pts[judged[rows]]).sum()) * space.cell**2 if len(pts) else 0.0
+        self.used = set()
+        if self.cfg.method == "frontier" and space is not None:
+            report = self.frontier.report(survey, space)
         else:
-            cell_area = (grid.cell * outer * dtheta)[:, None]
-            unseen &= judged[:, None]
-            looked = self._looked(grid, space, radius, outer) & unseen
-            seen_area += float(np.sum(looked * cell_area))  # looked at, too obliquely to fuse
-            unseen_area = float(np.sum((unseen & ~looked) * cell_area))
-        coverage = {
-            "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
-            **self._judged(grid),
-            "seen_area": seen_area,
-            "unseen_area": unseen_area,
-            "holes": len(holes),
-            "hole_area": float(sum(h.area for h in holes)),
-            "wall_area": float(wall_area),
-            "path_length": grid.line.length,
-        }
-        holes.sort(key=lambda h: h.area, reverse=True)
-        return HoleReport(holes, coverage, last, cells)
+            report = self.unrolled.report(survey)
+        return self.in_cm(report, grid, survey.outer)
 
-    def _judged(self, grid: UnrolledGrid) -> dict:
+    def keep(self, holes: list[Hole], footprints: list[set[int]]) -> list[Hole]:
+        """This update's holes and their footprint cells, for the next update's ids; largest first."""
+        self.previous = list(zip(holes, footprints))
+        return sorted(holes, key=lambda h: h.area, reverse=True)
+
+    def judged(self, grid: UnrolledGrid) -> dict:
         """``judged``: whether the travelled segment is long enough for a coverage figure
         (``holes.judged_min_rel``), and its ``judged_length`` (map units)."""
         length = max(0.0, grid.line.length - 2 * grid.margin)
         return {"judged": bool(length >= self.cfg.judged_min_rel * self.scale), "judged_length": length}
-
-    def _looked(self, grid, space, radius, outer) -> np.ndarray:
-        """The unrolled cells (rows, bins) holding wall the camera looked at without fusing it
-        (``FreeSpace.looked``), by ``holes.looked``."""
-        cells = np.zeros((grid.rows, grid.bins), bool)
-        if self.cfg.looked == "off":
-            return cells
-        pts = space.looked()
-        if not len(pts):
-            return cells
-        s, theta, r, rows = grid.line.unroll(pts)
-        keep = (np.abs(s - grid.line.s[rows]) <= grid.line.step) & (r <= outer[rows] + space.cell)
-        keep &= r >= (outer[rows] - 2 * space.cell if self.cfg.looked == "wall" else self.cfg.radial_min * radius[rows])
-        dtheta = 2 * np.pi / grid.bins
-        cells[rows[keep], np.clip((theta[keep] / dtheta).astype(np.int64), 0, grid.bins - 1)] = True
-        return cells
-
-    def _frontier_hole(self, grid, rr, cc, outer, area, wall_area, poses, frames, keys, last) -> Hole:
-        hole = self._hole(grid, rr, cc, outer, area, wall_area, poses, frames, keys, last)
-        return hole
 
     def outer_radius_by_row(self, grid: UnrolledGrid, rows: np.ndarray, r: np.ndarray, q: float = 0.9) -> np.ndarray:
         """The wall's outer radius along the path: the ``q`` quantile of the wall points' radius
@@ -663,7 +559,7 @@ class HoleFinder:
         idx = np.arange(grid.rows)
         return np.interp(idx, idx[have], values[have])
 
-    def _in_cm(self, report: HoleReport, grid: UnrolledGrid, outer: np.ndarray) -> HoleReport:
+    def in_cm(self, report: HoleReport, grid: UnrolledGrid, outer: np.ndarray) -> HoleReport:
         """Every hole's size and distance in cm, and the scale's source in ``report.units``."""
         judged = grid.judged_rows()
         diameter = 2 * float(np.median(outer[judged] if judged.any() else outer))
@@ -691,7 +587,12 @@ class HoleFinder:
         idx = np.arange(grid.rows)
         return np.interp(idx, idx[have], means[have])
 
-    def _hole(self, grid, rr, cc, radius, area, wall_area, poses, frames, flat, last) -> Hole:
+    def hole(
+        self, survey: Survey, rr: np.ndarray, cc: np.ndarray, radius: np.ndarray, area: float, flat: set[int]
+    ) -> Hole:
+        """The hole of unrolled cells (``rr``, ``cc``) at ``radius`` by row, with its id matched to
+        the last update's by the footprint cells ``flat``."""
+        grid, poses, frames, last, wall_area = survey.grid, survey.poses, survey.frames, survey.last, survey.wall_area
         dtheta = 2 * np.pi / grid.bins
         theta = (cc + 0.5) * dtheta
         mean_theta = float(np.mod(np.arctan2(np.sin(theta).mean(), np.cos(theta).mean()), 2 * np.pi))
@@ -724,23 +625,175 @@ class HoleFinder:
     def _match(self, flat: set[int], last: int) -> tuple[int, int]:
         """The id of the last update's hole that shares the most footprint cells with ``flat`` (the
         first such, among those not taken yet in this update), or a new id."""
-        if self._index_of is not self._previous:  # every earlier footprint cell with its hole, sorted once
-            cells = [np.fromiter(c, np.int64, len(c)) for _, c in self._previous]
+        if self._index_of is not self.previous:  # every earlier footprint cell with its hole, sorted once
+            cells = [np.fromiter(c, np.int64, len(c)) for _, c in self.previous]
             every = np.concatenate(cells) if cells else np.zeros(0, np.int64)
             owner = np.repeat(np.arange(len(cells)), [len(c) for c in cells])
             order = np.argsort(every, kind="stable")
-            self._index, self._index_of = (every[order], owner[order]), self._previous
+            self._index, self._index_of = (every[order], owner[order]), self.previous
         every, owner = self._index
         q = np.fromiter(flat, np.int64, len(flat))
         lo, hi = np.searchsorted(every, q, "left"), np.searchsorted(every, q, "right")
         lens = hi - lo
         shared = np.repeat(lo - (np.cumsum(lens) - lens), lens) + np.arange(int(lens.sum()))
-        counts = np.bincount(owner[shared], minlength=len(self._previous))
-        counts[[i for i, (hole, _) in enumerate(self._previous) if hole.id in self._used]] = 0
-        best = self._previous[int(np.argmax(counts))][0] if len(counts) and counts.max() > 0 else None
+        counts = np.bincount(owner[shared], minlength=len(self.previous))
+        counts[[i for i, (hole, _) in enumerate(self.previous) if hole.id in self.used]] = 0
+        best = self.previous[int(np.argmax(counts))][0] if len(counts) and counts.max() > 0 else None
         if best is not None:
-            self._used.add(best.id)
+            self.used.add(best.id)
             return best.id, best.first_seen_frame
         self._next_id += 1
-        self._used.add(self._next_id - 1)
+        self.used.add(self._next_id - 1)
         return self._next_id - 1, last
+
+
+@dataclass
+class Survey:
+    """What both hole-finding methods read: the unrolled grid along the travelled path and the
+    map's wall on it."""
+
+    grid: UnrolledGrid
+    cells: np.ndarray
+    """(rows, bins) uint8 OUT_OF_RANGE / SEEN / UNSEEN of the map's wall (``hole_grid``)."""
+    unrolled: tuple
+    """The wall vertices' ``Centreline.unroll``: (s, theta, radius, rows)."""
+    radius: np.ndarray
+    """The wall's mean radius by row."""
+    outer: np.ndarray
+    """The wall's outer radius by row (folds stand inside it)."""
+    wall_area: float
+    poses: np.ndarray
+    frames: np.ndarray
+    last: int
+    """The newest frame's index."""
+
+
+class FrontierHoles:
+    """``holes.method`` frontier: holes as clusters of frontier cells (``fusion.freespace``) inside
+    the travelled segment and toward the wall (radius at least ``radial_min`` of the wall's there).
+
+    A frontier lies where the unseen space opens into the lumen, up to a fold's height off the
+    unseen wall itself; each hole is therefore drawn on the wall (its cells' path distance and
+    angle at the wall's outer radius there) and sized by that footprint on the unrolled wall, the
+    area the unseen wall covers whichever way it folds. Coverage is the travelled wall's area in
+    the map against it plus the holes' footprints (every cluster, however small); the unrolled
+    ``cells`` stay the report's picture."""
+
+    def __init__(self, finder: HoleFinder) -> None:
+        self.finder, self.cfg = finder, finder.cfg
+        self.clusters: KeptClusters | None = None  # the unseen cells' clusters, kept across updates
+
+    def report(self, survey: Survey, space) -> HoleReport:
+        grid, radius, outer, scale = survey.grid, survey.radius, survey.outer, self.finder.scale
+        steps = int(np.ceil(self.cfg.shadow_rel * scale / space.cell))
+        pts = space.shadow(steps) if steps > 0 else space.frontier()
+        keys = cell_keys(np.floor(pts / space.cell))
+        s, theta, r, rows = self.finder.unrolls.unroll("space", keys, pts)
+        judged_s = (
+            (s >= grid.margin)
+            & (s <= grid.line.length - grid.margin)
+            & (np.abs(s - grid.line.s[rows]) <= grid.line.step)
+        )
+        keep = judged_s & (r >= self.cfg.radial_min * radius[rows]) & (r <= outer[rows] + space.cell)
+        pts, keys, s, theta, r, rows = pts[keep], keys[keep], s[keep], theta[keep], r[keep], rows[keep]
+        at_wall = r >= outer[rows] - 2 * space.cell  # the unseen space where it meets the wall's outer radius
+        dtheta = 2 * np.pi / grid.bins
+        cols = np.clip((theta / dtheta).astype(np.int64), 0, grid.bins - 1)
+        unseen = np.zeros((grid.rows, grid.bins), bool)
+        holes, kept = [], []
+        if len(pts):
+            if self.clusters is None or self.clusters.cell != space.cell:
+                self.clusters = KeptClusters(self.cfg.frontier_link, space.cell)
+            labels = self.clusters.labels(keys, pts)
+            unseen[rows[at_wall], cols[at_wall]] = True
+            for label in range(int(labels.max()) + 1):
+                member = np.nonzero(labels == label)[0]
+                foot = np.unique(rows[member] * grid.bins + cols[member])
+                fr, fc = foot // grid.bins, foot % grid.bins
+                area = float(np.sum(grid.cell * outer[fr] * dtheta))
+                if area < self.cfg.min_area_rel * scale**2:
+                    continue
+                hole = self.finder.hole(survey, fr, fc, outer, area, set(foot.tolist()))
+                if self.cfg.hole_points == "space":  # the unseen cells themselves, in the pocket
+                    pick = np.linspace(0, len(member) - 1, min(64, len(member))).astype(int)
+                    hole.points = pts[member[pick]].astype(np.float64).tolist()
+                holes.append(hole)
+                kept.append(set(foot.tolist()))
+        holes = self.finder.keep(holes, kept)
+        # coverage by area, the way the phantom's truth counts it: the seen wall of the travelled
+        # segment (the map's area there) against it plus the unseen wall's footprint
+        judged = grid.judged_rows()
+        s_v, rows_v = survey.unrolled[0], survey.unrolled[3]
+        beside = judged[rows_v] & (np.abs(s_v - grid.line.s[rows_v]) <= grid.line.step)
+        seen_area = survey.wall_area * (float(beside.mean()) if len(rows_v) else 0.0)
+        if (
+            self.cfg.unseen_area == "frontier"
+        ):  # "auto" is decided by the Reconstruction (fusion.config.resolve_unseen_area)
+            # the frontier's own surface: the faces where seen free space meets unseen space, the
+            # opening through which the unseen wall would have been seen
+            unseen_area = float(space.free_faces(pts[judged[rows]]).sum()) * space.cell**2 if len(pts) else 0.0
+        else:
+            cell_area = (grid.cell * outer * dtheta)[:, None]
+            unseen &= judged[:, None]
+            looked = self.looked(grid, space, radius, outer) & unseen
+            seen_area += float(np.sum(looked * cell_area))  # looked at, too obliquely to fuse
+            unseen_area = float(np.sum((unseen & ~looked) * cell_area))
+        coverage = {
+            "fraction": float(seen_area / (seen_area + unseen_area)) if seen_area + unseen_area > 0 else 0.0,
+            **self.finder.judged(grid),
+            "seen_area": seen_area,
+            "unseen_area": unseen_area,
+            "holes": len(holes),
+            "hole_area": float(sum(h.area for h in holes)),
+            "wall_area": survey.wall_area,
+            "path_length": grid.line.length,
+        }
+        return HoleReport(holes, coverage, survey.last, survey.cells)
+
+    def looked(self, grid, space, radius, outer) -> np.ndarray:
+        """The unrolled cells (rows, bins) holding wall the camera looked at without fusing it
+        (``FreeSpace.looked``), by ``holes.looked``."""
+        cells = np.zeros((grid.rows, grid.bins), bool)
+        if self.cfg.looked == "off":
+            return cells
+        pts = space.looked()
+        if not len(pts):
+            return cells
+        s, theta, r, rows = grid.line.unroll(pts)
+        keep = (np.abs(s - grid.line.s[rows]) <= grid.line.step) & (r <= outer[rows] + space.cell)
+        keep &= r >= (outer[rows] - 2 * space.cell if self.cfg.looked == "wall" else self.cfg.radial_min * radius[rows])
+        dtheta = 2 * np.pi / grid.bins
+        cells[rows[keep], np.clip((theta[keep] / dtheta).astype(np.int64), 0, grid.bins - 1)] = True
+        return cells
+
+
+class UnrolledHoles:
+    """``holes.method`` unrolled: holes as the 8-connected unseen cells of the unrolled wall."""
+
+    def __init__(self, finder: HoleFinder) -> None:
+        self.finder, self.cfg = finder, finder.cfg
+
+    def report(self, survey: Survey) -> HoleReport:
+        grid, cells, radius = survey.grid, survey.cells, survey.radius
+        labels = wrapped_components(cells == UNSEEN)
+        dtheta = 2 * np.pi / grid.bins
+        holes, kept = [], []
+        for label in range(1, int(labels.max()) + 1):
+            rr, cc = np.nonzero(labels == label)
+            area = float(np.sum(grid.cell * radius[rr] * dtheta))
+            if area < self.cfg.min_area_rel * self.finder.scale**2:
+                continue
+            flat = set((rr * grid.bins + cc).tolist())
+            holes.append(self.finder.hole(survey, rr, cc, radius, area, flat))
+            kept.append(flat)
+        holes = self.finder.keep(holes, kept)
+        judged = cells != OUT_OF_RANGE
+        coverage = {
+            "fraction": float((cells == SEEN).sum() / max(1, judged.sum())),
+            **self.finder.judged(grid),
+            "holes": len(holes),
+            "hole_area": float(sum(h.area for h in holes)),
+            "wall_area": survey.wall_area,
+            "path_length": grid.line.length,
+        }
+        return HoleReport(holes, coverage, survey.last, cells)

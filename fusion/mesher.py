@@ -61,6 +61,46 @@ class Handover:
     units_source: str = ""
 
 
+class Outgoing:
+    """The per-frame side's record of what the mesher was handed: every fused frame's view (pose and
+    decimated depth, for the free-space grid), how many were sent, and the updates' count."""
+
+    def __init__(self, K: np.ndarray, stride: int) -> None:
+        self.K_views = K.copy()
+        self.K_views[:2] /= stride
+        self.stride = stride
+        self.views: list[tuple[np.ndarray, np.ndarray]] = []
+        self.sent = 0
+        self.version = 0
+
+    @property
+    def pending(self) -> bool:
+        """Views fused since the last hand-over."""
+        return len(self.views) > self.sent
+
+    def handover(self, volumes, poses, frames, scale, units, limit: int | None = None) -> Handover:
+        """The blocks changed since the last hand-over (at most ``limit`` per segment), the
+        trajectory so far and the views not sent yet."""
+        blocks = []
+        for k, vol in enumerate(volumes):
+            keys, values = vol.take_touched(limit)
+            if len(keys):
+                blocks.append((k, keys, values))
+        self.version += 1
+        views, self.sent = self.views[self.sent :], len(self.views)
+        trajectory = np.array(poses) if poses else np.zeros((0, 4, 4))
+        return Handover(
+            blocks, trajectory, np.array(frames, np.int64), self.version, scale, views, self.K_views, *units
+        )
+
+    def full(self, volumes, latest: Handover, units) -> Handover:
+        """Every block and every view, at ``latest``'s trajectory (for a mesher that starts over)."""
+        blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(volumes)]
+        return Handover(
+            blocks, latest.poses, latest.frames, latest.version, latest.scale, list(self.views), self.K_views, *units
+        )
+
+
 class MeshState:
     """The mesher's side: one mirror per map segment and the hole finder."""
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -24,14 +23,14 @@ from colde_core.camera import horizontal_fov_deg  # noqa: F401 (where the tests 
 from colde_core.geometry import backproject, invert_pose, orthonormalize, project, transform_points
 from colde_core.types import Frame, Intrinsics
 from fusion import snapshot
-from fusion.config import ReconConfig, resolve_tracker, resolve_unseen_area
+from fusion.config import ReconConfig, map_units, session_config
 from fusion.depthscale import DepthScale
 from fusion.frames import Camera, FrameError, FramePreparer, FrameResult, Prepared, StageTimer, model_fov_deg
 from fusion.live import REJECTED, SKIPPED, LiveAnswers, LivePoses
-from fusion.mesher import Handover, Mesher, MeshUpdate
+from fusion.mesher import Handover, Mesher, MeshUpdate, Outgoing
 from fusion.refiner import Refiner
-from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, make_tracker
-from fusion.volume import TSDFVolume
+from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, guess_pose, make_tracker
+from fusion.volume import EarlyVolume, TSDFVolume
 
 __all__ = ["Camera", "FrameError", "FrameResult", "LivePoses", "Prepared", "REJECTED", "Reconstruction", "SKIPPED"]
 
@@ -77,14 +76,10 @@ class Reconstruction:
         on_update=None,
         mask: np.ndarray | None = None,
     ) -> None:
-        self.cfg = resolve_tracker(config or ReconConfig())  # 'auto' decided here, once
-        self.cfg.validate()
-        if self.cfg.depth_source == "gt":  # the view-angle limit is for the network's depth
-            self.cfg = replace(self.cfg, volume=replace(self.cfg.volume, max_view_angle_deg=None))
-        self.cfg = resolve_unseen_area(self.cfg)  # after the view-angle limit it depends on
+        self.cfg = session_config(config or ReconConfig())  # every 'auto' decided here, once
         if self.cfg.depth_source == "model" and model is None:
             raise ValueError("depth_source 'model' needs a model folder (or use depth_source 'gt' on a phantom)")
-        fov = self.cfg.max_fov_deg
+        fov = self.cfg.max_fov_deg  # "model": the model's training camera, on the network's depth only
         if fov == "model":
             fov = model_fov_deg(model) if self.cfg.depth_source == "model" else None
         self.camera = Camera(intrinsics, mask, fov)
@@ -97,47 +92,27 @@ class Reconstruction:
         self.tracker: Tracker | None = None
         self.mesher = Mesher(self.cfg, background, on_update)
         self.mesher.full_state = self._full_handover
-        # The first segment's block budget (about 600 MiB at 60 000 blocks) is allocated with the
-        # first frame, not here: an idle session costs little (docs/reliability.md).
         self.window = DepthWindow(self.cfg.depth_window, self.camera.intrinsics.K)
         self.poses: list[np.ndarray] = []
         self.frames: list[int] = []
         # every fused frame's decimated depth and pose, for the mesher's free-space grid
-        n = self.cfg.holes.ray_stride
-        self.views_K = self.camera.intrinsics.K.copy()
-        self.views_K[:2] /= n
-        self.views: list[tuple[np.ndarray, np.ndarray]] = []
-        self._views_sent = 0
+        self.outgoing = Outgoing(self.camera.intrinsics.K, self.cfg.holes.ray_stride)
         self._last_good: np.ndarray | None = None  # the last tracked T_world_cam (fuse side)
         self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
         self._lost_run = 0
         self._segment_frames = 0
         self._last_update = 0.0
-        self._version = 0
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0, "skipped": 0}
         self._tracked_index: int | None = None  # the last frame that reached the tracker
-        """Frames by what became of them in the map (deferred: the refiner's verdict)."""
         self._map_lock = threading.RLock()  # deferred: the refiner's thread against readers of the map
         self.refiner: Refiner | None = None
         self.live = LiveAnswers(self)  # deferred: the answers, their poses and the refined ones
-        self._early: tuple[threading.Thread, list[TSDFVolume]] | None = None
+        self._early: EarlyVolume | None = None
         if self.cfg.deferred and self.cfg.pose_source != "gt":
             self.refiner = Refiner(self._refine, name="colde", nice=self.cfg.refiner_nice)
             if self.cfg.volume.preallocate and self.scale is not None:
-                # Allocating the first segment's budget holds the GIL for about 0.25 s (600 MiB):
-                # at the first frame that stalled the answers and dropped the next three frames,
-                # so a live session allocates it now, at the depth scale it expects; a first
-                # frame of another scale allocates again then.
-                made: list[TSDFVolume] = []
-                thread = threading.Thread(
-                    target=lambda: made.append(
-                        TSDFVolume(self.cfg.volume, self.scale, preallocate=True, mm_per_unit=self.units()[0])
-                    ),
-                    name="colde-allocate",
-                    daemon=True,
-                )
-                thread.start()
-                self._early = (thread, made)
+                # a live session allocates its first segment now, at the depth scale it expects
+                self._early = EarlyVolume(self.cfg.volume, self.scale, self.units()[0])
 
     @property
     def scale(self) -> float | None:
@@ -154,8 +129,7 @@ class Reconstruction:
         return self.preparer.prepare(frame)
 
     def fuse(self, p: Prepared) -> FrameResult:
-        """Track the prepared frame against the map and integrate it (frames in order). Deferred
-        (``ReconConfig.deferred``): answer it now and leave tracking and fusion to the refiner."""
+        """Track and integrate the prepared frame (in order); deferred: answer now, refine behind."""
         if self.refiner is not None:
             return self.live.answer(p)
         with self._map_lock:
@@ -168,11 +142,9 @@ class Reconstruction:
             self.live.refined(p.frame.index, self._last_pose)
 
     def behind(self, coming: int = 0) -> bool:
-        """Deferred (with ``refiner_hold``): the refiner is busy and a frame waits for it, or is
-        on its way (``coming``: frames prepared and not yet answered, the pipeline's in flight).
-        The service prepares no new frame meanwhile (``FramePipeline``'s ``hold``): a frame
-        prepared now would only be passed over, its networks' time lost, and the refined frames
-        would come further apart than the tracker follows."""
+        """Deferred (``refiner_hold``): the refiner is busy and a frame waits for it or is on its way
+        (``coming``: the pipeline's frames in flight); the service then prepares no new frame
+        (``FramePipeline``'s ``hold``), whose networks' time would be lost."""
         if self.refiner is None or not self.cfg.refiner_hold:
             return False
         return self.refiner.busy and self.refiner.waiting + coming > 0
@@ -223,17 +195,8 @@ class Reconstruction:
 
     # -- stages --------------------------------------------------------------------------------
     def _guess(self, p: Prepared) -> np.ndarray:
-        if self.cfg.pose_source == "gt":
-            return np.asarray(p.frame.T_world_cam, np.float64)
-        if self._last_good is None:
-            return np.eye(4)
-        if p.T_cur_prev is not None:
-            # PoseNet's motion is from the previous usable frame, so it chains on that frame's
-            # pose, the guess if it was lost (dead reckoning until the tracker locks on again)
-            return self._last_pose @ invert_pose(p.T_cur_prev)
-        # No PoseNet: guess no motion. A constant-velocity guess fed the tracker's slide along
-        # the lumen back into itself on the phantom (docs/reconstruction.md).
-        return self._last_good
+        truth = p.frame.T_world_cam if self.cfg.pose_source == "gt" else None
+        return guess_pose(truth, self._last_good, self._last_pose, p.T_cur_prev)
 
     def _for_tracker(self, depth: np.ndarray) -> np.ndarray:
         """``depth`` without the rim of the field of view (``tracker.fov_margin_rel``): the image
@@ -270,7 +233,8 @@ class Reconstruction:
             if self.volumes and remaining < 0.05 * self.cfg.volume.max_blocks:
                 self._lost_run = 0  # the budget is spent: keep the map, start nothing new
                 return
-            volume = self._early_volume() if not self.volumes else None
+            volume = self._early.take(self.scale) if self._early is not None and not self.volumes else None
+            self._early = None
             if volume is None:
                 volume = TSDFVolume(
                     self.cfg.volume,
@@ -297,15 +261,6 @@ class Reconstruction:
         self.poses.append(T_world_cam)
         self.frames.append(index)
 
-    def _early_volume(self) -> TSDFVolume | None:
-        """The first segment allocated with the session (deferred), if its scale is the map's."""
-        if self._early is None:
-            return None
-        thread, made = self._early
-        self._early = None
-        thread.join()
-        return made[0] if made and made[0].scale == float(self.scale) else None
-
     def _new_tracker(self) -> Tracker:
         return make_tracker(self.cfg.tracker, self.camera.intrinsics, self.scale, self.view_share())
 
@@ -315,47 +270,24 @@ class Reconstruction:
 
     # -- mesh and holes ------------------------------------------------------------------------
     def _handover(self, limit: int | None = None) -> Handover:
-        blocks = []
-        for k, vol in enumerate(self.volumes):
-            keys, values = vol.take_touched(limit)
-            if len(keys):
-                blocks.append((k, keys, values))
-        self._version += 1
-        poses = np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
-        views, self._views_sent = self.views[self._views_sent :], len(self.views)
-        return Handover(
-            blocks,
-            poses,
-            np.array(self.frames, np.int64),
-            self._version,
-            self.scale,
-            views,
-            self.views_K,
-            *self.units(),
-        )
+        return self.outgoing.handover(self.volumes, self.poses, self.frames, self.scale, self.units(), limit)
 
     def _full_handover(self, latest: Handover) -> Handover:
         with self._map_lock:
-            blocks = [(k, *vol.all_blocks()) for k, vol in enumerate(self.volumes)]
-        return Handover(
-            blocks,
-            latest.poses,
-            latest.frames,
-            latest.version,
-            latest.scale,
-            list(self.views),
-            self.views_K,
-            *self.units(),
-        )
+            return self.outgoing.full(self.volumes, latest, self.units())
+
+    @property
+    def views(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(T_world_cam, decimated depth) of every fused frame (``Outgoing.views``)."""
+        return self.outgoing.views
+
+    @views.setter
+    def views(self, views: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.outgoing.views = views
 
     def units(self) -> tuple[float | None, str]:
-        """The map's metric scale and its source: mm itself on ground-truth depth or poses, the
-        config's calibration, or None (the hole finder then uses its lumen prior)."""
-        if self.cfg.depth_source == "gt" or self.cfg.pose_source == "gt":
-            return 1.0, "ground truth (the map is in mm)"
-        if self.cfg.mm_per_unit is not None:
-            return float(self.cfg.mm_per_unit), "calibration (mm_per_unit)"
-        return None, ""
+        """The map's metric scale and its source (``fusion.config.map_units``)."""
+        return map_units(self.cfg)
 
     def _maybe_update(self) -> None:
         now = time.monotonic()
@@ -365,12 +297,10 @@ class Reconstruction:
         self.mesher.submit(self._handover(self.cfg.volume.handover_blocks))
 
     def refresh(self) -> bool:
-        """An update, when one is due (``holes.interval_s``), none is in flight and the map holds
-        wall or views the mesher was not handed yet: for a caller whose stream has paused, so the
-        last frames reach the mesh and the holes without waiting for another frame (a frame's own
-        update is sent from ``fuse``). Whether one was sent."""
+        """Send an update when one is due, none is in flight and the map holds wall or views not sent
+        yet: a paused stream's last frames reach the mesh and holes. Whether one was sent."""
         with self._map_lock:
-            pending = any(v.touched for v in self.volumes) or len(self.views) > self._views_sent
+            pending = any(v.touched for v in self.volumes) or self.outgoing.pending
             if not pending or self.mesher.busy or time.monotonic() - self._last_update < self.cfg.holes.interval_s:
                 return False
             self._maybe_update()
@@ -406,7 +336,7 @@ class Reconstruction:
         if self.volumes or self.poses:
             raise RuntimeError("restore() needs a fresh Reconstruction")
         if self._early is not None:  # the restored segments are allocated by the restore
-            self._early[0].join()
+            self._early.cancel()
             self._early = None
         if not snapshot.restore(self, state):
             return  # nothing had been integrated
@@ -417,12 +347,11 @@ class Reconstruction:
         self.mesher.submit(self._handover())  # the restored mesh and holes, without waiting for a frame
 
     def close(self) -> None:
-        """Stop the mesher and let the map's memory go now: the volumes (hundreds of MB) are
-        dropped here, not whenever the garbage collector breaks the session's reference cycles."""
+        """Stop the mesher and let the map's memory (hundreds of MB) go now, not at garbage collection."""
         if self.refiner is not None:
             self.refiner.close()
         if self._early is not None:
-            self._early[0].join()
+            self._early.cancel()
             self._early = None
         self.mesher.close()
         self.volumes, self.tracker = [], None

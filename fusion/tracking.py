@@ -1,15 +1,16 @@
 """Pose refinement and tracking-failure detection.
 
-The guess (PoseNet's relative motion chained onto the last pose, or constant velocity) is
-refined by point-to-plane ICP of the frame's back-projected depth against a target:
+The guess (PoseNet's relative motion chained onto the last pose, or no motion) is refined
+against a target, by Open3D's RGB-D odometry (``tracker.aligner`` odometry, the default) or by
+point-to-plane ICP of the frame's back-projected depth (``icp``):
 
-- ``keyframe`` (ground-truth depth): the last keyframe's own depth. A new keyframe is taken
+- ``keyframe`` (ground-truth depth, ICP): the last keyframe's own depth. A new keyframe is taken
   when the overlap or the distance from it says the view has moved on, so error grows per
   keyframe, not per frame.
-- ``frame`` (network depth): the previous tracked frame's depth, after this frame's depth is
-  scaled to it (median ratio where the previous frame's points land); the network's depth
-  scale wobbles from frame to frame, and rigid ICP cannot absorb that. The scaled depth is
-  what gets integrated, so the map keeps one scale.
+- ``frame`` (network depth, odometry): the previous keyframe's depth and image, after this
+  frame's depth is scaled to it (median ratio where the previous frame's points land); the
+  network's depth scale wobbles from frame to frame, and a rigid alignment cannot absorb that.
+  The scaled depth is what gets integrated, so the map keeps one scale.
 - ``model_icp`` / ``model_odometry``: the TSDF ray-cast at the guessed pose (ICP, or Open3D's
   projective RGB-D odometry). On our phantom the ray-cast surface sits about a quarter voxel
   off the true wall along the view rays, and aligning to it walked the camera away by about
@@ -419,9 +420,9 @@ class Anchor:
 
 
 class FrameTracker(Tracker):
-    """``frame`` (network depth): ICP against the previous ICP frame after this frame's depth is
-    scaled to it (``depth_gain``, pulled ``scale_anchor`` toward the first frame's scale); every
-    ``icp_every``-th frame only, PoseNet's guess between; the image must agree with the result.
+    """``frame`` (network depth): aligned (RGB-D odometry, or ICP) to the keyframe after this frame's
+    depth is scaled to it (``depth_gain``, pulled ``scale_anchor`` toward the network's own scale);
+    every ``icp_every``-th frame only, PoseNet's guess between; the image must agree with the result.
     With ``revisit``, a frame back near an anchor it left long ago is aligned to that anchor too."""
 
     method = "frame"
@@ -696,6 +697,22 @@ class OdometryTracker(ModelTracker):
 TRACKER_CLASSES: dict[str, type[Tracker]] = {
     c.method: c for c in (FrameTracker, KeyframeTracker, ModelTracker, OdometryTracker, GuessTracker)
 }
+
+
+def guess_pose(
+    truth: np.ndarray | None, last_good: np.ndarray | None, last_pose: np.ndarray | None, T_cur_prev: np.ndarray | None
+) -> np.ndarray:
+    """The pose a frame's alignment starts from: the true pose where given (``pose_source`` gt);
+    PoseNet's motion from the previous usable frame chained on that frame's pose, the guess if it
+    was lost (dead reckoning until the tracker locks on again); without PoseNet no motion (a
+    constant-velocity guess fed the tracker's slide along the lumen back into itself)."""
+    if truth is not None:
+        return np.asarray(truth, np.float64)
+    if last_good is None:
+        return np.eye(4)
+    if T_cur_prev is not None:
+        return last_pose @ invert_pose(T_cur_prev)
+    return last_good
 
 
 def make_tracker(cfg: TrackerConfig, intrinsics: Intrinsics, scale: float, view: float = 1.0) -> Tracker:

@@ -10,6 +10,7 @@ process (``fusion/mesher.py``) folds them into its own copy of the grid and extr
 from __future__ import annotations
 
 import itertools
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -433,3 +434,29 @@ def _extract(grid, weight_threshold: float) -> tuple[np.ndarray, np.ndarray, np.
         m.vertex.colors.numpy() if "colors" in m.vertex else np.full((m.vertex.positions.shape[0], 3), 0.7, np.float32)
     )
     return m.vertex.positions.numpy(), m.triangle.indices.numpy().astype(np.int32), np.clip(colors, 0, 1)
+
+
+class EarlyVolume:
+    """A first map segment allocated on a thread of its own. Allocating the whole block budget
+    holds the GIL for about 0.25 s (600 MiB): at a live session's first frame that stalled the
+    answers, so the session starts it when it is made, at the depth scale it expects."""
+
+    def __init__(self, cfg: VolumeConfig, scale: float, mm_per_unit: float | None) -> None:
+        self._made: list[TSDFVolume] = []
+        self._thread = threading.Thread(
+            target=lambda: self._made.append(TSDFVolume(cfg, scale, preallocate=True, mm_per_unit=mm_per_unit)),
+            name="colde-allocate",
+            daemon=True,
+        )
+        self._thread.start()
+
+    def take(self, scale: float) -> TSDFVolume | None:
+        """The volume, once allocated, if it was made at ``scale`` (a first frame of another scale
+        allocates again)."""
+        self._thread.join()
+        return self._made[0] if self._made and self._made[0].scale == float(scale) else None
+
+    def cancel(self) -> None:
+        """Wait for the allocation and let it go."""
+        self._thread.join()
+        self._made = []

@@ -65,57 +65,9 @@ def stages_run(log: Path) -> list[dict]:
     return [{"name": k, "steps": v} for k, v in done.items()]
 
 
-def main() -> int:
-    p = argparse.ArgumentParser()
-    p.add_argument("--run", default="runs/colde-phantom")
-    p.add_argument("--dest", default="models/colde-phantom")
-    p.add_argument("--data", default="data/phantom")
-    p.add_argument(
-        "--camera",
-        help="a camera.json written to model.json as the default camera (a session that names none gets it); "
-        "otherwise the first training clip's, which for randomised styles "
-        "is an arbitrary one (e.g. data/phantom/test/seed-3000/camera.json: "
-        "the phantom's usual 288 x 224, 110 degrees)",
-    )
-    p.add_argument(
-        "--calibration",
-        default="train,train-random",
-        help="the --data splits whose frames calibrate the int8 copy's activations, "
-        "comma-separated (default %(default)s: "
-        "the training data, the randomised renders too; on the classic colons alone the wide-lens clip of colon 2002 "
-        "mapped at 1.692 mm against 1.436, docs/model-card.md)",
-    )
-    p.add_argument(
-        "--depth-power",
-        type=float,
-        help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)",
-    )
-    args = p.parse_args()
-    run, dest = Path(args.run), Path(args.dest)
-    fp32 = run / "model"
-    if not (fp32 / "depth_normal.onnx").is_file():
-        print(
-            f"{fp32}: no model yet (has the training run finished? colde-train --export-only exports a checkpoint)",
-            file=sys.stderr,
-        )
-        return 2
-    train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
-    test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
-    int8 = run / "model-int8"
-    if int8.exists():
-        shutil.rmtree(int8)
-    calibration = sorted(
-        str(x) for split in args.calibration.split(",") for x in (Path(args.data) / split.strip()).glob("seed-*")
-    )
-    if not calibration:
-        print(f"--calibration {args.calibration}: no seed-* sequences under {args.data}", file=sys.stderr)
-        return 2
-    frames = 8 * len(calibration)  # eight frames of each clip (96 of the classic colons alone, before)
-    subprocess.run(
-        [sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *calibration, "--frames", str(frames)],
-        check=True,
-        cwd=ROOT,
-    )
+def precision_gates(fp32: Path, int8: Path, test: list[str], run: Path) -> tuple[dict, dict, dict]:
+    """fp32 on ONNX Runtime's CPU provider, the int8 copy on every runtime here, and the gate:
+    int8 within 0.005 Abs Rel and 1 degree of fp32 on each. (fp32 result, int8 results, gate)."""
     from colde_core.evaluate import precision_gate
     from colde_core.inference import OPENVINO, available_providers
 
@@ -137,13 +89,12 @@ def main() -> int:
             **precision_gate(a["overall"], b["overall"]),
         }
     gate["pass"] = all(g["pass"] for g in gate["runtimes"].values())
-    b = results[runtimes[-1]]  # the runtime the service picks here by default
-    chosen, result = (int8, b) if gate["pass"] else (fp32, a)
-    if dest.exists():
-        shutil.rmtree(dest)
-    shutil.copytree(
-        chosen, dest, ignore=shutil.ignore_patterns("weights.pt")
-    )  # the shipped folder: ONNX and model.json only
+    return a, results, gate
+
+
+def write_model_json(dest: Path, run: Path, args, test, train, a, results, result, gate) -> None:
+    """The shipped folder's model.json: the stages that ran, the evaluation and the gate, the
+    typical depth, and the camera and depth power when given."""
     meta = json.loads((dest / "model.json").read_text())
     log = run / "train_log.jsonl"
     if log.is_file():
@@ -181,6 +132,72 @@ def main() -> int:
         camera_from_json(cam)  # a clear error for a bad file before anything is written
         meta["camera"] = cam
     (dest / "model.json").write_text(json.dumps(meta, indent=2))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser()
+    p.add_argument("--run", default="runs/colde-phantom")
+    p.add_argument("--dest", default="models/colde-phantom")
+    p.add_argument("--data", default="data/phantom")
+    p.add_argument(
+        "--camera",
+        help="a camera.json written to model.json as the default camera (a session that names none gets it); "
+        "otherwise the first training clip's, which for randomised styles "
+        "is an arbitrary one (e.g. data/phantom/test/seed-3000/camera.json: "
+        "the phantom's usual 288 x 224, 110 degrees)",
+    )
+    p.add_argument(
+        "--calibration",
+        default="train,train-random",
+        help="the --data splits whose frames calibrate the int8 copy's activations, "
+        "comma-separated (default %(default)s: "
+        "the training data, the randomised renders too; on the classic colons alone the wide-lens clip of colon 2002 "
+        "mapped at 1.692 mm against 1.436, docs/model-card.md)",
+    )
+    p.add_argument(
+        "--depth-power",
+        type=float,
+        help="written to model.json as depth_power (fusion's depth calibration; the shipped model: 1.07)",
+    )
+    return p
+
+
+def main() -> int:
+    args = build_parser().parse_args()
+    run, dest = Path(args.run), Path(args.dest)
+    fp32 = run / "model"
+    if not (fp32 / "depth_normal.onnx").is_file():
+        print(
+            f"{fp32}: no model yet (has the training run finished? colde-train --export-only exports a checkpoint)",
+            file=sys.stderr,
+        )
+        return 2
+    train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
+    test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
+    int8 = run / "model-int8"
+    if int8.exists():
+        shutil.rmtree(int8)
+    calibration = sorted(
+        str(x) for split in args.calibration.split(",") for x in (Path(args.data) / split.strip()).glob("seed-*")
+    )
+    if not calibration:
+        print(f"--calibration {args.calibration}: no seed-* sequences under {args.data}", file=sys.stderr)
+        return 2
+    frames = 8 * len(calibration)  # eight frames of each clip (96 of the classic colons alone, before)
+    subprocess.run(
+        [sys.executable, "-m", "exporters.quantize", str(fp32), str(int8), *calibration, "--frames", str(frames)],
+        check=True,
+        cwd=ROOT,
+    )
+    a, results, gate = precision_gates(fp32, int8, test, run)
+    b = results[list(results)[-1]]  # the runtime the service picks here by default (the last tried)
+    chosen, result = (int8, b) if gate["pass"] else (fp32, a)
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(
+        chosen, dest, ignore=shutil.ignore_patterns("weights.pt")
+    )  # the shipped folder: ONNX and model.json only
+    write_model_json(dest, run, args, test, train, a, results, result, gate)
     size = sum(f.stat().st_size for f in dest.iterdir()) / 2**20
     diffs = "; ".join(
         f"{rt}: Abs Rel {g['diff_abs_rel']:+.4f}, normals {g['diff_normal_deg']:+.2f} deg"

@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
-# Train the shipped default model (models/colde-phantom/, v5) from the phantom dataset recipe, as
-# it was trained on this CPU, resumable (run the script again after an interruption and it
-# continues from the run's checkpoints/last.pt):
+# The first step of the shipped default model (models/colde-phantom, v6.1): its depth and normal
+# networks, trained from the phantom dataset recipe as they were on a 2-core CPU, resumable (run the
+# script again after an interruption and it continues from the run's checkpoints/last.pt):
 #   runs/colde-v5-sup: supervised pre-training on the phantom's truth (depth, normals, pose;
 #   colde_core/train/supervised.py) with colour jitter, on the randomised-style colons (the
-#   orange family held out) and the classic training colons, from random weights. This is v5.
+#   orange family held out) and the classic training colons, from random weights (this was v5).
+# Then scripts/train_pose_v6.sh teaches PoseNet again from its weights (v6), and
+# scripts/ship_model.py makes the int8 copy, scores it and writes models/colde-phantom (v6.1):
+#   bash scripts/train_default_model.sh && bash scripts/train_pose_v6.sh \
+#     && .venv/bin/python scripts/ship_model.py --run runs/colde-v6-pose --dest models/colde-phantom
 # COLDE_SELF_SUPERVISED=1 also runs the paper's three self-supervised stages from its weights
 # (runs/colde-v5, --init), as one adapts it to video without ground truth; on the phantom's
-# validation colons that run was worse (docs/model-card.md), so v5 ships run 1.
-#   bash scripts/train_default_model.sh && .venv/bin/python scripts/ship_model.py --run runs/colde-v5-sup
+# validation colons that run was worse (docs/model-card.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python

@@ -163,7 +163,7 @@ def write_picture(out: Path, title: str = "") -> Path:
     return path
 
 
-def stream_main(argv: list[str] | None = None) -> int:
+def stream_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="colde-stream",
         description="Stream a video or sequence folder to a running colde-serve, show live coverage, save the results.",
@@ -176,7 +176,11 @@ def stream_main(argv: list[str] | None = None) -> int:
     p.add_argument("--session", help="continue this session instead of creating one")
     p.add_argument("--out", help="save mesh.ply, holes.json and trajectory.txt here at the end")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = p.parse_args(argv)
+    return p
+
+
+def stream_main(argv: list[str] | None = None) -> int:
+    args = stream_parser().parse_args(argv)
     import os
 
     from tqdm import tqdm
@@ -241,14 +245,18 @@ def stream_main(argv: list[str] | None = None) -> int:
         f"coverage {coverage_text(cov, 1)}, {end.get('holes')} holes"
     )
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "mesh.ply").write_bytes(client.mesh(sid))
-        (out / "holes.json").write_text(json.dumps(client.holes(sid), indent=2))
-        (out / "trajectory.txt").write_text(client.trajectory(sid))
-        write_picture(out, title=f"session {sid}")
-        print(f"saved {out}/mesh.ply, holes.json, trajectory.txt, picture.png")
+        save_results(client, sid, Path(args.out))
     return 0
+
+
+def save_results(client: ColdeClient, sid: str, out: Path) -> None:
+    """mesh.ply, holes.json, trajectory.txt and picture.png of session ``sid`` into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "mesh.ply").write_bytes(client.mesh(sid))
+    (out / "holes.json").write_text(json.dumps(client.holes(sid), indent=2))
+    (out / "trajectory.txt").write_text(client.trajectory(sid))
+    write_picture(out, title=f"session {sid}")
+    print(f"saved {out}/mesh.ply, holes.json, trajectory.txt, picture.png")
 
 
 if __name__ == "__main__":

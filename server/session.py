@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import os
 import re
 import secrets
 import shutil
@@ -20,25 +19,23 @@ import time
 from collections import deque
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from colde_core.camera import MAX_CAMERA_SIDE, camera_from_json, camera_to_json, check_mask, mask_pixels
-from colde_core.imageheader import HeaderError, read_header
+from colde_core.camera import camera_from_json, camera_to_json, check_mask, mask_pixels
 from colde_core.types import Frame, Intrinsics
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
+from server.frames import decode_frame, preview_image
 from server.metrics import Metrics
+from server.snapshots import read_snapshot, write_snapshot
 
 log = logging.getLogger("colde.server")
 
 OUTBOX_LIMIT = 10000
 SESSION_ID = re.compile(r"(?:[a-z0-9]{1,16}-)?[0-9a-f]{16}")
 """A session id: 16 hex digits, after the server's name and a dash when it has one."""
-ASPECT_TOLERANCE = 0.01
-"""A frame of another size is scaled to the camera's when its aspect ratio is within this."""
 
 
 class SessionError(Exception):
@@ -171,7 +168,7 @@ class Session:
         self._last_snapshot = time.monotonic()
         self._dirty = False
         self._holes_signature = None
-        self._recent: deque[tuple[float, float]] = deque(maxlen=200)  # (time, latency ms) of processed frames
+        self.recent: deque[tuple[float, float]] = deque(maxlen=200)  # (time, latency ms) of processed frames
         self.latest_images: tuple[int, np.ndarray, np.ndarray | None] | None = None
         """(frame index, RGB, depth) of the newest processed frame, in memory only (see ``preview``)."""
         self._count_lock = threading.Lock()
@@ -253,38 +250,11 @@ class Session:
         return prepared
 
     def _decode(self, data: bytes) -> tuple[np.ndarray | None, str]:
-        """(RGB at the camera's size, "") or (None, why it was refused): the header is read first,
-        so nothing too large or of the wrong shape is ever decoded."""
-        try:
-            header = read_header(data)
-        except HeaderError as e:
-            return None, str(e)
-        cam = self.camera
-        if max(header.width, header.height) > MAX_CAMERA_SIDE:
-            return (
-                None,
-                f"frame is {header.width}x{header.height}: larger than {MAX_CAMERA_SIDE} "
-                "pixels a side; nothing was decoded",
-            )
-        if abs(header.width / header.height - cam.width / cam.height) > ASPECT_TOLERANCE * cam.width / cam.height:
-            return (
-                None,
-                f"frame is {header.width}x{header.height}, the session's camera "
-                f"is {cam.width}x{cam.height}: aspect ratios differ by more than "
-                "1%",
-            )
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # gray, 16-bit, alpha, CMYK -> 8-bit BGR
-        if bgr is None:
-            return (
-                None,
-                f"undecodable {header.format.upper()} ({header.width}x{header.height}): "
-                "the data is corrupt or truncated",
-            )
-        if bgr.shape[:2] != (cam.height, cam.width):
-            self.resized_from = [int(bgr.shape[1]), int(bgr.shape[0])]
-            interp = cv2.INTER_AREA if bgr.shape[1] > cam.width else cv2.INTER_LINEAR
-            bgr = cv2.resize(bgr, (cam.width, cam.height), interpolation=interp)
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), ""
+        """(RGB at the camera's size, "") or (None, why it was refused) (``server.frames.decode_frame``)."""
+        rgb, refusal, resized_from = decode_frame(data, self.camera)
+        if resized_from is not None:
+            self.resized_from = resized_from
+        return rgb, refusal
 
     def _failed(self, item: Item, e: BaseException) -> None:
         """A frame whose handling raised: logged with its traceback, counted, answered rejected."""
@@ -308,37 +278,17 @@ class Session:
         self._answer(item.index, result.status, result.T_world_cam, result.error, item.received, result.timings_ms)
 
     def preview(self, part: str) -> tuple[int, bytes] | None:
-        """The newest processed frame ("frame": JPEG) or its depth ("depth": colour PNG), small.
-
-        Encoded when a viewer asks, not per frame: the fuse worker only keeps references."""
+        """The newest processed frame ("frame": JPEG) or its depth ("depth": colour PNG), small;
+        encoded when a viewer asks, not per frame (``server.frames.preview_image``)."""
         latest = self.latest_images
-        if latest is None:
-            return None
-        index, rgb, depth = latest
-        h, w = rgb.shape[:2]
-        scale = min(1.0, 320 / w)
-        size = (max(1, int(w * scale)), max(1, int(h * scale)))
-        if part == "frame":
-            small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-            return index, cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[
-                1
-            ].tobytes()
-        if depth is None:
-            return None
-        d = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
-        ok = d > 0
-        lo, hi = (np.percentile(d[ok], 2), np.percentile(d[ok], 98)) if ok.any() else (0.0, 1.0)
-        norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
-        colour = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)
-        colour[~ok] = 0
-        return index, cv2.imencode(".png", colour)[1].tobytes()
+        return None if latest is None else preview_image(latest, part)
 
     def _answer(
         self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None
     ) -> None:
         latency = 1000 * (time.perf_counter() - received) if received is not None else None
         if latency is not None and status in ("tracked", "lost"):
-            self._recent.append((time.time(), latency))
+            self.recent.append((time.time(), latency))
         with self._count_lock:
             if status in ("tracked", "lost"):
                 self.counts["processed"] += 1
@@ -366,58 +316,11 @@ class Session:
     # -- queries -----------------------------------------------------------------------------
     def live(self) -> dict:
         """Frame rate and latency over the last few seconds of processed frames."""
-        now = time.time()
-        recent = [(t, ms) for t, ms in list(self._recent) if now - t <= 5.0]
-        lat = np.array([ms for _, ms in recent]) if recent else np.zeros(0)
-        span = (recent[-1][0] - recent[0][0]) if len(recent) > 1 else 0.0
-        return {
-            "fps": round((len(recent) - 1) / span, 2) if span > 0 else 0.0,
-            "latency_ms": {
-                "p50": round(float(np.percentile(lat, 50)), 1),
-                "p95": round(float(np.percentile(lat, 95)), 1),
-            }
-            if len(lat)
-            else None,
-            "last_frame": self.latest_images[0] if self.latest_images else None,
-        }
+        return live_rates(list(self.recent), self.latest_images)
 
     def describe(self) -> dict:
-        latest = self.recon.latest
-        return {
-            "live": self.live(),
-            "session_id": self.id,
-            "camera": camera_to_json(self.camera, self.mask),
-            "frames": {k: v for k, v in self.counts.items()},
-            "tracking": self.state,
-            "skip_reason": self.skip_reason if self.state == SKIPPED else None,
-            "segments": len(self.recon.volumes),
-            "coverage": latest.report.coverage,
-            "holes": len(latest.report.holes),
-            "mesh": {
-                "vertices": len(latest.vertices),
-                "triangles": len(latest.triangles),
-                "version": latest.version,
-                "blocks": sum(v.blocks for v in list(self.recon.volumes)),
-            },
-            "connected": self.connections,
-            "created": self.created,
-            "idle_s": round(time.time() - self.last_activity, 1),
-            "depth_scale": self.recon.scale,
-            "resized_from": self.resized_from,
-            "resized_to": [self.camera.width, self.camera.height] if self.resized_from else None,
-            "undistorted_fov_deg": round(self.recon.camera.fov_deg, 1),
-            "fov_narrowed": self.recon.camera.narrowed,
-            "worker_restarts": self.worker_restarts,
-            "tracker": self.recon.cfg.tracker.method,
-            "deferred": self.recon.refiner is not None,
-            "refiner": {
-                "refined": self.recon.refiner.refined,
-                "passed_over": self.recon.refiner.passed_over,
-                "waiting": self.recon.refiner.waiting,
-            }
-            if self.recon.refiner
-            else None,
-        }
+        """The session's state as ``GET /v1/sessions/{id}`` gives it (``describe_session``)."""
+        return describe_session(self)
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
         return self.recon.trajectory()
@@ -476,20 +379,12 @@ class Session:
                 "owner": self.settings.server_name,
             }
             report = self.recon.latest.report.to_json()
-        tmp = folder / "state.tmp.npz"
-        np.savez(tmp, **state)
-        os.replace(tmp, folder / "state.npz")
-        for name, value in (("holes.json", report), ("session.json", meta)):
-            t = folder / (name + ".tmp")
-            t.write_text(json.dumps(value))
-            os.replace(t, folder / name)
+        write_snapshot(folder, state, meta, report)
         self._last_snapshot = time.monotonic()
         self._dirty = False
 
     def restore(self, folder: Path) -> None:
-        meta = json.loads((folder / "session.json").read_text())
-        with np.load(folder / "state.npz") as z:
-            state = {k: z[k] for k in z.files}
+        meta, state = read_snapshot(folder)
         self.recon.restore(state)
         self.counts.update(meta.get("counts", {}))
         self.created = meta.get("created", self.created)
@@ -507,6 +402,64 @@ class Session:
         ):
             # with a shared --data-dir, a session another server took over keeps its snapshot
             shutil.rmtree(self.data_dir / "sessions" / self.id, ignore_errors=True)
+
+
+def live_rates(recent: list[tuple[float, float]], latest_images) -> dict:
+    """Frame rate and latency over the last 5 s of ``recent`` (time, latency ms) processed frames."""
+    now = time.time()
+    recent = [(t, ms) for t, ms in recent if now - t <= 5.0]
+    lat = np.array([ms for _, ms in recent]) if recent else np.zeros(0)
+    span = (recent[-1][0] - recent[0][0]) if len(recent) > 1 else 0.0
+    return {
+        "fps": round((len(recent) - 1) / span, 2) if span > 0 else 0.0,
+        "latency_ms": {
+            "p50": round(float(np.percentile(lat, 50)), 1),
+            "p95": round(float(np.percentile(lat, 95)), 1),
+        }
+        if len(lat)
+        else None,
+        "last_frame": latest_images[0] if latest_images else None,
+    }
+
+
+def describe_session(session: Session) -> dict:
+    """The session's state: counts, tracking, coverage, the mesh's size, the camera and the refiner."""
+    latest = session.recon.latest
+    return {
+        "live": session.live(),
+        "session_id": session.id,
+        "camera": camera_to_json(session.camera, session.mask),
+        "frames": {k: v for k, v in session.counts.items()},
+        "tracking": session.state,
+        "skip_reason": session.skip_reason if session.state == SKIPPED else None,
+        "segments": len(session.recon.volumes),
+        "coverage": latest.report.coverage,
+        "holes": len(latest.report.holes),
+        "mesh": {
+            "vertices": len(latest.vertices),
+            "triangles": len(latest.triangles),
+            "version": latest.version,
+            "blocks": sum(v.blocks for v in list(session.recon.volumes)),
+        },
+        "connected": session.connections,
+        "created": session.created,
+        "idle_s": round(time.time() - session.last_activity, 1),
+        "depth_scale": session.recon.scale,
+        "resized_from": session.resized_from,
+        "resized_to": [session.camera.width, session.camera.height] if session.resized_from else None,
+        "undistorted_fov_deg": round(session.recon.camera.fov_deg, 1),
+        "fov_narrowed": session.recon.camera.narrowed,
+        "worker_restarts": session.worker_restarts,
+        "tracker": session.recon.cfg.tracker.method,
+        "deferred": session.recon.refiner is not None,
+        "refiner": {
+            "refined": session.recon.refiner.refined,
+            "passed_over": session.recon.refiner.passed_over,
+            "waiting": session.recon.refiner.waiting,
+        }
+        if session.recon.refiner
+        else None,
+    }
 
 
 def snapshot_owner(folder: Path) -> str | None:

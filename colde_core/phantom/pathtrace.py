@@ -139,75 +139,12 @@ class PathTracedRenderer(Renderer):
         self.seed = seed
         self._frame = 0
         self._pose: np.ndarray | None = None
-        vertices, normals, uvs, triangles = uv_mesh(colon, texture)
-        mesh = mi.Mesh("colon", len(vertices), len(triangles), has_vertex_normals=True, has_vertex_texcoords=True)
-        params = mi.traverse(mesh)
-        # each buffer as the variant stores it (a JIT array on LLVM, a dynamic array on scalar)
-        for key, data in (
-            ("vertex_positions", vertices),
-            ("vertex_normals", normals),
-            ("vertex_texcoords", uvs),
-            ("faces", triangles),
-        ):
-            params[key] = type(params[key])(data.ravel())
-        params.update()
-        albedo = mi.Bitmap(np.ascontiguousarray(texture.albedo, dtype=np.float32))
-        wet = mi.Bitmap(np.ascontiguousarray(texture.wetness[..., None], dtype=np.float32))
-        bsdf = mi.load_dict(
-            {
-                "type": "principled",
-                "base_color": {
-                    "type": "bitmap",
-                    "bitmap": albedo,
-                    "raw": True,
-                    "wrap_mode": "repeat",
-                    "filter_type": "bilinear",
-                },
-                "roughness": self.pt.roughness,
-                "specular": 0.5,
-                "clearcoat": {
-                    "type": "bitmap",
-                    "bitmap": wet,
-                    "raw": True,
-                    "wrap_mode": "repeat",
-                    "filter_type": "bilinear",
-                },
-                "clearcoat_gloss": self.pt.clearcoat_gloss,
-                "flatness": self.pt.flatness,
-            }
-        )
-        mesh.set_bsdf(bsdf)
+        mesh = _mitsuba_mesh(mi, colon, texture, self.pt)
+        scene = {"type": "scene", "integrator": {"type": "path", "max_depth": int(self.pt.bounces)}}
+        scene["sensor"] = _sensor(intrinsics, self.pt.spp)
+        scene["colon"] = mesh
+        scene.update(_spot_lights(mi, cfg, self.pt.spot_cutoff_deg))
         K = intrinsics.K
-        w, h = intrinsics.width, intrinsics.height
-        hfov = float(np.degrees(2 * np.arctan((w / 2.0) / K[0, 0])))
-        scene = {
-            "type": "scene",
-            "integrator": {"type": "path", "max_depth": int(self.pt.bounces)},
-            "sensor": {
-                "type": "perspective",
-                "fov": hfov,
-                "fov_axis": "x",
-                "near_clip": 0.5,
-                "far_clip": 1000.0,
-                # Mitsuba's film centre is the image centre; OpenCV's cx = (w - 1) / 2 is the same point.
-                "principal_point_offset_x": -(K[0, 2] - (w - 1) / 2.0) / w,
-                "principal_point_offset_y": -(K[1, 2] - (h - 1) / 2.0) / h,
-                "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb", "rfilter": {"type": "box"}},
-                "sampler": {"type": "independent", "sample_count": int(self.pt.spp)},
-            },
-            "colon": mesh,
-        }
-        cutoff = self.pt.spot_cutoff_deg
-        if cfg.spot_exponent > 0:  # the angle where cos ** exponent falls to 5%
-            cutoff = min(89.0, float(np.degrees(np.arccos(0.05 ** (1.0 / cfg.spot_exponent)))))
-        for k, (x, y, z, gain) in enumerate(cfg.lights):
-            scene[f"light{k}"] = {
-                "type": "spot",
-                "intensity": {"type": "rgb", "value": [100.0 * gain] * 3},
-                "cutoff_angle": cutoff,
-                "beam_width": cutoff * 0.6,
-                "to_world": mi.ScalarTransform4f().translate([x, y, z]),
-            }
         self._light_offsets = [
             np.array([[1, 0, 0, x], [0, 1, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], float) for x, y, z, _ in cfg.lights
         ]
@@ -265,3 +202,68 @@ class PathTracedRenderer(Renderer):
             rows, cols = np.indices(want.shape)
             out[..., c] = (1 - a) * stack[k, rows, cols] + a * stack[k + 1, rows, cols]
         return out
+
+
+def _mitsuba_mesh(mi, colon: Colon, texture: Texture, pt: PathTraceConfig):
+    """The colon as a Mitsuba mesh with uvs, wearing the mucosa's principled BSDF."""
+    vertices, normals, uvs, triangles = uv_mesh(colon, texture)
+    mesh = mi.Mesh("colon", len(vertices), len(triangles), has_vertex_normals=True, has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    # each buffer as the variant stores it (a JIT array on LLVM, a dynamic array on scalar)
+    for key, data in (
+        ("vertex_positions", vertices),
+        ("vertex_normals", normals),
+        ("vertex_texcoords", uvs),
+        ("faces", triangles),
+    ):
+        params[key] = type(params[key])(data.ravel())
+    params.update()
+
+    def bitmap(values: np.ndarray) -> dict:
+        data = mi.Bitmap(np.ascontiguousarray(values, dtype=np.float32))
+        return {"type": "bitmap", "bitmap": data, "raw": True, "wrap_mode": "repeat", "filter_type": "bilinear"}
+
+    bsdf = {
+        "type": "principled",
+        "base_color": bitmap(texture.albedo),
+        "roughness": pt.roughness,
+        "specular": 0.5,
+        "clearcoat": bitmap(texture.wetness[..., None]),  # the wet film, where the mucosa is wet
+        "clearcoat_gloss": pt.clearcoat_gloss,
+        "flatness": pt.flatness,
+    }
+    mesh.set_bsdf(mi.load_dict(bsdf))
+    return mesh
+
+
+def _sensor(intrinsics: Intrinsics, spp: int) -> dict:
+    """A pinhole sensor with the intrinsics' field of view and principal point."""
+    K, w, h = intrinsics.K, intrinsics.width, intrinsics.height
+    return {
+        "type": "perspective",
+        "fov": float(np.degrees(2 * np.arctan((w / 2.0) / K[0, 0]))),
+        "fov_axis": "x",
+        "near_clip": 0.5,
+        "far_clip": 1000.0,
+        # Mitsuba's film centre is the image centre; OpenCV's cx = (w - 1) / 2 is the same point.
+        "principal_point_offset_x": -(K[0, 2] - (w - 1) / 2.0) / w,
+        "principal_point_offset_y": -(K[1, 2] - (h - 1) / 2.0) / h,
+        "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb", "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent", "sample_count": int(spp)},
+    }
+
+
+def _spot_lights(mi, cfg: AppearanceConfig, cutoff_deg: float) -> dict:
+    """The style's lights as spot emitters in the camera frame (placed at each pose by ``shade``)."""
+    if cfg.spot_exponent > 0:  # the angle where cos ** exponent falls to 5%
+        cutoff_deg = min(89.0, float(np.degrees(np.arccos(0.05 ** (1.0 / cfg.spot_exponent)))))
+    return {
+        f"light{k}": {
+            "type": "spot",
+            "intensity": {"type": "rgb", "value": [100.0 * gain] * 3},
+            "cutoff_angle": cutoff_deg,
+            "beam_width": cutoff_deg * 0.6,
+            "to_world": mi.ScalarTransform4f().translate([x, y, z]),
+        }
+        for k, (x, y, z, gain) in enumerate(cfg.lights)
+    }

@@ -42,6 +42,24 @@ def _up(x: torch.Tensor, size) -> torch.Tensor:
     return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
+def _masks(cfg: LossConfig, choose, identity, valid, idx, warped, spec_t, view) -> torch.Tensor:
+    """The paper's auto, specular and valid masks for the chosen source ``idx`` (B, 1, H, W), combined,
+    times the field of view: the same choice the loss made, so a source that falls outside the view
+    is not the best one."""
+    B, S, H, W = choose.shape
+    auto = L.auto_mask(choose, identity) if cfg.auto_mask else None
+    val = valid.view(B, S, H, W).gather(1, idx) if cfg.valid_mask else None
+    spec = None
+    if cfg.specular_mask:
+        warped_pick = warped.view(B, S, 3, H, W).gather(1, idx.unsqueeze(2).expand(B, 1, 3, H, W))[:, 0]
+        spec = spec_t * L.specular_mask(warped_pick, cfg.specular_value_min, cfg.specular_saturation_max)
+    masks = [m for m in (auto, spec, val) if m is not None]
+    mask = L.combined_mask(*masks) if masks else torch.ones_like(choose[:, :1])
+    if view is not None:  # the field of view applies whichever masks are switched on
+        mask = mask * view
+    return mask
+
+
 def colde_loss(
     depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int, bf16: bool = False
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -97,17 +115,7 @@ def colde_loss(
         choose = photo_bs + (1.0 - valid.view(B, S, H, W)) * 1e3 if cfg.valid_mask else photo_bs
         idx = L.argmin_sources(choose)
         pick = {k: v.view(B, S, H, W).gather(1, idx) for k, v in terms.items()}
-        # the same choice the loss made: a source that falls outside the view is not the best one
-        auto = L.auto_mask(choose, identity) if cfg.auto_mask else None
-        val = valid.view(B, S, H, W).gather(1, idx) if cfg.valid_mask else None
-        spec = None
-        if cfg.specular_mask:
-            warped_pick = warped.view(B, S, 3, H, W).gather(1, idx.unsqueeze(2).expand(B, 1, 3, H, W))[:, 0]
-            spec = spec_t * L.specular_mask(warped_pick, cfg.specular_value_min, cfg.specular_saturation_max)
-        masks = [m for m in (auto, spec, val) if m is not None]
-        mask = L.combined_mask(*masks) if masks else torch.ones_like(pick["photo"])
-        if batch.view is not None:  # the field of view applies whichever masks are switched on
-            mask = mask * batch.view
+        mask = _masks(cfg, choose, identity, valid, idx, warped, spec_t, batch.view)
         orth = None
         if use_orth:
             orth = L.orthogonality_loss(N, D, torch.cat([batch.K_inv, K_inv_rep], 0))

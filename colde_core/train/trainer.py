@@ -63,6 +63,41 @@ def init_fov_deg(init: str | Path | None) -> float | None:
         return None
 
 
+def load_init_weights(path: Path, depth_net, pose_net, device, cfg) -> tuple[str, bool]:
+    """Load ``--init``'s weights into the networks: a checkpoint, the weights.pt of a model folder
+    colde-train wrote, or (the shipped model) the weights read back from its ONNX files. Returns
+    what was loaded, for the model card, and whether the batch norms must stay frozen (folded)."""
+    if path.is_dir():
+        if not (path / "weights.pt").is_file():
+            if not (path / "depth_normal.onnx").is_file():
+                raise FileNotFoundError(
+                    f"--init {path}: not a model folder (no weights.pt, no depth_normal.onnx) and not a checkpoint"
+                )
+            # only the ONNX files (the shipped model): the weights read back from them
+            try:
+                load_model_folder(depth_net, pose_net, path, cfg.height, cfg.width)
+            except ValueError as e:
+                raise ValueError(f"--init {path}: {e}") from None
+            depth_net.to(device)
+            pose_net.to(device)
+            return f"{path} (weights read back from its ONNX files; batch norms folded, kept frozen)", True
+        path = path / "weights.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"--init {path}: no such file")
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # a truncated or foreign file
+        raise ValueError(f"--init {path}: cannot read it as a checkpoint ({e})") from None
+    if not isinstance(state, dict) or not {"depth_net", "pose_net"} <= set(state):
+        raise ValueError(f"--init {path}: not a colde-train checkpoint (needs depth_net and pose_net weights)")
+    try:
+        depth_net.load_state_dict(state["depth_net"])  # fp16 weights are cast to the networks' fp32
+        pose_net.load_state_dict(state["pose_net"])
+    except RuntimeError as e:
+        raise ValueError(f"--init {path}: weights do not fit these networks ({str(e).splitlines()[0]})") from None
+    return str(path), False
+
+
 class Trainer:
     def __init__(
         self,
@@ -295,39 +330,9 @@ class Trainer:
         os.replace(tmp, self.ckpt_path)
 
     def _load_init(self, path: Path) -> None:
-        """Start the schedule from another run's weights (its checkpoint, or the weights.pt of a
-        model folder colde-train wrote), not from scratch."""
-        if path.is_dir():
-            if not (path / "weights.pt").is_file():
-                if not (path / "depth_normal.onnx").is_file():
-                    raise FileNotFoundError(
-                        f"--init {path}: not a model folder (no weights.pt, no depth_normal.onnx) and not a checkpoint"
-                    )
-                # only the ONNX files (the shipped model): the weights read back from them
-                try:
-                    load_model_folder(self.depth_net, self.pose_net, path, self.cfg.height, self.cfg.width)
-                except ValueError as e:
-                    raise ValueError(f"--init {path}: {e}") from None
-                self.depth_net.to(self.device)
-                self.pose_net.to(self.device)
-                self.frozen_batch_norm = True
-                self.init = f"{path} (weights read back from its ONNX files; batch norms folded, kept frozen)"
-                return
-            path = path / "weights.pt"
-        if not path.is_file():
-            raise FileNotFoundError(f"--init {path}: no such file")
-        try:
-            state = torch.load(path, map_location=self.device, weights_only=False)
-        except Exception as e:  # a truncated or foreign file
-            raise ValueError(f"--init {path}: cannot read it as a checkpoint ({e})") from None
-        if not isinstance(state, dict) or not {"depth_net", "pose_net"} <= set(state):
-            raise ValueError(f"--init {path}: not a colde-train checkpoint (needs depth_net and pose_net weights)")
-        try:
-            self.depth_net.load_state_dict(state["depth_net"])  # fp16 weights are cast to the networks' fp32
-            self.pose_net.load_state_dict(state["pose_net"])
-        except RuntimeError as e:
-            raise ValueError(f"--init {path}: weights do not fit these networks ({str(e).splitlines()[0]})") from None
-        self.init = str(path)
+        """Start the schedule from another run's weights (``load_init_weights``), not from scratch."""
+        self.init, frozen = load_init_weights(path, self.depth_net, self.pose_net, self.device, self.cfg)
+        self.frozen_batch_norm = self.frozen_batch_norm or frozen
 
     def _load_checkpoint(self) -> None:
         state = torch.load(self.ckpt_path, map_location=self.device, weights_only=False)

@@ -50,3 +50,27 @@ def test_the_precision_gate_allows_0_005_abs_rel_and_1_degree():
     assert not precision_gate(fp32, {"abs_rel": 0.1390, "normal_median_deg": 25.2})[
         "pass"
     ]  # normals 1.24 deg off, either way
+
+
+def test_depth_boundary_errors_find_a_fold_step_and_grow_as_it_is_smeared_or_moved():
+    """iBims-1's DBE on occlusion edges: zero for the truth itself, the shift in pixels for a step in
+    the wrong place, the 10-pixel cap for a smooth blob that has no step at all, and a step that was
+    predicted at half the resolution and upsampled still counts as found."""
+    import cv2
+
+    from colde_core.metrics import DBE_MAX_PX, depth_boundary_errors, depth_edges
+
+    gt = np.full((64, 80), 40.0, np.float32)
+    gt[:, 40:] = 20.0  # a fold's crest (20 mm) in front of the wall behind it (40 mm)
+    wall = np.fromfunction(lambda y, x: 30.0 + 0.2 * x, (64, 80), dtype=np.float32)  # a smooth slope
+    assert depth_edges(gt).any(0).nonzero()[0].tolist() == [39, 40] and not depth_edges(wall).any()
+    assert depth_boundary_errors(gt, gt) == {"dbe_acc": 0.0, "dbe_comp": 0.0}
+    moved = np.roll(gt, 4, axis=1)
+    moved[:, :4] = 40.0
+    assert depth_boundary_errors(moved, gt)["dbe_comp"] == pytest.approx(3.5, abs=0.6)
+    blob = depth_boundary_errors(cv2.GaussianBlur(gt, (0, 0), 8), gt)
+    assert blob == {"dbe_acc": DBE_MAX_PX, "dbe_comp": DBE_MAX_PX}
+    half = cv2.resize(cv2.resize(gt, (40, 32), interpolation=cv2.INTER_AREA), (80, 64), interpolation=cv2.INTER_LINEAR)
+    assert depth_boundary_errors(half, gt)["dbe_comp"] <= 1.0
+    assert np.isnan(depth_boundary_errors(gt, wall)["dbe_acc"])  # no true edge: nothing to score
+    assert depth_boundary_errors(gt * 3.7, gt) == {"dbe_acc": 0.0, "dbe_comp": 0.0}  # scale does not matter

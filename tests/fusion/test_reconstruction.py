@@ -1239,3 +1239,20 @@ def test_a_light_whose_gain_swings_neither_moves_the_odometry_nor_fails_the_chec
     assert residual[False, "brighter"] > max(limit, 5 * residual[False, "same"])  # off: the check fails it
     assert residual[True, "brighter"] < min(0.5 * limit, 0.25 * residual[False, "brighter"])  # on: it passes
     assert np.abs(poses[True, "brighter"][:3, 3] - poses[True, "same"][:3, 3]).max() < 0.02 * scale
+
+
+def test_the_user_settings_are_settings_and_the_reference_lists_exactly_them():
+    """The dozen settings a user changes exist, the rest are the tuning group, and the reference
+    page's settings table names exactly the user ones."""
+    from pathlib import Path
+
+    from fusion.config import USER_SETTINGS, setting_names, tuning_settings
+
+    names = setting_names()
+    assert len(names) == len(set(names)) > 50
+    assert set(USER_SETTINGS) <= set(names) and 10 <= len(USER_SETTINGS) <= 16
+    assert sorted(tuning_settings() + list(USER_SETTINGS)) == sorted(names)
+    page = (Path(__file__).parents[2] / "docs" / "reconstruction.md").read_text()
+    table = page[page.index("## Settings") :].split("\n\n")[2]
+    listed = [line.split("`")[1] for line in table.splitlines()[2:]]
+    assert listed == list(USER_SETTINGS)

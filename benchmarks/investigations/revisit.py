@@ -1,6 +1,7 @@
 """Going back over wall already seen: forward, back over about 3 cm, forward again.
 
-    .venv/bin/python benchmarks/revisit.py [--clip data/phantom/test/seed-3000] [--back-mm 30] [--out out/revisit]
+    .venv/bin/python benchmarks/investigations/revisit.py [--clip data/phantom/test/seed-3000] [--back-mm 30] [--out
+        out/revisit]
 
 A phantom clip is replayed as a withdrawal that turns back: frames 0 .. a, then back to b (the
 camera path between them ``--back-mm`` long), then forward to the end; written as its own
@@ -23,7 +24,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from live_map import offline, scores, stream_live  # benchmarks/ (the scripts run from this folder)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the user benchmarks it builds on
+from live_map import offline, scores, stream_live
 from stream_load import free_port
 
 from colde_core import tum

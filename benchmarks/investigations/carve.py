@@ -1,7 +1,7 @@
 """The free-space grid's carving cost per view (``fusion.freespace.FreeSpace.carve``), with and
 without the beams between the decimated rays (``holes.ray_fill``).
 
-    .venv/bin/python benchmarks/carve.py [--seq data/phantom/hard-tune/seed-5106] [--every 2]
+    .venv/bin/python benchmarks/investigations/carve.py [--seq data/phantom/hard-tune/seed-5106] [--every 2]
 
 Carves a sequence's true depth (every ``--every``-th frame, decimated to every
 ``holes.ray_stride``-th pixel as the map hands it over) at its true poses, in one process, as the

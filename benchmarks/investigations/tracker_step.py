@@ -1,7 +1,7 @@
 """One step of the frame tracker, measured against the phantom's truth, for a model's depth.
 
-    .venv/bin/python benchmarks/tracker_step.py data/phantom/val/seed-2001 [--model models/colde-phantom] [--every 3]
-    [--aligner odometry]
+    .venv/bin/python benchmarks/investigations/tracker_step.py data/phantom/val/seed-2001
+        [--model models/colde-phantom] [--every 3] [--aligner odometry]
 
 For every n-th frame t: frame t - 1 at its true pose and true scale is the keyframe, frame t's
 depth at the clip's median scale is aligned to it by the frame tracker's ICP (no scale anchor, no

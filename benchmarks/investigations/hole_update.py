@@ -1,6 +1,6 @@
 """What one mesh-and-holes update costs at frame N of a long run, measured alone.
 
-    .venv/bin/python benchmarks/hole_update.py [--frames 5000] [--profile]
+    .venv/bin/python benchmarks/investigations/hole_update.py [--frames 5000] [--profile]
 
 A ground-truth phantom run (seed 4000, 288 x 224) is fused for ``--frames`` frames with the mesher
 in this process (updates every 250 frames, so the mirror grows as it does in a stream); then,

@@ -1,7 +1,7 @@
 """Tracker comparison on ground-truth depth: camera-centre error against the truth.
 
-    .venv/bin/python benchmarks/trackers.py [--seq data/phantom/test/seed-3000] [--frames 60] [keyframe model_icp
-    model_odometry]
+    .venv/bin/python benchmarks/investigations/trackers.py [--seq data/phantom/test/seed-3000] [--frames 60]
+        [keyframe model_icp model_odometry]
 
 No PoseNet (the guess is "no motion"), so the figures isolate the refinement.
 """

@@ -1,7 +1,7 @@
 """The live reconstruction outside the server, for its memory: Open3D's thread limit and the
 network's threads as the knobs.
 
-    .venv/bin/python benchmarks/pipeline_memory.py FRAMES OPEN3D_THREADS [--network-threads N]
+    .venv/bin/python benchmarks/investigations/pipeline_memory.py FRAMES OPEN3D_THREADS [--network-threads N]
 
 Test colon 3000 played back and forth as JPEG frames at 20 fps through the service's two-thread
 ``FramePipeline`` (decode + ``Reconstruction.prepare`` | ``Reconstruction.fuse``), deferred (the
@@ -42,7 +42,7 @@ def main():
     from fusion.reconstruction import Reconstruction
     from server.client import encode_frames
 
-    seq = open_sequence(Path(__file__).resolve().parents[1] / "data" / "phantom" / "test" / "seed-3000")
+    seq = open_sequence(Path(__file__).resolve().parents[2] / "data" / "phantom" / "test" / "seed-3000")
     frames = list(encode_frames(seq))
     import open3d as o3d
 

@@ -1,6 +1,6 @@
 """What the shipped networks get systematically wrong, against the phantom's ground truth.
 
-    .venv/bin/python benchmarks/network_bias.py [SEQ ...] [--model DIR] [--every 3] [--kept]
+    .venv/bin/python benchmarks/investigations/network_bias.py [SEQ ...] [--model DIR] [--every 3] [--kept]
 
 For each sequence:
 - PoseNet: the mean and spread of its rotation error per frame pair (axis-angle of

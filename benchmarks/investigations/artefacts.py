@@ -1,8 +1,7 @@
 """The offline map on phantom clips with each artefact of real video, against the clean clip.
 
-    .venv/bin/python benchmarks/artefacts.py [--seed 2002] [--model models/colde-phantom] [--frames 200] [--set
-    KEY=VALUE] [--only CLIP]
-        [--render KEY=VALUE --out DIR]
+    .venv/bin/python benchmarks/investigations/artefacts.py [--seed 2002] [--model models/colde-phantom]
+        [--frames 200] [--set KEY=VALUE] [--only CLIP] [--render KEY=VALUE --out DIR]
 
 Renders the same colon and withdrawal clean and with one artefact each (colde-sim --set ...):
 the round border with a burnt-in overlay, wall contact (red-out), motion blur, water and bubbles,
@@ -53,7 +52,7 @@ def write_mp4(seq: Path, path: Path) -> None:
     writer.release()
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=2002, help="the colon (default: tuning colon 2002)")
     p.add_argument("--frames", type=int, default=200)
@@ -70,7 +69,11 @@ def main() -> None:
     p.add_argument(
         "--only", action="append", choices=list(VARIANTS), help="these clips (and the clean one) only (repeatable)"
     )
-    args = p.parse_args()
+    return p
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     out = Path(args.out)
     rows = {}
     for name, sets in VARIANTS.items():

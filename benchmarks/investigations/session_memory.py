@@ -1,6 +1,7 @@
 """What a session costs in memory, and whether a deleted session gives it back.
 
-    .venv/bin/python benchmarks/session_memory.py [--cycles 50] [--frames 10] [--clip data/phantom/test/seed-3000]
+    .venv/bin/python benchmarks/investigations/session_memory.py [--cycles 50] [--frames 10] [--clip
+        data/phantom/test/seed-3000]
 
 Starts a real ``colde-serve`` (the shipped model) on a free loopback port, then:
 1. the idle cost: the server's resident memory (the process and its children: the mesher
@@ -24,7 +25,7 @@ import httpx
 import psutil
 from websockets.sync.client import connect
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "server"))
 
 from serving import AUTH, Server  # noqa: E402  (the tests' real-subprocess server)

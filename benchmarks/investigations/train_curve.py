@@ -1,6 +1,6 @@
 """A short, honest training curve on phantom data, and seconds per step at two sizes.
 
-    .venv/bin/python benchmarks/train_curve.py [--steps1 240 --steps2 80] [--height 128 --width 160]
+    .venv/bin/python benchmarks/investigations/train_curve.py [--steps1 240 --steps2 80] [--height 128 --width 160]
 
 Renders a phantom clip (seed 100, 288 x 224, 150 frames) unless it exists, times training
 steps at 224 x 288 and at the smaller size, then runs stage 1 and stage 2 of the schedule at

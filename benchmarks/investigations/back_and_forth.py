@@ -1,11 +1,11 @@
 """Withdrawals that go back over wall already seen, offline: the map, and what it costs over time.
 
-    .venv/bin/python benchmarks/back_and_forth.py [--seeds tune/seed-2002 tune/seed-2003 ...] [--set KEY=VALUE ...]
-    [--out out/back-and-forth]
-    .venv/bin/python benchmarks/back_and_forth.py --long tune/seed-2002 [--passes 6] [--set ...]
+    .venv/bin/python benchmarks/investigations/back_and_forth.py [--seeds tune/seed-2002 tune/seed-2003 ...]
+        [--set KEY=VALUE ...] [--out out/back-and-forth]
+    .venv/bin/python benchmarks/investigations/back_and_forth.py --long tune/seed-2002 [--passes 6] [--set ...]
 
 Each phantom clip is replayed two ways, each written as its own phantom sequence (the same colon,
-mesh and surveyed wall; frames symlinked, ``benchmarks/revisit.py``):
+mesh and surveyed wall; frames symlinked, ``benchmarks/investigations/revisit.py``):
 
 - ``back``: forward to 3/4 of the clip, back to 0.45, forward to the end;
 - ``soak``: forward to 0.8, then back to 0.2 and forward to 0.8 twice more, then to the end.
@@ -29,13 +29,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-from live_map import offline, scores  # benchmarks/ (the scripts run from this folder)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the user benchmarks it builds on
+from live_map import offline, scores
 from revisit import layering, write_reordered
 
 from colde_core import tum
 from fusion.evaluate import evaluate_reconstruction
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "phantom"
+DATA = Path(__file__).resolve().parents[2] / "data" / "phantom"
 TUNE = ["tune/seed-2002", "tune/seed-2003", "tune/seed-2004"]
 
 

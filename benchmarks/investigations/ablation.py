@@ -1,7 +1,7 @@
 """The paper's Table 3 on our phantom: the same budget for every variant, scored on the test colons.
 
-    .venv/bin/python benchmarks/ablation.py [--steps 1200] [--height 128 --width 160] [--device cpu|cuda] [--precision
-    bf16] [--only NAME ...]
+    .venv/bin/python benchmarks/investigations/ablation.py [--steps 1200] [--height 128 --width 160]
+        [--device cpu|cuda] [--precision bf16] [--only NAME ...]
 
 Each variant trains with `colde-train` (the full three-stage schedule, `--max-steps` shared the
 same way) on the training split of scripts/phantom_dataset.py into runs/ablation/<name>/,
@@ -19,7 +19,8 @@ docs/ablation.md with this command line. Variants:
 
 The paper's Table 2 with two seeds:
 
-    .venv/bin/python benchmarks/ablation.py --only photometric photometric-spec photometric-spec-valid --seed S --runs
+    .venv/bin/python benchmarks/investigations/ablation.py --only photometric photometric-spec
+        photometric-spec-valid --seed S --runs
     runs/table2-sS --doc out/table2-sS.md
 """
 
@@ -47,93 +48,66 @@ VARIANTS = {
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "normal_median_deg")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--steps", type=int, default=1200)
-    p.add_argument("--height", type=int, default=128)
-    p.add_argument("--width", type=int, default=160)
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0, help="colde-train --seed: one seed for every variant")
-    p.add_argument(
-        "--precision",
-        choices=("fp32", "bf16"),
-        default="fp32",
-        help="colde-train --precision (bf16: faster on CPUs with AMX and recent GPUs)",
-    )
-    p.add_argument("--device", default="auto")
-    p.add_argument("--data", default="data/phantom")
-    p.add_argument("--runs", default="runs/ablation")
-    p.add_argument("--only", nargs="*")
-    p.add_argument(
-        "--doc",
-        default="docs/ablation.md",
-        help="where the table goes (its hand-written '## What this shows' section is kept)",
-    )
-    p.add_argument("--every", type=int, default=2, help="evaluate every k-th test frame")
-    args = p.parse_args()
+def train_and_score(run: Path, sets: list[str], train: list[str], test: list[str], args) -> dict:
+    """Train one variant (resuming a run left unfinished) unless its model exists, then score it on
+    the test colons; its overall depth metrics."""
+    if not (run / "model" / "depth_normal.onnx").is_file():
+        cmd = [
+            str(BIN / "colde-train"),
+            "--data",
+            *train,
+            "--out",
+            str(run),
+            "--height",
+            str(args.height),
+            "--width",
+            str(args.width),
+            "--batch-size",
+            str(args.batch_size),
+            "--max-steps",
+            str(args.steps),
+            "--seed",
+            str(args.seed),
+            "--device",
+            args.device,
+            "--precision",
+            args.precision,
+            "--set",
+            "frame_gap=3",
+            "--set",
+            "checkpoint_every=100",
+        ]
+        for s in sets:
+            cmd += ["--set", s]
+        if (run / "checkpoints" / "last.pt").is_file():
+            cmd.append("--resume")
+        print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+        subprocess.run(cmd, check=True)
+    out = run / "eval.json"
     subprocess.run(
-        [sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test"], check=True
+        [
+            str(BIN / "colde-eval"),
+            "depth",
+            "--model",
+            str(run / "model"),
+            *test,
+            "--every",
+            str(args.every),
+            "--json",
+            str(out),
+        ],
+        check=True,
     )
-    train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
-    test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
-    results = {}
-    for name, sets in VARIANTS.items():
-        if args.only and name not in args.only:
-            continue
-        run = Path(args.runs) / name
-        if not (run / "model" / "depth_normal.onnx").is_file():
-            cmd = [
-                str(BIN / "colde-train"),
-                "--data",
-                *train,
-                "--out",
-                str(run),
-                "--height",
-                str(args.height),
-                "--width",
-                str(args.width),
-                "--batch-size",
-                str(args.batch_size),
-                "--max-steps",
-                str(args.steps),
-                "--seed",
-                str(args.seed),
-                "--device",
-                args.device,
-                "--precision",
-                args.precision,
-                "--set",
-                "frame_gap=3",
-                "--set",
-                "checkpoint_every=100",
-            ]
-            for s in sets:
-                cmd += ["--set", s]
-            if (run / "checkpoints" / "last.pt").is_file():
-                cmd.append("--resume")
-            print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
-            subprocess.run(cmd, check=True)
-        out = run / "eval.json"
-        subprocess.run(
-            [
-                str(BIN / "colde-eval"),
-                "depth",
-                "--model",
-                str(run / "model"),
-                *test,
-                "--every",
-                str(args.every),
-                "--json",
-                str(out),
-            ],
-            check=True,
-        )
-        results[name] = json.loads(out.read_text())["overall"]
+    return json.loads(out.read_text())["overall"]
+
+
+def table_lines(results: dict, args) -> list[str]:
+    """The Markdown page: the command, the setting, the table, and full against photometric only."""
     lines = [
         "# Ablation on the phantom (the paper's Table 3)",
         "",
         "```",
-        "$ " + " ".join(shlex.quote(a) for a in [".venv/bin/python", "benchmarks/ablation.py", *sys.argv[1:]]),
+        f"$ .venv/bin/python benchmarks/investigations/ablation.py {shlex.join(sys.argv[1:])}",
         "```",
         "",
         f"Every variant: the three-stage schedule capped at {args.steps} "
@@ -163,6 +137,48 @@ def main() -> None:
             + (" and ".join({"abs_rel": "Abs Rel", "a1": "d < 1.25"}[k] for k in better) if better else "neither")
             + ".",
         ]
+    return lines
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser()
+    p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0, help="colde-train --seed: one seed for every variant")
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="colde-train --precision (bf16: faster on CPUs with AMX and recent GPUs)",
+    )
+    p.add_argument("--device", default="auto")
+    p.add_argument("--data", default="data/phantom")
+    p.add_argument("--runs", default="runs/ablation")
+    p.add_argument("--only", nargs="*")
+    p.add_argument(
+        "--doc",
+        default="docs/ablation.md",
+        help="where the table goes (its hand-written '## What this shows' section is kept)",
+    )
+    p.add_argument("--every", type=int, default=2, help="evaluate every k-th test frame")
+    return p
+
+
+def main() -> None:
+    args = build_parser().parse_args()
+    subprocess.run(
+        [sys.executable, "scripts/phantom_dataset.py", args.data, "--split", "train", "--split", "test"], check=True
+    )
+    train = sorted(str(x) for x in (Path(args.data) / "train").glob("seed-*"))
+    test = sorted(str(x) for x in (Path(args.data) / "test").glob("seed-*"))
+    results = {}
+    for name, sets in VARIANTS.items():
+        if args.only and name not in args.only:
+            continue
+        results[name] = train_and_score(Path(args.runs) / name, sets, train, test, args)
+    lines = table_lines(results, args)
     doc = Path(args.doc)
     marker = "\n## What this shows"  # the hand-written reading of the table is kept across re-runs
     text = doc.read_text() if doc.is_file() else ""

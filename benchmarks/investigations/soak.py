@@ -1,8 +1,8 @@
 """Soak and faults against a real colde-serve on loopback (docs/reliability.md).
 
-    .venv/bin/python benchmarks/soak.py soak [--k 4] [--minutes 10] [--plot docs/soak.png]
-    .venv/bin/python benchmarks/soak.py kill [--frames 200] [--at 100]
-    .venv/bin/python benchmarks/soak.py slow-reader [--seconds 60]
+    .venv/bin/python benchmarks/investigations/soak.py soak [--k 4] [--minutes 10] [--plot docs/soak.png]
+    .venv/bin/python benchmarks/investigations/soak.py kill [--frames 200] [--at 100]
+    .venv/bin/python benchmarks/investigations/soak.py slow-reader [--seconds 60]
 
 soak: K streams at 20 fps for the given minutes; per 30-second window the answered frames'
 latency p50 / p95 / p99, the dropped share and the server's resident memory (with its mesher
@@ -21,6 +21,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -29,7 +30,9 @@ from pathlib import Path
 import cv2
 import httpx
 import numpy as np
-from stream_load import BIN, free_port, pingpong, tree_rss_mib  # benchmarks/ (the scripts run from this folder)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the user benchmarks it builds on
+from stream_load import BIN, free_port, pingpong, tree_rss_mib
 
 from colde_core.camera import camera_to_json
 from colde_core.readers import open_sequence
@@ -52,6 +55,54 @@ def start(port: int, *flags: str) -> subprocess.Popen:
     )
     ColdeClient(f"http://127.0.0.1:{port}").wait_until_up()
     return proc
+
+
+def windows(answers: list, samples: list, maps: list, args, n: int, window: float = 30.0) -> list[dict]:
+    """Latency, drops and memory per 30 s window of the soak, printed; then the whole run's."""
+    rows = []
+    print(
+        f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps: "
+        f"{len(answers)} answers of {n * args.k} frames sent"
+    )
+    print(
+        "  window s   answered   p50 ms   p95 ms   p99 ms   dropped  "
+        " RSS MiB   frame process MiB   blocks   triangles (the first "
+        "session)"
+    )
+    for w0 in np.arange(0, max(t for t, _ in answers) + 1e-9, window):
+        inside = [m for t, m in answers if w0 <= t < w0 + window]
+        lat = np.array([m["latency_ms"] for m in inside if m["status"] in ("tracked", "lost")])
+        rss = [r for t, r in samples if w0 <= t < w0 + window]
+        if not inside or not len(lat):
+            continue
+        row = {
+            "t0": float(w0),
+            "answered": len(inside),
+            "p50": float(np.percentile(lat, 50)),
+            "p95": float(np.percentile(lat, 95)),
+            "p99": float(np.percentile(lat, 99)),
+            "dropped": sum(m["status"] == "dropped" for m in inside) / len(inside),
+            "rss": float(max(rss) if rss else np.nan),
+        }
+        here = [m for m in maps if w0 <= m[0] < w0 + window]
+        if here:  # the last sample of the window
+            row.update(frame_process=here[-1][1], blocks=here[-1][2], triangles=here[-1][3])
+        rows.append(row)
+        print(
+            f"  {w0:5.0f}-{w0 + window:<5.0f} {row['answered']:8d} {row['p50']:8.1f} "
+            f"{row['p95']:8.1f} {row['p99']:8.1f} {100 * row['dropped']:8.1f}% "
+            f"{row['rss']:9.0f}"
+            + (f" {row['frame_process']:19.0f} {row['blocks']:8d} {row['triangles']:11d}" if here else "")
+        )
+    lat = np.array([m["latency_ms"] for _, m in answers if m["status"] in ("tracked", "lost")])
+    print(
+        f"all: p50 {np.percentile(lat, 50):.1f} ms, p95 {np.percentile(lat, 95):.1f} "
+        f"ms, p99 {np.percentile(lat, 99):.1f} ms; "
+        f"dropped {100 * np.mean([m['status'] == 'dropped' for _, m in answers]):.1f}%; "
+        f"RSS first window {rows[0]['rss']:.0f} MiB, last {rows[-1]['rss']:.0f} "
+        f"MiB, peak {max(r for _, r in samples):.0f} MiB"
+    )
+    return rows
 
 
 def soak(args, frames: list[bytes], camera: dict) -> None:
@@ -97,50 +148,7 @@ def soak(args, frames: list[bytes], camera: dict) -> None:
         stop.set()
         proc.terminate()
         proc.wait(timeout=60)
-    window = 30.0
-    rows = []
-    print(
-        f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps: "
-        f"{len(answers)} answers of {n * args.k} frames sent"
-    )
-    print(
-        "  window s   answered   p50 ms   p95 ms   p99 ms   dropped  "
-        " RSS MiB   frame process MiB   blocks   triangles (the first "
-        "session)"
-    )
-    for w0 in np.arange(0, max(t for t, _ in answers) + 1e-9, window):
-        inside = [m for t, m in answers if w0 <= t < w0 + window]
-        lat = np.array([m["latency_ms"] for m in inside if m["status"] in ("tracked", "lost")])
-        rss = [r for t, r in samples if w0 <= t < w0 + window]
-        if not inside or not len(lat):
-            continue
-        row = {
-            "t0": float(w0),
-            "answered": len(inside),
-            "p50": float(np.percentile(lat, 50)),
-            "p95": float(np.percentile(lat, 95)),
-            "p99": float(np.percentile(lat, 99)),
-            "dropped": sum(m["status"] == "dropped" for m in inside) / len(inside),
-            "rss": float(max(rss) if rss else np.nan),
-        }
-        here = [m for m in maps if w0 <= m[0] < w0 + window]
-        if here:  # the last sample of the window
-            row.update(frame_process=here[-1][1], blocks=here[-1][2], triangles=here[-1][3])
-        rows.append(row)
-        print(
-            f"  {w0:5.0f}-{w0 + window:<5.0f} {row['answered']:8d} {row['p50']:8.1f} "
-            f"{row['p95']:8.1f} {row['p99']:8.1f} {100 * row['dropped']:8.1f}% "
-            f"{row['rss']:9.0f}"
-            + (f" {row['frame_process']:19.0f} {row['blocks']:8d} {row['triangles']:11d}" if here else "")
-        )
-    lat = np.array([m["latency_ms"] for _, m in answers if m["status"] in ("tracked", "lost")])
-    print(
-        f"all: p50 {np.percentile(lat, 50):.1f} ms, p95 {np.percentile(lat, 95):.1f} "
-        f"ms, p99 {np.percentile(lat, 99):.1f} ms; "
-        f"dropped {100 * np.mean([m['status'] == 'dropped' for _, m in answers]):.1f}%; "
-        f"RSS first window {rows[0]['rss']:.0f} MiB, last {rows[-1]['rss']:.0f} "
-        f"MiB, peak {max(r for _, r in samples):.0f} MiB"
-    )
+    rows = windows(answers, samples, maps, args, n)
     if args.plot:
         draw(rows, samples, args.plot, f"{args.k} streams x {args.minutes:g} min at {args.fps:g} fps")
         print(f"picture: {args.plot}")

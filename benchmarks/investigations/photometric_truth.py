@@ -1,6 +1,6 @@
 """Is the phantom's truth the photometric objective's optimum, and which network keeps a model from it?
 
-    .venv/bin/python benchmarks/photometric_truth.py CHECKPOINT [--data SEQ ...] [--batches 12]
+    .venv/bin/python benchmarks/investigations/photometric_truth.py CHECKPOINT [--data SEQ ...] [--batches 12]
 
 The self-supervised loss's photometric term (Eq. 2 with its masks, ``colde_core.train.objective``)
 on the same training triplets (96 x 128, frame gap 3, seed 0) with: the phantom's true depth and

@@ -1,6 +1,7 @@
 """Where the frame process's memory grows on a long stream: a real server in this process, parts switched off.
 
-    .venv/bin/python benchmarks/server_memory.py [full|nosubmit] [--frames 2400] [--clip data/phantom/test/seed-3000]
+    .venv/bin/python benchmarks/investigations/server_memory.py [full|nosubmit] [--frames 2400] [--clip
+        data/phantom/test/seed-3000]
 
 uvicorn serves ``server.app`` on loopback in a thread of this process; a client process streams
 the clip back and forth at 20 fps (``server.client``); every 15 s this process's resident memory is
@@ -66,7 +67,7 @@ def main() -> None:
     )
     threading.Thread(target=server.run, daemon=True).start()
     code = CLIENT.format(
-        bench=str(Path(__file__).resolve().parent), clip=str(Path(args.clip).resolve()), port=port, n=args.frames
+        bench=str(Path(__file__).resolve().parents[1]), clip=str(Path(args.clip).resolve()), port=port, n=args.frames
     )
     client = subprocess.Popen([sys.executable, "-c", code])
     t0 = time.time()

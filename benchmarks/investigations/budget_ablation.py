@@ -1,6 +1,7 @@
 """Three ways to spend the same wall-clock minutes of training, scored the same way.
 
-    .venv/bin/python benchmarks/budget_ablation.py [--minutes 6] [--runs runs/budget] [--doc out/budget-ablation.md]
+    .venv/bin/python benchmarks/investigations/budget_ablation.py [--minutes 6] [--runs runs/budget] [--doc
+        out/budget-ablation.md]
 
 Arms, each on the 8 classic training colons (scripts/phantom_dataset.py split ``train``) from
 random weights, input 96 x 128, batch 4, bf16, seed 0, on this machine:
@@ -76,7 +77,7 @@ def score(model: Path, seqs: list[str], every: int, out: Path) -> dict:
     return json.loads(out.read_text())["overall"]
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser()
     p.add_argument("--minutes", type=float, default=6.0)
     p.add_argument(
@@ -88,46 +89,19 @@ def main() -> None:
     p.add_argument("--data", default="data/phantom")
     p.add_argument("--runs", default="runs/budget")
     p.add_argument("--doc", default="out/budget-ablation.md")
-    args = p.parse_args()
+    return p
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     root = Path(args.data)
-    subprocess.run(
-        [
-            sys.executable,
-            "scripts/phantom_dataset.py",
-            args.data,
-            "--split",
-            "train",
-            "--split",
-            "test",
-            "--split",
-            "style-test",
-            "--quiet",
-        ],
-        check=True,
-    )
+    splits = ["--split", "train", "--split", "test", "--split", "style-test"]
+    subprocess.run([sys.executable, "scripts/phantom_dataset.py", args.data, *splits, "--quiet"], check=True)
     train_seqs = sorted(str(x) for x in (root / "train").glob("seed-*"))
     test = sorted(str(x) for x in (root / "test").glob("seed-*"))
     style = sorted(str(x) for x in (root / "style-test").glob("seed-*"))
-    common = [
-        "--data",
-        *train_seqs,
-        "--height",
-        "96",
-        "--width",
-        "128",
-        "--batch-size",
-        "4",
-        "--seed",
-        "0",
-        "--device",
-        "cpu",
-        "--precision",
-        "bf16",
-        "--set",
-        "frame_gap=3",
-        "--set",
-        "checkpoint_every=25",
-    ]
+    common = ["--data", *train_seqs, "--height", "96", "--width", "128", "--batch-size", "4", "--seed", "0"]
+    common += ["--device", "cpu", "--precision", "bf16", "--set", "frame_gap=3", "--set", "checkpoint_every=25"]
     budget = 60 * args.minutes
     runs = Path(args.runs)
     steps = lambda seconds: str(max(3, round(seconds * args.steps_per_s)))
@@ -151,7 +125,7 @@ def main() -> None:
     )
     lines = [
         f"Equal wall-clock training, {args.minutes:g} minutes an arm on "
-        f"this 2-core CPU (`benchmarks/budget_ablation.py --minutes {args.minutes:g}`):",
+        f"this 2-core CPU (`benchmarks/investigations/budget_ablation.py --minutes {args.minutes:g}`):",
         "",
         "| arm | minutes | test Abs Rel | test d < 1.25 | test normals "
         "deg | style-test Abs Rel | style-test d < 1.25 |",

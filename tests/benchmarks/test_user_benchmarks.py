@@ -1,0 +1,84 @@
+"""The user benchmarks, each run from the repository root as the README says, on a tiny clip: they
+finish, and the figures they print are the ones they promise (and, where the truth is known, sane)."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+MODEL = str(ROOT / "models" / "colde-phantom")
+
+
+def run(script: str, *args: str, timeout: float = 300) -> str:
+    """``python benchmarks/SCRIPT args`` from the repository root; its stdout (a failure shows stderr)."""
+    done = subprocess.run(
+        [sys.executable, f"benchmarks/{script}", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+@pytest.fixture(scope="module")
+def colons(phantom_seq, tmp_path_factory):
+    """A folder of seed-* sequences, as the benchmarks expect: the session's 30-frame phantom clip."""
+    root = tmp_path_factory.mktemp("colons")
+    (root / "seed-3").symlink_to(phantom_seq[0])
+    return root
+
+
+def number(pattern: str, text: str) -> float:
+    found = re.search(pattern, text)
+    assert found, f"{pattern!r} not in:\n{text}"
+    return float(found.group(1))
+
+
+def test_phantom_benchmark_renders_and_its_truth_lies_on_the_mesh():
+    out = run("phantom.py", "--frames", "3", "--width", "64", "--height", "48")
+    assert number(r"render only \(ray cast \+ shade \+ expose\): ([\d.]+) fps", out) > 0
+    assert number(r"depth back-projected onto mesh.ply: median ([\d.]+) mm", out) < 0.05
+
+
+def test_recon_phantom_scores_the_true_depth_and_poses_map_well(colons, tmp_path):
+    out = run(
+        "recon_phantom.py", "--root", str(colons), "--depth-source", "gt", "--pose-source", "gt", "--out", str(tmp_path)
+    )
+    row = next(line for line in out.splitlines() if line.startswith("| **all 1**"))
+    cells = [c.strip() for c in row.split("|")]
+    assert cells[2] == "30/30"  # every frame tracked
+    assert float(cells[4]) < 0.5  # accuracy median, mm: the truth fused
+    assert float(cells[5].rstrip("%")) > 80  # completeness of the surveyed wall
+
+
+def test_depth_ceiling_fuses_the_network_depth_with_true_poses(colons, tmp_path):
+    out = run("depth_ceiling.py", "--root", str(colons), "--model", MODEL, "--out", str(tmp_path))
+    accuracy = number(r"all 1 \(means\): accuracy ([\d.]+) mm", out)
+    completeness = number(r"all 1 \(means\): accuracy [\d.]+ mm, completeness ([\d.]+)%", out)
+    assert 0 < accuracy < 10 and 0 < completeness <= 100
+
+
+def test_bench_streams_the_clip_fast_and_paced_and_times_the_network(colons):
+    out = run("bench.py", "--clip", str(colons / "seed-3"), "--frames", "10", "--model", MODEL)
+    fast = number(r"== as fast as possible: ([\d.]+) fps end to end", out)
+    paced = number(r"== paced at 20 fps: ([\d.]+) fps end to end", out)
+    assert fast > 0 and paced > 0
+    assert "machine: " in out and "depth+normal network alone" in out
+    assert number(r"dropped (\d+)/10", out) <= 10
+
+
+def test_stream_load_answers_a_short_stream_through_a_real_server(colons):
+    out = run("stream_load.py", "--k", "1", "--seconds", "2", "--clip", str(colons / "seed-3"), "--model", MODEL)
+    row = next(line.split() for line in out.splitlines() if re.match(r"\s+1\s+\d+\s+\d+", line))
+    sent, answered = int(row[1]), int(row[2])
+    assert sent > 0 and answered == sent  # every frame sent was answered
+
+
+def test_live_map_compares_the_live_and_offline_maps_of_the_clip(colons, tmp_path):
+    out = run(
+        "live_map.py", "--root", str(colons), "--out", str(tmp_path), "--no-viewer", "--model", MODEL, timeout=600
+    )
+    assert "| **all 1** | live |" in out and "| **all 1** | offline |" in out
+    assert "live against offline: accuracy" in out
+    assert number(r"live stream: ([\d.]+) fps", out) > 0
