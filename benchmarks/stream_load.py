@@ -59,10 +59,20 @@ def tree_rss_mib(pid: int) -> float:
     return total / 1024
 
 
-def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict, model: str | None) -> dict:
+def run_k(
+    k: int,
+    seconds: float,
+    fps: float,
+    frames: list[bytes],
+    camera: dict,
+    model: str | None,
+    download: str | None = None,
+) -> dict:
+    """K streams for ``seconds``; with ``download`` (a mesh format) a further client downloads another
+    session's mesh in that format in a loop all the while."""
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--max-sessions", str(k), "--log-level", "warning"] + (
+    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--max-sessions", str(k + 1), "--log-level", "warning"] + (
         ["--model", model] if model else []
     )
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -83,6 +93,17 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         clip = [frames[pingpong(i, len(frames))] for i in range(n)]
         sids = [client.create_session(camera)["session_id"] for _ in range(k)]
         results: list[list[dict]] = [[] for _ in range(k)]
+        downloads = [0]
+        if download:  # another session with a mesh, downloaded in a loop beside the streams
+            other = client.create_session(camera)["session_id"]
+            asyncio.run(client.stream(other, frames[:40], fps=0))
+
+            def fetch():
+                while not stop.is_set():
+                    client.mesh(other, fmt=download)
+                    downloads[0] += 1
+
+            threading.Thread(target=fetch, daemon=True).start()
 
         async def all_streams():
             await asyncio.gather(
@@ -105,6 +126,11 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+    return summary(results, health, k, n, wall, peak[0], downloads[0])
+
+
+def summary(results: list[list[dict]], health: dict, k: int, n: int, wall: float, peak: float, downloads: int) -> dict:
+    """One K's figures: latency percentiles of the processed frames, drops, losses, memory."""
     msgs = [m for r in results for m in r]
     lat = np.array([m["latency_ms"] for m in msgs if m["status"] in ("tracked", "lost")])
     dropped = sum(m["status"] == "dropped" for m in msgs)
@@ -112,6 +138,8 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         "runtime": f"{health['providers'][0]}, {health.get('inference_precision', health.get('precision'))}",
         "model": health["model"],
         "k": k,
+        "downloads": downloads,
+        "tracked": sum(m["status"] == "tracked" for m in msgs),
         "frames_sent": n * k,
         "answered": len(msgs),
         "wall_s": wall,
@@ -120,7 +148,7 @@ def run_k(k: int, seconds: float, fps: float, frames: list[bytes], camera: dict,
         "p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "drop_rate": dropped / max(1, len(msgs)),
         "lost_rate": sum(m["status"] == "lost" for m in msgs) / max(1, len(msgs)),
-        "peak_mib": peak[0],
+        "peak_mib": peak,
         "dropped_at": [ranges(sorted(m["index"] for m in r if m["status"] == "dropped")) for r in results],
         "slowest": [
             sorted(
@@ -145,6 +173,11 @@ def main() -> None:
     p.add_argument("--clip", default="data/phantom/test/seed-3000", help="sequence to stream (played forward and back)")
     p.add_argument("--json")
     p.add_argument(
+        "--download",
+        choices=["ply", "obj", "glb"],
+        help="also run each K with a client downloading another session's mesh in this format in a loop",
+    )
+    p.add_argument(
         "--verbose", action="store_true", help="per stream: the dropped frames and the slowest frames' stages"
     )
     args = p.parse_args()
@@ -156,19 +189,21 @@ def main() -> None:
         f"cores; clip {args.clip} ({seq.intrinsics.width} x {seq.intrinsics.height}, "
         f"JPEG q90), {args.fps:g} fps for {args.seconds:g} s per stream"
     )
-    print("  K   sent  answered   p50 ms   p95 ms   p99 ms   dropped   lost   peak MiB")
+    print("  K   sent  answered  tracked   p50 ms   p95 ms   p99 ms   dropped   lost   peak MiB   downloads")
     rows = []
     for k in args.k:
-        r = run_k(k, args.seconds, args.fps, frames, camera, args.model)
-        rows.append(r)
-        if len(rows) == 1:
-            print(f"  (server: model {r['model']}, runtime {r['runtime']})")
-        print(
-            f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['p50_ms']:8.1f} "
-            f"{r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% "
-            f"{100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}",
-            flush=True,
-        )
+        for download in (None, args.download) if args.download else (None,):
+            r = run_k(k, args.seconds, args.fps, frames, camera, args.model, download)
+            rows.append(r)
+            if len(rows) == 1:
+                print(f"  (server: model {r['model']}, runtime {r['runtime']})")
+            print(
+                f"{r['k']:>3} {r['frames_sent']:>6} {r['answered']:>9} {r['tracked']:>8} {r['p50_ms']:8.1f} "
+                f"{r['p95_ms']:8.1f} {r['p99_ms']:8.1f} {100 * r['drop_rate']:8.1f}% "
+                f"{100 * r['lost_rate']:5.1f}% {r['peak_mib']:9.0f}   "
+                + (f"{r['downloads']} {download.upper()}" if download else "-"),
+                flush=True,
+            )
         if args.verbose:
             for j, (d, slow) in enumerate(zip(r["dropped_at"], r["slowest"])):
                 print(

@@ -12,10 +12,12 @@ import logging
 import secrets
 import time
 from contextlib import asynccontextmanager
+from math import ceil
 from pathlib import Path
 from typing import Annotated
 
 import open3d as o3d
+import uvicorn
 from fastapi import (
     APIRouter,
     Depends,
@@ -34,8 +36,10 @@ from pydantic import BaseModel
 from colde_core import tum
 from colde_core.camera import camera_from_json, check_mask
 from colde_core.inference import ModelFolder
-from colde_core.meshio import MESH_FORMATS, mesh_bytes
+from colde_core.meshio import MESH_FORMATS
 from fusion.config import live_config, load_config
+from server import exports
+from server.edge import HostGuard, TokenThrottle
 from server.metrics import Metrics
 from server.session import Registry, Session, SessionError
 from server.settings import Settings
@@ -59,7 +63,19 @@ def authorized(settings: Settings, header: str | None, query: str | None = None)
 
 
 def require_token(request: Request) -> None:
-    if not authorized(request.app.state.settings, request.headers.get("authorization")):
+    """The API token, with wrong tokens throttled per client address (429 with ``Retry-After``)."""
+    settings, throttle = request.app.state.settings, request.app.state.throttle
+    if not settings.token:
+        return
+    client = request.client.host if request.client else ""
+    wait = throttle.retry_after(client)
+    if wait > 0:
+        raise HTTPException(
+            429, f"too many wrong tokens from {client}: retry in {wait:.0f} s", headers={"Retry-After": str(ceil(wait))}
+        )
+    if not authorized(settings, request.headers.get("authorization")):
+        throttle.failed(client)
+        request.app.state.metrics.auth_failures += 1
         raise HTTPException(
             401, "missing or wrong API token (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"}
         )
@@ -104,9 +120,11 @@ async def docs(request: Request, _: Docs):
 async def healthz(request: Request):
     reg = request.app.state.registry
     model = request.app.state.model
+    faults = reg.faults()
     # the model's folder name only: no file path leaves the server
     return {
-        "status": "ok",
+        "status": "degraded" if faults else "ok",
+        "faults": faults,
         "api_version": API_VERSION,
         "sessions": len(reg.sessions),
         "model": Path(model.path).name,
@@ -172,12 +190,24 @@ async def session_state(sid: str, _: Auth, reg: Reg):
 
 @sessions_routes.get("/{sid}/mesh")
 async def session_mesh(sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
-    return await asyncio.to_thread(_mesh, reg.get(sid), format)  # off the event loop: frames keep arriving
+    return await asyncio.to_thread(_mesh, ready(reg.get(sid)), format)  # off the event loop: frames keep arriving
 
 
 @sessions_routes.get("/{sid}/holes")
 async def session_holes(sid: str, _: Auth, reg: Reg):
-    return reg.get(sid).recon.latest.report.to_json()
+    return ready(reg.get(sid)).recon.latest.report.to_json()
+
+
+def ready(session: Session) -> Session:
+    """A session restored from its snapshot answers its mesh and holes only once they are rebuilt:
+    before, an empty mesh and no holes would read as "nothing missed" (503, ``Retry-After``)."""
+    if session.restoring:
+        raise HTTPException(
+            503,
+            f"session {session.id} is restoring: its mesh and holes come back in a few seconds",
+            headers={"Retry-After": "2"},
+        )
+    return session
 
 
 @sessions_routes.get("/{sid}/trajectory")
@@ -195,7 +225,7 @@ async def delete_session(sid: str, _: Auth, reg: Reg):
 
 @downloads_routes.get("/mesh")
 async def mesh(_: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
-    return await asyncio.to_thread(_mesh, reg.get(session) if session else reg.latest(), format)
+    return await asyncio.to_thread(_mesh, ready(reg.get(session) if session else reg.latest()), format)
 
 
 @service_routes.get("/metrics")
@@ -207,7 +237,13 @@ async def metrics(_: Docs, reg: Reg):
 async def stream(ws: WebSocket, sid: str):
     await ws.accept()
     settings: Settings = ws.app.state.settings
+    client = ws.client.host if ws.client else ""
+    if settings.token and ws.app.state.throttle.retry_after(client) > 0:
+        await ws.close(code=1008, reason="too many wrong tokens: retry later")
+        return
     if not authorized(settings, ws.headers.get("authorization"), ws.query_params.get("token")):
+        ws.app.state.throttle.failed(client)
+        ws.app.state.metrics.auth_failures += 1
         await ws.close(code=1008, reason="missing or wrong API token")
         return
     reg: Registry = ws.app.state.registry
@@ -219,38 +255,42 @@ async def stream(ws: WebSocket, sid: str):
     await _stream(ws, session, settings)
 
 
-def create_app(settings: Settings) -> FastAPI:
-    @asynccontextmanager
-    async def lifespan(app: FastAPI):
-        o3d.utility.set_max_threads(settings.fusion_threads)  # process-wide, OpenVINO's too (docs/service.md)
-        model = ModelFolder(
-            settings.model,
-            providers=list(settings.providers) or None,
-            threads=settings.threads,
-            thread_limit=settings.fusion_threads,
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    """Load the model once, restore the sessions, and on the way out snapshot and close them."""
+    settings: Settings = app.state.settings
+    o3d.utility.set_max_threads(settings.fusion_threads)  # process-wide, OpenVINO's too (docs/service.md)
+    model = ModelFolder(
+        settings.model,
+        providers=list(settings.providers) or None,
+        threads=settings.threads,
+        thread_limit=settings.fusion_threads,
+    )
+    cfg = live_config(load_config(settings.recon_config))  # tracked and fused behind the answers (fusion.refiner)
+    registry = Registry(settings, model, cfg, app.state.metrics, asyncio.get_running_loop())
+    restored = registry.restore_all()
+    app.state.registry, app.state.model = registry, model
+    log.info(
+        json.dumps(
+            {
+                "event": "started",
+                "model": str(model.path),
+                "providers": model.providers,
+                "restored_sessions": restored,
+            }
         )
-        cfg = live_config(load_config(settings.recon_config))  # tracked and fused behind the answers (fusion.refiner)
-        registry = Registry(settings, model, cfg, Metrics(), asyncio.get_running_loop())
-        restored = registry.restore_all()
-        app.state.registry, app.state.model = registry, model
-        log.info(
-            json.dumps(
-                {
-                    "event": "started",
-                    "model": str(model.path),
-                    "providers": model.providers,
-                    "restored_sessions": restored,
-                }
-            )
-        )
-        janitor = asyncio.create_task(_janitor(registry, settings))
-        try:
-            yield
-        finally:
-            janitor.cancel()
-            await asyncio.to_thread(registry.snapshot_all)
-            await asyncio.to_thread(registry.close_all)
+    )
+    janitor = asyncio.create_task(_janitor(registry, settings))
+    try:
+        yield
+    finally:
+        janitor.cancel()
+        await asyncio.to_thread(registry.snapshot_all)
+        await asyncio.to_thread(registry.close_all)
+        exports.shutdown()
 
+
+def create_app(settings: Settings) -> FastAPI:
     # /docs and /openapi.json are served by routes of ours below, behind the token unless --open-docs
     app = FastAPI(
         title="ColDE reconstruction service",
@@ -261,6 +301,8 @@ def create_app(settings: Settings) -> FastAPI:
         openapi_url=None,
     )
     app.state.settings = settings
+    app.state.metrics = Metrics()
+    app.state.throttle = TokenThrottle()
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
@@ -296,6 +338,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     for router in (service_routes, viewer_routes, sessions_routes, downloads_routes):
         app.include_router(router)
+    app.add_middleware(HostGuard, settings=settings)  # added last, so the outermost: before any other
     return app
 
 
@@ -311,7 +354,7 @@ def _mesh(session: Session, fmt: str) -> Response:
     if fmt not in MESH_FORMATS:
         raise HTTPException(422, f"format: must be one of {sorted(MESH_FORMATS)}, got {fmt!r}")
     latest = session.recon.latest
-    data = mesh_bytes(latest.vertices, latest.triangles, latest.colors, fmt)
+    data = session.exports.get(latest.version, latest.vertices, latest.triangles, latest.colors, fmt)
     return Response(
         data,
         media_type=MESH_FORMATS[fmt],
@@ -319,9 +362,23 @@ def _mesh(session: Session, fmt: str) -> Response:
     )
 
 
+TAKEN_OVER = 4409
+"""Close code of a websocket whose session's stream a newer websocket took over."""
+
+
 async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
     """One client connection: frames in, the session's outbox out. The connection ends when the
-    client goes, sends ``end``, or the session is deleted or expires (close code 4404)."""
+    client goes, sends ``end``, the session is deleted or expires (close code 4404), or a newer
+    websocket on the session takes its stream over (an ``error`` message, then close code 4409): one
+    stream per session, and a client that reconnects after a network fault gets every answer not
+    yet delivered on its new socket."""
+    taken = asyncio.Event()
+    if session.stream is not None:  # the older socket stops reading and sending; this one goes on
+        session.stream.set()
+        session.takeovers += 1
+        ws.app.state.metrics.stream_takeovers += 1
+        log.info(json.dumps({"event": "stream_taken_over", "session": session.id}))
+    session.stream = taken
     session.connections += 1
 
     async def send(message: dict) -> None:
@@ -329,10 +386,18 @@ async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
 
     reply = session.outbox.other  # every message goes through the outbox: one writer per socket
     sender = asyncio.create_task(session.outbox.send_all(send))
+    superseded = asyncio.create_task(taken.wait())
     try:
         while True:
             receiver = asyncio.ensure_future(ws.receive())
-            await asyncio.wait({receiver, sender}, return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait({receiver, sender, superseded}, return_when=asyncio.FIRST_COMPLETED)
+            if taken.is_set():  # a newer socket holds the stream now: tell this one, directly
+                receiver.cancel()
+                sender.cancel()
+                error = "a newer connection took this session's stream over; its answers go there"
+                await ws.send_text(json.dumps({"type": "error", "error": error}))
+                await ws.close(code=TAKEN_OVER, reason="stream taken over by a newer connection")
+                break
             if not receiver.done():  # the outbox is done: the session ended while we waited
                 receiver.cancel()
                 code, reason = session.outbox.ended or (1011, "session closed")
@@ -368,7 +433,10 @@ async def _stream(ws: WebSocket, session: Session, settings: Settings) -> None:
         pass
     finally:
         sender.cancel()
+        superseded.cancel()
         session.connections -= 1
+        if session.stream is taken:
+            session.stream = None
 
 
 MAX_JSON_DEPTH = 8
@@ -410,3 +478,16 @@ async def _janitor(registry: Registry, settings: Settings) -> None:
             await asyncio.to_thread(registry.expire_idle)
         except Exception:
             log.exception("idle expiry failed")
+
+
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server, answering every frame it accepted before it closes the websockets (1012) on
+    SIGTERM: the sessions stop queueing, their queued frames are processed and answered, and the
+    answers leave for the connected clients; then uvicorn's own shutdown and the snapshots."""
+
+    async def shutdown(self, *args, **kwargs) -> None:
+        registry = getattr(self.config.app.state, "registry", None) if hasattr(self.config.app, "state") else None
+        if registry is not None:
+            await asyncio.to_thread(registry.drain_all, 30.0)
+            await registry.flush_all(5.0)
+        await super().shutdown(*args, **kwargs)

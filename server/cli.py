@@ -123,22 +123,41 @@ def build_parser() -> argparse.ArgumentParser:
         "balancer (prefixes its session ids; docs/service.md)",
     )
     p.add_argument("--log-level", help="debug, info, warning (default info)")
+    add_edge_arguments(p)
     return p
+
+
+def add_edge_arguments(p: argparse.ArgumentParser) -> None:
+    """The limits at the edge (``server/edge.py``)."""
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        dest="allowed_hosts",
+        help="a Host name answered besides loopback and the bind address (repeat); others get 421",
+    )
+    p.add_argument("--max-header-bytes", type=int, help="largest request line and headers (default 16384)")
+    p.add_argument(
+        "--header-timeout", type=float, dest="header_timeout_s", help="seconds for a request's headers (default 10)"
+    )
+    p.add_argument("--max-connections", type=int, help="connections served at once; then 503 (default 256)")
+    p.add_argument("--min-free-mb", type=float, help="free space --data-dir must have at start (default 512)")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import uvicorn
 
-    from server.app import create_app
+    from server.app import DrainingServer, create_app
+    from server.edge import uvicorn_options
     from server.settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if v is not None}
-    for key in ("providers", "cors_origins"):
+    for key in ("providers", "cors_origins", "allowed_hosts"):
         if key in overrides:
             overrides[key] = tuple(overrides[key])
     try:
         settings = Settings.from_env(**overrides)
+        settings.check_data_dir()
     except ValueError as e:
         print(f"colde-serve: error: {e}", file=sys.stderr)
         return 2
@@ -148,16 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=settings.log_level.upper(), handlers=[handler], force=True)
     app = create_app(settings)
     config = uvicorn.Config(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        ws_max_size=settings.max_frame_bytes * 2 + 1024,
+        app, host=settings.host, port=settings.port, log_level=settings.log_level, **uvicorn_options(settings)
     )
     for name in ("uvicorn", "uvicorn.access", "uvicorn.error"):  # uvicorn installs its own handlers
         for h in logging.getLogger(name).handlers:
             h.addFilter(RedactSecrets())
-    uvicorn.Server(config).run()
+    DrainingServer(config).run()
     return 0
 
 

@@ -36,6 +36,10 @@ class Metrics:
         self.frame_errors = 0
         """Frames whose handling raised (each answered ``rejected``, logged with its traceback)."""
         self.worker_restarts = 0
+        self.snapshot_failures = 0
+        self.restore_failures = 0
+        self.stream_takeovers = 0
+        self.auth_failures = 0
         """Session worker loops that ended on an error and were started again."""
 
     def error(self, restart: bool = False) -> None:
@@ -44,6 +48,10 @@ class Metrics:
                 self.worker_restarts += 1
             else:
                 self.frame_errors += 1
+
+    def snapshot_failed(self) -> None:
+        with self._lock:
+            self.snapshot_failures += 1
 
     def frame_received(self) -> None:
         with self._lock:
@@ -75,6 +83,18 @@ class Metrics:
                 "# HELP colde_worker_restarts_total Session worker loops restarted after an error.",
                 "# TYPE colde_worker_restarts_total counter",
                 f"colde_worker_restarts_total {self.worker_restarts}",
+                "# HELP colde_snapshot_failures_total Session snapshots to --data-dir that could not be written.",
+                "# TYPE colde_snapshot_failures_total counter",
+                f"colde_snapshot_failures_total {self.snapshot_failures}",
+                "# HELP colde_restore_failures_total Snapshots that could not be restored (moved aside).",
+                "# TYPE colde_restore_failures_total counter",
+                f"colde_restore_failures_total {self.restore_failures}",
+                "# HELP colde_stream_takeovers_total Websockets that took a session's stream over from an older one.",
+                "# TYPE colde_stream_takeovers_total counter",
+                f"colde_stream_takeovers_total {self.stream_takeovers}",
+                "# HELP colde_auth_failures_total Requests and websockets refused for a missing or wrong token.",
+                "# TYPE colde_auth_failures_total counter",
+                f"colde_auth_failures_total {self.auth_failures}",
                 "# HELP colde_sessions_active Sessions currently open.",
                 "# TYPE colde_sessions_active gauge",
                 f"colde_sessions_active {self.sessions_active}",

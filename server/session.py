@@ -27,6 +27,7 @@ from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
+from server.exports import MeshExports
 from server.frames import decode_frame, preview_image
 from server.metrics import Metrics
 from server.snapshots import read_snapshot, write_snapshot
@@ -90,6 +91,7 @@ class Outbox:
         self._next = 0
         self.ended: tuple[int, str] | None = None
         """(websocket close code, reason) once the session was deleted or expired."""
+        self.writer = asyncio.Lock()  # one socket sends at a time: a newer one waits for the old one to stop
 
     def frame(self, index: int, message: dict) -> None:
         """Any thread: a frame's answer; released once every earlier frame's answer is out."""
@@ -115,7 +117,11 @@ class Outbox:
 
     async def send_all(self, send) -> None:
         """Send until cancelled or the session ended; a message leaves the box only after
-        ``send`` returned."""
+        ``send`` returned. One caller at a time (``writer``)."""
+        async with self.writer:
+            await self._send_all(send)
+
+    async def _send_all(self, send) -> None:
         while True:
             self.event.clear()
             while self.messages:
@@ -177,6 +183,14 @@ class Session:
         self.resized_from: list[int] | None = None
         """The size of the latest frame that was scaled to the camera's (None: none was)."""
         self.worker_restarts = 0
+        self.exports = MeshExports()  # the mesh per version and format, encoded once (server/exports.py)
+        self.stream: asyncio.Event | None = None
+        """Set when a newer websocket takes the session's stream over from the one holding it."""
+        self.takeovers = 0
+        self.restoring = False
+        """Restored from a snapshot and its mesh and holes not rebuilt yet: they answer 503 meanwhile."""
+        self.snapshot_error, self.snapshot_failures = "", 0  # why the last snapshot failed ("": written)
+        self.closing = False  # the server is shutting down: frames still arriving are answered dropped
         # decode + networks overlap the previous frame's tracking + fusion; newest frame wins
         self.pipeline = FramePipeline(
             self._prepare,
@@ -197,6 +211,9 @@ class Session:
         with self._count_lock:
             index = self.counts["received"]
             self.counts["received"] += 1
+        if self.closing:
+            self._answer(index, "dropped", error="the server is shutting down", received=time.perf_counter())
+            return
         if len(data) > self.settings.max_frame_bytes:
             self._answer(
                 index,
@@ -213,7 +230,7 @@ class Session:
         with self._lock:
             update = self.recon.finish()
         self._publish_holes(update, force=True)
-        self.snapshot()
+        self._snapshot_quietly()  # a failed snapshot is counted and shown; the client still hears ``end``
         return update
 
     # -- the pipeline's callbacks (its two worker threads) -------------------------------------
@@ -300,6 +317,7 @@ class Session:
         self.outbox.frame(index, msg)
 
     def _on_update(self, update: MeshUpdate) -> None:
+        self.restoring = False
         self._publish_holes(update)
 
     def _publish_holes(self, update: MeshUpdate, force: bool = False) -> None:
@@ -350,10 +368,14 @@ class Session:
                 threading.Thread(target=self._snapshot_quietly, name=f"colde-{self.id}-snapshot", daemon=True).start()
 
     def _snapshot_quietly(self) -> None:
+        """A snapshot whose failure is recorded (``snapshot_error``, the metrics, /healthz), not raised."""
         try:
             self.snapshot()
-        except Exception:
-            log.exception("session %s: snapshot failed", self.id)
+        except Exception as e:
+            self.snapshot_failures += 1
+            self.snapshot_error = f"{type(e).__name__}: {e}"
+            self.metrics.snapshot_failed()
+            log.error(json.dumps({"event": "snapshot_failed", "session": self.id, "error": self.snapshot_error}))
 
     def snapshot(self, only_if_changed: bool = False) -> None:
         """Write session.json, state.npz and holes.json atomically under data_dir/sessions/<id>/.
@@ -382,14 +404,22 @@ class Session:
         write_snapshot(folder, state, meta, report)
         self._last_snapshot = time.monotonic()
         self._dirty = False
+        self.snapshot_error = ""
 
     def restore(self, folder: Path) -> None:
         meta, state = read_snapshot(folder)
+        counts = meta.get("counts", {})
+        bad = {k: v for k, v in counts.items() if k not in self.counts or not isinstance(v, int) or v < 0}
+        if bad or not isinstance(meta.get("created", 0.0), (int, float)):
+            raise ValueError(
+                f"session.json: counts must be whole numbers of 0 or more ({sorted(self.counts)}), got {bad}"
+            )
         self.recon.restore(state)
         self.counts.update(meta.get("counts", {}))
         self.created = meta.get("created", self.created)
         self.outbox.start_at(self.counts["received"])
         self.state = "tracked" if self.recon.poses else "waiting"
+        self.restoring = bool(self.recon.volumes)  # until the mesher's first update of the restored map
 
     def close(self, remove: bool = False) -> None:
         self.pipeline.close()
@@ -440,6 +470,7 @@ def describe_session(session: Session) -> dict:
             "triangles": len(latest.triangles),
             "version": latest.version,
             "blocks": sum(v.blocks for v in list(session.recon.volumes)),
+            "encoded": session.exports.encoded,
         },
         "connected": session.connections,
         "created": session.created,
@@ -450,6 +481,15 @@ def describe_session(session: Session) -> dict:
         "undistorted_fov_deg": round(session.recon.camera.fov_deg, 1),
         "fov_narrowed": session.recon.camera.narrowed,
         "worker_restarts": session.worker_restarts,
+        "restoring": session.restoring,
+        "snapshot": {
+            "ok": not session.snapshot_error,
+            "error": session.snapshot_error or None,
+            "failures": session.snapshot_failures,
+        }
+        if session.data_dir is not None
+        else None,
+        "stream_takeovers": session.takeovers,
         "tracker": session.recon.cfg.tracker.method,
         "deferred": session.recon.refiner is not None,
         "refiner": {
@@ -523,7 +563,16 @@ class Registry:
             prefix = f"{self.settings.server_name}-" if self.settings.server_name else ""
             s = self._new(prefix + secrets.token_hex(8), camera, mask)  # the prefix routes it (docs/service.md)
         log.info(json.dumps({"event": "session_created", "session": s.id, "camera": camera_to_json(s.camera)}))
-        s.snapshot()  # with --data-dir the session survives a crash from its first second, not its first snapshot
+        try:
+            s.snapshot()  # with --data-dir the session survives a crash from its first second, not its first snapshot
+        except Exception as e:  # nothing is kept that the client was not told about
+            self.metrics.snapshot_failed()
+            with self._lock:
+                self.sessions.pop(s.id, None)
+                self.metrics.sessions_active = len(self.sessions)
+            s.close(remove=True)
+            log.error(json.dumps({"event": "snapshot_failed", "session": s.id, "error": f"{type(e).__name__}: {e}"}))
+            raise SessionError(503, f"cannot write the session's snapshot to --data-dir ({type(e).__name__}: {e})")
         return s
 
     def get(self, sid: str) -> Session:
@@ -561,12 +610,25 @@ class Registry:
             s = self._new(folder.name, cam, check_mask(meta["camera"].get("mask"), cam.width, cam.height))
             s.restore(folder)
             return s
-        except Exception as e:  # one broken snapshot must not stop the server
-            log.error(
-                json.dumps({"event": "restore_failed", "session": folder.name, "error": f"{type(e).__name__}: {e}"})
-            )
+        except Exception as e:  # one broken snapshot must not stop the server: it is set aside, by name
             self.sessions.pop(folder.name, None)
+            self.metrics.restore_failures += 1
+            aside = self.set_aside(folder)
+            error = f"{type(e).__name__}: {e}"
+            log.error(
+                json.dumps({"event": "restore_failed", "session": folder.name, "error": error, "moved_to": aside})
+            )
             return None
+
+    def set_aside(self, folder: Path) -> str:
+        """Move a snapshot that cannot be restored out of the way (``<id>.broken-<time>``), kept for a
+        person to look at; its new path, or "" when it could not be moved."""
+        target = folder.with_name(f"{folder.name}.broken-{int(time.time())}")
+        try:
+            folder.rename(target)
+            return str(target)
+        except OSError:
+            return ""
 
     def latest(self) -> Session:
         if not self.sessions:
@@ -590,11 +652,27 @@ class Registry:
             return []
         restored = []
         for folder in sorted((self.data_dir / "sessions").iterdir()):
+            if not folder.is_dir() or not SESSION_ID.fullmatch(folder.name):
+                continue  # set aside earlier, or not ours to read
             if not (folder / "session.json").is_file() or not (folder / "state.npz").is_file():
+                missing = [n for n in ("session.json", "state.npz") if not (folder / n).is_file()]
+                self.metrics.restore_failures += 1
+                aside = self.set_aside(folder)
+                log.error(
+                    json.dumps(
+                        {
+                            "event": "restore_failed",
+                            "session": folder.name,
+                            "error": f"missing {missing}",
+                            "moved_to": aside,
+                        }
+                    )
+                )
                 continue
-            if snapshot_owner(folder) != self.settings.server_name:
+            owner = snapshot_owner(folder)
+            if owner is not None and owner != self.settings.server_name:
                 continue  # another server's (a shared --data-dir): it restores its own, or takes it over on demand
-            s = self._restore(folder)
+            s = self._restore(folder)  # an unreadable session.json (owner None) fails here: logged, set aside
             if s is not None:
                 restored.append(folder.name)
                 log.info(
@@ -616,6 +694,29 @@ class Registry:
     def snapshot_all(self) -> None:
         for s in list(self.sessions.values()):
             s.snapshot(only_if_changed=True)
+
+    def faults(self) -> list[dict]:
+        """What is wrong now: each session whose last snapshot failed (``/healthz`` says degraded)."""
+        return [
+            {"session": s.id, "snapshot": s.snapshot_error, "failures": s.snapshot_failures}
+            for s in list(self.sessions.values())
+            if s.snapshot_error
+        ]
+
+    def drain_all(self, timeout: float = 30.0) -> None:
+        """Shutting down: no new frame is queued, and every frame already accepted is answered."""
+        for s in list(self.sessions.values()):
+            s.closing = True
+        for s in list(self.sessions.values()):
+            s.pipeline.drain(timeout)
+
+    async def flush_all(self, timeout: float = 5.0) -> None:
+        """Wait until each connected session's answers have left its outbox (or ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not any(s.connections and s.outbox.messages for s in list(self.sessions.values())):
+                return
+            await asyncio.sleep(0.05)
 
     def close_all(self) -> None:
         for s in list(self.sessions.values()):

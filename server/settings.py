@@ -60,6 +60,17 @@ class Settings:
     recon_config: str | None = None
     """Optional JSON file of fusion/config.py overrides for every session."""
     log_level: str = "info"
+    allowed_hosts: tuple[str, ...] = ()
+    """``Host`` names answered besides loopback and the bind address (any, when bound to every
+    interface and none is given); another Host gets 421 (``server/edge.py``)."""
+    max_header_bytes: int = 16384
+    """Largest request line and headers of a request; over it the connection is refused (h11)."""
+    header_timeout_s: float = 10.0
+    """A new connection whose first request's headers are not in within this is closed."""
+    max_connections: int = 256
+    """Connections served at once; beyond them a new one is answered 503."""
+    min_free_mb: float = 512.0
+    """``data_dir`` must have this much free space at start (a session's snapshot is tens of MB)."""
 
     @classmethod
     def from_env(cls, **overrides) -> Settings:
@@ -71,7 +82,7 @@ class Settings:
             raw = os.environ.get(env_names[f.name])
             if raw is None:
                 continue
-            if f.name in ("providers", "cors_origins"):
+            if f.name in ("providers", "cors_origins", "allowed_hosts"):
                 values[f.name] = tuple(p for p in raw.split(",") if p)
             elif f.type == "bool":
                 values[f.name] = raw.lower() in ("1", "true", "yes")
@@ -97,9 +108,36 @@ class Settings:
             raise ValueError(f"max_frame_bytes must be at least 1024, got {self.max_frame_bytes}")
         if self.server_name and not re.fullmatch(r"[a-z0-9]{1,16}", self.server_name):
             raise ValueError(f"server_name must be up to 16 lowercase letters and digits, got {self.server_name!r}")
+        if self.max_header_bytes < 1024 or self.header_timeout_s <= 0 or self.max_connections < 8:
+            raise ValueError(
+                "max_header_bytes must be at least 1024, header_timeout_s positive, max_connections at least 8"
+            )
         if self.session_memory_mb <= 0 or self.max_body_bytes < 1024 or self.max_text_bytes < 64:
             raise ValueError(
                 "session_memory_mb must be positive, max_body_bytes at least 1024, max_text_bytes at least 64"
             )
         if not (Path(self.model) / "depth_normal.onnx").is_file():
             raise ValueError(f"model {self.model}: no depth_normal.onnx there (not a ColDE model folder)")
+
+    def check_data_dir(self) -> None:
+        """``data_dir`` exists or can be made, can be written, and has ``min_free_mb`` free: a
+        ValueError that says which is not true (at start, not at the first snapshot)."""
+        if self.data_dir is None:
+            return
+        import shutil
+        import tempfile
+
+        folder = Path(self.data_dir) / "sessions"
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-", delete=True) as f:
+                f.write(b"colde")
+                f.flush()
+        except OSError as e:
+            raise ValueError(f"--data-dir {self.data_dir}: cannot write there ({e.strerror or e})") from None
+        free = shutil.disk_usage(folder).free / 2**20
+        if free < self.min_free_mb:
+            raise ValueError(
+                f"--data-dir {self.data_dir}: {free:.0f} MB free, under the {self.min_free_mb:.0f} MB "
+                "a session's snapshots need (--min-free-mb)"
+            )

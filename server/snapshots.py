@@ -12,14 +12,19 @@ import numpy as np
 
 
 def write_snapshot(folder: Path, state: dict[str, np.ndarray], meta: dict, report: dict) -> None:
-    """Write the three files atomically; ``folder`` exists."""
-    tmp = folder / "state.tmp.npz"
-    np.savez(tmp, **state)
-    os.replace(tmp, folder / "state.npz")
-    for name, value in (("holes.json", report), ("session.json", meta)):
-        t = folder / (name + ".tmp")
-        t.write_text(json.dumps(value))
-        os.replace(t, folder / name)
+    """Write the three files atomically; ``folder`` exists. A write that fails (a full disk) leaves
+    the last complete snapshot as it was and no temporary file behind, and raises."""
+    temporary = [folder / "state.tmp.npz", folder / "holes.json.tmp", folder / "session.json.tmp"]
+    try:
+        np.savez(temporary[0], **state)
+        os.replace(temporary[0], folder / "state.npz")
+        for name, value, t in (("holes.json", report, temporary[1]), ("session.json", meta, temporary[2])):
+            t.write_text(json.dumps(value))
+            os.replace(t, folder / name)
+    except BaseException:
+        for t in temporary:
+            t.unlink(missing_ok=True)
+        raise
 
 
 def read_snapshot(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
