@@ -59,6 +59,20 @@ def tree_rss_mib(pid: int) -> float:
     return total / 1024
 
 
+DOWNLOADER = """
+import signal, sys, time, httpx
+count = 0
+signal.signal(signal.SIGTERM, lambda *a: (print(count, flush=True), sys.exit(0)))
+end = time.monotonic() + {seconds}
+with httpx.Client(base_url="{url}", timeout=60) as http:
+    while time.monotonic() < end:
+        http.get("/v1/sessions/{sid}/mesh", params={{"format": "{fmt}"}}).raise_for_status()
+        count += 1
+print(count, flush=True)
+"""
+"""A client process that downloads a session's mesh in a loop (``--download``), printing how often."""
+
+
 def run_k(
     k: int,
     seconds: float,
@@ -94,16 +108,12 @@ def run_k(
         sids = [client.create_session(camera)["session_id"] for _ in range(k)]
         results: list[list[dict]] = [[] for _ in range(k)]
         downloads = [0]
-        if download:  # another session with a mesh, downloaded in a loop beside the streams
+        downloader = None
+        if download:  # another session with a mesh, downloaded in a loop by a client of its own
             other = client.create_session(camera)["session_id"]
             asyncio.run(client.stream(other, frames[:40], fps=0))
-
-            def fetch():
-                while not stop.is_set():
-                    client.mesh(other, fmt=download)
-                    downloads[0] += 1
-
-            threading.Thread(target=fetch, daemon=True).start()
+            code = DOWNLOADER.format(url=url, sid=other, fmt=download, seconds=seconds + 5)
+            downloader = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
 
         async def all_streams():
             await asyncio.gather(
@@ -121,6 +131,9 @@ def run_k(
         t0 = time.perf_counter()
         asyncio.run(all_streams())
         wall = time.perf_counter() - t0
+        if downloader is not None:
+            downloader.terminate()
+            downloads[0] = int((downloader.communicate(timeout=30)[0] or "0").split()[-1])
         stop.set()
         sampler.join()
     finally:

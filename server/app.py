@@ -189,8 +189,8 @@ async def session_state(sid: str, _: Auth, reg: Reg):
 
 
 @sessions_routes.get("/{sid}/mesh")
-async def session_mesh(sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
-    return await asyncio.to_thread(_mesh, ready(reg.get(sid)), format)  # off the event loop: frames keep arriving
+async def session_mesh(request: Request, sid: str, _: Auth, reg: Reg, format: str = Query("ply")):
+    return await download(request, ready(reg.get(sid)), format)
 
 
 @sessions_routes.get("/{sid}/holes")
@@ -224,8 +224,35 @@ async def delete_session(sid: str, _: Auth, reg: Reg):
 
 
 @downloads_routes.get("/mesh")
-async def mesh(_: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
-    return await asyncio.to_thread(_mesh, ready(reg.get(session) if session else reg.latest()), format)
+async def mesh(request: Request, _: Auth, reg: Reg, session: str | None = None, format: str = Query("ply")):
+    return await download(request, ready(reg.get(session) if session else reg.latest()), format)
+
+
+REPEAT_S = 1.0
+"""A client gets the same mesh version in the same format at most once in this many seconds."""
+
+
+async def download(request: Request, session: Session, fmt: str) -> Response:
+    """The session's mesh, off the event loop (frames keep arriving) and at a bounded cost: each
+    version is encoded once (``server/exports.py``), a conditional request for it is answered 304,
+    and a client asking again for the version it was just sent waits until ``REPEAT_S`` has passed
+    (a download loop then costs a transfer a second, not a core)."""
+    version = session.recon.latest.version
+    tag = f'"{session.id}-{version}-{fmt}"'
+    if request.headers.get("if-none-match") == tag:
+        return Response(status_code=304, headers={"ETag": tag})
+    key = (request.client.host if request.client else "", session.id, fmt)
+    served = request.app.state.downloads
+    last = served.get(key)
+    if last is not None and last[0] == version:
+        await asyncio.sleep(max(0.0, REPEAT_S - (time.monotonic() - last[1])))
+    response = await asyncio.to_thread(_mesh, session, fmt)
+    response.headers["ETag"] = tag
+    served[key] = (version, time.monotonic())
+    if len(served) > 4096:  # many clients: forget the oldest
+        for k in sorted(served, key=lambda k: served[k][1])[:1024]:
+            served.pop(k, None)
+    return response
 
 
 @service_routes.get("/metrics")
@@ -303,6 +330,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.throttle = TokenThrottle()
+    app.state.downloads = {}  # (client, session, format) -> (mesh version, when) of its last download
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 

@@ -55,8 +55,13 @@ def test_a_mesh_version_is_encoded_once_however_often_it_is_downloaded(server):
             ws.send(jpeg(frame(20 + i)))
         ws.send(json.dumps({"type": "end"}))
         next_message(ws, "end")
+    t0 = time.monotonic()
     bodies = [httpx.get(server.url + f"/v1/sessions/{sid}/mesh?format=obj", headers=AUTH) for _ in range(3)]
     assert all(r.status_code == 200 for r in bodies) and len({r.content for r in bodies}) == 1
+    assert time.monotonic() - t0 >= 1.9  # the same version again: at most once a second per client
+    tag = bodies[0].headers["ETag"]
+    again = httpx.get(server.url + f"/v1/sessions/{sid}/mesh?format=obj", headers={**AUTH, "If-None-Match": tag})
+    assert again.status_code == 304 and again.content == b"" and again.headers["ETag"] == tag
     ply = httpx.get(server.url + f"/mesh?session={sid}", headers=AUTH)
     assert ply.status_code == 200 and ply.content.startswith(b"ply")
     state = httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
@@ -88,7 +93,8 @@ def test_a_foreign_host_or_origin_is_refused_and_headers_are_bounded(server):
     with pytest.raises(Exception) as refused:  # the handshake itself is refused: 403
         connect(url, additional_headers={**AUTH, "Origin": "http://evil.example"}, open_timeout=10)
     assert "403" in str(refused.value)
-    with connect(url, additional_headers={**AUTH, "Origin": server.url}, open_timeout=10) as ws:
+    with connect(url, additional_headers={**AUTH, "Origin": server.url}, open_timeout=10, compression="deflate") as ws:
+        assert ws.protocol.extensions == []  # permessage-deflate offered, not taken: nothing is inflated
         ws.send(jpeg(frame(3)))
         assert next_message(ws)["status"] in ("tracked", "lost")
     huge = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * 100_000 + b"\r\n\r\n"
