@@ -50,7 +50,7 @@ RECIPE = {
         # the second image engine (path traced by Mitsuba 3, colde_core/phantom/pathtrace.py) on
         # randomised styles, the orange family held out: train on one engine, test on the other
         "train-mitsuba": {
-            "seeds": list(range(4100, 4112)),
+            "seeds": list(range(4100, 4108)),
             "frames": 60,
             "style": "random",
             "hold_out": "orange",

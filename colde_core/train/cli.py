@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from colde_core.train.config import load_config
     from colde_core.train.export import ParityError, export_model, record_typical_depth
-    from colde_core.train.trainer import TYPICAL_FRAMES, Trainer
+    from colde_core.train.guard import CollapseError
+    from colde_core.train.trainer import TYPICAL_FRAMES, Trainer, depth_report
 
     command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:
@@ -136,8 +137,18 @@ def main(argv: list[str] | None = None) -> int:
         if not trainer.ckpt_path.is_file():
             print(f"colde-train: error: --export-only: no checkpoint at {trainer.ckpt_path}", file=sys.stderr)
             return 2
-    elif not trainer.run():
-        return 130
+    else:
+        try:
+            finished = trainer.run()
+        except CollapseError as e:
+            print(f"colde-train: error: {e}", file=sys.stderr)
+            if depth_report(trainer.guards):
+                print(depth_report(trainer.guards), file=sys.stderr)
+            return 3
+        if not finished:
+            return 130
+        if args.init and trainer.rank == 0 and depth_report(trainer.guards):
+            print(depth_report(trainer.guards))
     if trainer.rank == 0:
         try:
             model = export_model(

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from colde_core import configio
 from colde_core.overrides import nested
+from colde_core.train.guard import GuardConfig
 
 
 @dataclass
@@ -128,6 +129,8 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     stages: list[StageConfig] = field(default_factory=paper_stages)
+    guard: GuardConfig = field(default_factory=GuardConfig)
+    """The collapse guard (``colde_core/train/guard.py``): a stage whose depth turns constant stops."""
 
     def validate(self) -> None:
         for name in ("height", "width"):

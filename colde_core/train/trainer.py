@@ -20,6 +20,7 @@ from colde_core.camera import camera_fov_deg
 from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
 from colde_core.train.from_onnx import freeze_batch_norm, load_model_folder
+from colde_core.train.guard import CollapseGuard
 from colde_core.train.networks import DepthNormalNet, PoseNet
 from colde_core.train.objective import colde_loss
 from colde_core.train.supervised import SupervisedWeights, colour_jitter, supervised_loss
@@ -98,6 +99,20 @@ def load_init_weights(path: Path, depth_net, pose_net, device, cfg) -> tuple[str
     return str(path), False
 
 
+def depth_report(guards: list[CollapseGuard]) -> str:
+    """The depth's spread, share at the clamp and median at the first and the last check (an
+    ``--init`` run prints it at its end)."""
+    checked = [g for g in guards if g.start is not None]
+    if not checked:
+        return ""
+    a, b = checked[0].start, checked[-1].last
+
+    def line(x):
+        return f"spread {x['spread']:.3f}, {100 * x['at_clamp']:.1f}% at the clamp, median {x['median']:.2f}"
+
+    return f"depth at the start: {line(a)}; at the end: {line(b)}"
+
+
 class Trainer:
     def __init__(
         self,
@@ -112,6 +127,7 @@ class Trainer:
         self.cfg, self.out, self.command = cfg, Path(out), command
         self.init = None
         self.frozen_batch_norm = False
+        self.guards: list[CollapseGuard] = []  # one per stage run, for ``depth_report``
         """True when the weights came from a model folder's ONNX files (``from_onnx``)."""
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not dist.is_initialized():
@@ -248,7 +264,11 @@ class Trainer:
             if stage.supervised
             else ("loss", "photo", "feat", "depth", "norm", "orth", "smooth")
         )
+        guard = CollapseGuard(self.cfg.guard, stage.name, self.cfg.model.min_depth, self.cfg.model.max_depth)
+        self.guards.append(guard)
         for step, batch in self.batches(k, self.position.step, count):
+            if guard.due(step):
+                self._check_depth(guard, step, depth_net, batch.target)
             g = torch.Generator().manual_seed(self.cfg.seed + self.position.global_step)
             channel = int(torch.randint(0, 64, (1,), generator=g))  # the feature map of Eq. 3, drawn per iteration
             if stage.augment:
@@ -279,24 +299,14 @@ class Trainer:
             self.position = Position(k, step + 1, self.position.global_step + 1)
             now = time.perf_counter()
             if log and step % self.cfg.log_every == 0:
-                log.write(
-                    json.dumps(
-                        {
-                            "stage": stage.name,
-                            "step": step,
-                            "global_step": self.position.global_step,
-                            "s_per_step": now - t_last,
-                            **terms,
-                        }
-                    )
-                    + "\n"
-                )
+                entry = {"stage": stage.name, "step": step, "global_step": self.position.global_step}
+                log.write(json.dumps({**entry, "s_per_step": now - t_last, **terms}) + "\n")
                 log.flush()
             t_last = now
             bar.set_postfix({key: f"{terms[key]:.4f}" for key in shown}, refresh=False)
             bar.update(1)
-            if self.position.global_step % self.cfg.checkpoint_every == 0:
-                self._save_checkpoint()
+            if self.position.global_step % self.cfg.checkpoint_every == 0 and not guard.strikes:
+                self._save_checkpoint()  # never while the guard suspects a collapse: the last good one stays
             if self._stop:
                 self._save_checkpoint()
                 bar.close()
@@ -304,7 +314,21 @@ class Trainer:
                     print(f"interrupted: checkpoint saved to {self.ckpt_path}; continue with --resume")
                 return False
         bar.close()
+        if guard.cfg.enabled:  # the stage's last frames too: a collapse in its last steps is not exported
+            self._check_depth(guard, count, depth_net, batch.target)
         return True
+
+    def _check_depth(self, guard: CollapseGuard, step: int, depth_net, target: torch.Tensor) -> None:
+        """The guard's look at the depth of ``target`` (B, 3, H, W); raises CollapseError."""
+        modes = [(m, m.training) for m in depth_net.modules()]  # a frozen encoder stays in eval mode
+        depth_net.eval()
+        try:
+            with torch.no_grad():
+                depths, _, _ = depth_net(target.to(self.device), with_normals=False)
+        finally:
+            for module, training in modes:
+                module.training = training
+        guard.check(step, depths[0])
 
     def _on_interrupt(self, signum, frame) -> None:
         if self._stop:  # a second Ctrl-C stops at once

@@ -556,3 +556,24 @@ def test_a_wide_lens_is_trained_on_the_centre_of_its_view(tmp_path):
     )
     assert init_fov_deg(folder) == pytest.approx(110.0, abs=0.1)
     assert init_fov_deg(None) is None and init_fov_deg(tmp_path / "nothing") is None
+
+
+def test_a_run_made_to_collapse_stops_with_a_clear_message_and_exports_nothing(trained, tiny_seq, tmp_path, capsys):
+    """The collapse guard: fine-tuning at a learning rate far too high turns the depth into a constant
+    at the clamp; the stage stops, names what collapsed, and no model folder is written. The same run
+    at a sane rate finishes, and an --init run prints the depth at its start and end."""
+    stage = (
+        '[{"name": "1-depth-pose", "epochs": 50, "lr": %s, "lambdas": [0.1, 0.1, 0, 0, 0.01], '
+        '"train": ["encoder", "depth_decoder", "pose"]}]'
+    )
+    common = ["--init", str(trained / "model"), "--data", str(tiny_seq), "--height", "64", "--width", "96"]
+    common += ["--batch-size", "2", "--max-steps", "40", "--set", "checkpoint_every=10"]
+    out = tmp_path / "collapsing"
+    assert train_main([*common, "--out", str(out), "--set", f"stages={stage % '1.0'}"]) == 3
+    err = capsys.readouterr().err
+    assert "collapsed at step" in err and "nothing exported" in err and "at the clamp" in err
+    assert not (out / "model").exists()
+    sane = tmp_path / "sane"
+    assert train_main([*common, "--max-steps", "10", "--out", str(sane), "--set", f"stages={stage % '1e-4'}"]) == 0
+    assert (sane / "model" / "depth_normal.onnx").is_file()
+    assert "depth at the start: spread" in capsys.readouterr().out
