@@ -287,6 +287,12 @@ def print_stream(name: str, s: dict) -> None:
     )
 
 
+def busy_processes(n: int, seconds: float) -> list[subprocess.Popen]:
+    """``n`` processes that each keep a core busy and exit by themselves after ``seconds``."""
+    spin = f"import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end:\n    pass\n"
+    return [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(n)]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -310,6 +316,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="KEY=VALUE",
         help="fusion/config.py setting for both maps (JSON values)",
+    )
+    p.add_argument(
+        "--load",
+        type=int,
+        default=0,
+        help="busy processes beside the server while it streams (each spins a core and ends by itself)",
     )
     p.add_argument("--out", default="out/live-map")
     p.add_argument("--json")
@@ -341,7 +353,7 @@ def main() -> None:
             time.sleep(0.5)
 
     rows = {"live": [], "offline": []}
-    streams = []
+    streams, load = [], []
     try:
         client = ColdeClient(url)
         health = client.wait_until_up()
@@ -352,6 +364,9 @@ def main() -> None:
             flush=True,
         )
         threading.Thread(target=sample, daemon=True).start()
+        load += busy_processes(args.load, seconds=60 + 30 * len(seqs))
+        if args.load:
+            print(f"load: {args.load} busy processes beside the server", flush=True)
         for seq_path in seqs:
             seq = open_sequence(seq_path)
             live_out = out / "live" / seq_path.name
@@ -363,6 +378,8 @@ def main() -> None:
             print_stream(seq_path.name, s)
     finally:
         stop.set()
+        for busy in load:
+            busy.kill()
         proc.terminate()
         proc.wait(timeout=60)
     for seq_path in seqs:  # offline after the server is gone: nothing else on the cores

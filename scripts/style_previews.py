@@ -8,6 +8,7 @@ classic look), beside the classic colon of the same seed. hard.png: three colons
 geometry (``--geometry hard``; the hard-tune seeds and one more, not the hard split's).
 shapes.png: the fold profiles along the colon (``ColonConfig.fold_profile``), then a colon of
 the hard geometry with skewed and one with flat-topped folds (seeds outside every split).
+engines.png: three colons at the same poses through the ray cast and the path tracer.
 """
 
 from __future__ import annotations
@@ -71,13 +72,22 @@ def main() -> None:
     p.add_argument("--out", default="docs")
     p.add_argument(
         "--only",
-        choices=["styles", "geometry", "hard", "shapes"],
+        choices=["styles", "geometry", "hard", "shapes", "engines"],
         action="append",
         help="only these pictures (default: all)",
     )
     args = p.parse_args()
     out = Path(args.out)
-    only = set(args.only or ["styles", "geometry", "hard", "shapes"])
+    only = set(args.only or ["styles", "geometry", "hard", "shapes", "engines"])
+    if "engines" in only:  # the same colons and poses through both image engines
+        rows = []
+        for seed, style in ((3000, "classic"), (4003, "random"), (4007, "random")):
+            for engine in ("raycast", "mitsuba"):
+                sets = {"pathtrace.spp": 32, "appearance.distortion": None} if engine == "mitsuba" else {}
+                cfg = PhantomConfig(seed=seed, frames=80, style=style, hold_out="orange", engine=engine, overrides=sets)
+                rows.append(row(cfg, f"{engine} ({style}, seed {seed})"))
+        cv2.imwrite(str(out / "engines.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+        print(f"wrote {out / 'engines.png'}")
     if "shapes" in only:
         rows = [
             row(

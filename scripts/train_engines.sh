@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The shipped model fine-tuned on both image engines: supervised on the phantom's truth (depth,
-# normals; PoseNet kept as it is) over the ray-cast training colons and the path-traced ones
-# (scripts/phantom_dataset.py splits train, train-random and train-mitsuba; the orange family held
-# out in both). Resumable: run it again after an interruption, on any machine, and it renders what
+# normals; PoseNet kept as it is) over the randomised ray-cast training colons and the path-traced
+# ones (scripts/phantom_dataset.py splits train-random and train-mitsuba; the orange family held out
+# in both; the classic colons too with COLDE_CLASSIC=1). Resumable: run it again after an interruption, on any machine, and it renders what
 # is missing and continues from the run's checkpoints/last.pt.
-#   bash scripts/train_engines.sh                     # COLDE_STEPS=600 by default
+#   bash scripts/train_engines.sh                     # COLDE_STEPS=300 by default
 #   .venv/bin/colde-eval depth --model runs/colde-engines/model data/phantom/test-mitsuba/seed-*
 # COLDE_TRAIN_ENGINES=raycast trains on the ray-cast colons alone (the other side of
 # leave-one-engine-out: score it on test-mitsuba).
@@ -13,8 +13,12 @@ cd "$(dirname "$0")/.."
 PY=.venv/bin/python
 engines=${COLDE_TRAIN_ENGINES:-both}
 RUN=${COLDE_RUN:-runs/colde-engines-$engines}
-splits=(--split train --split train-random)
-data=(data/phantom/train-random/seed-* data/phantom/train/seed-*)
+splits=(--split train-random)
+data=(data/phantom/train-random/seed-*)
+if [ "${COLDE_CLASSIC:-0}" = 1 ]; then
+  splits+=(--split train)
+  data+=(data/phantom/train/seed-*)
+fi
 if [ "$engines" = both ]; then
   splits+=(--split train-mitsuba)
 fi
@@ -26,5 +30,5 @@ resume=()
 [ -f "$RUN/checkpoints/last.pt" ] && resume=(--resume)
 stage='[{"name": "0-supervised-engines", "epochs": 1, "lr": 5e-5, "lambdas": [0, 0, 0, 0, 0], "train": ["encoder", "depth_decoder", "normal_decoder"], "supervised": true, "truth": [1.0, 0.5, 1.0, 0.0], "augment": true}]'
 nice -n "${COLDE_NICE:-0}" .venv/bin/colde-train --data "${data[@]}" --height 128 --width 160 --batch-size 8 --seed 0 \
-  --set frame_gap=3 --set checkpoint_every=25 --precision bf16 --init models/colde-phantom \
-  --out "$RUN" --set "stages=$stage" --max-steps "${COLDE_STEPS:-600}" "${resume[@]}"
+  --set frame_gap=3 --set checkpoint_every=25 --precision "${COLDE_PRECISION:-fp32}" --init models/colde-phantom \
+  --out "$RUN" --set "stages=$stage" --max-steps "${COLDE_STEPS:-300}" "${resume[@]}"

@@ -226,6 +226,7 @@ def stream_main(argv: list[str] | None = None) -> int:
             refresh=False,
         )
 
+    t0 = time.monotonic()
     try:
         end = asyncio.run(client.stream(sid, encode_frames(seq), fps=fps, on_message=on_message))
     except (OSError, ServiceError) as e:
@@ -243,6 +244,13 @@ def stream_main(argv: list[str] | None = None) -> int:
         f"tracked, {status['lost']} lost, {status['dropped']} dropped, "
         f"{status['rejected']} rejected, {status['skipped']} skipped); "
         f"coverage {coverage_text(cov, 1)}, {end.get('holes')} holes"
+    )
+    mapped = status["tracked"] + status["lost"]
+    sent = sum(status.values())
+    rate = f" of {fps:g}" if fps else ""
+    print(
+        f"sustained: {mapped / max(time.monotonic() - t0, 1e-6):.1f}{rate} frames a second through the networks, "
+        f"{status['dropped']} of {sent} frames dropped ({100 * status['dropped'] / max(1, sent):.1f}%)"
     )
     if args.out:
         save_results(client, sid, Path(args.out))

@@ -75,10 +75,15 @@ def test_stream_load_answers_a_short_stream_through_a_real_server(colons):
     assert sent > 0 and answered == sent  # every frame sent was answered
 
 
-def test_live_map_compares_the_live_and_offline_maps_of_the_clip(colons, tmp_path):
-    out = run(
-        "live_map.py", "--root", str(colons), "--out", str(tmp_path), "--no-viewer", "--model", MODEL, timeout=600
-    )
-    assert "| **all 1** | live |" in out and "| **all 1** | offline |" in out
-    assert "live against offline: accuracy" in out
+def test_live_map_under_load_answers_every_frame_and_scores_both_maps(colons, tmp_path):
+    """One core taken by a busy process beside the server (``--load 1``): every frame of the clip is
+    still answered, and both the live and the offline map are scored. (How far the live map falls
+    behind under load is issue 42's to fix: on this 30-frame clip it read 3.0-6.6 mm against 0.88.)"""
+    args = ["--root", str(colons), "--out", str(tmp_path), "--no-viewer", "--model", MODEL, "--load", "1"]
+    out = run("live_map.py", *args, timeout=600)
+    assert "load: 1 busy processes" in out and "live against offline: accuracy" in out
+    assert re.search(r"dropped \d+/30, lost \d+/30;", out), out  # an answer for each of the clip's 30 frames
+    for kind in ("live", "offline"):
+        line = next(x for x in out.splitlines() if x.startswith(f"| **all 1** | {kind} |"))
+        assert float(line.split("|")[5]) > 0  # accuracy, mm
     assert number(r"live stream: ([\d.]+) fps", out) > 0

@@ -264,3 +264,19 @@ def test_sigterm_answers_every_frame_it_accepted(tiny_model, tmp_path):
     finally:
         s.proc.wait(timeout=60)
         s.log.close()
+
+
+def test_a_session_whose_first_snapshot_fails_is_refused_in_json_and_not_kept(tiny_model, tmp_path):
+    """--data-dir that stops taking writes after the start: POST answers 503 with a JSON reason and
+    keeps no session, so the server's session limit is not used up by sessions nobody was given."""
+    (tmp_path / "data").mkdir()
+    s = Server(tiny_model, tmp_path / "data", max_sessions=2)
+    try:
+        shutil.rmtree(tmp_path / "data" / "sessions")
+        (tmp_path / "data" / "sessions").write_text("not a folder")
+        for _ in range(3):  # more tries than the limit: each refused the same way, none kept
+            r = httpx.post(s.url + "/v1/sessions", json={}, headers=AUTH)
+            assert r.status_code == 503 and "cannot write the session's snapshot" in r.json()["detail"]
+        assert httpx.get(s.url + "/v1/sessions", headers=AUTH).json()["sessions"] == []
+    finally:
+        s.stop()
