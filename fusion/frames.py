@@ -60,6 +60,21 @@ class Prepared:
     """Why the frame carries no geometry (the quality check), or empty."""
 
 
+REJECTED = "rejected"
+SKIPPED = "skipped"
+"""A frame that decodes but carries no geometry (``colde_core.quality``): kept out, with its reason."""
+
+
+def refused(p: Prepared, counts: dict[str, int], timings_ms: dict[str, float], segment: int) -> FrameResult | None:
+    """The result of a prepared frame that carries nothing to map (rejected: ``p.error``; skipped:
+    ``p.skip``), counted; None for a frame to track."""
+    if not (p.error or p.skip):
+        return None
+    status = REJECTED if p.error else SKIPPED
+    counts[status] += 1
+    return FrameResult(p.frame.index, status, None, p.error or p.skip, timings_ms, segment)
+
+
 class StageTimer:
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}

@@ -14,11 +14,10 @@ from dataclasses import replace
 import numpy as np
 
 from colde_core.geometry import invert_pose, orthonormalize
-from fusion.frames import FrameResult, Prepared, StageTimer
+from fusion.frames import REJECTED, SKIPPED, FrameResult, Prepared, StageTimer, refused
 from fusion.tracking import TRACKED, GuessTracker
 
-REJECTED = "rejected"
-SKIPPED = "skipped"
+__all__ = ["REJECTED", "SKIPPED", "LiveAnswers", "LivePoses"]
 
 
 class LivePoses:
@@ -76,10 +75,9 @@ class LiveAnswers:
         timer = StageTimer()
         timer.ms.update(p.timings_ms)
         segment = max(0, len(recon.volumes) - 1)
-        if p.error or p.skip:
-            status = REJECTED if p.error else SKIPPED
-            recon.counts[status] += 1
-            return FrameResult(p.frame.index, status, None, p.error or p.skip, timer.ms, segment)
+        result = refused(p, recon.counts, timer.ms, segment)
+        if result is not None:
+            return result
         with timer("track"):
             scale = recon.depth_scale.settle(p.depth)
             if self.quick is None:

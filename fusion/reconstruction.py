@@ -25,8 +25,19 @@ from colde_core.types import Frame, Intrinsics
 from fusion import snapshot
 from fusion.config import ReconConfig, map_units, session_config
 from fusion.depthscale import DepthScale
-from fusion.frames import Camera, FrameError, FramePreparer, FrameResult, Prepared, StageTimer, model_fov_deg
-from fusion.live import REJECTED, SKIPPED, LiveAnswers, LivePoses
+from fusion.frames import (
+    REJECTED,
+    SKIPPED,
+    Camera,
+    FrameError,
+    FramePreparer,
+    FrameResult,
+    Prepared,
+    StageTimer,
+    model_fov_deg,
+    refused,
+)
+from fusion.live import LiveAnswers, LivePoses
 from fusion.mesher import Handover, Mesher, MeshUpdate, Outgoing
 from fusion.refiner import Refiner
 from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, guess_pose, make_tracker
@@ -160,12 +171,9 @@ class Reconstruction:
     def _fuse_now(self, p: Prepared) -> FrameResult:
         timer = StageTimer()
         timer.ms.update(p.timings_ms)
-        if p.error:
-            self.counts[REJECTED] += 1
-            return FrameResult(p.frame.index, REJECTED, None, p.error, timer.ms, max(0, len(self.volumes) - 1))
-        if p.skip:
-            self.counts[SKIPPED] += 1
-            return FrameResult(p.frame.index, SKIPPED, None, p.skip, timer.ms, max(0, len(self.volumes) - 1))
+        result = refused(p, self.counts, timer.ms, max(0, len(self.volumes) - 1))
+        if result is not None:
+            return result
         depth, rgb = p.depth, p.rgb
         self.depth_scale.settle(depth)
         guess = self._guess(p)

@@ -62,23 +62,35 @@ def authorized(settings: Settings, header: str | None, query: str | None = None)
     return presented is not None and secrets.compare_digest(presented, settings.token)
 
 
+def token_check(state, client: str, header: str | None, query: str | None = None) -> float | None:
+    """The API token of one request or websocket, wrong tokens throttled per client address: None
+    when it may go on, 0 for a missing or wrong token (counted), or the seconds until a throttled
+    client may try again."""
+    if not state.settings.token:
+        return None
+    wait = state.throttle.retry_after(client)
+    if wait > 0:
+        return wait
+    if not authorized(state.settings, header, query):
+        state.throttle.failed(client)
+        state.metrics.auth_failures += 1
+        return 0.0
+    return None
+
+
 def require_token(request: Request) -> None:
-    """The API token, with wrong tokens throttled per client address (429 with ``Retry-After``)."""
-    settings, throttle = request.app.state.settings, request.app.state.throttle
-    if not settings.token:
-        return
+    """The API token (``token_check``): 401 when missing or wrong, 429 with ``Retry-After`` when throttled."""
     client = request.client.host if request.client else ""
-    wait = throttle.retry_after(client)
+    wait = token_check(request.app.state, client, request.headers.get("authorization"))
+    if wait is None:
+        return
     if wait > 0:
         raise HTTPException(
             429, f"too many wrong tokens from {client}: retry in {wait:.0f} s", headers={"Retry-After": str(ceil(wait))}
         )
-    if not authorized(settings, request.headers.get("authorization")):
-        throttle.failed(client)
-        request.app.state.metrics.auth_failures += 1
-        raise HTTPException(
-            401, "missing or wrong API token (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"}
-        )
+    raise HTTPException(
+        401, "missing or wrong API token (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"}
+    )
 
 
 def get_registry(request: Request) -> Registry:
@@ -265,13 +277,10 @@ async def stream(ws: WebSocket, sid: str):
     await ws.accept()
     settings: Settings = ws.app.state.settings
     client = ws.client.host if ws.client else ""
-    if settings.token and ws.app.state.throttle.retry_after(client) > 0:
-        await ws.close(code=1008, reason="too many wrong tokens: retry later")
-        return
-    if not authorized(settings, ws.headers.get("authorization"), ws.query_params.get("token")):
-        ws.app.state.throttle.failed(client)
-        ws.app.state.metrics.auth_failures += 1
-        await ws.close(code=1008, reason="missing or wrong API token")
+    wait = token_check(ws.app.state, client, ws.headers.get("authorization"), ws.query_params.get("token"))
+    if wait is not None:
+        reason = "too many wrong tokens: retry later" if wait > 0 else "missing or wrong API token"
+        await ws.close(code=1008, reason=reason)
         return
     reg: Registry = ws.app.state.registry
     session = reg.sessions.get(sid) or await asyncio.to_thread(reg.take_over, sid)

@@ -612,23 +612,20 @@ class Registry:
             return s
         except Exception as e:  # one broken snapshot must not stop the server: it is set aside, by name
             self.sessions.pop(folder.name, None)
-            self.metrics.restore_failures += 1
-            aside = self.set_aside(folder)
-            error = f"{type(e).__name__}: {e}"
-            log.error(
-                json.dumps({"event": "restore_failed", "session": folder.name, "error": error, "moved_to": aside})
-            )
+            self.restore_failed(folder, f"{type(e).__name__}: {e}")
             return None
 
-    def set_aside(self, folder: Path) -> str:
-        """Move a snapshot that cannot be restored out of the way (``<id>.broken-<time>``), kept for a
-        person to look at; its new path, or "" when it could not be moved."""
+    def restore_failed(self, folder: Path, error: str) -> None:
+        """A snapshot that cannot be restored: counted, logged by name, and moved out of the way
+        (``<id>.broken-<time>``), kept for a person to look at."""
+        self.metrics.restore_failures += 1
         target = folder.with_name(f"{folder.name}.broken-{int(time.time())}")
         try:
             folder.rename(target)
-            return str(target)
+            moved = str(target)
         except OSError:
-            return ""
+            moved = ""
+        log.error(json.dumps({"event": "restore_failed", "session": folder.name, "error": error, "moved_to": moved}))
 
     def latest(self) -> Session:
         if not self.sessions:
@@ -656,18 +653,7 @@ class Registry:
                 continue  # set aside earlier, or not ours to read
             if not (folder / "session.json").is_file() or not (folder / "state.npz").is_file():
                 missing = [n for n in ("session.json", "state.npz") if not (folder / n).is_file()]
-                self.metrics.restore_failures += 1
-                aside = self.set_aside(folder)
-                log.error(
-                    json.dumps(
-                        {
-                            "event": "restore_failed",
-                            "session": folder.name,
-                            "error": f"missing {missing}",
-                            "moved_to": aside,
-                        }
-                    )
-                )
+                self.restore_failed(folder, f"missing {missing}")
                 continue
             owner = snapshot_owner(folder)
             if owner is not None and owner != self.settings.server_name:

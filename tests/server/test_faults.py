@@ -12,7 +12,7 @@ import time
 import httpx
 import pytest
 from serving import AUTH, BIN, TOKEN, Server, free_port
-from test_robustness import frame, jpeg, next_message, open_session, stream
+from test_robustness import close_code, frame, jpeg, next_message, open_session, stream
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -32,10 +32,7 @@ def test_a_second_socket_takes_the_stream_over_and_the_first_is_told(server):
     with stream(server, sid) as second:
         error = next_message(first, "error", timeout=10)
         assert "took this session's stream over" in error["error"]
-        with pytest.raises(ConnectionClosed) as closed:
-            for _ in range(10):
-                first.recv(timeout=10)
-        assert closed.value.rcvd.code == 4409
+        assert close_code(first) == 4409
         for i in range(3):  # the new socket gets every answer of its own frames, in order
             second.send(jpeg(frame(10 + i)))
         assert [next_message(second)["index"] for _ in range(3)] == [1, 2, 3]

@@ -71,6 +71,14 @@ def next_message(ws, kind="frame", timeout=60):
     raise TimeoutError(kind)
 
 
+def close_code(ws) -> int:
+    """The code the server closes ``ws`` with (the messages before it are read and dropped)."""
+    with pytest.raises(ConnectionClosed) as closed:
+        for _ in range(10):
+            ws.recv(timeout=10)
+    return closed.value.rcvd.code
+
+
 BAD_FRAMES = {
     "empty message": (b"", "empty message"),
     "random bytes": (np.random.default_rng(1).bytes(5000), "not a JPEG or PNG"),
@@ -282,10 +290,7 @@ def test_delete_while_streaming_closes_the_socket_with_4404(server):
         assert httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH).status_code == 204
         error = next_message(ws, "error", timeout=10)
         assert "deleted" in error["error"]
-        with pytest.raises(ConnectionClosed) as closed:
-            for _ in range(10):
-                ws.recv(timeout=10)
-        assert closed.value.rcvd.code == 4404
+        assert close_code(ws) == 4404
 
 
 def test_docs_schema_and_metrics_need_the_token_and_health_shows_no_path(server, tiny_model):
