@@ -27,6 +27,7 @@ import warnings
 from dataclasses import fields
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -261,6 +262,7 @@ def true_holes(
     centroids = ((a + b + c) / 3)[unseen]
     return {
         "labels": labels[unseen],
+        "triangles": np.flatnonzero(unseen),
         "centroids": centroids,
         "area_mm2": hole_area,
         "coverage": float(area[judged & surveyed].sum() / max(area[judged].sum(), 1e-9)),
@@ -313,4 +315,58 @@ def score_holes(
         "precision": correct / judged_reported if judged_reported else float("nan"),
         "true": [{"label": int(k), "area_mm2": float(areas[k]), "recalled": int(k) in hit} for k in sorted(big)],
         "reported_detail": details,
+    }
+
+
+def outline_overlaps(report: dict, sequence: str | Path, hole_cfg: HoleConfig | None = None) -> dict:
+    """Whether each report hole's thumbnail outline (``fusion.report``) lies on the true unsurveyed
+    wall: the travelled segment's unsurveyed triangles (``true_holes``) projected with the true pose
+    of the hole's ``best_frame`` and the report's camera, occlusion ignored (a hole behind a fold
+    is hidden from every view). A hole overlaps when any pixel inside its outline is covered."""
+    seq_path = Path(sequence)
+    seq = open_sequence(seq_path)
+    gt_idx, gt_poses = tum.read(seq_path / "poses.txt")
+    gt_by = {int(i): T for i, T in zip(gt_idx, gt_poses)}
+    gv, gtri = read_mesh(seq_path / "mesh.ply")
+    surveyed = np.load(seq_path / "surveyed.npy")
+    poses = np.array([gt_by[i] for i in sorted(gt_by)])
+    truth = true_holes(gv, gtri, surveyed, poses, hole_cfg or HoleConfig(), seq)
+    unseen = gtri[truth["triangles"]] if truth is not None else gtri[~surveyed]
+    cam = report["camera"]
+    scale = cam["thumbnail_width"] / cam["width"]
+    size = (round(cam["height"] * scale), cam["thumbnail_width"])
+    K = np.array(cam["K"], np.float64)
+    rows = []
+    for hole in report["holes"]:
+        outline = np.asarray(hole.get("outline") or [], np.int32)
+        if hole.get("best_frame") is None or len(outline) < 3 or hole["best_frame"] not in gt_by:
+            rows.append({"id": hole["id"], "overlaps": False, "covered": 0.0})
+            continue
+        T = gt_by[hole["best_frame"]]
+        p = (gv - T[:3, 3]) @ T[:3, :3]
+        front = (p[:, 2] > 1.0)[unseen].all(1)
+        uv = (
+            np.stack(
+                [
+                    K[0, 0] * p[:, 0] / np.maximum(p[:, 2], 1e-6) + K[0, 2],
+                    K[1, 1] * p[:, 1] / np.maximum(p[:, 2], 1e-6) + K[1, 2],
+                ],
+                -1,
+            )
+            * scale
+        )
+        wall = np.zeros(size, np.uint8)
+        tris = np.clip(uv[unseen[front]], -1e4, 1e4).round().astype(np.int32)
+        if len(tris):
+            cv2.fillPoly(wall, list(tris.reshape(-1, 3, 1, 2)), 1)
+        inside = np.zeros(size, np.uint8)
+        cv2.fillPoly(inside, [outline.reshape(-1, 1, 2)], 1)
+        covered = float((wall & inside).sum() / max(1, inside.sum()))
+        rows.append({"id": hole["id"], "overlaps": bool((wall & inside).any()), "covered": round(covered, 3)})
+    n = len(rows)
+    return {
+        "holes": n,
+        "overlapping": sum(r["overlaps"] for r in rows),
+        "share": sum(r["overlaps"] for r in rows) / n if n else None,
+        "per_hole": rows,
     }

@@ -60,6 +60,8 @@ class Hole:
     """The frame at which the hole was first reported."""
     points: list[list[float]] = field(default_factory=list)
     """Up to 64 world points on the hole (for drawing and scoring)."""
+    rim: list[list[float]] = field(default_factory=list)
+    """Up to 48 world points on the wall around the hole, ``RIM_CELLS`` out (the outline a picture draws)."""
     area_cm2: float | None = None
     """``area`` in cm^2, by the report's ``units`` (its source named there)."""
     distance_cm: float | None = None
@@ -429,6 +431,26 @@ def wrapped_components(mask: np.ndarray) -> np.ndarray:
     return compact[labels]
 
 
+RIM_CELLS = 2
+"""How far out of a hole its rim is drawn, in cells of the unrolled grid."""
+
+
+def rim_cells(rr: np.ndarray, cc: np.ndarray, rows: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """The cells ``RIM_CELLS`` out of the region (``rr``, ``cc``): its outer ring (angle wraps)."""
+    lo, hi = max(0, int(rr.min()) - RIM_CELLS), min(rows, int(rr.max()) + RIM_CELLS + 1)
+    region = np.zeros((hi - lo, bins), bool)
+    region[rr - lo, cc] = True
+    grown = region.copy()
+    for _ in range(RIM_CELLS):
+        step = grown | np.roll(grown, 1, 1) | np.roll(grown, -1, 1)
+        step[1:] |= grown[:-1]
+        step[:-1] |= grown[1:]
+        inner, grown = grown, step
+    ring = grown & ~inner
+    r, c = np.nonzero(ring)
+    return r + lo, c
+
+
 def hole_grid(grid: UnrolledGrid, seen_points: np.ndarray, closing: int, unrolled=None) -> np.ndarray:
     """(rows, bins) uint8 of OUT_OF_RANGE / SEEN / UNSEEN for wall points marked as seen
     (``unrolled``: their ``Centreline.unroll``, when the caller has it already)."""
@@ -606,6 +628,9 @@ class HoleFinder:
         clock = int(round(phi / 30.0)) % 12 or 12
         pick = np.linspace(0, len(rr) - 1, min(64, len(rr))).astype(int)
         points = grid.line.wall_points(rr[pick], (cc[pick] + 0.5) * dtheta, radius[rr[pick]]).tolist()
+        ring_r, ring_c = rim_cells(rr, cc, grid.rows, grid.bins)
+        pick = np.linspace(0, len(ring_r) - 1, min(48, len(ring_r))).astype(int)
+        rim = grid.line.wall_points(ring_r[pick], (ring_c[pick] + 0.5) * dtheta, radius[ring_r[pick]]).tolist()
         span = np.unique(cc)
         hole_id, first = self._match(flat, last)
         return Hole(
@@ -620,6 +645,7 @@ class HoleFinder:
             frame=int(frames[k]),
             first_seen_frame=first,
             points=points,
+            rim=rim,
         )
 
     def _match(self, flat: set[int], last: int) -> tuple[int, int]:

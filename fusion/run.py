@@ -19,6 +19,11 @@ from fusion.config import ReconConfig
 from fusion.holes import coverage_text
 from fusion.picture import picture
 from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
+from fusion.report import Timeline, model_summary, withdrawal_report
+from fusion.report_page import report_page
+
+REPORT_SPEED_LIMIT_MM_S = 15.0
+"""The withdrawal speed the offline report marks (the service's ``report_speed_limit_mm_s``)."""
 
 
 def percentile_table(results) -> dict[str, dict[str, float]]:
@@ -32,6 +37,41 @@ def percentile_table(results) -> dict[str, dict[str, float]]:
             "max": float(values.max()),
         }
     return out
+
+
+def record(timeline: Timeline, recon: Reconstruction, frame, r, fps: float) -> None:
+    """One frame's status, time and (every few frames) picture into the report's timeline."""
+    t = frame.timestamp_s if frame.timestamp_s is not None else frame.index / (fps or 20.0)
+    timeline.frame(r.index, t, r.status, r.error)
+    if r.status != REJECTED and r.index % timeline.thumb_every == 0:
+        timeline.picture(r.index, recon.camera.undistort(frame.rgb))
+    timeline.covered(t, recon.latest.report.coverage)
+
+
+def write_outputs(out: Path, name: str, update, frames, poses, camera, timeline: Timeline, counts, model) -> None:
+    """mesh.ply, holes.json, trajectory.txt, picture.png, report.json and report.html."""
+    write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
+    (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
+    tum.write(out / "trajectory.txt", frames, poses)
+    img = picture(
+        update.vertices, update.triangles, update.colors, np.array(poses) if poses else None, update.report, title=name
+    )
+    cv2.imwrite(str(out / "picture.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    meta, folder = (model.meta, model.path) if model is not None else ({}, None)
+    content = withdrawal_report(
+        name,
+        timeline,
+        update.report,
+        frames,
+        poses,
+        camera.K,
+        (camera.width, camera.height),
+        counts,
+        model_summary(meta, folder),
+        REPORT_SPEED_LIMIT_MM_S,
+    )
+    (out / "report.json").write_text(json.dumps(content))
+    (out / "report.html").write_text(report_page(content, img))
 
 
 def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, progress: bool = True) -> dict:
@@ -53,9 +93,12 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
                 file=sys.stderr,
             )
         bar = tqdm(range(len(seq)), desc="colde-reconstruct", unit="frame", disable=not progress)
+        timeline = Timeline()
         for i in bar:
-            r = recon.step(seq[i])
+            frame = seq[i]
+            r = recon.step(frame)
             results.append(r)
+            record(timeline, recon, frame, r, seq.fps)
             if r.status == REJECTED:
                 tqdm.write(f"frame {r.index}: rejected: {r.error}")
             elif r.status == SKIPPED:
@@ -66,6 +109,7 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
         update = recon.finish()
         frames, poses = recon.trajectory()
         scale, counts, segments = recon.scale, dict(recon.counts), len(recon.volumes)
+        camera = recon.camera.intrinsics
         ran = {
             "tracker": recon.cfg.tracker.method,
             "unseen_area": recon.cfg.holes.unseen_area,
@@ -73,19 +117,8 @@ def reconstruct_sequence(seq, out: str | Path, cfg: ReconConfig, model=None, pro
             "undistorted_fov_deg": round(recon.camera.fov_deg, 1),
             "fov_narrowed": recon.camera.narrowed,
         }
-    write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
-    (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
-
-    tum.write(out / "trajectory.txt", frames, poses)
-    img = picture(
-        update.vertices,
-        update.triangles,
-        update.colors,
-        np.array(poses) if poses else None,
-        update.report,
-        title=seq.name,
-    )
-    cv2.imwrite(str(out / "picture.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    counts.update(received=len(results), processed=counts["tracked"] + counts["lost"])
+    write_outputs(out, seq.name, update, frames, poses, camera, timeline, counts, model)
     summary = {
         "frames": len(results),
         "counts": counts,

@@ -29,7 +29,7 @@ from fastapi import (
     WebSocketDisconnect,
 )
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
@@ -38,10 +38,10 @@ from colde_core.camera import camera_from_json, check_mask
 from colde_core.inference import ModelFolder
 from colde_core.meshio import MESH_FORMATS
 from fusion.config import live_config, load_config
-from server import exports
+from server import exports, reports
 from server.edge import HostGuard, TokenThrottle
 from server.metrics import Metrics
-from server.session import Registry, Session, SessionError
+from server.session import Registry, Session, SessionError, describe_session
 from server.settings import Settings
 
 log = logging.getLogger("colde.server")
@@ -197,7 +197,7 @@ async def viewer():
 
 @sessions_routes.get("/{sid}")
 async def session_state(sid: str, _: Auth, reg: Reg):
-    return reg.get(sid).describe()
+    return describe_session(reg.get(sid))
 
 
 @sessions_routes.get("/{sid}/mesh")
@@ -220,6 +220,30 @@ def ready(session: Session) -> Session:
             headers={"Retry-After": "2"},
         )
     return session
+
+
+@sessions_routes.get("/{sid}/report.json")
+async def session_report_json(sid: str, _: Auth, reg: Reg, speed_limit: float | None = Query(None)):
+    """The withdrawal report's content (docs/api.md), the report so far during a stream."""
+    session = ready(reg.get(sid))
+    limit = _speed_limit(speed_limit, reg.settings)
+    return await asyncio.to_thread(reports.session_report, session, limit)
+
+
+@sessions_routes.get("/{sid}/report")
+async def session_report_page(sid: str, _: Auth, reg: Reg, speed_limit: float | None = Query(None)):
+    """The withdrawal report as one self-contained HTML page (images inline, no external request)."""
+    session = ready(reg.get(sid))
+    limit = _speed_limit(speed_limit, reg.settings)
+    page = await asyncio.to_thread(reports.session_report_page, session, limit)
+    return HTMLResponse(page, headers={"Cache-Control": "no-store"})
+
+
+def _speed_limit(value: float | None, settings: Settings) -> float:
+    try:
+        return reports.check_speed_limit(value, settings.report_speed_limit_mm_s)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
 
 
 @sessions_routes.get("/{sid}/trajectory")

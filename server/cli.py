@@ -140,6 +140,9 @@ def add_edge_arguments(p: argparse.ArgumentParser) -> None:
         "--header-timeout", type=float, dest="header_timeout_s", help="seconds for a request's headers (default 10)"
     )
     p.add_argument("--max-connections", type=int, help="connections served at once; then 503 (default 256)")
+    p.add_argument(
+        "--report-speed-limit-mm-s", type=float, help="the report marks withdrawal faster than this (default 15)"
+    )
     p.add_argument("--min-free-mb", type=float, help="free space --data-dir must have at start (default 512)")
 
 

@@ -69,6 +69,11 @@ class ColdeClient:
     def trajectory(self, sid: str) -> str:
         return self._check(self.http.get(f"/v1/sessions/{sid}/trajectory")).text
 
+    def report(self, sid: str, page: bool = True) -> str | dict:
+        """The withdrawal report: the HTML page, or (``page=False``) its JSON content."""
+        r = self._check(self.http.get(f"/v1/sessions/{sid}/report" + ("" if page else ".json")))
+        return r.text if page else r.json()
+
     def delete(self, sid: str) -> None:
         self._check(self.http.delete(f"/v1/sessions/{sid}"))
 
@@ -258,13 +263,14 @@ def stream_main(argv: list[str] | None = None) -> int:
 
 
 def save_results(client: ColdeClient, sid: str, out: Path) -> None:
-    """mesh.ply, holes.json, trajectory.txt and picture.png of session ``sid`` into ``out``."""
+    """mesh.ply, holes.json, trajectory.txt, picture.png and report.html of session ``sid`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "mesh.ply").write_bytes(client.mesh(sid))
     (out / "holes.json").write_text(json.dumps(client.holes(sid), indent=2))
     (out / "trajectory.txt").write_text(client.trajectory(sid))
     write_picture(out, title=f"session {sid}")
-    print(f"saved {out}/mesh.ply, holes.json, trajectory.txt, picture.png")
+    (out / "report.html").write_text(client.report(sid))
+    print(f"saved {out}/mesh.ply, holes.json, trajectory.txt, picture.png, report.html")
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
 from fusion.reconstruction import REJECTED, SKIPPED, Reconstruction
+from fusion.report import Timeline, model_summary
 from server.exports import MeshExports
 from server.frames import decode_frame, preview_image
 from server.metrics import Metrics
@@ -184,6 +185,8 @@ class Session:
         """The size of the latest frame that was scaled to the camera's (None: none was)."""
         self.worker_restarts = 0
         self.exports = MeshExports()  # the mesh per version and format, encoded once (server/exports.py)
+        self.timeline = Timeline()  # every frame's status and time, for the withdrawal report (fusion/report.py)
+        self.model_info = model_summary(model.meta, model.path) if model is not None else model_summary({}, None)
         self.stream: asyncio.Event | None = None
         """Set when a newer websocket takes the session's stream over from the one holding it."""
         self.takeovers = 0
@@ -290,6 +293,7 @@ class Session:
         if result.status != REJECTED:
             self.state = result.status
             self.latest_images = (item.index, prepared.rgb, result.depth)
+            self.timeline.picture(item.index, prepared.rgb)
         if result.status == SKIPPED:
             self.skip_reason = result.error
         self._answer(item.index, result.status, result.T_world_cam, result.error, item.received, result.timings_ms)
@@ -311,6 +315,8 @@ class Session:
                 self.counts["processed"] += 1
             self.counts[status] += 1
         msg = frame_message(index, status, T, latency, self.recon.latest.report.coverage, error, stages)
+        arrived = time.time() - (time.perf_counter() - received) if received is not None else time.time()
+        self.timeline.frame(index, arrived, status, error)
         if status == REJECTED:
             log.info(json.dumps({"event": "frame_rejected", "session": self.id, "index": index, "error": error}))
         self.metrics.frame_done(status, latency if status in ("tracked", "lost") else None, stages)
@@ -329,17 +335,10 @@ class Session:
         if not force and signature == self._holes_signature:
             return
         self._holes_signature = signature
+        self.timeline.covered(time.time(), report.coverage)
         self.outbox.other({"type": "holes", **report.to_json()})
 
     # -- queries -----------------------------------------------------------------------------
-    def live(self) -> dict:
-        """Frame rate and latency over the last few seconds of processed frames."""
-        return live_rates(list(self.recent), self.latest_images)
-
-    def describe(self) -> dict:
-        """The session's state as ``GET /v1/sessions/{id}`` gives it (``describe_session``)."""
-        return describe_session(self)
-
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
         return self.recon.trajectory()
 
@@ -399,8 +398,10 @@ class Session:
                 "created": self.created,
                 "saved": time.time(),
                 "owner": self.settings.server_name,
+                "timeline": self.timeline.to_json(),
             }
             report = self.recon.latest.report.to_json()
+        self.timeline.write_pictures(folder / "pictures")
         write_snapshot(folder, state, meta, report)
         self._last_snapshot = time.monotonic()
         self._dirty = False
@@ -417,6 +418,7 @@ class Session:
         self.recon.restore(state)
         self.counts.update(meta.get("counts", {}))
         self.created = meta.get("created", self.created)
+        self.timeline = Timeline.from_json(meta.get("timeline", {}), Timeline.read_pictures(folder / "pictures"))
         self.outbox.start_at(self.counts["received"])
         self.state = "tracked" if self.recon.poses else "waiting"
         self.restoring = bool(self.recon.volumes)  # until the mesher's first update of the restored map
@@ -456,7 +458,7 @@ def describe_session(session: Session) -> dict:
     """The session's state: counts, tracking, coverage, the mesh's size, the camera and the refiner."""
     latest = session.recon.latest
     return {
-        "live": session.live(),
+        "live": live_rates(list(session.recent), session.latest_images),
         "session_id": session.id,
         "camera": camera_to_json(session.camera, session.mask),
         "frames": {k: v for k, v in session.counts.items()},

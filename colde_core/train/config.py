@@ -71,6 +71,8 @@ class StageConfig:
     paper's self-supervised loss; ``lambdas`` are then unused and ``truth`` weighs the terms."""
     truth: tuple[float, float, float, float] = (1.0, 0.5, 1.0, 1.0)
     """Weights of a supervised stage: (scale-invariant depth, gradient matching, normal angle, pose)."""
+    edges: float = 0.0
+    """Weight of a supervised stage's depth error on the truth's depth edges (the folds' steps)."""
     augment: bool = False
     """Colour jitter (the same for a sample's three frames): brightness, contrast, saturation, gains, gamma."""
 

@@ -42,6 +42,8 @@ class SupervisedWeights:
     """L1 on the rotation matrix and on the translation (in units) of T_s_t."""
     unit_mm: float = 10.0
     """Millimetres per network depth unit."""
+    edge: float = 0.0
+    """The scale-invariant log-depth error again, on the truth's depth edges alone (``edge_loss``)."""
 
 
 def scale_invariant_log(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
@@ -67,6 +69,28 @@ def gradient_matching(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
         gy = (r[..., 1:, :] - r[..., :-1, :]).abs() * my
         total = total + (gx.sum() + gy.sum()) / (mx.sum() + my.sum()).clamp_min(1)
     return total / scales
+
+
+def truth_edges(gt: torch.Tensor, valid: torch.Tensor, threshold: float = 0.1, grow: int = 1) -> torch.Tensor:
+    """Pixels within ``grow`` of a depth edge of the truth: depth changing by more than
+    ``threshold`` (relative) across the pixel, the edges ``colde_core.metrics.depth_edges`` scores."""
+    pad = F.pad(gt, (1, 1, 1, 1), mode="replicate")
+    dx = (pad[..., 1:-1, 2:] - pad[..., 1:-1, :-2]).abs()
+    dy = (pad[..., 2:, 1:-1] - pad[..., :-2, 1:-1]).abs()
+    edges = (torch.maximum(dx, dy) > threshold * gt.clamp_min(1e-6)) & valid
+    if grow:
+        edges = F.max_pool2d(edges.float(), 2 * grow + 1, stride=1, padding=grow) > 0
+    return edges & valid
+
+
+def edge_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean |g - mean g| on the truth's depth edges, g = log pred - log gt and its mean over the
+    whole image (scale-invariant): the steps at the folds' edges weigh as much as the rest."""
+    g = torch.where(valid, torch.log(pred.clamp_min(1e-6)) - torch.log(gt.clamp_min(1e-6)), torch.zeros_like(pred))
+    mean = g.flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)
+    edges = truth_edges(gt, valid).float()
+    err = (g - mean.view(-1, 1, 1, 1)).abs() * edges
+    return err.sum() / edges.sum().clamp_min(1)
 
 
 def normal_angle(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
@@ -106,6 +130,10 @@ def supervised_loss(
         si = scale_invariant_log(d, gt, valid)
         gm = gradient_matching(d, gt, valid) if w.gradient > 0 else si.new_zeros(())
         loss_s = w.depth * si + w.gradient * gm
+        if w.edge > 0:
+            ed = edge_loss(d, gt, valid)
+            loss_s = loss_s + w.edge * ed
+            terms["edge"] = terms.get("edge", 0.0) + float(ed.detach()) / len(depths)
         if normals is not None:
             n = normals[s]
             n = (

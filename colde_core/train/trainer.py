@@ -249,7 +249,7 @@ class Trainer:
         stage, depth_net, pose_net = self.enter_stage(k)
         count = self.stage_steps[k]
         self.dataset.truth = stage.supervised
-        weights = SupervisedWeights(*stage.truth) if stage.supervised else None
+        weights = SupervisedWeights(*stage.truth, edge=stage.edges) if stage.supervised else None
         bar = tqdm(
             total=count,
             initial=self.position.step,

@@ -280,6 +280,20 @@ function switchTo(sid) {
   if (meshObject) { scene.remove(meshObject); meshObject = null; }
 }
 
+// the withdrawal report so far, opened as a page of its own (fetched with the token, shown from a blob)
+$('report').addEventListener('click', async () => {
+  if (!state.sid) return;
+  const tab = window.open('', '_blank');
+  try {
+    const page = await api(`/v1/sessions/${state.sid}/report`, 'blob');
+    const url = URL.createObjectURL(new Blob([page], { type: 'text/html' }));
+    if (tab) tab.location = url; else location.assign(url);
+  } catch (e) {
+    if (tab) tab.close();
+    $('connection').textContent = `the report could not be made: ${e.message}`;
+  }
+});
+
 async function poll() {
   try {
     const { sessions } = await api('/v1/sessions');

@@ -144,8 +144,11 @@ def test_cli_reconstructs_and_scores_a_phantom(phantom_seq, tmp_path):
         timeout=300,
     )
     assert run.returncode == 0, run.stderr
-    for name in ("mesh.ply", "holes.json", "trajectory.txt", "picture.png", "summary.json"):
+    for name in ("mesh.ply", "holes.json", "trajectory.txt", "picture.png", "summary.json", "report.html"):
         assert (out / name).stat().st_size > 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"]["received"] == 30 and report["frames"]["tracked"] == 30
+    assert report["duration_s"] == pytest.approx(29 / 20.0)  # the clip's own frame times (20 fps)
     import trimesh
 
     mesh = trimesh.load(out / "mesh.ply")

@@ -84,6 +84,7 @@ def answers(tiny_model, phantom_seq, tmp_path_factory):
         out["error"] = next(m for m in messages if m["type"] == "error")
         out["holes"] = next((m for m in messages if m["type"] == "holes" and m["holes"]), None) or holes_message(seq)
         out["state"] = httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
+        out["report"] = httpx.get(server.url + f"/v1/sessions/{sid}/report.json", headers=AUTH, timeout=30).json()
         yield out
     finally:
         server.stop()
@@ -98,4 +99,4 @@ def test_each_example_matches_the_running_server(answers, name):
 
 
 def test_the_doc_has_the_examples_this_test_knows():
-    assert set(examples()) == {"create", "frame", "holes", "error", "state", "healthz"}
+    assert set(examples()) == {"create", "frame", "holes", "error", "state", "healthz", "report"}

@@ -197,8 +197,9 @@ def test_colde_stream_client_saves_results(served, phantom_seq, tmp_path):
     )
     assert run.returncode == 0, run.stderr
     assert "30 frames" in run.stdout
-    for name in ("mesh.ply", "holes.json", "trajectory.txt"):
+    for name in ("mesh.ply", "holes.json", "trajectory.txt", "report.html"):
         assert (out / name).stat().st_size > 0
+    assert '<section id="holes">' in (out / "report.html").read_text()
     bad = subprocess.run(
         [BIN / "colde-stream", str(phantom_seq[0]), "--server", server.url, "--token", "wrong"],
         capture_output=True,

@@ -1,0 +1,57 @@
+"""A session's withdrawal report (``GET /v1/sessions/{id}/report`` and ``report.json``): the
+session's timeline, latest hole report and trajectory through ``fusion.report``, the page
+through ``fusion.report_page``. Built on a worker thread, never on the event loop."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusion.picture import picture
+from fusion.report import withdrawal_report
+from fusion.report_page import report_page
+
+MAX_SPEED_LIMIT = 1000.0
+
+
+def check_speed_limit(value: float | None, default: float) -> float:
+    """The report's speed limit in mm/s: ``value`` if given, else the server's setting."""
+    limit = default if value is None else value
+    if not (0.0 < limit <= MAX_SPEED_LIMIT):
+        raise ValueError(f"speed_limit must be above 0 and at most {MAX_SPEED_LIMIT:g} mm/s, got {limit:g}")
+    return float(limit)
+
+
+def session_report(session, speed_limit_mm_s: float) -> dict:
+    """The report's content for ``session`` (a ``server.session.Session``), the report so far."""
+    update = session.recon.latest
+    frames, poses = session.trajectory()
+    camera = session.recon.camera.intrinsics
+    counts = dict(session.counts)  # a copy in one step: the workers only add to it
+    return withdrawal_report(
+        session.id,
+        session.timeline,
+        update.report,
+        frames,
+        poses,
+        camera.K,
+        (camera.width, camera.height),
+        counts,
+        session.model_info,
+        speed_limit_mm_s,
+    )
+
+
+def session_report_page(session, speed_limit_mm_s: float) -> str:
+    """The self-contained HTML page of ``session_report``, with the map's picture."""
+    content = session_report(session, speed_limit_mm_s)
+    update = session.recon.latest
+    _, poses = session.trajectory()
+    image = picture(
+        update.vertices,
+        update.triangles,
+        update.colors,
+        np.array(poses) if poses else None,
+        update.report,
+        title=f"session {session.id}",
+    )
+    return report_page(content, image)
