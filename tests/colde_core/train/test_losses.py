@@ -180,3 +180,17 @@ def test_supervised_posenet_is_taught_both_directions_against_the_matching_truth
     _, terms = supervised_loss(depth_net, pose_net, target, sources, truth, SupervisedWeights(normal=0.0, gradient=0.0))
     assert 0 < sum(seen) < B  # both directions in one batch of 8
     assert terms["pose"] == pytest.approx(0.0, abs=1e-6)  # each answer scored against its own source's truth
+
+
+def test_the_edge_term_reads_the_folds_steps_and_ignores_scale():
+    from colde_core.train.supervised import edge_loss, truth_edges
+
+    gt = torch.full((1, 1, 16, 16), 2.0)
+    gt[..., 8:] = 4.0  # a fold's step between columns 7 and 8
+    valid = gt > 0
+    edges = truth_edges(gt, valid)
+    assert edges[0, 0, 0].nonzero().flatten().tolist() == [6, 7, 8, 9]  # the step, one pixel grown each side
+    assert float(edge_loss(3.0 * gt, gt, valid)) == pytest.approx(0.0, abs=1e-6)  # any scale: no error
+    blurred = gt.clone()
+    blurred[..., 7:9] = 3.0  # the step smeared over two pixels
+    assert float(edge_loss(blurred, gt, valid)) > 0.1
