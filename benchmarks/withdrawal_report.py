@@ -148,7 +148,8 @@ def print_rows(rows: list[dict]) -> None:
     )
     for r in rows:
         print(
-            f"{r['clip']:<11} {r['holes']:>5} {str(r['same_holes']):>5} {r['outlines_on_true_wall']:>4}/{r['holes']:<4} "
+            f"{r['clip']:<11} {r['holes']:>5} {str(r['same_holes']):>5} "
+            f"{r['outlines_on_true_wall']:>4}/{r['holes']:<4} "
             f"{r['correct_outlined']:>3}/{r['correct_holes']:<4} {r['series_end']:>5.3f}={r['coverage']:<5.3f} "
             f"{r['speed_mean']:>19.2f} {r['speed_trajectory']:>10.2f} {r['speed_truth']:>6.2f} {r['json_s']:>7.2f} "
             f"{r['page_s']:>7.2f} {r['page_kib']:>6.0f}"

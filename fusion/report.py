@@ -40,8 +40,11 @@ class Timeline:
     when full). Times are seconds of the caller's clock; the report counts from the first frame.
     Any thread may record."""
 
-    def __init__(self, thumb_every: int = 5, thumb_width: int = 192, max_thumbs: int = 1200) -> None:
+    def __init__(
+        self, thumb_every: int = 5, thumb_width: int = 192, max_thumbs: int = 1200, keep_pictures: bool = True
+    ) -> None:
         self.thumb_every, self.thumb_width, self.max_thumbs = thumb_every, thumb_width, max_thumbs
+        self.keep_pictures = keep_pictures
         self.frames: dict[int, tuple[float, str, str]] = {}
         self.coverage: list[tuple[float, float | None]] = []
         self.thumbs: dict[int, bytes] = {}
@@ -51,6 +54,12 @@ class Timeline:
         with self._lock:
             self.frames[int(index)] = (float(t), status, reason)
 
+    def time_of(self, index: int) -> float | None:
+        """The clock time of frame ``index``, if it was answered."""
+        with self._lock:
+            row = self.frames.get(int(index))
+        return None if row is None else row[0]
+
     def covered(self, t: float, coverage: dict) -> None:
         fraction = coverage.get("fraction") if coverage.get("judged", True) else None
         with self._lock:
@@ -59,7 +68,7 @@ class Timeline:
 
     def picture(self, index: int, rgb: np.ndarray) -> None:
         """Keep a small JPEG of ``rgb`` (the frame as the map used it) if ``index`` is due."""
-        if index % self.thumb_every:
+        if not self.keep_pictures or index % self.thumb_every:
             return
         h, w = rgb.shape[:2]
         small = cv2.resize(rgb, (self.thumb_width, round(h * self.thumb_width / w)), interpolation=cv2.INTER_AREA)
@@ -249,6 +258,8 @@ def report_holes(report: HoleReport, timeline: Timeline, frames, poses, K, size,
         share, spread = hole_views(points, frames, poses, K, size, near) if len(points) else (np.zeros(0),) * 2
         seen = np.flatnonzero(share >= 0.5)
         pictured = np.array([f in thumbs for f in frames], bool)
+        if (pictured & (share >= 0.5)).any():  # of the pictures that see it, as first_frame and last_frame do
+            pictured &= share >= 0.5
         score = np.where(pictured, share * np.minimum(spread, 0.6 * size[0]), -1.0)
         best = int(np.argmax(score)) if len(score) and score.max() > 0 else None
         if best is None and pictured.any():  # nothing pictured sees it: the pictured frame nearest the hole's own
@@ -299,7 +310,7 @@ def withdrawal_report(
     t_by_frame = {int(i): float(s) for i, s in zip(index, t, strict=True)}
     positions = np.array([p[:3, 3] for p in poses]) * mm_per_unit if poses and mm_per_unit else None
     coverage_now = report.coverage.get("fraction") if report.coverage.get("judged", True) else None
-    series = [[round(max(0.0, s - t0), 3), f] for s, f in timeline.coverage]
+    series = [[round(min(max(0.0, s - t0), end_s), 3), f] for s, f in timeline.coverage]
     if len(t):
         series.append([round(end_s, 3), coverage_now])  # the series ends at the session's figure
     speeds = speed_series(t_by_frame, [int(f) for f in frames], positions, end_s) if len(t) else []

@@ -52,7 +52,8 @@ def plot(series: list[list], title: str, y_label: str, y_max: float | None = Non
         parts.append(f'<text x="{left - 4}" y="{y(v) + 4:.1f}" text-anchor="end">{v:.3g}</text>')
     for k in range(6):
         t = t_max * k / 5
-        parts.append(f'<text x="{x(t):.1f}" y="{h - 8}" text-anchor="middle">{_minutes(t)}</text>')
+        anchor = "start" if k == 0 else "end" if k == 5 else "middle"
+        parts.append(f'<text x="{x(t):.1f}" y="{h - 8}" text-anchor="{anchor}">{_minutes(t)}</text>')
     if limit is not None:
         parts.append(
             f'<line x1="{left}" x2="{w - 8}" y1="{y(limit):.1f}" y2="{y(limit):.1f}" stroke="#c0392b" '

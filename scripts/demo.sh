@@ -41,7 +41,7 @@ echo "== scoring against the phantom's ground truth"
 .venv/bin/colde-eval recon "$out/result" "$out/clip" --json "$out/result/eval.json" || true
 echo
 echo "Service:  $url   (API docs: $url/docs, metrics: $url/metrics; with --token they need it too); it keeps running."
-echo "Result:   $out/result/picture.png  (mesh with the unsurveyed wall marked), mesh.ply, holes.json, trajectory.txt"
+echo "Result:   $out/result/picture.png  (mesh with the unsurveyed wall marked), report.html (the withdrawal report), mesh.ply, holes.json, trajectory.txt"
 echo "Offline, every frame refined (the live service refines behind its answers and passes frames over when the cores are busy):"
 echo "          .venv/bin/colde-reconstruct $out/clip --out $out/offline && .venv/bin/colde-eval recon $out/offline $out/clip"
 [ -f "$out/server.pid" ] && echo "Stop it:  kill $(cat "$out/server.pid")"

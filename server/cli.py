@@ -141,6 +141,13 @@ def add_edge_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--max-connections", type=int, help="connections served at once; then 503 (default 256)")
     p.add_argument(
+        "--no-report-pictures",
+        dest="report_pictures",
+        action="store_false",
+        default=None,
+        help="keep no small frames for the withdrawal report's thumbnails (none on disk either)",
+    )
+    p.add_argument(
         "--report-speed-limit-mm-s", type=float, help="the report marks withdrawal faster than this (default 15)"
     )
     p.add_argument("--min-free-mb", type=float, help="free space --data-dir must have at start (default 512)")

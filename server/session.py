@@ -185,7 +185,7 @@ class Session:
         """The size of the latest frame that was scaled to the camera's (None: none was)."""
         self.worker_restarts = 0
         self.exports = MeshExports()  # the mesh per version and format, encoded once (server/exports.py)
-        self.timeline = Timeline()  # every frame's status and time, for the withdrawal report (fusion/report.py)
+        self.timeline = Timeline(keep_pictures=settings.report_pictures)  # for the withdrawal report (fusion/report.py)
         self.model_info = model_summary(model.meta, model.path) if model is not None else model_summary({}, None)
         self.stream: asyncio.Event | None = None
         """Set when a newer websocket takes the session's stream over from the one holding it."""
@@ -335,7 +335,7 @@ class Session:
         if not force and signature == self._holes_signature:
             return
         self._holes_signature = signature
-        self.timeline.covered(time.time(), report.coverage)
+        self.timeline.covered(self.timeline.time_of(report.frame) or time.time(), report.coverage)
         self.outbox.other({"type": "holes", **report.to_json()})
 
     # -- queries -----------------------------------------------------------------------------
@@ -419,6 +419,7 @@ class Session:
         self.counts.update(meta.get("counts", {}))
         self.created = meta.get("created", self.created)
         self.timeline = Timeline.from_json(meta.get("timeline", {}), Timeline.read_pictures(folder / "pictures"))
+        self.timeline.keep_pictures = self.settings.report_pictures
         self.outbox.start_at(self.counts["received"])
         self.state = "tracked" if self.recon.poses else "waiting"
         self.restoring = bool(self.recon.volumes)  # until the mesher's first update of the restored map

@@ -69,6 +69,8 @@ class Settings:
     """A new connection whose first request's headers are not in within this is closed."""
     max_connections: int = 256
     """Connections served at once; beyond them a new one is answered 503."""
+    report_pictures: bool = True
+    """Keep a small picture of every few frames for the report's thumbnails (also in the snapshot)."""
     report_speed_limit_mm_s: float = 15.0
     """The withdrawal report marks the stretches faster than this (``?speed_limit=`` overrides it)."""
     min_free_mb: float = 512.0

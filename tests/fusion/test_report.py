@@ -50,6 +50,9 @@ def test_timeline_thins_its_pictures_and_survives_a_snapshot(tmp_path):
     line.write_pictures(tmp_path / "pictures")
     back = Timeline.from_json(line.to_json(), Timeline.read_pictures(tmp_path / "pictures"))
     assert back.frames == line.frames and back.thumbs == line.thumbs and back.thumb_every == 4
+    none = Timeline(thumb_every=1, keep_pictures=False)  # colde-serve --no-report-pictures
+    none.picture(0, rgb)
+    assert none.thumbs == {}
     with pytest.raises(ValueError, match="status 'flying'"):
         Timeline.from_json({"index": [0], "t": [0.0], "status": ["flying"]})
 
