@@ -141,6 +141,10 @@ def long_session(url: str, seqs: list[Path], fps: float, minutes: float) -> dict
     }
 
 
+def fraction(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
 def print_rows(rows: list[dict]) -> None:
     print(
         f"{'clip':<11} {'holes':>5} {'same':>5} {'outlined':>9} {'correct':>8} {'series end':>11} "
@@ -150,7 +154,8 @@ def print_rows(rows: list[dict]) -> None:
         print(
             f"{r['clip']:<11} {r['holes']:>5} {str(r['same_holes']):>5} "
             f"{r['outlines_on_true_wall']:>4}/{r['holes']:<4} "
-            f"{r['correct_outlined']:>3}/{r['correct_holes']:<4} {r['series_end']:>5.3f}={r['coverage']:<5.3f} "
+            f"{r['correct_outlined']:>3}/{r['correct_holes']:<4} "
+            f"{fraction(r['series_end']):>5}={fraction(r['coverage']):<5} "
             f"{r['speed_mean']:>19.2f} {r['speed_trajectory']:>10.2f} {r['speed_truth']:>6.2f} {r['json_s']:>7.2f} "
             f"{r['page_s']:>7.2f} {r['page_kib']:>6.0f}"
         )
@@ -162,7 +167,7 @@ def print_rows(rows: list[dict]) -> None:
         f"{outlined} of the {correct} holes found on true unsurveyed wall ({100 * outlined / max(1, correct):.0f}%)"
     )
     err = [abs(r["speed_mean"] / r["speed_trajectory"] - 1) for r in rows]
-    print(f"speed series against the trajectory's: at most {100 * max(err):.1f}% apart")
+    print(f"speed series against the trajectory's: at most {100 * np.nanmax(err):.1f}% apart")
 
 
 def main() -> None:

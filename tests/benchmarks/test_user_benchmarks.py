@@ -87,3 +87,12 @@ def test_live_map_under_load_answers_every_frame_and_scores_both_maps(colons, tm
         line = next(x for x in out.splitlines() if x.startswith(f"| **all 1** | {kind} |"))
         assert float(line.split("|")[5]) > 0  # accuracy, mm
     assert number(r"live stream: ([\d.]+) fps", out) > 0
+
+
+def test_withdrawal_report_checks_each_clips_report_and_times_a_longer_session(colons, tmp_path):
+    args = ["--root", str(colons), "--out", str(tmp_path), "--model", MODEL, "--minutes", "0.05"]
+    out = run("withdrawal_report.py", *args, timeout=600)
+    row = next(x for x in out.splitlines() if x.startswith("seed-3 "))
+    assert row.split()[2] == "True"  # the report's holes are /holes'
+    assert "speed series against the trajectory's" in out  # (no mm on this clip yet: too short for the lumen prior)
+    assert number(r"/report in ([\d.]+) s", out) > 0 and "(60 frames sent" in out  # 3 s at 20 fps
