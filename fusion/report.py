@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import threading
+import warnings
 from collections import Counter
 from pathlib import Path
 
@@ -206,19 +207,33 @@ def project(points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray) -> tuple
 
 
 def hole_views(
-    points: np.ndarray, frames: list[int], poses: list[np.ndarray], K: np.ndarray, size: tuple[int, int], near: float
+    points: np.ndarray, poses: np.ndarray, K: np.ndarray, size: tuple[int, int], near: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame: the share of the hole's points in view (in front, inside the image, nearer than
-    ``near`` map units) and the size of their spread in the image (pixels)."""
+    """Per pose of ``poses`` (F, 4, 4): the share of the hole's points in view (in front, inside
+    the image, nearer than ``near`` map units) and the size of their spread in the image (pixels).
+    Only the cameras within ``near`` of a point are projected (all at once)."""
     width, height = size
-    share = np.zeros(len(frames))
-    spread = np.zeros(len(frames))
-    for k, T in enumerate(poses):
-        uv, z = project(points, T, K)
-        inside = (z > 1e-6) & (z < near) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        share[k] = inside.mean()
-        if inside.sum() >= 3:
-            spread[k] = float(np.ptp(uv[inside], axis=0).max())
+    share, spread = np.zeros(len(poses)), np.zeros(len(poses))
+    if not len(poses) or not len(points):
+        return share, spread
+    centre = points.mean(0)
+    reach = near + float(np.linalg.norm(points - centre, axis=1).max())
+    close = np.flatnonzero(np.linalg.norm(poses[:, :3, 3] - centre, axis=1) < reach)
+    if not len(close):
+        return share, spread
+    R, t = poses[close, :3, :3], poses[close, :3, 3]
+    p = np.einsum("fji,fnj->fni", R, points[None] - t[:, None])  # R^T (X - t), per camera
+    z = p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * p[..., 0] / z + K[0, 2]
+        v = K[1, 1] * p[..., 1] / z + K[1, 2]
+    inside = (z > 1e-6) & (z < near) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    share[close] = inside.mean(1)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-outside row: nan, set to 0 below
+        su = np.nanmax(np.where(inside, u, np.nan), 1) - np.nanmin(np.where(inside, u, np.nan), 1)
+        sv = np.nanmax(np.where(inside, v, np.nan), 1) - np.nanmin(np.where(inside, v, np.nan), 1)
+    spread[close] = np.where(inside.sum(1) >= 3, np.nan_to_num(np.maximum(su, sv)), 0.0)
     return share, spread
 
 
@@ -252,12 +267,14 @@ def report_holes(report: HoleReport, timeline: Timeline, frames, poses, K, size,
     near = NEAR_DIAMETERS * float(report.units.get("lumen_diameter") or 0) or np.inf
     thumbs = timeline.pictures()
     scale = timeline.thumb_width / size[0]
+    stack = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    pictured_all = np.array([f in thumbs for f in frames], bool)
     out = []
     for h in report.holes:
         points = np.asarray(h.rim or h.points, np.float64).reshape(-1, 3)
-        share, spread = hole_views(points, frames, poses, K, size, near) if len(points) else (np.zeros(0),) * 2
+        share, spread = hole_views(points, stack, K, size, near)
         seen = np.flatnonzero(share >= 0.5)
-        pictured = np.array([f in thumbs for f in frames], bool)
+        pictured = pictured_all.copy()
         if (pictured & (share >= 0.5)).any():  # of the pictures that see it, as first_frame and last_frame do
             pictured &= share >= 0.5
         score = np.where(pictured, share * np.minimum(spread, 0.6 * size[0]), -1.0)
