@@ -13,6 +13,9 @@ from fusion.holes import OUT_OF_RANGE, SEEN, UNSEEN, HoleReport, coverage_text
 
 HOLE = (230, 40, 40)
 PATH = (250, 210, 40)
+MAX_RAY_CAST_TRIANGLES = 1_500_000
+"""Larger maps are drawn as points (``render_points``): building the ray caster's tree over a
+10-minute session's 4.4 million triangles took 3.3 s of the report's time here."""
 
 
 def _view(points: np.ndarray):
@@ -34,23 +37,8 @@ def render_mesh(
     if len(triangles) == 0:
         cv2.putText(img, "no surface yet", (20, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (200, 200, 200), 2)
         return img
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3c.Tensor(vertices.astype(np.float32)), o3c.Tensor(triangles.astype(np.uint32)))
-    centre, eye, up = _view(vertices.astype(np.float64))
-    rays = scene.create_rays_pinhole(
-        fov_deg=40.0, center=centre.tolist(), eye=eye.tolist(), up=up.tolist(), width_px=width, height_px=height
-    )
-    hit = scene.cast_rays(rays)
-    tri = hit["primitive_ids"].numpy().astype(np.int64)
-    ok = hit["t_hit"].numpy() < np.inf
-    normal = hit["primitive_normals"].numpy()
-    direction = rays.numpy()[..., 3:]
-    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-    shade = 0.35 + 0.65 * np.abs((normal * direction).sum(-1))
-    base = colors[triangles[np.where(ok, tri, 0)]].mean(axis=-2) if len(colors) else np.full((height, width, 3), 0.7)
-    rgb = np.clip(base * shade[..., None] * 255, 0, 255)
-    img[ok] = rgb[ok].astype(np.uint8)
-
+    sample = vertices[:: max(1, len(vertices) // 200_000)].astype(np.float64)  # the view needs no more
+    centre, eye, up = _view(sample)
     view_dir = (centre - eye) / np.linalg.norm(centre - eye)
     right = np.cross(view_dir, up)
     f = (height / 2) / np.tan(np.radians(20))
@@ -59,6 +47,11 @@ def render_mesh(
         d = np.asarray(p, np.float64) - eye
         z = d @ view_dir
         return np.stack([width / 2 + f * (d @ right) / z, height / 2 - f * (d @ up) / z], -1)
+
+    if len(triangles) > MAX_RAY_CAST_TRIANGLES:
+        render_points(img, vertices, colors, eye, view_dir, right, up, f)
+    else:
+        ray_cast(img, vertices, triangles, colors, centre, eye, up)
 
     if poses is not None and len(poses) > 1:
         pts = to_px(np.asarray(poses)[:, :3, 3]).astype(np.int32)
@@ -75,6 +68,45 @@ def render_mesh(
                 img, str(h.id), (int(u) + radius + 2, int(v)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, HOLE, 1, cv2.LINE_AA
             )
     return img
+
+
+def ray_cast(img: np.ndarray, vertices, triangles, colors, centre, eye, up) -> None:
+    """The mesh into ``img`` by Open3D's ray caster, shaded by the angle to the view."""
+    height, width = img.shape[:2]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(vertices.astype(np.float32)), o3c.Tensor(triangles.astype(np.uint32)))
+    rays = scene.create_rays_pinhole(
+        fov_deg=40.0, center=centre.tolist(), eye=eye.tolist(), up=up.tolist(), width_px=width, height_px=height
+    )
+    hit = scene.cast_rays(rays)
+    tri = hit["primitive_ids"].numpy().astype(np.int64)
+    ok = hit["t_hit"].numpy() < np.inf
+    normal = hit["primitive_normals"].numpy()
+    direction = rays.numpy()[..., 3:]
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    shade = 0.35 + 0.65 * np.abs((normal * direction).sum(-1))
+    base = colors[triangles[np.where(ok, tri, 0)]].mean(axis=-2) if len(colors) else np.full((height, width, 3), 0.7)
+    rgb = np.clip(base * shade[..., None] * 255, 0, 255)
+    img[ok] = rgb[ok].astype(np.uint8)
+
+
+def render_points(img: np.ndarray, vertices, colors, eye, view_dir, right, up, f: float) -> None:
+    """The mesh's vertices into ``img`` as 2 x 2 pixel splats, the nearest in front, darker with
+    distance: a large map's picture without building a ray caster's tree."""
+    height, width = img.shape[:2]
+    d = vertices.astype(np.float32) - eye.astype(np.float32)
+    z = d @ view_dir.astype(np.float32)
+    u = (width / 2 + f * (d @ right.astype(np.float32)) / z).astype(np.int32)
+    v = (height / 2 - f * (d @ up.astype(np.float32)) / z).astype(np.int32)
+    keep = (z > 0) & (u >= 0) & (u < width - 1) & (v >= 0) & (v < height - 1)
+    order = np.flatnonzero(keep)[np.argsort(-z[keep], kind="stable")]  # far first: the nearest is written last
+    near, far = np.percentile(z[keep], [2, 98]) if keep.any() else (1.0, 2.0)
+    shade = 1.0 - 0.55 * np.clip((z[order] - near) / max(far - near, 1e-6), 0, 1)
+    base = colors[order] if len(colors) else np.full((len(order), 3), 0.7, np.float32)
+    rgb = np.clip(base * shade[:, None] * 255, 0, 255).astype(np.uint8)
+    for du in (0, 1):
+        for dv in (0, 1):
+            img[v[order] + dv, u[order] + du] = rgb
 
 
 def render_unrolled(report: HoleReport, width=240, height=400) -> np.ndarray:
