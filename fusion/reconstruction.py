@@ -112,7 +112,7 @@ class Reconstruction:
         self._last_pose: np.ndarray | None = None  # the previous usable frame's pose: tracked or guessed
         self._lost_run = 0
         self._segment_frames = 0
-        self._last_update = 0.0
+        self._last_update, self.mesh_interval_factor = 0.0, 1.0  # the factor: fusion/budget.py's shedding
         self.counts = {"tracked": 0, "lost": 0, "rejected": 0, "skipped": 0}
         self._tracked_index: int | None = None  # the last frame that reached the tracker
         self._map_lock = threading.RLock()  # deferred: the refiner's thread against readers of the map
@@ -299,17 +299,20 @@ class Reconstruction:
 
     def _maybe_update(self) -> None:
         now = time.monotonic()
-        if not self.volumes or self.mesher.busy or now - self._last_update < self.cfg.holes.interval_s:
+        if not self.volumes or not self._update_due(now):
             return
         self._last_update = now
         self.mesher.submit(self._handover(self.cfg.volume.handover_blocks))
+
+    def _update_due(self, now: float) -> bool:  # none in flight and the (shed) interval passed
+        return not self.mesher.busy and now - self._last_update >= self.cfg.holes.interval_s * self.mesh_interval_factor
 
     def refresh(self) -> bool:
         """Send an update when one is due, none is in flight and the map holds wall or views not sent
         yet: a paused stream's last frames reach the mesh and holes. Whether one was sent."""
         with self._map_lock:
             pending = any(v.touched for v in self.volumes) or self.outgoing.pending
-            if not pending or self.mesher.busy or time.monotonic() - self._last_update < self.cfg.holes.interval_s:
+            if not pending or not self._update_due(time.monotonic()):
                 return False
             self._maybe_update()
             return True

@@ -23,6 +23,7 @@ import numpy as np
 
 from colde_core.camera import camera_from_json, camera_to_json, check_mask, mask_pixels
 from colde_core.types import Frame, Intrinsics
+from fusion.budget import Budget
 from fusion.config import ReconConfig
 from fusion.mesher import MeshUpdate
 from fusion.pipeline import FramePipeline, Item
@@ -185,6 +186,7 @@ class Session:
         """The size of the latest frame that was scaled to the camera's (None: none was)."""
         self.worker_restarts = 0
         self.exports = MeshExports()  # the mesh per version and format, encoded once (server/exports.py)
+        self.budget = Budget()  # what it sustains, what it sheds (fusion/budget.py)
         self.timeline = Timeline(keep_pictures=settings.report_pictures)  # for the withdrawal report (fusion/report.py)
         self.model_info = model_summary(model.meta, model.path) if model is not None else model_summary({}, None)
         self.stream: asyncio.Event | None = None
@@ -257,7 +259,8 @@ class Session:
         """Check the header, decode, scale to the camera, then the networks; None if answered here."""
         t0 = time.perf_counter()
         try:
-            rgb, refusal = self._decode(item.data)
+            rgb, refusal, resized_from = decode_frame(item.data, self.camera)  # server/frames.py
+            self.resized_from = resized_from or self.resized_from
             if refusal:
                 self._answer(item.index, REJECTED, error=refusal, received=item.received)
                 return None
@@ -268,13 +271,6 @@ class Session:
             return None
         prepared.timings_ms["decode"] = decode_ms
         return prepared
-
-    def _decode(self, data: bytes) -> tuple[np.ndarray | None, str]:
-        """(RGB at the camera's size, "") or (None, why it was refused) (``server.frames.decode_frame``)."""
-        rgb, refusal, resized_from = decode_frame(data, self.camera)
-        if resized_from is not None:
-            self.resized_from = resized_from
-        return rgb, refusal
 
     def _failed(self, item: Item, e: BaseException) -> None:
         """A frame whose handling raised: logged with its traceback, counted, answered rejected."""
@@ -308,6 +304,7 @@ class Session:
         self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None
     ) -> None:
         latency = 1000 * (time.perf_counter() - received) if received is not None else None
+        error = error or (keep_budget(self, status) if status != REJECTED else "")
         if latency is not None and status in ("tracked", "lost"):
             self.recent.append((time.time(), latency))
         with self._count_lock:
@@ -437,6 +434,18 @@ class Session:
             shutil.rmtree(self.data_dir / "sessions" / self.id, ignore_errors=True)
 
 
+def keep_budget(session: Session, status: str) -> str:
+    """A frame answered ``status`` into the session's budget; the mesher's pace set from its
+    level. The reason a dropped frame is given ("" for the others)."""
+    session.budget.note("dropped" if status == "dropped" else "answered")
+    refiner = session.recon.refiner
+    session.budget.update(refiner.refined if refiner is not None else session.counts["processed"])
+    session.recon.mesh_interval_factor = session.budget.mesh_interval_factor
+    if status != "dropped":
+        return ""
+    return "the service was behind: " + session.budget.describe()["summary"]
+
+
 def live_rates(recent: list[tuple[float, float]], latest_images) -> dict:
     """Frame rate and latency over the last 5 s of ``recent`` (time, latency ms) processed frames."""
     now = time.time()
@@ -493,6 +502,7 @@ def describe_session(session: Session) -> dict:
         if session.data_dir is not None
         else None,
         "stream_takeovers": session.takeovers,
+        "budget": session.budget.describe(),
         "tracker": session.recon.cfg.tracker.method,
         "deferred": session.recon.refiner is not None,
         "refiner": {

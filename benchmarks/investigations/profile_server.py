@@ -39,6 +39,8 @@ def summarise(raw: Path, top: int = 8) -> None:
     for line in raw.read_text().splitlines():
         stack, _, count = line.rpartition(" ")
         frames = stack.split(";")
+        if frames[0].startswith("process"):  # --subprocesses: the process, then the thread
+            frames = [f"{frames[1]} in {frames[0].split(':')[0]}"] + frames[2:]
         thread, n = frames[0], int(count)
         threads[thread] += n
         leaves[thread][frames[-1].split(" (")[0]] += n
@@ -72,7 +74,8 @@ def main() -> None:
     client.wait_until_up(90)
     seq = open_sequence(args.clip)
     seconds = len(seq) / args.fps + 5
-    spy = [str(BIN / "py-spy"), "record", "--pid", str(server.pid), "--rate", "100", "--threads", "--subprocesses"]
+    spy = [str(BIN / "py-spy"), "record", "--pid", str(server.pid), "--rate", "50", "--threads", "--subprocesses"]
+    spy += ["--nonblocking"]  # read without pausing it
     spy += ["--native"] if args.native else []
     busy = busy_processes(args.load, seconds + 10) if args.load else []
     flame = subprocess.Popen(spy + ["--format", "flamegraph", "-o", str(out / "flame.svg"), "-d", str(int(seconds))])

@@ -215,6 +215,11 @@ function showStatus(s) {
   $('dropped').textContent = f.received ? `${f.dropped} (${((100 * f.dropped) / f.received).toFixed(0)}%)` : '0';
   $('frames').textContent = String(f.received);
   $('skipped').textContent = String(f.skipped || 0);
+  // what the service sustains; what it sheds when the cores are short (fusion/budget.py)
+  const b = s.budget;
+  $('budget').textContent = b && b.received_fps ? b.summary.split(';')[0] : '-';
+  $('budget-pill').title = b && b.shedding.length ? `shedding: ${b.shedding.join('; ')}` : 'nothing shed';
+  $('budget-pill').classList.toggle('lost', Boolean(b && b.level));
   // no figure until the path is longer than its two open ends (coverage.judged false)
   const judged = s.coverage.judged !== false;
   const pct = judged ? Math.round(100 * (s.coverage.fraction || 0)) : 0;

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from colde_core.imageheader import HeaderError, read_header
 from colde_core.inference import ModelFolder
 from fusion.config import ReconConfig
+from server.frames import decode_frame
 from server.metrics import Metrics
 from server.session import Session
 from server.settings import Settings
@@ -113,7 +114,7 @@ def test_mutated_images_are_decoded_or_refused_never_raised(session, data):
     for _ in range(data.draw(st.integers(1, 8))):
         b[data.draw(st.integers(0, len(b) - 1))] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(b)))
-    rgb, refusal = session._decode(bytes(b[:cut]))
+    rgb, refusal, _ = decode_frame(bytes(b[:cut]), session.camera)
     assert (rgb is None) == bool(refusal)
     if rgb is not None:
         assert rgb.shape == (64, 96, 3) and rgb.dtype == np.uint8
