@@ -88,6 +88,11 @@ def test_viewer_shows_mesh_holes_coverage_and_lost_banner(clips, tmp_path):
                 if banner.is_visible() and "TRACKING LOST" in banner.inner_text():
                     banner_seen = True
                     page.screenshot(path=str(tmp_path / "lost.png"))
+            with page.expect_popup() as opened:  # the withdrawal report, from the viewer's button
+                page.click("#report")
+            report = opened.value
+            report.wait_for_selector("#holes", timeout=60000)
+            report_sections = [s for s in ("summary", "coverage", "holes", "map") if report.locator(f"#{s}").count()]
             browser.close()
         state = httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
     finally:
@@ -96,3 +101,4 @@ def test_viewer_shows_mesh_holes_coverage_and_lost_banner(clips, tmp_path):
     assert coverage[0] <= 5 and max(coverage) >= 20, f"coverage did not rise: {coverage[:3]} ... {coverage[-3:]}"
     assert holes_seen >= 1, "the hole list never filled"
     assert banner_seen, f"no lost-tracking banner (server counts {state['frames']})"
+    assert report_sections == ["summary", "coverage", "holes", "map"]
