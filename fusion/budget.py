@@ -84,7 +84,7 @@ class Budget:
         received = len(events) / span if span else 0.0
         answered = sum(k == "answered" for _, k in events) / span if span else 0.0
         dt = refined[-1][0] - refined[0][0] if len(refined) > 1 else 0.0
-        mapped = (refined[-1][1] - refined[0][1]) / dt if dt > 0 else 0.0
+        mapped = min((refined[-1][1] - refined[0][1]) / dt if dt > 0 else 0.0, received)  # a backlog's burst
         shed = [text for _, text in SHED_ORDER[: self.level]]
         return {
             "received_fps": round(received, 1),
