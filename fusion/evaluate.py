@@ -33,7 +33,7 @@ import open3d as o3d
 import open3d.core as o3c
 
 from colde_core import tum
-from colde_core.geometry import umeyama_sim3
+from colde_core.geometry import invert_pose, project, transform_points, umeyama_sim3
 from colde_core.meshio import read_mesh
 from colde_core.readers import DatasetError, open_sequence
 from fusion.config import HoleConfig
@@ -343,18 +343,9 @@ def outline_overlaps(report: dict, sequence: str | Path, hole_cfg: HoleConfig | 
             rows.append({"id": hole["id"], "overlaps": False, "covered": 0.0})
             continue
         T = gt_by[hole["best_frame"]]
-        p = (gv - T[:3, 3]) @ T[:3, :3]
-        front = (p[:, 2] > 1.0)[unseen].all(1)
-        uv = (
-            np.stack(
-                [
-                    K[0, 0] * p[:, 0] / np.maximum(p[:, 2], 1e-6) + K[0, 2],
-                    K[1, 1] * p[:, 1] / np.maximum(p[:, 2], 1e-6) + K[1, 2],
-                ],
-                -1,
-            )
-            * scale
-        )
+        uv, z = project(transform_points(invert_pose(T), gv), K)
+        front = (z > 1.0)[unseen].all(1)  # only these triangles are drawn
+        uv = uv * scale
         wall = np.zeros(size, np.uint8)
         tris = np.clip(uv[unseen[front]], -1e4, 1e4).round().astype(np.int32)
         if len(tris):

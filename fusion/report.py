@@ -17,6 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colde_core.geometry import invert_pose, project, transform_points
+from colde_core.types import Intrinsics
 from fusion.holes import HoleReport
 
 SPAN_STATES = ("lost", "skipped", "dropped")
@@ -197,15 +199,6 @@ def speed_series(t_by_frame: dict[int, float], frames: list[int], positions_mm: 
     return out
 
 
-def project(points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel positions (N, 2) of world ``points`` in the camera, and their depth z (N,)."""
-    p = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], -1)
-    return uv, z
-
-
 def hole_views(
     points: np.ndarray, poses: np.ndarray, K: np.ndarray, size: tuple[int, int], near: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -222,11 +215,8 @@ def hole_views(
     if not len(close):
         return share, spread
     R, t = poses[close, :3, :3], poses[close, :3, 3]
-    p = np.einsum("fji,fnj->fni", R, points[None] - t[:, None])  # R^T (X - t), per camera
-    z = p[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * p[..., 0] / z + K[0, 2]
-        v = K[1, 1] * p[..., 1] / z + K[1, 2]
+    uv, z = project(np.einsum("fji,fnj->fni", R, points[None] - t[:, None]), K)  # R^T (X - t), per camera
+    u, v = uv[..., 0], uv[..., 1]
     inside = (z > 1e-6) & (z < near) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
     share[close] = inside.mean(1)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
@@ -260,13 +250,15 @@ def thumbnail(jpg: bytes, uv: np.ndarray, scale: float, label: str) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(enc.tobytes()).decode("ascii")
 
 
-def report_holes(report: HoleReport, timeline: Timeline, frames, poses, K, size, mm_per_unit: float | None) -> list:
+def report_holes(report: HoleReport, timeline: Timeline, frames, poses, camera: Intrinsics, mm_per_unit) -> list:
     """Each hole of ``report`` with the frames that saw it and its thumbnail (``hole_views``):
     ``first_frame``/``last_frame`` the first and last with half its points in view,
     ``best_frame`` the pictured frame with the most in view and the largest spread."""
     near = NEAR_DIAMETERS * float(report.units.get("lumen_diameter") or 0) or np.inf
     thumbs = timeline.pictures()
-    scale = timeline.thumb_width / size[0]
+    K, size = camera.K, (camera.width, camera.height)
+    scale = timeline.thumb_width / camera.width
+    mm = lambda x: None if x is None or mm_per_unit is None else round(float(x) * mm_per_unit, 2)
     stack = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     pictured_all = np.array([f in thumbs for f in frames], bool)
     out = []
@@ -282,7 +274,6 @@ def report_holes(report: HoleReport, timeline: Timeline, frames, poses, K, size,
         if best is None and pictured.any():  # nothing pictured sees it: the pictured frame nearest the hole's own
             near_k = np.flatnonzero(pictured)
             best = int(near_k[np.argmin(np.abs(np.asarray(frames)[near_k] - h.frame))])
-        mm = lambda x: None if x is None or mm_per_unit is None else round(float(x) * mm_per_unit, 2)
         entry = {
             "id": h.id,
             "area_mm2": None if h.area_cm2 is None else round(100.0 * h.area_cm2, 1),
@@ -295,7 +286,7 @@ def report_holes(report: HoleReport, timeline: Timeline, frames, poses, K, size,
             "thumbnail": None,
         }
         if best is not None:
-            uv, _ = project(points, poses[best], K)
+            uv, _ = project(transform_points(invert_pose(poses[best]), points), K)
             entry["best_frame"] = int(frames[best])
             entry["in_view"] = round(float(share[best]), 2)
             entry["outline"] = outline(uv * scale).tolist()
@@ -310,17 +301,15 @@ def withdrawal_report(
     report: HoleReport,
     frames: list[int],
     poses: list[np.ndarray],
-    K: np.ndarray,
-    size: tuple[int, int],
+    camera: Intrinsics,
     counts: dict,
     model: dict,
     speed_limit_mm_s: float,
 ) -> dict:
     """The report's content (the JSON of ``GET /v1/sessions/{id}/report.json``).
 
-    ``frames``/``poses``: the trajectory (camera-to-world, map units); ``K`` and ``size``: the
-    camera the map was built with; ``counts``: frames by status; ``model``: name, version and
-    what it was trained on."""
+    ``frames``/``poses``: the trajectory (camera-to-world, map units); ``camera``: the pinhole
+    camera the map was built with; ``counts``: frames by status; ``model``: ``model_summary``'s."""
     index, t, statuses, reasons, t0 = timeline.rows()
     end_s = float(t[-1]) if len(t) else 0.0
     mm_per_unit = report.units.get("mm_per_unit")
@@ -345,13 +334,13 @@ def withdrawal_report(
         "spans": spans(t, statuses, reasons),
         "units": report.units,
         "camera": {
-            "width": size[0],
-            "height": size[1],
-            "K": np.asarray(K).tolist(),
+            "width": camera.width,
+            "height": camera.height,
+            "K": np.asarray(camera.K).tolist(),
             "thumbnail_width": timeline.thumb_width,
         },
         "model": model,
-        "holes": report_holes(report, timeline, list(frames), list(poses), K, size, mm_per_unit),
+        "holes": report_holes(report, timeline, list(frames), list(poses), camera, mm_per_unit),
     }
 
 
@@ -369,8 +358,10 @@ def fast_spans(speeds: list[list], limit: float) -> list[dict]:
     return out
 
 
-def model_summary(meta: dict, folder: str | Path | None) -> dict:
-    """The report's ``model``: name and version from model.json, and what it was trained on."""
+def model_summary(model) -> dict:
+    """The report's ``model`` for a ``ModelFolder`` (or None: ground truth only): name and version
+    from model.json, and what it was trained on."""
+    meta, folder = (model.meta, model.path) if model is not None else ({}, None)
     data = meta.get("training_data") or []
     groups = Counter(str(Path(d).parent.name) or str(d) for d in data)
     return {

@@ -53,22 +53,10 @@ def write_outputs(out: Path, name: str, update, frames, poses, camera, timeline:
     write_mesh(out / "mesh.ply", update.vertices, update.triangles, update.colors)
     (out / "holes.json").write_text(json.dumps(update.report.to_json(), indent=2))
     tum.write(out / "trajectory.txt", frames, poses)
-    img = picture(
-        update.vertices, update.triangles, update.colors, np.array(poses) if poses else None, update.report, title=name
-    )
+    img = picture(update.vertices, update.triangles, update.colors, poses, update.report, title=name)
     cv2.imwrite(str(out / "picture.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    meta, folder = (model.meta, model.path) if model is not None else ({}, None)
     content = withdrawal_report(
-        name,
-        timeline,
-        update.report,
-        frames,
-        poses,
-        camera.K,
-        (camera.width, camera.height),
-        counts,
-        model_summary(meta, folder),
-        REPORT_SPEED_LIMIT_MM_S,
+        name, timeline, update.report, frames, poses, camera, counts, model_summary(model), REPORT_SPEED_LIMIT_MM_S
     )
     (out / "report.json").write_text(json.dumps(content))
     (out / "report.html").write_text(report_page(content, img))

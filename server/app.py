@@ -235,7 +235,7 @@ async def session_report_page(sid: str, _: Auth, reg: Reg, speed_limit: float | 
     """The withdrawal report as one self-contained HTML page (images inline, no external request)."""
     session = ready(reg.get(sid))
     limit = _speed_limit(speed_limit, reg.settings)
-    page = await asyncio.to_thread(reports.session_report_page, session, limit)
+    page = await asyncio.to_thread(reports.session_report, session, limit, True)
     return HTMLResponse(page, headers={"Cache-Control": "no-store"})
 
 

@@ -4,8 +4,6 @@ through ``fusion.report_page``. Built on a worker thread, never on the event loo
 
 from __future__ import annotations
 
-import numpy as np
-
 from fusion.picture import picture
 from fusion.report import withdrawal_report
 from fusion.report_page import report_page
@@ -21,37 +19,25 @@ def check_speed_limit(value: float | None, default: float) -> float:
     return float(limit)
 
 
-def session_report(session, speed_limit_mm_s: float) -> dict:
-    """The report's content for ``session`` (a ``server.session.Session``), the report so far."""
+def session_report(session, speed_limit_mm_s: float, page: bool = False) -> dict | str:
+    """The report so far of ``session`` (a ``server.session.Session``): its content, or with
+    ``page`` the self-contained HTML page with the map's picture. The mesh, holes and
+    trajectory are read once, so that the page's picture is of the map the content describes."""
     update = session.recon.latest
     frames, poses = session.trajectory()
-    camera = session.recon.camera.intrinsics
     counts = dict(session.counts)  # a copy in one step: the workers only add to it
-    return withdrawal_report(
+    content = withdrawal_report(
         session.id,
         session.timeline,
         update.report,
         frames,
         poses,
-        camera.K,
-        (camera.width, camera.height),
+        session.recon.camera.intrinsics,
         counts,
         session.model_info,
         speed_limit_mm_s,
     )
-
-
-def session_report_page(session, speed_limit_mm_s: float) -> str:
-    """The self-contained HTML page of ``session_report``, with the map's picture."""
-    content = session_report(session, speed_limit_mm_s)
-    update = session.recon.latest
-    _, poses = session.trajectory()
-    image = picture(
-        update.vertices,
-        update.triangles,
-        update.colors,
-        np.array(poses) if poses else None,
-        update.report,
-        title=f"session {session.id}",
-    )
+    if not page:
+        return content
+    image = picture(update.vertices, update.triangles, update.colors, poses, update.report, f"session {session.id}")
     return report_page(content, image)

@@ -188,7 +188,7 @@ class Session:
         self.exports = MeshExports()  # the mesh per version and format, encoded once (server/exports.py)
         self.budget = Budget()  # what it sustains, what it sheds (fusion/budget.py)
         self.timeline = Timeline(keep_pictures=settings.report_pictures)  # for the withdrawal report (fusion/report.py)
-        self.model_info = model_summary(model.meta, model.path) if model is not None else model_summary({}, None)
+        self.model_info = model_summary(model)
         self.stream: asyncio.Event | None = None
         """Set when a newer websocket takes the session's stream over from the one holding it."""
         self.takeovers = 0

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from colde_core.types import Intrinsics
 from fusion.holes import Hole, HoleReport
 from fusion.report import Timeline, spans, speed_series, tracked_seconds, withdrawal_report
 from fusion.report_page import report_page
@@ -84,8 +85,7 @@ def test_a_holes_outline_is_drawn_on_the_frame_that_sees_it_and_the_page_has_eve
         report,
         frames,
         poses,
-        K,
-        (64, 48),
+        Intrinsics(64, 48, K),
         counts,
         {"name": "m", "version": "1", "precision": "fp32", "trained_on": "x"},
         15.0,
