@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -90,6 +90,40 @@ def align_trajectory(gt_by: dict, est_idx, est_poses) -> tuple[list[int], tuple,
     return common, (s, R, t), float(np.sqrt((err**2).mean())), path_len
 
 
+@dataclass
+class PhantomTruth:
+    """A phantom sequence's ground truth, as the evaluations read it."""
+
+    seq: object
+    """The sequence (``colde_core.readers.open_sequence``)."""
+    by_frame: dict[int, np.ndarray]
+    """T_world_cam (4, 4) of each frame index (``poses.txt``)."""
+    vertices: np.ndarray
+    triangles: np.ndarray
+    """The colon's mesh (``mesh.ply``)."""
+    surveyed: np.ndarray
+    """(T,) bool: the triangles some frame saw closer than the survey depth (``surveyed.npy``)."""
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) T_world_cam in frame order."""
+        return np.array([self.by_frame[i] for i in sorted(self.by_frame)])
+
+
+def read_truth(sequence: str | Path) -> PhantomTruth:
+    """The ground truth of the phantom sequence folder ``sequence``."""
+    seq_path = Path(sequence)
+    gt_idx, gt_poses = tum.read(seq_path / "poses.txt")
+    vertices, triangles = read_mesh(seq_path / "mesh.ply")
+    return PhantomTruth(
+        open_sequence(seq_path),
+        {int(i): T for i, T in zip(gt_idx, gt_poses)},
+        vertices,
+        triangles,
+        np.load(seq_path / "surveyed.npy"),
+    )
+
+
 def evaluate_reconstruction(
     out: str | Path,
     sequence: str | Path,
@@ -105,13 +139,9 @@ def evaluate_reconstruction(
     for name in ("poses.txt", "mesh.ply", "surveyed.npy"):
         if not (seq_path / name).is_file():
             raise DatasetError(f"{seq_path}: no {name}: recon evaluation needs a phantom sequence")
-    seq = open_sequence(seq_path)
-    gt_idx, gt_poses = tum.read(seq_path / "poses.txt")
-    gt_by = {int(i): T for i, T in zip(gt_idx, gt_poses)}
+    gt = read_truth(seq_path)
+    seq, gt_by, gv, gtri, surveyed = gt.seq, gt.by_frame, gt.vertices, gt.triangles, gt.surveyed
     common, (s, R, t), ate, path_len = align_trajectory(gt_by, *tum.read(out / "trajectory.txt"))
-
-    gv, gtri = read_mesh(seq_path / "mesh.ply")
-    surveyed = np.load(seq_path / "surveyed.npy")
     rec_v, rtri = read_mesh(out / "mesh.ply")
     rv = (s * (R @ rec_v.T)).T + t if len(rec_v) else np.zeros((0, 3))
     acc = _distance(_scene(gv, gtri), rv)
@@ -126,7 +156,7 @@ def evaluate_reconstruction(
         gv,
         gtri,
         surveyed,
-        np.array([gt_by[i] for i in sorted(gt_by)]),
+        gt.poses,
         _hole_config(out),
         seq,
         first_view_depth(seq, out),
@@ -323,14 +353,9 @@ def outline_overlaps(report: dict, sequence: str | Path, hole_cfg: HoleConfig | 
     wall: the travelled segment's unsurveyed triangles (``true_holes``) projected with the true pose
     of the hole's ``best_frame`` and the report's camera, occlusion ignored (a hole behind a fold
     is hidden from every view). A hole overlaps when any pixel inside its outline is covered."""
-    seq_path = Path(sequence)
-    seq = open_sequence(seq_path)
-    gt_idx, gt_poses = tum.read(seq_path / "poses.txt")
-    gt_by = {int(i): T for i, T in zip(gt_idx, gt_poses)}
-    gv, gtri = read_mesh(seq_path / "mesh.ply")
-    surveyed = np.load(seq_path / "surveyed.npy")
-    poses = np.array([gt_by[i] for i in sorted(gt_by)])
-    truth = true_holes(gv, gtri, surveyed, poses, hole_cfg or HoleConfig(), seq)
+    gt = read_truth(sequence)
+    gt_by, gv, gtri, surveyed = gt.by_frame, gt.vertices, gt.triangles, gt.surveyed
+    truth = true_holes(gv, gtri, surveyed, gt.poses, hole_cfg or HoleConfig(), gt.seq)
     unseen = gtri[truth["triangles"]] if truth is not None else gtri[~surveyed]
     cam = report["camera"]
     scale = cam["thumbnail_width"] / cam["width"]

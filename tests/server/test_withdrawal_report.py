@@ -46,10 +46,19 @@ def report_json(server, sid, timeout=60, **params):
         time.sleep(0.5)
 
 
-def trajectory_speed(path: Path, mm_per_unit: float) -> float:
-    """The trajectory's mean speed over one-second windows of frame index / FPS, mm/s."""
+def sent_at(frames, times: list[float]):
+    """The frames, each one's send time appended to ``times`` once the client has sent it (the
+    client asks for the next frame right after sending one)."""
+    for data in frames:
+        yield data
+        times.append(time.perf_counter())
+
+
+def trajectory_speed(path: Path, mm_per_unit: float, sent: list[float]) -> float:
+    """The trajectory's mean speed over one-second windows of the frames' send times (``sent``, by
+    frame index; the report times frames by their arrival), mm/s."""
     frames, poses = tum.read(path)
-    t = np.asarray(frames) / FPS
+    t = np.asarray(sent)[np.asarray(frames, np.int64)] - sent[0]
     p = np.array([T[:3, 3] for T in poses]) * mm_per_unit
     speeds = []
     for b in range(int(t[-1]) + 1):
@@ -67,10 +76,11 @@ def test_the_report_names_every_hole_where_the_wall_was_missed_and_survives_a_re
     try:
         client = ColdeClient(server.url, TOKEN)
         sid = client.create_session(camera_to_json(seq.intrinsics))["session_id"]
-        asyncio.run(client.stream(sid, frames[:60], fps=FPS, end=False))
+        sent: list[float] = []
+        asyncio.run(client.stream(sid, sent_at(frames[:60], sent), fps=FPS, end=False))
         so_far = report_json(server, sid).json()  # during the stream: the report so far
         assert so_far["frames"]["received"] == 60 and 0 < so_far["duration_s"] < 60 / FPS + 1
-        asyncio.run(client.stream(sid, frames[60:], fps=FPS))
+        asyncio.run(client.stream(sid, sent_at(frames[60:], sent), fps=FPS))
         holes = client.holes(sid)
         report = report_json(server, sid).json()
         jsonschema.validate(report, SCHEMA)
@@ -88,7 +98,7 @@ def test_the_report_names_every_hole_where_the_wall_was_missed_and_survives_a_re
         mm = report["units"]["mm_per_unit"]
         speeds = [v for _, v in report["speed_series"] if v is not None]
         (tmp_path / "trajectory.txt").write_text(client.trajectory(sid))
-        expected = trajectory_speed(tmp_path / "trajectory.txt", mm)
+        expected = trajectory_speed(tmp_path / "trajectory.txt", mm, sent)
         assert np.mean(speeds) == pytest.approx(expected, rel=0.10), (np.mean(speeds), expected)
         assert report_json(server, sid, speed_limit=0).status_code == 422
 
