@@ -14,6 +14,10 @@ from serving import AUTH, TOKEN, Server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+http = httpx.Client(timeout=60.0)
+"""Every request here waits up to a minute: these tests check what is answered, not how fast (a
+session's creation took over httpx's default 5 s on a 2-core machine with other jobs running)."""
+
 W, H = 96, 64  # the tiny model's input: the default camera of a session created without one
 
 
@@ -51,7 +55,7 @@ def png_claiming(width: int, height: int) -> bytes:
 
 
 def open_session(server) -> str:
-    r = httpx.post(server.url + "/v1/sessions", json={}, headers=AUTH)
+    r = http.post(server.url + "/v1/sessions", json={}, headers=AUTH)
     assert r.status_code == 201, r.text
     return r.json()["session_id"]
 
@@ -108,7 +112,7 @@ def test_a_bad_frame_is_rejected_with_a_reason_and_the_session_goes_on(server, n
         assert good["index"] == 1 and good["status"] in ("tracked", "lost"), good
     if "bomb" in name:
         assert elapsed < 2.0  # refused from the header, not after decoding 2.7 GB of pixels
-    httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
+    http.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 def pillow_bytes(kind: str) -> bytes:
@@ -147,10 +151,10 @@ def test_every_decodable_format_is_processed(server, name):
         ws.send(GOOD_FORMATS[name])
         m = next_message(ws)
         assert m["status"] in ("tracked", "lost"), m
-    state = httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
+    state = http.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
     if "size" in name:
         assert state["resized_from"] is not None and state["resized_from"] != [W, H]
-    httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
+    http.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 def test_bad_frames_to_one_session_leave_another_unaffected(server):
@@ -163,7 +167,7 @@ def test_bad_frames_to_one_session_leave_another_unaffected(server):
             m = next_message(good)
             assert m["index"] == k and m["status"] in ("tracked", "lost"), m
     for sid in (victim, bystander):
-        httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
+        http.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 K = [[60.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]]
@@ -210,7 +214,7 @@ BAD_CAMERAS = {
 def test_a_bad_camera_is_a_422_naming_the_field(server, name):
     body, needle = BAD_CAMERAS[name]
     text = json.dumps({"camera": body})  # allow_nan: NaN and Infinity go as JSON extensions
-    r = httpx.post(server.url + "/v1/sessions", content=text, headers={**AUTH, "Content-Type": "application/json"})
+    r = http.post(server.url + "/v1/sessions", content=text, headers={**AUTH, "Content-Type": "application/json"})
     assert r.status_code == 422, (r.status_code, r.text)
     assert needle in r.json()["detail"], r.json()
 
@@ -221,17 +225,17 @@ def test_a_field_of_view_mask_is_kept_by_the_session(server):
     pixels = np.zeros((H, W), np.uint8)
     cv2.circle(pixels, (W // 2, H // 2), 30, 255, -1)
     for mask in ({"circle": [47.5, 31.5, 30.0]}, {"png": base64.b64encode(png(pixels)).decode()}):
-        r = httpx.post(server.url + "/v1/sessions", json={"camera": camera(mask=mask)}, headers=AUTH)
+        r = http.post(server.url + "/v1/sessions", json={"camera": camera(mask=mask)}, headers=AUTH)
         assert r.status_code == 201, r.text
         sid = r.json()["session_id"]
-        assert httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()["camera"]["mask"] == mask
-        httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
+        assert http.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()["camera"]["mask"] == mask
+        http.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 def test_a_camera_over_the_memory_budget_is_refused(tiny_model, tmp_path):
     s = Server(tiny_model, tmp_path, session_memory_mb=50)
     try:
-        r = httpx.post(
+        r = http.post(
             s.url + "/v1/sessions",
             json={
                 "camera": {
@@ -249,7 +253,7 @@ def test_a_camera_over_the_memory_budget_is_refused(tiny_model, tmp_path):
 
 
 def test_a_body_over_the_limit_is_413(server):
-    r = httpx.post(
+    r = http.post(
         server.url + "/v1/sessions",
         content=b"{" + b" " * 70000 + b"}",
         headers={**AUTH, "Content-Type": "application/json"},
@@ -279,7 +283,7 @@ def test_a_bad_text_message_is_an_error_and_the_connection_stays(server, name):
         assert next_message(ws)["status"] in ("tracked", "lost")
         ws.send(json.dumps({"type": "end"}))
         assert next_message(ws, "end")["frames"] == 1
-    httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
+    http.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH)
 
 
 def test_delete_while_streaming_closes_the_socket_with_4404(server):
@@ -287,7 +291,7 @@ def test_delete_while_streaming_closes_the_socket_with_4404(server):
     with stream(server, sid) as ws:
         ws.send(jpeg(frame(4)))
         next_message(ws)
-        assert httpx.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH).status_code == 204
+        assert http.delete(server.url + f"/v1/sessions/{sid}", headers=AUTH).status_code == 204
         error = next_message(ws, "error", timeout=10)
         assert "deleted" in error["error"]
         assert close_code(ws) == 4404
@@ -295,9 +299,9 @@ def test_delete_while_streaming_closes_the_socket_with_4404(server):
 
 def test_docs_schema_and_metrics_need_the_token_and_health_shows_no_path(server, tiny_model):
     for route in ("/docs", "/openapi.json", "/metrics"):
-        assert httpx.get(server.url + route).status_code == 401
-        assert httpx.get(server.url + route, headers=AUTH).status_code == 200
-    health = httpx.get(server.url + "/healthz").text
+        assert http.get(server.url + route).status_code == 401
+        assert http.get(server.url + route, headers=AUTH).status_code == 200
+    health = http.get(server.url + "/healthz").text
     assert str(tiny_model) not in health and "/" not in json.loads(health)["model"]
     assert (
         "access-control-allow-origin"
@@ -314,7 +318,7 @@ def test_the_token_never_reaches_a_log_line(server):
     with connect(url) as ws:
         ws.send(jpeg(frame(5)))
         next_message(ws)
-    httpx.get(server.url + f"/v1/sessions/{sid}?token={TOKEN}", headers=AUTH)
+    http.get(server.url + f"/v1/sessions/{sid}?token={TOKEN}", headers=AUTH)
     time.sleep(0.5)
     log = open(server.log.name).read()
     assert "stream?token=***" in log  # the request was logged ...
