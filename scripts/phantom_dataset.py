@@ -47,6 +47,22 @@ RECIPE = {
             "geometry": "hard",
             "overrides": {"colon.fold_profile": "mixed"},
         },
+        # fine-tuning as a user would on a video without truth (docs/training.md, "Fine-tuning on
+        # your own video"): a slow withdrawal at 30 fps that pauses, with flicker and motion blur;
+        # trained on without its truth and scored with it. 2300 chooses the recipe's settings, 2301 reports
+        "slow": {
+            "seeds": [2300, 2301],
+            "frames": 300,
+            "style": "random",
+            "hold_out": "orange",
+            "overrides": {
+                "camera.fps": 30.0,
+                "path.speed_mm_s": 3.0,
+                "path.speed_variation": 1.4,
+                "appearance.flicker": 0.08,
+                "appearance.motion_blur": 2,
+            },
+        },
         # the second image engine (path traced by Mitsuba 3, colde_core/phantom/pathtrace.py) on
         # randomised styles, the orange family held out: train on one engine, test on the other
         "train-mitsuba": {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shlex
 import sys
@@ -53,6 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
         "a checkpoint in OUT wins",
     )
     p.add_argument(
+        "--finetune",
+        action="store_true",
+        help="with --init: the fine-tuning recipe (colde_core/train/finetune.py) instead of the paper's three "
+        "stages: PoseNet alone first, then the depth anchored to the starting model's, frame pairs chosen by "
+        "their motion (docs/training.md)",
+    )
+    p.add_argument(
         "--camera",
         help="camera.json for the videos and image folders in --data (their "
         "lens, and the field of view the losses keep to)",
@@ -99,6 +107,11 @@ def _overrides(args) -> dict:
         "precision": args.precision,
         "model.encoder_weights": args.encoder_weights,
     }
+    if args.finetune:
+        from colde_core.train.finetune import FINETUNE_SETTINGS, finetune_stages
+
+        out.update(FINETUNE_SETTINGS)
+        out["stages"] = [dataclasses.asdict(s) for s in finetune_stages()]
     out.update(overrides.parse(args.set))
     return out
 
@@ -109,9 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     from colde_core.train.config import load_config
     from colde_core.train.export import ParityError, export_model, record_typical_depth
     from colde_core.train.guard import CollapseError
-    from colde_core.train.trainer import TYPICAL_FRAMES, Trainer, depth_report
+    from colde_core.train.trainer import TYPICAL_FRAMES, Trainer, depth_report, run_metadata
 
     command = "colde-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    if args.finetune and not args.init:
+        print("colde-train: error: --finetune adapts a trained model: give it with --init", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.config, _overrides(args))
         if cfg.model.encoder_weights and not os.path.isfile(cfg.model.encoder_weights):
@@ -157,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.export_to or trainer.out / "model",
                 cfg.height,
                 cfg.width,
-                trainer.metadata(),
+                run_metadata(trainer),
                 weights=True,
             )
         except ParityError as e:

@@ -73,6 +73,9 @@ class StageConfig:
     """Weights of a supervised stage: (scale-invariant depth, gradient matching, normal angle, pose)."""
     edges: float = 0.0
     """Weight of a supervised stage's depth error on the truth's depth edges (the folds' steps)."""
+    anchor: float = 0.0
+    """Weight of the depth's scale-invariant distance from the starting model's own prediction
+    (``colde_core/train/finetune.py``; fine-tuning from ``--init``): 0 leaves the depth free."""
     augment: bool = False
     """Colour jitter (the same for a sample's three frames): brightness, contrast, saturation, gains, gamma."""
 
@@ -113,6 +116,13 @@ class TrainConfig:
     batch_size: int = 8
     frame_gap: int = 1
     """Source frames are t - gap and t + gap."""
+    min_motion: float = 0.0
+    """Frame pairs chosen by their motion: the mean absolute difference of a target's grey image
+    from each source's (at 32 x 40, each divided by its mean brightness) must be at least this, the
+    gap widened in steps of ``frame_gap`` up to ``max_gap`` until it is, else the target skipped (a
+    scope at rest carries no parallax). 0: every frame at ``frame_gap``."""
+    max_gap: int = 8
+    """The widest gap ``min_motion`` may choose (unused without it)."""
     max_fov_deg: float | None = None
     """Frames of a lens wider than this (horizontally) are undistorted to a pinhole of this field of view, the centre
     of their view, as colde-reconstruct and the service undistort them for a model
@@ -143,6 +153,10 @@ class TrainConfig:
             raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
         if self.frame_gap < 1:
             raise ValueError(f"frame_gap must be at least 1, got {self.frame_gap}")
+        if not 0.0 <= self.min_motion < 1.0:
+            raise ValueError(f"min_motion is a mean relative grey difference in [0, 1), got {self.min_motion}")
+        if self.min_motion > 0 and self.max_gap < self.frame_gap:
+            raise ValueError(f"max_gap ({self.max_gap}) must be at least frame_gap ({self.frame_gap})")
         if self.max_fov_deg is not None and not 10 <= self.max_fov_deg < 180:
             raise ValueError(f"max_fov_deg must be degrees in [10, 180) or null, got {self.max_fov_deg}")
         if self.precision not in ("fp32", "bf16"):
@@ -156,6 +170,8 @@ class TrainConfig:
                 raise ValueError(f"stage {s.name}: unknown modules {sorted(bad)}; choose from {sorted(modules)}")
             if len(s.lambdas) != 5:
                 raise ValueError(f"stage {s.name}: lambdas must have 5 values (l1..l5), got {len(s.lambdas)}")
+            if s.anchor < 0:
+                raise ValueError(f"stage {s.name}: anchor is a loss weight, at least 0, got {s.anchor}")
             if not 0.0 <= s.warmup <= 1.0:
                 raise ValueError(f"stage {s.name}: warmup is a share of the stage's steps, in [0, 1], got {s.warmup}")
 

@@ -17,7 +17,8 @@ from colde_core.types import Intrinsics
 
 
 class TripletDataset(Dataset):
-    """Every (t - gap, t, t + gap) triplet of every sequence (any reader's input)."""
+    """Every (t - gap, t, t + gap) triplet of every sequence (any reader's input); with
+    ``min_motion``, each target's gap chosen by the motion it sees (``choose_gaps``)."""
 
     def __init__(
         self,
@@ -28,6 +29,8 @@ class TripletDataset(Dataset):
         cache_bytes: int = 1 << 30,
         camera: str | Path | None = None,
         max_fov_deg: float | None = None,
+        min_motion: float = 0.0,
+        max_gap: int = 8,
     ) -> None:
         if not paths:
             raise DatasetError("no training data given")
@@ -46,7 +49,8 @@ class TripletDataset(Dataset):
         self.views: list[torch.Tensor | None] = []
         """Each sequence's field of view at the training size (1, H, W), undistorted, or None."""
         self.paths = [str(p) for p in paths]
-        self.index: list[tuple[int, int]] = []
+        self.index: list[tuple[int, int, int]] = []
+        """(sequence, target frame, gap) of every sample."""
         for path in paths:
             seq = open_sequence(path, camera=camera)
             if len(seq) < 2 * gap + 1:
@@ -56,7 +60,7 @@ class TripletDataset(Dataset):
             cam = seq.intrinsics
             self.pinholes.append(Intrinsics(cam.width, cam.height, narrowed_K(cam, max_fov_deg)))
             self.views.append(None)
-            self.index.extend((k, t) for t in range(gap, len(seq) - gap))
+            self.index.extend((k, t, gap) for t in range(gap, len(seq) - gap))
         if not self.index:
             raise DatasetError("no training frames found in " + ", ".join(map(str, paths)))
         for k, seq in enumerate(self.sequences):
@@ -64,6 +68,37 @@ class TripletDataset(Dataset):
                 m = self._undistort(k, seq.mask.astype(np.uint8), nearest=True)
                 m = cv2.resize(m, (self.width, self.height), interpolation=cv2.INTER_NEAREST)
                 self.views[k] = torch.from_numpy(m > 0).float()[None]
+        if min_motion > 0:
+            self.choose_gaps(min_motion, max_gap)
+
+    def choose_gaps(self, min_motion: float, max_gap: int) -> None:
+        """Each target's gap: the smallest multiple of the frame gap, up to ``max_gap``, at which
+        both sources differ from it by at least ``min_motion`` (the mean absolute difference of the
+        grey images at 32 x 40, each divided by its mean brightness); targets that no gap moves
+        enough are left out."""
+        small = {}
+        for k, seq in enumerate(self.sequences):
+            for i in range(len(seq)):
+                grey = cv2.cvtColor(self._image(k, i), cv2.COLOR_RGB2GRAY)
+                grey = cv2.resize(grey, (40, 32), interpolation=cv2.INTER_AREA).astype(np.float32)
+                small[k, i] = grey / max(float(grey.mean()), 1.0)  # a flicker of the light is no motion
+
+        def moved(k: int, a: int, b: int) -> bool:
+            return float(np.abs(small[k, a] - small[k, b]).mean()) >= min_motion
+
+        index = []
+        for k, seq in enumerate(self.sequences):
+            for t in range(self.gap, len(seq) - self.gap):
+                for g in range(self.gap, max_gap + 1, self.gap):
+                    if t - g >= 0 and t + g < len(seq) and moved(k, t, t - g) and moved(k, t, t + g):
+                        index.append((k, t, g))
+                        break
+        if not index:
+            raise DatasetError(
+                f"no frame moves a mean grey difference of {min_motion} from its neighbours within {max_gap} frames: "
+                "the video is still, or min_motion is set too high"
+            )
+        self.index = index
 
     def __len__(self) -> int:
         return len(self.index)
@@ -133,15 +168,15 @@ class TripletDataset(Dataset):
             self._truth(k, self.gap)
 
     def __getitem__(self, item: int):
-        k, t = self.index[item]
-        frames = [self._image(k, i) for i in (t, t - self.gap, t + self.gap)]
+        k, t, gap = self.index[item]
+        frames = [self._image(k, i) for i in (t, t - gap, t + gap)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
         K = torch.from_numpy(self.pinholes[k].scaled(self.width, self.height).K).float()
         view = self.views[k]
         if not self.truth:
             return images, K, None, view
         depth, normals, T_wt = self._truth(k, t)
-        T_s_t = [np.linalg.inv(self._truth(k, i)[2]) @ T_wt for i in (t - self.gap, t + self.gap)]
+        T_s_t = [np.linalg.inv(self._truth(k, i)[2]) @ T_wt for i in (t - gap, t + gap)]
         return images, K, (depth, normals, torch.from_numpy(np.stack(T_s_t)).float()), view
 
 

@@ -8,11 +8,14 @@ and measures:
 
 - ``spread``: the standard deviation of log depth over each frame, averaged (a tube is far at the
   centre and near at the rim: about 0.5 on the phantom; a constant is 0);
-- ``at_clamp``: the share of pixels within 2% (in log depth) of the network's depth range's ends.
+- ``at_clamp``: the share of pixels within 2% (in log depth) of the network's depth range's ends;
+- ``photo``: in a self-supervised stage, the photometric error of the steps since the last check
+  (``photometric``), the error the depth and pose explain the video with.
 
-A collapse is the spread falling under ``min_spread_ratio`` of what the stage started with, or
-more than ``max_at_clamp`` of the pixels at the clamp when the stage started with few there, on
-``patience`` checks in a row.
+A collapse is the spread falling under ``min_spread_ratio`` of what the stage started with, more
+than ``max_at_clamp`` of the pixels at the clamp when the stage started with few there, or the
+photometric error rising over ``max_photo_ratio`` times its first reading, on ``patience`` checks
+in a row.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ class GuardConfig:
     """Collapsed when the depth's spread falls under this share of the stage's starting spread."""
     max_at_clamp: float = 0.5
     """Collapsed when more than this share of the pixels sit at the depth range's ends."""
+    max_photo_ratio: float = 1.5
+    """Collapsed when the photometric error rises above this many times its first reading."""
     patience: int = 2
     """Checks in a row that must say collapsed before the stage stops."""
 
@@ -61,14 +66,24 @@ class CollapseGuard:
         self.start: dict[str, float] | None = None
         self.last: dict[str, float] | None = None
         self.strikes = 0
+        self._photo: list[float] = []  # the photometric errors since the last check
+
+    def photometric(self, value: float) -> None:
+        """One step's photometric error (a self-supervised stage's ``photo`` term)."""
+        self._photo.append(float(value))
 
     def due(self, step: int) -> bool:
         return self.cfg.enabled and step % self.cfg.check_every == 0
 
     def check(self, step: int, depth: torch.Tensor) -> dict[str, float]:
         stats = depth_stats(depth, self.min_depth, self.max_depth)
+        if self._photo:
+            stats["photo"] = sum(self._photo) / len(self._photo)
+            self._photo = []
         if self.start is None:
             self.start = stats
+        elif "photo" in stats and "photo" not in self.start:
+            self.start["photo"] = stats["photo"]  # the first check has seen no step yet
         self.last = stats
         why = self.collapse(stats)
         self.strikes = self.strikes + 1 if why else 0
@@ -89,4 +104,8 @@ class CollapseGuard:
         if stats["at_clamp"] > self.cfg.max_at_clamp and started < self.cfg.max_at_clamp / 2:
             # a network that starts at its clamp (random weights) has no depth to lose yet
             return f"{100 * stats['at_clamp']:.0f}% of the pixels at the depth range's ends (from {100 * started:.0f}%)"
+        first = self.start.get("photo") if self.start else None
+        if first and stats.get("photo", 0.0) > self.cfg.max_photo_ratio * first:
+            rose = f"the photometric error rose from {first:.4f} to {stats['photo']:.4f}"
+            return rose + " (the depth and pose no longer explain the video)"
         return ""

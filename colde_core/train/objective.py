@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from colde_core.train import losses as L
 from colde_core.train.config import LossConfig
+from colde_core.train.finetune import anchor_loss
 from colde_core.train.geometry import backproject, project, to_grid, warp
 from colde_core.train.supervised import Truth
 
@@ -60,11 +61,24 @@ def _masks(cfg: LossConfig, choose, identity, valid, idx, warped, spec_t, view) 
     return mask
 
 
+def _log(logged: dict, pick: dict, mask: torch.Tensor, whole: dict, scales: int) -> None:
+    """Add one scale's terms to ``logged``: the per-pixel ones (``pick``) under the mask, the
+    whole-image ones (``whole``, None when off) as they are; each a share of the scales' mean."""
+    for k, v in pick.items():
+        logged[k] += float(L.masked_mean(v.detach(), mask)) / scales
+    for k, v in whole.items():
+        logged[k] += float(v.detach()) / scales if v is not None else 0.0
+    logged["mask"] += float(mask.mean()) / scales
+
+
 def colde_loss(
-    depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int, bf16: bool = False
+    depth_net, pose_net, batch: Batch, cfg: LossConfig, lambdas, feature_channel: int, bf16: bool = False, anchor=None
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss (Eq. 9) and each term's value (averaged over scales) for logging.
 
+    ``anchor``: (weight, the starting model's depths of the targets, {scale: (B, 1, h, w)}): each
+    scale's scale-invariant distance from the same scale of it (``finetune.anchor_loss``) is added
+    at that weight.
     ``bf16``: the networks' forward passes under bfloat16 autocast (their outputs come back
     float32); the warping, projection and every loss term stay float32."""
     l1, l2, l3, l4, l5 = lambdas
@@ -88,7 +102,7 @@ def colde_loss(
 
     total = 0.0
     logged = dict.fromkeys(TERMS, 0.0)
-    logged["mask"] = 0.0
+    logged["mask"] = logged["anchor"] = 0.0
     for s in depths:
         D = _up(depths[s], (H, W))
         D_t, D_s = D[:B], D[B:]
@@ -126,12 +140,11 @@ def colde_loss(
         loss_s = L.total_loss(
             pick["photo"], pick.get("feat"), pick.get("depth"), pick.get("norm"), orth, smooth, mask, lambdas
         )
+        held = anchor_loss(D_t, _up(anchor[1][s], (H, W)), batch.view) if anchor is not None else None
+        if held is not None:
+            loss_s = loss_s + anchor[0] * held
         total = total + loss_s
-        for k, v in pick.items():
-            logged[k] += float(L.masked_mean(v.detach(), mask)) / len(depths)
-        logged["orth"] += float(orth.detach()) / len(depths) if orth is not None else 0.0
-        logged["smooth"] += float(smooth.detach()) / len(depths) if smooth is not None else 0.0
-        logged["mask"] += float(mask.mean()) / len(depths)
+        _log(logged, pick, mask, {"orth": orth, "smooth": smooth, "anchor": held}, len(depths))
     loss = total / len(depths)
     logged["loss"] = float(loss.detach())
     return loss, logged

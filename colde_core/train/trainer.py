@@ -19,6 +19,7 @@ from tqdm import tqdm
 from colde_core.camera import camera_fov_deg
 from colde_core.train.config import StageConfig, TrainConfig, config_to_json
 from colde_core.train.data import TripletDataset, collate
+from colde_core.train.finetune import start_depth, starting_model
 from colde_core.train.from_onnx import freeze_batch_norm, load_model_folder
 from colde_core.train.guard import CollapseGuard
 from colde_core.train.networks import DepthNormalNet, PoseNet
@@ -100,15 +101,16 @@ def load_init_weights(path: Path, depth_net, pose_net, device, cfg) -> tuple[str
 
 
 def depth_report(guards: list[CollapseGuard]) -> str:
-    """The depth's spread, share at the clamp and median at the first and the last check (an
-    ``--init`` run prints it at its end)."""
+    """The depth's spread, share at the clamp and median, and the photometric error, at the first
+    and the last check (an ``--init`` run prints it at its start and its end)."""
     checked = [g for g in guards if g.start is not None]
     if not checked:
         return ""
     a, b = checked[0].start, checked[-1].last
 
     def line(x):
-        return f"spread {x['spread']:.3f}, {100 * x['at_clamp']:.1f}% at the clamp, median {x['median']:.2f}"
+        photo = f", photometric error {x['photo']:.4f}" if "photo" in x else ""
+        return f"spread {x['spread']:.3f}, {100 * x['at_clamp']:.1f}% at the clamp, median {x['median']:.2f}{photo}"
 
     return f"depth at the start: {line(a)}; at the end: {line(b)}"
 
@@ -140,7 +142,14 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.max_fov_deg = cfg.max_fov_deg if cfg.max_fov_deg is not None else init_fov_deg(init)
         self.dataset = TripletDataset(
-            data, cfg.height, cfg.width, cfg.frame_gap, camera=camera, max_fov_deg=self.max_fov_deg
+            data,
+            cfg.height,
+            cfg.width,
+            cfg.frame_gap,
+            camera=camera,
+            max_fov_deg=self.max_fov_deg,
+            min_motion=cfg.min_motion,
+            max_gap=cfg.max_gap,
         )  # errors before any training
         if any(s.supervised for s in cfg.stages):
             self.dataset.check_truth()
@@ -163,6 +172,10 @@ class Trainer:
             raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
         elif init is not None:
             self._load_init(Path(init))
+        self.start_model = starting_model(
+            self.depth_net, cfg.stages, init, resume and self.ckpt_path.is_file(), self._load_start
+        )
+        """A frozen copy of the model the run started from, for the stages that anchor the depth to it."""
         self._stop = False
 
     # -- schedule ------------------------------------------------------------------------------
@@ -281,9 +294,10 @@ class Trainer:
                     depth_net, pose_net, batch.target, batch.sources, batch.truth, weights, bf16=bf16
                 )
             else:
-                loss, terms = colde_loss(
-                    depth_net, pose_net, batch, self.cfg.loss, ramped_lambdas(stage, step, count), channel, bf16=bf16
-                )
+                anchor = (stage.anchor, start_depth(self.start_model, batch.target, bf16)) if stage.anchor else None
+                lambdas = ramped_lambdas(stage, step, count)
+                loss, terms = colde_loss(depth_net, pose_net, batch, self.cfg.loss, lambdas, channel, bf16, anchor)
+                guard.photometric(terms["photo"])
             if not loss.requires_grad:  # e.g. stage 2 (normal decoder) with every normal term switched off
                 bar.close()
                 if self.rank == 0:
@@ -358,6 +372,9 @@ class Trainer:
         self.init, frozen = load_init_weights(path, self.depth_net, self.pose_net, self.device, self.cfg)
         self.frozen_batch_norm = self.frozen_batch_norm or frozen
 
+    def _load_start(self, path: Path, depth_net) -> None:
+        load_init_weights(path, depth_net, PoseNet().to(self.device), self.device, self.cfg)
+
     def _load_checkpoint(self) -> None:
         state = torch.load(self.ckpt_path, map_location=self.device, weights_only=False)
         self.depth_net.load_state_dict(state["depth_net"])
@@ -379,35 +396,37 @@ class Trainer:
         finally:
             self.dataset.truth = truth
 
-    def metadata(self) -> dict:
-        cam = self.dataset.sequences[0].intrinsics
-        cam = Intrinsics(
-            cam.width, cam.height, self.dataset.pinholes[0].K, cam.distortion
-        )  # the pinhole the network saw
-        return {
-            "camera": {
-                "width": cam.width,
-                "height": cam.height,
-                "K": cam.K.tolist(),
-                "distortion": cam.distortion.to_json() if cam.distortion else None,
-            },
-            "training_data": [str(p) for p in self.data],
-            "frames": len(self.dataset),
-            "losses": {k: v for k, v in config_to_json(self.cfg)["loss"].items()},
-            "stages": [{**s, "steps": n} for s, n in zip(config_to_json(self.cfg)["stages"], self.stage_steps)],
-            "pretraining": next(
-                (
-                    {"supervised": True, "stage": s.name, "steps": n, "unit_mm": SupervisedWeights(*s.truth).unit_mm}
-                    for s, n in zip(self.cfg.stages, self.stage_steps)
-                    if s.supervised
-                ),
-                {"supervised": False},
+
+def run_metadata(trainer: Trainer) -> dict:
+    """What model.json records of the run: its camera, data, losses, stages, steps and command."""
+    cam = trainer.dataset.sequences[0].intrinsics
+    cam = Intrinsics(
+        cam.width, cam.height, trainer.dataset.pinholes[0].K, cam.distortion
+    )  # the pinhole the network saw
+    return {
+        "camera": {
+            "width": cam.width,
+            "height": cam.height,
+            "K": cam.K.tolist(),
+            "distortion": cam.distortion.to_json() if cam.distortion else None,
+        },
+        "training_data": [str(p) for p in trainer.data],
+        "frames": len(trainer.dataset),
+        "losses": {k: v for k, v in config_to_json(trainer.cfg)["loss"].items()},
+        "stages": [{**s, "steps": n} for s, n in zip(config_to_json(trainer.cfg)["stages"], trainer.stage_steps)],
+        "pretraining": next(
+            (
+                {"supervised": True, "stage": s.name, "steps": n, "unit_mm": SupervisedWeights(*s.truth).unit_mm}
+                for s, n in zip(trainer.cfg.stages, trainer.stage_steps)
+                if s.supervised
             ),
-            "steps": self.position.global_step,
-            "batch_size": self.cfg.batch_size,
-            "train_precision": self.cfg.precision,  # not "precision": that key is the weights' (fp32, int8)
-            "world_size": self.world,
-            "seed": self.cfg.seed,
-            "command": self.command,
-            **({"init": self.init} if self.init else {}),
-        }
+            {"supervised": False},
+        ),
+        "steps": trainer.position.global_step,
+        "batch_size": trainer.cfg.batch_size,
+        "train_precision": trainer.cfg.precision,  # not "precision": that key is the weights' (fp32, int8)
+        "world_size": trainer.world,
+        "seed": trainer.cfg.seed,
+        "command": trainer.command,
+        **({"init": trainer.init} if trainer.init else {}),
+    }

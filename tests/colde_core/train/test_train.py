@@ -16,7 +16,7 @@ ort = pytest.importorskip("onnxruntime")
 from colde_core.train.cli import main as train_main
 from colde_core.train.config import load_config
 from colde_core.train.export import PARITY_RTOL
-from colde_core.train.trainer import Trainer
+from colde_core.train.trainer import Trainer, run_metadata
 
 TINY = ["--height", "64", "--width", "96", "--batch-size", "2", "--max-steps", "5", "--set", "checkpoint_every=2"]
 
@@ -217,7 +217,7 @@ def test_init_starts_a_fresh_schedule_from_another_runs_weights(trained, tiny_se
     assert all(torch.equal(v, fresh.depth_net.state_dict()[k]) for k, v in weights.items())
     assert fresh.run()
     assert fresh.position.global_step == sum(fresh.stage_steps)
-    assert fresh.metadata()["init"] == str(source)
+    assert run_metadata(fresh)["init"] == str(source)
     # --resume with --init: the run's own checkpoint wins, and still names where it started.
     again = Trainer(cfg, [str(tiny_seq)], tmp_path / "b", resume=True, init=tiny_seq / "nothing-here.pt")
     assert again.position.global_step == sum(fresh.stage_steps) and again.init == str(source)
