@@ -1,7 +1,9 @@
 # Two colde-serve pods (a StatefulSet: stable names colde-0, colde-1) sharing one ReadWriteMany
 # volume, behind nginx routing on the session id's prefix (docs/service.md, "More than one
-# server"). Untested here: no cluster is reachable from the development machine; the same
-# arrangement on loopback is tests/server/test_two_servers.py.
+# server"). scripts/container_smoke.sh checks it against the Kubernetes API's schemas
+# (kubernetes-validate --strict); it is not applied to a cluster here (none is reachable): the same
+# arrangement runs as containers in that script and on loopback in tests/server/test_two_servers.py.
+# It expects a Secret colde-token and an nginx of your own in front (docs/deploy.md).
 #   kubectl apply -f docker/kubernetes.yaml   (after building and pushing the image as colde:latest)
 apiVersion: v1
 kind: PersistentVolumeClaim
