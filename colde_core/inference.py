@@ -45,8 +45,19 @@ def available_providers() -> list[str]:
     return found
 
 
+def depth_only_onnx(path: Path) -> bytes | None:
+    """``depth_normal.onnx`` cut to its ``depth`` output (the normal decoder's nodes dropped), or
+    None where the ``onnx`` package is not installed (the base install: the whole graph runs)."""
+    try:
+        import onnx
+        from onnx.utils import Extractor
+    except ImportError:
+        return None
+    return Extractor(onnx.load(str(path))).extract_model(["image"], ["depth"]).SerializeToString()
+
+
 class _OrtRunner:
-    def __init__(self, path: Path, providers: list[str], threads: int | None) -> None:
+    def __init__(self, path: Path, providers: list[str], threads: int | None, only: str | None = None) -> None:
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -55,7 +66,8 @@ class _OrtRunner:
         # Idle ONNX Runtime threads spin by default, taking the core that tracking, fusion
         # and the mesher share with the network.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(str(path), options, providers=providers)
+        graph = depth_only_onnx(path) if only == "depth" else None
+        self.session = ort.InferenceSession(graph or str(path), options, providers=providers)
         self.input_shape = self.session.get_inputs()[0].shape
 
     def __call__(self, outputs: list[str], feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
@@ -63,7 +75,7 @@ class _OrtRunner:
 
 
 class _OpenVinoRunner:
-    def __init__(self, path: Path, threads: int | None, precision: str) -> None:
+    def __init__(self, path: Path, threads: int | None, precision: str, only: str | None = None) -> None:
         import openvino as ov
 
         core = ov.Core()
@@ -71,6 +83,8 @@ class _OpenVinoRunner:
         if threads:
             config["INFERENCE_NUM_THREADS"] = threads
         model = core.read_model(str(path))
+        if only is not None:  # that output alone: OpenVINO compiles only the nodes it needs
+            model = ov.Model([o for o in model.outputs if only in o.get_names()], model.get_parameters(), only)
         # Batch 1, as the pipeline runs it: a static shape lets OpenVINO plan its kernels once.
         model.reshape(
             {i.get_any_name(): [1, *[d.get_length() for d in i.get_partial_shape()[1:]]] for i in model.inputs}
@@ -105,6 +119,9 @@ class ModelFolder:
     ``providers``: ONNX Runtime execution providers in order, or ``["OpenVINO"]`` for the
     OpenVINO runtime; default the first of ``PREFERRED_PROVIDERS`` installed here.
     ``openvino_precision``: "bf16" or "f32" to override OpenVINO's automatic choice.
+    ``normals``: False for depth alone (``predict(normals=False)``, fusion's case): the depth
+    network is compiled without the normal decoder, which took about 40% of its time on a 2-core
+    CPU (OpenVINO prunes it itself; ONNX Runtime needs the ``onnx`` package to cut the graph).
     ``thread_limit``: the process-wide thread limit set with ``open3d.utility.set_max_threads``
     (0 or None: none). It is oneTBB's global limit, and OpenVINO runs on the same oneTBB library:
     an OpenVINO network is compiled for no more threads than that. Compiled for more (its default
@@ -118,8 +135,10 @@ class ModelFolder:
         threads: int | None = None,
         openvino_precision: str | None = None,
         thread_limit: int | None = None,
+        normals: bool = True,
     ) -> None:
         self.path = Path(path)
+        self.normals = normals
         meta_path = self.path / "model.json"
         if not (self.path / "depth_normal.onnx").is_file():
             raise FileNotFoundError(f"{self.path}: no depth_normal.onnx (not a ColDE model folder)")
@@ -146,21 +165,21 @@ class ModelFolder:
 
             ov_threads = min(threads or thread_limit, thread_limit) if thread_limit else threads
 
-            def make(p: Path):
+            def make(p: Path, only: str | None = None):
                 try:
-                    return _OpenVinoRunner(p, ov_threads, hint)
+                    return _OpenVinoRunner(p, ov_threads, hint, only)
                 except RuntimeError as e:  # an operator OpenVINO cannot compile: that file on ONNX Runtime
                     first = str(e).strip().splitlines()[-1][:200] if str(e).strip() else type(e).__name__
                     warnings.warn(
                         f"{p.name}: OpenVINO could not compile it ({first}); running it on ONNX Runtime's CPU provider"
                     )
                     self.fallbacks[p.name] = "CPUExecutionProvider"
-                    return _OrtRunner(p, ["CPUExecutionProvider"], threads)
+                    return _OrtRunner(p, ["CPUExecutionProvider"], threads, only)
         else:
-            make = lambda p: _OrtRunner(p, self.providers, threads)
+            make = lambda p, only=None: _OrtRunner(p, self.providers, threads, only)
         self.fallbacks: dict[str, str] = {}
         """Files run on another runtime than ``providers[0]``, and which."""
-        self.depth_session = make(self.path / "depth_normal.onnx")
+        self.depth_session = make(self.path / "depth_normal.onnx", None if normals else "depth")
         shape = self.depth_session.input_shape
         size = self.meta.get("input", {})
         self.height = int(size.get("height") or shape[2])
@@ -170,7 +189,7 @@ class ModelFolder:
         # One run each now: a runtime's first inference plans its kernels (OpenVINO: ~100 ms),
         # which would otherwise stall a session's first frame.
         blank = np.zeros((self.height, self.width, 3), np.uint8)
-        self.predict(blank)
+        self.predict(blank, normals=normals)
         if self.pose_session is not None:
             self.predict_pose(blank, blank)
 
@@ -187,13 +206,16 @@ class ModelFolder:
 
         ``timings``, when given, receives milliseconds for "resize" (both ways) and "net"."""
         _check_rgb(rgb)
+        if normals and not self.normals:
+            raise ValueError(f"{self.path}: opened with normals=False, so it predicts depth alone")
         t0 = time.perf_counter()
         x = self.input_tensor(rgb)
         t1 = time.perf_counter()
-        depth, normal = self.depth_session(["depth", "normal"], {"image": x})
+        outputs = self.depth_session(["depth", "normal"] if self.normals else ["depth"], {"image": x})
         t2 = time.perf_counter()
         h, w = rgb.shape[:2]
-        depth, normal = depth[0, 0], normal[0].transpose(1, 2, 0)
+        depth = outputs[0][0, 0]
+        normal = outputs[1][0].transpose(1, 2, 0) if self.normals else None
         if (h, w) != (self.height, self.width):
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
             if normals:

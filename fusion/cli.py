@@ -102,7 +102,9 @@ def reconstruct_main(argv: list[str] | None = None) -> int:
         seq = open_sequence(args.input, camera=args.camera)
         model = None
         if args.depth_source == "model" or args.pose_source == "track" and args.model is not None:
-            model = ModelFolder(args.model or default_model_path(), providers=args.provider, threads=args.threads)
+            model = ModelFolder(
+                args.model or default_model_path(), providers=args.provider, threads=args.threads, normals=False
+            )
         summary = reconstruct_sequence(seq, args.out, cfg, model=model, progress=not args.quiet)
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"colde-reconstruct: error: {e}", file=sys.stderr)

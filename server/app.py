@@ -325,6 +325,7 @@ async def lifespan(app: FastAPI):
         providers=list(settings.providers) or None,
         threads=settings.threads,
         thread_limit=settings.fusion_threads,
+        normals=False,  # the map needs depth alone (colde_core.inference)
     )
     cfg = live_config(load_config(settings.recon_config))  # tracked and fused behind the answers (fusion.refiner)
     registry = Registry(settings, model, cfg, app.state.metrics, asyncio.get_running_loop())

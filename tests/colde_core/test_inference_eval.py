@@ -36,6 +36,20 @@ def test_predict_resizes_to_and_from_the_model_input(model_dir):
         ModelFolder(model_dir.parent)
 
 
+@pytest.mark.parametrize("providers", [None, ["CPUExecutionProvider"]], ids=["default", "onnxruntime"])
+def test_depth_alone_is_the_same_depth_without_the_normal_decoder(model_dir, providers):
+    whole = ModelFolder(model_dir, providers=providers, openvino_precision="f32")
+    alone = ModelFolder(model_dir, providers=providers, openvino_precision="f32", normals=False)
+    rgb = np.random.default_rng(2).integers(0, 255, (128, 160, 3), dtype=np.uint8)
+    depth, none = alone.predict(rgb, normals=False)
+    assert none is None
+    assert np.abs(depth - whole.predict(rgb, normals=False)[0]).max() <= 1e-5 * np.abs(depth).max()
+    if providers:  # the graph itself was cut: no normal output left in it
+        assert [o.name for o in alone.depth_session.session.get_outputs()] == ["depth"]
+    with pytest.raises(ValueError, match="opened with normals=False"):
+        alone.predict(rgb)
+
+
 def test_colde_eval_depth_prints_and_writes_the_seven_metrics(model_dir, tiny_seq, tmp_path, capsys):
     out = tmp_path / "r.json"
     assert eval_main(["depth", "--model", str(model_dir), str(tiny_seq), "--json", str(out)]) == 0
