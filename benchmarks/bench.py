@@ -90,11 +90,11 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
         seq.intrinsics, copy.deepcopy(cfg), model=model, on_update=lambda u: updates.append(u.timings_ms)
     )
 
-    def prepare(item: Item):
+    def prepare(item: Item, light: bool = False):
         t0 = time.perf_counter()
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(item.data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         decode = 1000 * (time.perf_counter() - t0)
-        p = recon.prepare(Frame(item.index, rgb))
+        p = recon.prepare(Frame(item.index, rgb), light)
         p.timings_ms["decode"] = decode
         return p
 
@@ -114,7 +114,10 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
     def drop(item: Item) -> None:
         status[item.index], answers[item.index], arrivals[item.index] = "dropped", time.perf_counter(), item.received
 
-    pipeline = FramePipeline(prepare, fuse, drop, queue_frames=2, name="bench")
+    # paced, as the service: a frame is prepared light (PoseNet alone) while the refiner is behind
+    light = (lambda item: prepare(item, light=True)) if paced_fps else None
+    hold = recon.behind if paced_fps else None
+    pipeline = FramePipeline(prepare, fuse, drop, queue_frames=2, hold=hold, prepare_light=light, name="bench")
     t_start = time.perf_counter()
     for i in range(n):
         if paced_fps:
@@ -358,7 +361,9 @@ def main() -> None:
         cv2.imencode(".jpg", cv2.cvtColor(seq[i].rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
         for i in range(min(args.frames, len(seq)))
     ]
-    model = ModelFolder(args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads)
+    model = ModelFolder(
+        args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads, normals=False
+    )
     print(
         f"machine: {cpu_name()}, {os.cpu_count()} cores; model {args.model} "
         f"({model.runtime_precision}, input {model.height} x {model.width}); "

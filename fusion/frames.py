@@ -58,6 +58,8 @@ class Prepared:
     timings_ms: dict[str, float] = field(default_factory=dict)
     skip: str = ""
     """Why the frame carries no geometry (the quality check), or empty."""
+    light: bool = False
+    """PoseNet's motion without depth (``FramePreparer.prepare(light=True)``): answered, never refined."""
 
 
 REJECTED = "rejected"
@@ -171,9 +173,10 @@ class FramePreparer:
         self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet
         self._exposure: float | None = None  # steady_exposure: the running log brightness
 
-    def prepare(self, frame: Frame) -> Prepared:
+    def prepare(self, frame: Frame, light: bool = False) -> Prepared:
         """The per-frame work that needs no map: undistort, depth (and normals), PoseNet's
-        relative motion. It may run for frame i + 1 while ``fuse`` runs for frame i."""
+        relative motion. It may run for frame i + 1 while ``fuse`` runs for frame i. ``light``:
+        no depth, PoseNet's motion alone (the live service's frames while its map is behind)."""
         timer = StageTimer()
         try:
             with timer("undistort"):
@@ -184,16 +187,22 @@ class FramePreparer:
                 return Prepared(frame, rgb, None, None, None, "", timer.ms, skip=verdict.reason)
             if self.cfg.steady_exposure:
                 rgb = self._steady(rgb)
-            with timer("depth"):
-                depth = self.depth(frame, rgb, timer.ms)
-                if verdict.unusable is not None:  # water, bubbles, red: no wall shows there
-                    depth = np.where(verdict.unusable, np.float32(0.0), depth)
+            depth = None
+            if not light:
+                with timer("depth"):
+                    depth = self.depth(frame, rgb, timer.ms)
+                    if verdict.unusable is not None:  # water, bubbles, red: no wall shows there
+                        depth = np.where(verdict.unusable, np.float32(0.0), depth)
             with timer("pose"):
                 T_cur_prev = self.relative_motion(frame, rgb)
         except FrameError as e:
             return Prepared(frame, None, None, None, None, str(e), timer.ms)
         prev, self._last_rgb = self._last_rgb, rgb
-        return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms)
+        return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms, light=light)
+
+    @property
+    def has_posenet(self) -> bool:
+        return self.cfg.pose_source != "gt" and self.model is not None and self.model.pose_session is not None
 
     def _steady(self, rgb: np.ndarray) -> np.ndarray:
         """``ReconConfig.steady_exposure``: the frame scaled to the running brightness (its

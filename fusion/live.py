@@ -1,5 +1,7 @@
 """Live answers (``ReconConfig.deferred``): every frame is answered at once with PoseNet's motion on
 the newest refined pose, and tracked and fused behind the answer on ``fusion.refiner``'s thread.
+A light frame (prepared while the refiner was behind: no depth) is answered the same way; only its
+motion's plausibility is checked, and the refiner chains its motion into the next frame it refines.
 
 ``LiveAnswers`` keeps what the answers need and what they said: the quick checks, the log of
 answered frames and the refined poses that ``Reconstruction.trajectory`` and the snapshots read.
@@ -15,9 +17,12 @@ import numpy as np
 
 from colde_core.geometry import invert_pose, orthonormalize
 from fusion.frames import REJECTED, SKIPPED, FrameResult, Prepared, StageTimer, refused
-from fusion.tracking import TRACKED, GuessTracker
+from fusion.tracking import LOST, TRACKED, GuessTracker, TrackResult
 
-__all__ = ["REJECTED", "SKIPPED", "LiveAnswers", "LivePoses"]
+__all__ = ["LIGHT_REASON", "REJECTED", "SKIPPED", "LiveAnswers", "LivePoses"]
+
+LIGHT_REASON = "PoseNet's motion alone: the map was behind, so this frame's depth was not computed"
+"""The ``reason`` of a light frame answered tracked (``Prepared.light``)."""
 
 
 class LivePoses:
@@ -66,6 +71,9 @@ class LiveAnswers:
         """Every answered frame with geometry: (index, PoseNet's T_cur_prev, answered tracked)."""
         self.refined_poses: dict[int, np.ndarray] = {}
         """Each refined frame's pose (tracked, or the guess where the refiner lost it)."""
+        self._last_full: tuple[TrackResult, np.ndarray, np.ndarray] | None = None
+        """The last frame with depth: its answer, depth and image (a light frame's check)."""
+        self._since_full: np.ndarray | None = None  # PoseNet's motion from that frame to the newest
 
     def answer(self, p: Prepared) -> FrameResult:
         """The frame's answer from PoseNet's motion on the newest refined pose and the quick checks
@@ -79,21 +87,51 @@ class LiveAnswers:
         if result is not None:
             return result
         with timer("track"):
-            scale = recon.depth_scale.settle(p.depth)
             if self.quick is None:
+                scale = recon.depth_scale.settle(p.depth)
                 self.quick = GuessTracker(
                     replace(recon.cfg.tracker, method="none"), recon.camera.intrinsics, scale, recon.view_share()
                 )
+            elif not p.light:
+                recon.depth_scale.settle(p.depth)
             T = self.poses.next(p.frame.index, p.T_cur_prev)
             # the motion alone is judged: a refined pose may have just moved the chain
             T_prev = T @ p.T_cur_prev if p.T_cur_prev is not None else None
-            result = self.quick.track(
-                p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev
-            )
+            if p.light:
+                result = self._check_light(p, T, T_prev)
+            else:
+                result = self.quick.track(
+                    p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev
+                )
+                self._last_full, self._since_full = (result, p.depth, p.rgb), np.eye(4)
         self.log.append((p.frame.index, p.T_cur_prev, result.state == TRACKED))
         recon.refiner.submit(p)
         pose = T if result.state == TRACKED else None
         return FrameResult(p.frame.index, result.state, pose, result.reason, timer.ms, segment, result, p.depth)
+
+    @property
+    def ready(self) -> bool:
+        """The last frame with depth was answered tracked: the next may be light (``Prepared.light``)."""
+        return self._last_full is not None and self._last_full[0].state == TRACKED
+
+    def _check_light(self, p: Prepared, T: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
+        """A light frame's answer: lost after a lost frame with depth; else its motion must be
+        plausible and explain the image as seen from the last frame with depth (that frame's depth
+        warps this image into it)."""
+        full, depth, rgb = self._last_full
+        if full.state != TRACKED:
+            return TrackResult(T, full.state, False, 0.0, 0.0, full.reason)
+        result = self.quick.track(None, p.rgb, T, None, T_prev=T_prev)  # the motion's plausibility
+        since = self._since_full = (
+            None if self._since_full is None or p.T_cur_prev is None else p.T_cur_prev @ self._since_full
+        )
+        if result.state != TRACKED or since is None:
+            return result
+        residual = self.quick.photometric_residual(depth, rgb, p.rgb, invert_pose(since))
+        if residual > self.quick.cfg.max_photometric:
+            why = f"the motion does not explain the image (photometric error {residual:.3f}, PoseNet alone)"
+            return TrackResult(T, LOST, False, 0.0, residual, why)
+        return TrackResult(T, TRACKED, False, 1.0, residual, LIGHT_REASON)
 
     def refined(self, index: int, T_world_cam: np.ndarray) -> None:
         """The refiner placed frame ``index``: the answers after it chain on this pose."""

@@ -11,8 +11,12 @@ to be prepared, the oldest waiting one is given to ``on_drop`` (the service answ
 ``dropped``): the newest frame wins, and latency stays bounded. ``prepare(item)`` returns what
 ``fuse(item, prepared)`` needs, or None when it already answered the frame itself. While
 ``hold(in_flight)`` is true (a stage after ``fuse`` is behind; ``in_flight``: the frames prepared
-and not yet fused), no waiting frame is taken: the frames that
-arrive meanwhile wait, the oldest dropped, and the newest is prepared once it is false.
+in full and not yet fused), a waiting frame is given to ``prepare_light`` instead (the service:
+PoseNet's motion alone, no depth), and so is one with another frame waiting behind it, once the
+queue is within a frame of full (at the default of 2, always): a frame is dropped only when even
+that cannot keep up, and a long queue (``queue_frames`` 64: every frame in full, late) stays as
+it was. Without ``prepare_light`` no waiting frame is taken while held: they wait, the oldest
+dropped, and the newest is prepared once it is false.
 
 Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
 item, exc)`` with the frame it held (or None), and the worker's loop starts again. The service
@@ -52,6 +56,7 @@ class FramePipeline:
         on_error: Callable[[str, Item | None, Exception], None] | None = None,
         on_idle: Callable[[], None] | None = None,
         hold: Callable[[int], bool] | None = None,
+        prepare_light: Callable[[Item], Any] | None = None,
         name: str = "colde",
     ) -> None:
         if queue_frames < 1:
@@ -60,6 +65,7 @@ class FramePipeline:
         self._on_error = on_error or (lambda stage, item, e: None)
         self._on_idle = on_idle or (lambda: None)
         self._hold = hold or (lambda in_flight: False)
+        self._prepare_light = prepare_light
         self.queue_frames = queue_frames
         self.restarts = 0
         """Worker loops started again after an error escaped a callback."""
@@ -68,7 +74,11 @@ class FramePipeline:
         self._handoff: queue.Queue = queue.Queue(maxsize=1)
         self._busy = False  # the prepare worker holds a frame
         self._in_flight = 0  # frames handed to the fuse worker and not yet fused
+        self._in_flight_full = 0  # of them, those prepared in full (``hold``'s argument)
+        self.light = 0
+        """Frames given to ``prepare_light``."""
         self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
+        self._fusing_light = False
         self._closed = False
         self._threads = [
             threading.Thread(target=self._supervise, args=(stage, loop), name=f"{name}-{stage}", daemon=True)
@@ -130,6 +140,7 @@ class FramePipeline:
                         self._busy = False
                     elif item is not None:
                         self._in_flight -= 1
+                        self._in_flight_full -= not self._fusing_light
                     self._current[stage] = None
                     self._cond.notify_all()
                 try:
@@ -141,26 +152,38 @@ class FramePipeline:
 
     def _prepare_loop(self) -> None:
         while True:
-            while self._hold(self._in_flight) and not self._closed:  # a later stage is behind: no frame is taken yet
-                time.sleep(HOLD_POLL_S)
+            light = False
             with self._cond:
                 if not self._waiting and not self._closed:
                     self._cond.wait(1.0)
                 if self._closed:
                     return
-                item = self._waiting.popleft() if self._waiting else None
+                waiting = len(self._waiting)
+                light_ok = self._prepare_light is not None and waiting >= max(1, self.queue_frames - 1)
+                held = waiting > 0 and self._hold(self._in_flight_full)
+                if held and not light_ok:  # a later stage is behind: no frame is taken yet
+                    item = None
+                else:
+                    item = self._waiting.popleft() if self._waiting else None
+                    light = item is not None and light_ok and (waiting > 1 or held)
                 self._busy = item is not None
                 self._current["prepare"] = item
+            if held and item is None:
+                time.sleep(HOLD_POLL_S)
+                continue
             if item is None:
                 self._on_idle()
                 continue
-            prepared = self._prepare(item)
+            if light:
+                self.light += 1
+            prepared = (self._prepare_light if light else self._prepare)(item)
             with self._cond:
                 self._current["prepare"] = None
                 if prepared is not None:
                     self._in_flight += 1
+                    self._in_flight_full += not light
             if prepared is not None:
-                self._handoff.put((item, prepared))
+                self._handoff.put((item, prepared, light))
             with self._cond:
                 self._busy = False
                 self._cond.notify_all()
@@ -170,11 +193,12 @@ class FramePipeline:
             job = self._handoff.get()
             if job is None:
                 return
-            item, prepared = job
-            self._current["fuse"] = item
+            item, prepared, light = job
+            self._current["fuse"], self._fusing_light = item, light
             self._fuse(item, prepared)
             with self._cond:
                 self._current["fuse"] = None
                 self._in_flight -= 1
+                self._in_flight_full -= not light
                 self._cond.notify_all()
             self._on_idle()

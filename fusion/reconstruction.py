@@ -130,14 +130,14 @@ class Reconstruction:
         """The map's unit (``depth_scale.scale``): every ``*_rel`` setting is a multiple of it."""
         return self.depth_scale.scale
 
-    # -- the per-frame step -------------------------------------------------------------------
     def step(self, frame: Frame) -> FrameResult:
         """One frame: ``fuse(prepare(frame))``."""
         return self.fuse(self.prepare(frame))
 
-    def prepare(self, frame: Frame) -> Prepared:
-        """The per-frame work that needs no map (``FramePreparer.prepare``)."""
-        return self.preparer.prepare(frame)
+    def prepare(self, frame: Frame, light: bool = False) -> Prepared:
+        """``FramePreparer.prepare``; ``light`` where it can be: deferred, PoseNet, a frame with depth answered."""
+        light = light and self.refiner is not None and self.live.ready and self.preparer.has_posenet
+        return self.preparer.prepare(frame, light)
 
     def fuse(self, p: Prepared) -> FrameResult:
         """Track and integrate the prepared frame (in order); deferred: answer now, refine behind."""

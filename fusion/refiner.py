@@ -13,6 +13,10 @@ that, the older waiting ones are passed over: their PoseNet motions are chained 
 that is refined (so the ICP still starts from a good guess) and they are not fused. The map is
 then made of refined frames only, as the offline map is; at worst every second or third frame
 of a 20 fps stream, which still sees every part of the wall many times over.
+
+A light frame (``Prepared.light``: PoseNet's motion without depth, prepared while the refiner
+was behind) is never refined itself: it waits until a frame with depth comes after it, and its
+motion is chained into that one's.
 """
 
 from __future__ import annotations
@@ -26,6 +30,17 @@ from dataclasses import replace
 from typing import Any, Callable
 
 log = logging.getLogger("colde.refiner")
+
+
+def has_depth(p: Any) -> bool:
+    return not getattr(p, "light", False)
+
+
+def take_newest(waiting: deque) -> list:
+    """The waiting frames up to the newest one with depth, taken off ``waiting`` (oldest first;
+    the light frames after it stay for the next one); empty when none has depth."""
+    last = max((k for k, p in enumerate(waiting) if has_depth(p)), default=-1)
+    return [waiting.popleft() for _ in range(last + 1)]
 
 
 def chain_motions(waiting: list) -> Any:
@@ -64,7 +79,8 @@ class Refiner:
 
     @property
     def waiting(self) -> int:
-        return len(self._waiting)
+        """Frames with depth waiting to be refined."""
+        return sum(has_depth(p) for p in list(self._waiting))
 
     @property
     def busy(self) -> bool:
@@ -75,7 +91,7 @@ class Refiner:
         """Wait until nothing waits and nothing is being refined; False on time-out."""
         deadline = time.monotonic() + timeout
         with self._cond:
-            while self._waiting or self._busy:
+            while self.waiting or self._busy:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -100,12 +116,11 @@ class Refiner:
                 log.warning("could not lower the refiner thread's priority")
         while True:
             with self._cond:
-                while not self._waiting and not self._closed:
+                while not self.waiting and not self._closed:
                     self._cond.wait(1.0)
                 if self._closed:
                     return
-                waiting = list(self._waiting)
-                self._waiting.clear()
+                waiting = take_newest(self._waiting)
                 self._busy = True
             try:
                 self.passed_over += len(waiting) - 1

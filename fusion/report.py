@@ -55,7 +55,7 @@ class Timeline:
 
     def frame(self, index: int, t: float, status: str, reason: str = "") -> None:
         with self._lock:
-            self.frames[int(index)] = (float(t), status, reason)
+            self.frames[int(index)] = (round(float(t), 4), status, reason)  # as a snapshot keeps it
 
     def time_of(self, index: int) -> float | None:
         """The clock time of frame ``index``, if it was answered."""

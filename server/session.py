@@ -205,6 +205,7 @@ class Session:
             on_error=self._worker_failed,
             on_idle=self._idle,
             hold=self.recon.behind,
+            prepare_light=lambda item: self._prepare(item, light=True),
             name=f"colde-{sid}",
         )
 
@@ -255,8 +256,9 @@ class Session:
             }
         )
 
-    def _prepare(self, item: Item):
-        """Check the header, decode, scale to the camera, then the networks; None if answered here."""
+    def _prepare(self, item: Item, light: bool = False):
+        """Check the header, decode, scale to the camera, then the networks (``light``: PoseNet
+        alone, while the map is behind); None if answered here."""
         t0 = time.perf_counter()
         try:
             rgb, refusal, resized_from = decode_frame(item.data, self.camera)  # server/frames.py
@@ -265,7 +267,7 @@ class Session:
                 self._answer(item.index, REJECTED, error=refusal, received=item.received)
                 return None
             decode_ms = 1000 * (time.perf_counter() - t0)
-            prepared = self.recon.prepare(Frame(item.index, rgb))
+            prepared = self.recon.prepare(Frame(item.index, rgb), light)
         except Exception as e:  # a bug must not end the session: report it for this frame
             self._failed(item, e)
             return None
@@ -288,7 +290,8 @@ class Session:
         self._dirty = True
         if result.status != REJECTED:
             self.state = result.status
-            self.latest_images = (item.index, prepared.rgb, result.depth)
+            if result.depth is not None:  # a light frame has none: the viewer keeps the last with depth
+                self.latest_images = (item.index, prepared.rgb, result.depth)
             self.timeline.picture(item.index, prepared.rgb)
         if result.status == SKIPPED:
             self.skip_reason = result.error
@@ -304,7 +307,8 @@ class Session:
         self, index: int, status: str, T=None, error: str = "", received: float | None = None, stages=None
     ) -> None:
         latency = 1000 * (time.perf_counter() - received) if received is not None else None
-        error = error or (keep_budget(self, status) if status != REJECTED else "")
+        budget_reason = keep_budget(self, status) if status != REJECTED else ""
+        error = error or budget_reason
         if latency is not None and status in ("tracked", "lost"):
             self.recent.append((time.time(), latency))
         with self._count_lock:
@@ -509,6 +513,7 @@ def describe_session(session: Session) -> dict:
             "refined": session.recon.refiner.refined,
             "passed_over": session.recon.refiner.passed_over,
             "waiting": session.recon.refiner.waiting,
+            "light": session.pipeline.light,  # frames answered from PoseNet alone while the map was behind
         }
         if session.recon.refiner
         else None,

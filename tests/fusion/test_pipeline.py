@@ -45,6 +45,71 @@ def test_while_held_no_frame_is_prepared_and_the_newest_goes_next():
     assert held == [] and dropped == [0, 1, 2] and prepared == [3, 4]
 
 
+def test_while_held_frames_are_prepared_light_and_none_is_dropped():
+    full, light, dropped, behind = [], [], [], threading.Event()
+    behind.set()
+    p = FramePipeline(
+        lambda item: full.append(item.index) or item.index,
+        lambda item, x: None,
+        lambda item: dropped.append(item.index),
+        queue_frames=2,
+        hold=lambda in_flight: behind.is_set(),
+        prepare_light=lambda item: light.append(item.index) or item.index,
+    )
+    for i in range(5):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    behind.clear()
+    for i in range(5, 8):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    assert p.drain(10)
+    p.close()
+    # held: every frame answered from the light path; let go: in full again
+    assert light == [0, 1, 2, 3, 4] and full == [5, 6, 7] and dropped == [] and p.light == 5
+
+
+def test_a_long_queue_waits_in_full_instead_of_going_light():
+    full, light, dropped, behind = [], [], [], threading.Event()
+    behind.set()
+    p = FramePipeline(
+        lambda item: full.append(item.index) or item.index,
+        lambda item, x: None,
+        lambda item: dropped.append(item.index),
+        queue_frames=8,
+        hold=lambda in_flight: behind.is_set(),
+        prepare_light=lambda item: light.append(item.index) or item.index,
+    )
+    for i in range(10):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    behind.clear()
+    assert p.drain(10)
+    p.close()
+    # held, frames wait until the queue is within a frame of full (7): then the oldest goes light
+    assert light == [0, 1, 2, 3] and full == list(range(4, 10)) and dropped == []
+
+
+def test_a_frame_with_another_waiting_behind_it_is_prepared_light():
+    full, light, gate = [], [], threading.Event()
+
+    def prepare(item):
+        gate.wait(5)  # the first frame is slow: two more arrive meanwhile
+        full.append(item.index)
+        return item.index
+
+    p = FramePipeline(
+        prepare, lambda item, x: None, lambda item: None, prepare_light=lambda item: light.append(item.index) or 1
+    )
+    for i in range(3):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    gate.set()
+    assert p.drain(10)
+    p.close()
+    assert full == [0, 2] and light == [1]  # 1 had 2 behind it; 2 had nothing behind it
+
+
 def test_block_waits_instead_of_dropping():
     fused, dropped = [], []
     p = FramePipeline(

@@ -815,6 +815,46 @@ def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(p
     assert [a.status for a in answers] == ["tracked"] * 15
 
 
+def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_ones(phantom_seq):
+    """The live service's frames prepared while the refiner was behind carry PoseNet's motion and no
+    depth: answered tracked at once, never fused, their motion chained into the next refined frame."""
+    from types import SimpleNamespace
+
+    from colde_core.geometry import invert_pose
+    from fusion.live import LIGHT_REASON
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon.preparer.model = SimpleNamespace(pose_session=object())  # PoseNet's motion comes from the truth below
+        recon.preparer.relative_motion = lambda f, rgb: (
+            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        )
+        answers, light = [], []
+        for k in range(15):
+            frame = seq[k] if k != 13 else replace(seq[k], rgb=np.ascontiguousarray(seq[k].rgb[::-1]))  # a jump
+            p = recon.prepare(frame, light=k % 3 != 0)  # two of every three light (not the first: no depth yet)
+            light.append(p.light)
+            answers.append(recon.fuse(p))
+            recon.refiner.drain(30)
+        recon.finish()
+        frames, poses = list(recon.frames), list(recon.poses)
+        refined = recon.refiner.refined
+    assert light == [k % 3 != 0 for k in range(15)]
+    # frame 13's image is not what its motion makes of frame 12's: lost, though it had no depth of its own
+    assert [a.status for a in answers] == ["tracked"] * 13 + ["lost", "tracked"]
+    assert "does not explain the image" in answers[13].error
+    light_answers = [(a.error == LIGHT_REASON) == light[k] for k, a in enumerate(answers) if k != 13]
+    assert all(light_answers) and all((a.depth is None) == light[k] for k, a in enumerate(answers))
+    assert frames == [0, 3, 6, 9, 12] and refined == 5  # the light frames were never fused
+    G0 = seq[0].T_world_cam
+    for i, P in zip(frames, poses):  # three frames' motion chained into each refined one's guess
+        truth = invert_pose(G0) @ seq[i].T_world_cam
+        assert np.linalg.norm(P[:3, 3] - truth[:3, 3]) < 0.5  # mm
+
+
 def test_chain_motions_composes_the_passed_over_frames():
     from fusion.reconstruction import Prepared
     from fusion.refiner import chain_motions
