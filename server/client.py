@@ -250,16 +250,24 @@ def stream_main(argv: list[str] | None = None) -> int:
         f"{status['rejected']} rejected, {status['skipped']} skipped); "
         f"coverage {coverage_text(cov, 1)}, {end.get('holes')} holes"
     )
-    mapped = status["tracked"] + status["lost"]
-    sent = sum(status.values())
-    rate = f" of {fps:g}" if fps else ""
-    print(
-        f"sustained: {mapped / max(time.monotonic() - t0, 1e-6):.1f}{rate} frames a second through the networks, "
-        f"{status['dropped']} of {sent} frames dropped ({100 * status['dropped'] / max(1, sent):.1f}%)"
-    )
+    print(sustained(status, time.monotonic() - t0, fps, client.state(sid).get("refiner")))
     if args.out:
         save_results(client, sid, Path(args.out))
     return 0
+
+
+def sustained(status: dict[str, int], seconds: float, fps: float | None, refiner: dict | None) -> str:
+    """The rate a stream sustained: frames answered (of them light: PoseNet's motion alone while the
+    map was behind), refined into the map, and dropped."""
+    answered = status["tracked"] + status["lost"]
+    sent = sum(status.values())
+    rate = f" of {fps:g}" if fps else ""
+    light = f" ({refiner['light']} light: PoseNet alone while the map was behind)" if refiner else ""
+    mapped = f"; {refiner['refined']} refined into the map" if refiner else ""
+    return (
+        f"sustained: {answered / max(seconds, 1e-6):.1f}{rate} frames a second answered{light}{mapped}; "
+        f"{status['dropped']} of {sent} frames dropped ({100 * status['dropped'] / max(1, sent):.1f}%)"
+    )
 
 
 def save_results(client: ColdeClient, sid: str, out: Path) -> None:

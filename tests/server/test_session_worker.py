@@ -56,11 +56,11 @@ def test_a_worker_killed_on_purpose_is_restarted_and_the_session_goes_on(session
     original = session.recon.prepare
     calls = {"n": 0}
 
-    def dies_once(frame):
+    def dies_once(frame, light=False):
         calls["n"] += 1
         if calls["n"] == 1:
             raise SystemError("killed on purpose")  # inside one frame's handling: that frame's answer
-        return original(frame)
+        return original(frame, light)
 
     # a fault outside the per-frame handler: the loop itself raises once
     real_snapshot = session._maybe_snapshot
