@@ -126,6 +126,10 @@ class TrackerConfig:
     """aligner odometry: hybrid (intensity and depth) or intensity."""
     odometry_iterations: tuple[int, ...] = (10, 5)
     """aligner odometry: iterations per pyramid level (Open3D's criteria list; one level each)."""
+    odometry_iterations_gap: tuple[int, ...] = (20, 10)
+    """aligner odometry: the iterations for a frame after a gap (frames passed over, answered light, skipped or lost
+    since the last aligned one): its guess is PoseNet's motion chained over several frames, further off. History:
+    2026-12-21-settings-history.md."""
     odometry_depth_huber_rel: float = 0.01
     """aligner odometry: the Huber threshold of its depth residuals (x depth scale). History: 2026-12-21-settings-
     history.md."""
@@ -314,11 +318,10 @@ class ReconConfig:
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
         if self.tracker.stride is not None and self.tracker.stride < 1:
             raise ValueError(f"tracker.stride must be at least 1 or null, got {self.tracker.stride}")
-        its = self.tracker.odometry_iterations
-        if not its or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in its):
-            raise ValueError(
-                f"tracker.odometry_iterations must be a list of iteration counts of at least 1, got {its!r}"
-            )
+        for name in ("odometry_iterations", "odometry_iterations_gap"):
+            its = getattr(self.tracker, name)
+            if not its or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in its):
+                raise ValueError(f"tracker.{name} must be a list of iteration counts of at least 1, got {its!r}")
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
         if not isinstance(self.tracker.keyframe_every, int) or self.tracker.keyframe_every < 1:

@@ -438,12 +438,16 @@ class FrameTracker(Tracker):
         self.odometry_failures = 0  # alignments where RGB-D odometry could not solve and ICP stood in
         self._since_key = 0  # aligned frames since the keyframe (keyframe_every)
         self._latest = None  # the last aligned frame when it is not the keyframe
+        self._after_gap = False  # frames passed over since the last aligned one (odometry_iterations_gap)
+        self._iterations = cfg.odometry_iterations
 
     def refine(self, depth, rgb, points, valid, T_guess, volume, young, T_prev) -> TrackResult:
         if self.keyframe is None:
             return TrackResult(T_guess, TRACKED, False, 0.0, 0.0, "no keyframe yet")
         T_key_cam = invert_pose(self.keyframe.T_world_cam) @ T_guess
         gain = self.depth_gain(self.small_image(depth), T_key_cam) ** (1 - self.cfg.scale_anchor)
+        self._iterations = self.cfg.odometry_iterations_gap if self._after_gap else self.cfg.odometry_iterations
+        self._after_gap = False
         if self.skipped + 1 < self.cfg.icp_every:
             # between ICP frames: PoseNet's guess, the depth still rescaled to the last ICP frame
             self.skipped += 1
@@ -486,7 +490,9 @@ class FrameTracker(Tracker):
 
     def gap(self) -> None:
         """After frames passed over, the next frame aligns to the last tracked frame, not to an
-        older keyframe (``keyframe_every``): the camera has moved on meanwhile."""
+        older keyframe (``keyframe_every``): the camera has moved on meanwhile; and its odometry
+        runs ``odometry_iterations_gap``, its guess being further off."""
+        self._after_gap = True
         if self._latest is not None:
             self._make_keyframe(*self._latest)
             self._latest, self._since_key = None, 0
@@ -592,7 +598,7 @@ class FrameTracker(Tracker):
             o3c.Tensor(np.ascontiguousarray(T_key_cam)),
             1.0,
             float(self.scale * 10),
-            [odo.OdometryConvergenceCriteria(it) for it in self.cfg.odometry_iterations],
+            [odo.OdometryConvergenceCriteria(it) for it in self._iterations],
             method,
             odo.OdometryLossParams(
                 depth_outlier_trunc=self.cfg.max_correspondence_rel * self.scale,

@@ -559,6 +559,42 @@ def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_
         config_from_dict({"tracker": {"keyframe_every": 0}})
 
 
+def test_the_frame_after_a_gap_runs_the_gap_iterations(phantom_seq, monkeypatch):
+    """``tracker.odometry_iterations_gap``: the first frame aligned after a gap (frames answered
+    light, skipped or lost) runs the odometry with the gap's iteration counts, its guess being
+    PoseNet's motion chained across the gap; the frame after it runs the usual ones again."""
+    import open3d as o3d
+
+    from colde_core.geometry import invert_pose
+    from fusion.config import TrackerConfig, VolumeConfig, config_from_dict
+    from fusion.tracking import TRACKED, make_tracker
+    from fusion.volume import TSDFVolume
+
+    odo = o3d.t.pipelines.odometry
+    criteria, used = odo.OdometryConvergenceCriteria, []
+    monkeypatch.setattr(odo, "OdometryConvergenceCriteria", lambda it: used.append(it) or criteria(it))
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    scale = float(np.median(seq[0].depth_mm[seq[0].depth_mm > 0]))
+    volume = TSDFVolume(VolumeConfig(max_blocks=2000), scale)
+    cfg = TrackerConfig(method="frame", revisit=False, odometry_iterations=(7, 3), odometry_iterations_gap=(13, 6))
+    tracker = make_tracker(cfg, seq.intrinsics, scale)
+    G0 = invert_pose(seq[0].T_world_cam)
+    per_frame = []
+    for i in (0, 1, 2, 5, 6):
+        if i == 5:
+            tracker.gap()  # frames 3 and 4 passed over
+        used.clear()
+        r = tracker.track(seq[i].depth_mm, seq[i].rgb, G0 @ seq[i].T_world_cam, volume)
+        assert r.state == TRACKED
+        tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
+        per_frame.append(list(used))
+    usual, after_gap = [7, 3] * cfg.gain_passes, [13, 6] * cfg.gain_passes  # an alignment per gain pass
+    assert per_frame == [[], usual, usual, after_gap, usual]  # frame 0 has no keyframe to align to
+    with pytest.raises(ValueError, match="tracker.odometry_iterations_gap must be a list of iteration counts"):
+        config_from_dict({"tracker": {"odometry_iterations_gap": []}})
+
+
 @pytest.mark.parametrize("rekey", [True, False])
 def test_a_frame_that_cannot_be_aligned_becomes_the_target_at_its_guess(phantom_seq, rekey):
     """``tracker.rekey_on_loss``: the next frames align to the lost frame where PoseNet's chain put
