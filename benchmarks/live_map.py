@@ -144,6 +144,7 @@ def stream_live(client: ColdeClient, url: str, seq, fps: float, viewer: bool | s
     (out / "mesh.ply").write_bytes(client.mesh(sid))
     (out / "holes.json").write_text(json.dumps(client.holes(sid), indent=2))
     (out / "trajectory.txt").write_text(client.trajectory(sid))
+    (out / "answers.json").write_text(json.dumps(msgs))  # every frame message, as the client saw it
     state = client.state(sid)
     client.delete(sid)
     lat = np.array([m["latency_ms"] for m in msgs if m["status"] in ("tracked", "lost")])
