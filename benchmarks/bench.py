@@ -40,13 +40,19 @@ from server.session import frame_message
 
 
 def cpu_name() -> str:
+    """The CPU's model name with its family and model numbers (one name, "AMD EPYC", covers CPUs
+    whose networks run 4x apart) and the vector extensions the int8 kernels use."""
+    info = {}
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        return platform.processor() or platform.machine()
+    flags = set(info.get("flags", "").split())
+    simd = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in flags]
+    family, number = info.get("cpu family", "?"), info.get("model", "?")
+    return f"{info.get('model name', '?')} (family {family}, model {number}; {' '.join(simd) or 'no AVX2'})"
 
 
 def save_map(out: Path, update, recon: Reconstruction) -> None:
@@ -160,12 +166,13 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
 
 def time_net(model: ModelFolder, rgb: np.ndarray, runs: int = 40) -> float:
     x = model.input_tensor(rgb)
+    outputs = ["depth", "normal"] if model.normals else ["depth"]  # normals=False: the depth alone
     for _ in range(5):
-        model.depth_session(["depth", "normal"], {"image": x})
+        model.depth_session(outputs, {"image": x})
     t = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        model.depth_session(["depth", "normal"], {"image": x})
+        model.depth_session(outputs, {"image": x})
         t.append(time.perf_counter() - t0)
     return 1000 * float(np.median(t))
 
@@ -257,7 +264,9 @@ def time_networks(args, model, rgb, out: dict) -> dict:
     torch_ms = time_torch(model.height, model.width, rgb)
     # The same network on each runtime installed here: the one the pipeline ran, ONNX Runtime's
     # CPU provider, and the fp32 model (when given) on each.
-    variants = {f"{model.providers[0]}, {model.runtime_precision}": model}
+    full = ModelFolder(args.model, providers=args.provider, threads=args.threads, thread_limit=args.fusion_threads)
+    variants = {f"{model.providers[0]}, {model.runtime_precision}": full}
+    variants[f"{model.providers[0]}, {model.runtime_precision}, the depth alone (as the map runs it)"] = model
     if model.providers[0] != "CPUExecutionProvider":
         cpu = ModelFolder(args.model, providers=["CPUExecutionProvider"], threads=args.threads)
         variants[f"CPUExecutionProvider, {cpu.runtime_precision}"] = cpu

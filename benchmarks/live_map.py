@@ -308,6 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the viewer page in headless Chromium instead of the poller (Debian's chromium; scripts/install.sh dev)",
     )
     p.add_argument("--threads", type=int, help="colde-serve --threads (the network runtime's)")
+    p.add_argument("--fusion-threads", type=int, help="colde-serve --fusion-threads (process-wide, OpenVINO's too)")
     p.add_argument(
         "--live-only", action="store_true", help="score the live maps against the offline maps already in --out"
     )
@@ -329,6 +330,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def serve_command(args, port: int, out: Path, config: Path | None) -> list[str]:
+    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", "--data-dir", str(out / "sessions")]
+    cmd += (["--model", args.model] if args.model else []) + (["--recon-config", str(config)] if config else [])
+    for flag, value in (("--threads", args.threads), ("--fusion-threads", args.fusion_threads)):
+        cmd += [flag, str(value)] if value is not None else []
+    return cmd
+
+
 def main() -> None:
     args = build_parser().parse_args()
     seqs = [s for root in args.root or ["data/phantom/test"] for s in sorted(Path(root).glob("seed-*"))]
@@ -341,10 +350,9 @@ def main() -> None:
         config.write_text(json.dumps(overrides.nested(overrides.parse(args.set))))
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    cmd = [str(BIN / "colde-serve"), "--port", str(port), "--log-level", "warning", "--data-dir", str(out / "sessions")]
-    cmd += (["--model", args.model] if args.model else []) + (["--recon-config", str(config)] if config else [])
-    cmd += ["--threads", str(args.threads)] if args.threads else []
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        serve_command(args, port, out, config), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     peak = [0.0]
     stop = threading.Event()
 

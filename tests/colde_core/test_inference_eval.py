@@ -108,10 +108,10 @@ def test_a_file_openvino_cannot_compile_runs_on_onnx_runtime(model_dir, monkeypa
 
     real = inference._OpenVinoRunner
 
-    def refuse_pose(path, threads, precision):
+    def refuse_pose(path, threads, precision, only=None):
         if path.name == "pose.onnx":
             raise RuntimeError("Exception from src/core: index '0' out of range")
-        return real(path, threads, precision)
+        return real(path, threads, precision, only)
 
     monkeypatch.setattr(inference, "_OpenVinoRunner", refuse_pose)
     with pytest.warns(UserWarning, match="pose.onnx: OpenVINO could not compile it"):
