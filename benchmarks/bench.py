@@ -121,9 +121,8 @@ def run(model, seq, jpegs, paced_fps: float | None, cfg: ReconConfig, out: Path 
         status[item.index], answers[item.index], arrivals[item.index] = "dropped", time.perf_counter(), item.received
 
     # paced, as the service: a frame is prepared light (PoseNet alone) while the refiner is behind
-    light = (lambda item: prepare(item, light=True)) if paced_fps else None
-    hold = recon.behind if paced_fps else None
-    pipeline = FramePipeline(prepare, fuse, drop, queue_frames=2, hold=hold, prepare_light=light, name="bench")
+    live = {"hold": recon.behind, "mapping": recon.mapping, "prepare_light": lambda item: prepare(item, light=True)}
+    pipeline = FramePipeline(prepare, fuse, drop, queue_frames=2, name="bench", **(live if paced_fps else {}))
     t_start = time.perf_counter()
     for i in range(n):
         if paced_fps:

@@ -13,10 +13,12 @@ to be prepared, the oldest waiting one is given to ``on_drop`` (the service answ
 ``hold(in_flight)`` is true (a stage after ``fuse`` is behind; ``in_flight``: the frames prepared
 in full and not yet fused), a waiting frame is given to ``prepare_light`` instead (the service:
 PoseNet's motion alone, no depth), and so is one with another frame waiting behind it, once the
-queue is within a frame of full (at the default of 2, always): a frame is dropped only when even
-that cannot keep up, and a long queue (``queue_frames`` 64: every frame in full, late) stays as
-it was. Without ``prepare_light`` no waiting frame is taken while held: they wait, the oldest
-dropped, and the newest is prepared once it is false.
+queue is within a frame of full (at the default of 2, always), while ``mapping(in_flight)`` is
+true (a frame with depth is on its way to the later stage or in its hands): a frame is dropped
+only when even that cannot keep up, the later stage is never left without a frame with depth, and
+a long queue (``queue_frames`` 64: every frame in full, late) stays as it was. Without
+``prepare_light`` no waiting frame is taken while held: they wait, the oldest dropped, and the
+newest is prepared once it is false.
 
 Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
 item, exc)`` with the frame it held (or None), and the worker's loop starts again. The service
@@ -57,6 +59,7 @@ class FramePipeline:
         on_idle: Callable[[], None] | None = None,
         hold: Callable[[int], bool] | None = None,
         prepare_light: Callable[[Item], Any] | None = None,
+        mapping: Callable[[int], bool] | None = None,
         name: str = "colde",
     ) -> None:
         if queue_frames < 1:
@@ -66,6 +69,7 @@ class FramePipeline:
         self._on_idle = on_idle or (lambda: None)
         self._hold = hold or (lambda in_flight: False)
         self._prepare_light = prepare_light
+        self._mapping = mapping or (lambda in_flight: True)
         self.queue_frames = queue_frames
         self.restarts = 0
         """Worker loops started again after an error escaped a callback."""
@@ -165,7 +169,8 @@ class FramePipeline:
                     item = None
                 else:
                     item = self._waiting.popleft() if self._waiting else None
-                    light = item is not None and light_ok and (waiting > 1 or held)
+                    behind = waiting > 1 and self._mapping(self._in_flight_full)
+                    light = item is not None and light_ok and (behind or held)
                 self._busy = item is not None
                 self._current["prepare"] = item
             if held and item is None:

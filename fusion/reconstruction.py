@@ -154,15 +154,16 @@ class Reconstruction:
 
     def behind(self, coming: int = 0) -> bool:
         """Deferred (``refiner_hold``): the refiner is busy and a frame waits for it or is on its way
-        (``coming``: the pipeline's frames in flight); the service then prepares no new frame
-        (``FramePipeline``'s ``hold``), whose networks' time would be lost."""
-        if self.refiner is None or not self.cfg.refiner_hold:
-            return False
-        return self.refiner.busy and self.refiner.waiting + coming > 0
+        (``coming``: frames in flight); no frame is then prepared in full (``FramePipeline``'s ``hold``)."""
+        r = self.refiner
+        return bool(self.cfg.refiner_hold and r and r.busy and r.waiting + coming > 0)
+
+    def mapping(self, coming: int = 0) -> bool:
+        """Deferred: the refiner holds a frame with depth, or one waits or comes (``FramePipeline``'s ``mapping``)."""
+        return self.refiner is not None and (self.refiner.busy or self.refiner.waiting + coming > 0)
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
-        """(frame indices, T_world_cam) of every tracked frame. Offline: the fused frames' poses.
-        Deferred: the answers' poses (``LiveAnswers.trajectory``)."""
+        """(frame indices, T_world_cam) of every tracked frame: the fused frames' or (deferred) the answers'."""
         with self._map_lock:
             if self.refiner is None:
                 return list(self.frames), list(self.poses)
@@ -207,9 +208,8 @@ class Reconstruction:
         return guess_pose(truth, self._last_good, self._last_pose, p.T_cur_prev)
 
     def _for_tracker(self, depth: np.ndarray) -> np.ndarray:
-        """``depth`` without the rim of the field of view (``tracker.fov_margin_rel``): the image
-        there is the border's dark blend (and, from a video, its compression ringing), whose
-        edge the odometry's image gradients would lock onto as if it were wall."""
+        """``depth`` without the rim of the field of view (``tracker.fov_margin_rel``): the border's dark blend
+        (and a video's compression ringing) has edges the odometry would lock onto as if they were wall."""
         if self._track_mask is None or self._track_mask is self.camera.mask:
             return depth
         return np.where(self._track_mask, depth, np.float32(0.0))

@@ -192,8 +192,7 @@ class Session:
         self.stream: asyncio.Event | None = None
         """Set when a newer websocket takes the session's stream over from the one holding it."""
         self.takeovers = 0
-        self.restoring = False
-        """Restored from a snapshot and its mesh and holes not rebuilt yet: they answer 503 meanwhile."""
+        self.restoring = False  # restored from a snapshot, its mesh and holes not rebuilt yet: they answer 503
         self.snapshot_error, self.snapshot_failures = "", 0  # why the last snapshot failed ("": written)
         self.closing = False  # the server is shutting down: frames still arriving are answered dropped
         # decode + networks overlap the previous frame's tracking + fusion; newest frame wins
@@ -206,6 +205,7 @@ class Session:
             on_idle=self._idle,
             hold=self.recon.behind,
             prepare_light=lambda item: self._prepare(item, light=True),
+            mapping=self.recon.mapping,
             name=f"colde-{sid}",
         )
 

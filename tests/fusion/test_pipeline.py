@@ -3,6 +3,8 @@
 import threading
 import time
 
+import pytest
+
 from fusion.pipeline import FramePipeline
 
 
@@ -108,6 +110,34 @@ def test_a_frame_with_another_waiting_behind_it_is_prepared_light():
     assert p.drain(10)
     p.close()
     assert full == [0, 2] and light == [1]  # 1 had 2 behind it; 2 had nothing behind it
+
+
+@pytest.mark.parametrize("mapping", [True, False])
+def test_a_backlog_goes_light_only_while_the_later_stage_has_a_frame_with_depth(mapping):
+    """``mapping(in_flight)`` false (the refiner holds no frame with depth and none is coming): a
+    frame with others behind it is prepared in full all the same, so that on a CPU whose PoseNet
+    alone barely keeps up the map is never left without frames (those behind wait or are dropped)."""
+    full, light, dropped, gate = [], [], [], threading.Event()
+
+    def prepare(item):
+        gate.wait(5)  # the first frame is slow: two more arrive meanwhile
+        full.append(item.index)
+        return item.index
+
+    p = FramePipeline(
+        prepare,
+        lambda item, x: None,
+        lambda item: dropped.append(item.index),
+        prepare_light=lambda item: light.append(item.index) or 1,
+        mapping=lambda in_flight: mapping,
+    )
+    for i in range(3):
+        p.submit(i, b"")
+        time.sleep(0.02)
+    gate.set()
+    assert p.drain(10)
+    p.close()
+    assert (full, light, dropped) == (([0, 2], [1], []) if mapping else ([0, 1, 2], [], []))
 
 
 def test_block_waits_instead_of_dropping():

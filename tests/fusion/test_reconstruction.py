@@ -832,6 +832,28 @@ def test_deferred_answers_at_once_and_the_refiner_makes_the_offline_map(phantom_
         assert np.abs(answers[k].T_world_cam - poses[k - 1] @ invert_pose(step)).max() < 1e-6
 
 
+def test_mapping_says_whether_the_refiner_has_a_frame_with_depth(phantom_seq):
+    """``Reconstruction.mapping`` (``FramePipeline``'s ``mapping``): false while the refiner holds no
+    frame with depth and none is on its way, so the next frame is prepared in full; true while one
+    is on its way (``coming``) or being refined."""
+    import threading
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        assert (recon.mapping(), recon.mapping(coming=1)) == (False, True)
+        gate, refine = threading.Event(), recon.refiner._fuse
+        recon.refiner._fuse = lambda p: (gate.wait(5), refine(p))
+        recon.step(seq[0])
+        deadline = time.time() + 5
+        while not recon.refiner.busy and time.time() < deadline:
+            time.sleep(0.001)
+        assert recon.mapping()  # frame 0 in the refiner's hands
+        gate.set()
+        assert recon.refiner.drain(10) and not recon.mapping()
+
+
 def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(phantom_seq):
     """Frames that arrive while the refiner is busy are not fused; their PoseNet motions are
     chained into the newest frame's guess, so the refined poses stay on the true path."""
