@@ -47,17 +47,23 @@ def test_while_held_no_frame_is_prepared_and_the_newest_goes_next():
     assert held == [] and dropped == [0, 1, 2] and prepared == [3, 4]
 
 
-def test_while_held_frames_are_prepared_light_and_none_is_dropped():
+def held_pipeline(queue_frames: int):
+    """A pipeline held (``behind`` set) with a light path: it, and what went full, light, dropped."""
     full, light, dropped, behind = [], [], [], threading.Event()
     behind.set()
     p = FramePipeline(
         lambda item: full.append(item.index) or item.index,
         lambda item, x: None,
         lambda item: dropped.append(item.index),
-        queue_frames=2,
+        queue_frames=queue_frames,
         hold=lambda in_flight: behind.is_set(),
         prepare_light=lambda item: light.append(item.index) or item.index,
     )
+    return p, full, light, dropped, behind
+
+
+def test_while_held_frames_are_prepared_light_and_none_is_dropped():
+    p, full, light, dropped, behind = held_pipeline(queue_frames=2)
     for i in range(5):
         p.submit(i, b"")
         time.sleep(0.02)
@@ -72,16 +78,7 @@ def test_while_held_frames_are_prepared_light_and_none_is_dropped():
 
 
 def test_a_long_queue_waits_in_full_instead_of_going_light():
-    full, light, dropped, behind = [], [], [], threading.Event()
-    behind.set()
-    p = FramePipeline(
-        lambda item: full.append(item.index) or item.index,
-        lambda item, x: None,
-        lambda item: dropped.append(item.index),
-        queue_frames=8,
-        hold=lambda in_flight: behind.is_set(),
-        prepare_light=lambda item: light.append(item.index) or item.index,
-    )
+    p, full, light, dropped, behind = held_pipeline(queue_frames=8)
     for i in range(10):
         p.submit(i, b"")
         time.sleep(0.02)
@@ -92,30 +89,11 @@ def test_a_long_queue_waits_in_full_instead_of_going_light():
     assert light == [0, 1, 2, 3] and full == list(range(4, 10)) and dropped == []
 
 
-def test_a_frame_with_another_waiting_behind_it_is_prepared_light():
-    full, light, gate = [], [], threading.Event()
-
-    def prepare(item):
-        gate.wait(5)  # the first frame is slow: two more arrive meanwhile
-        full.append(item.index)
-        return item.index
-
-    p = FramePipeline(
-        prepare, lambda item, x: None, lambda item: None, prepare_light=lambda item: light.append(item.index) or 1
-    )
-    for i in range(3):
-        p.submit(i, b"")
-        time.sleep(0.02)
-    gate.set()
-    assert p.drain(10)
-    p.close()
-    assert full == [0, 2] and light == [1]  # 1 had 2 behind it; 2 had nothing behind it
-
-
 @pytest.mark.parametrize("mapping", [True, False])
 def test_a_backlog_goes_light_only_while_the_later_stage_has_a_frame_with_depth(mapping):
-    """``mapping(in_flight)`` false (the refiner holds no frame with depth and none is coming): a
-    frame with others behind it is prepared in full all the same, so that on a CPU whose PoseNet
+    """A frame with another waiting behind it is prepared light (1 had 2 behind it; 2 had nothing
+    behind it); with ``mapping(in_flight)`` false (the refiner holds no frame with depth and none
+    is coming) it is prepared in full all the same, so that on a CPU whose PoseNet
     alone barely keeps up the map is never left without frames (those behind wait or are dropped)."""
     full, light, dropped, gate = [], [], [], threading.Event()
 
