@@ -80,7 +80,7 @@ class FramePipeline:
         self._in_flight = 0  # frames handed to the fuse worker and not yet fused
         self._in_flight_full = 0  # of them, those prepared in full (``hold``'s argument)
         self.light = 0
-        """Frames given to ``prepare_light``."""
+        """Frames prepared light (by ``prepare_light``, and without depth where the result says so)."""
         self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
         self._fusing_light = False
         self._closed = False
@@ -179,9 +179,9 @@ class FramePipeline:
             if item is None:
                 self._on_idle()
                 continue
-            if light:
-                self.light += 1
             prepared = (self._prepare_light if light else self._prepare)(item)
+            light = bool(getattr(prepared, "light", light))  # asked light, it may still come with depth
+            self.light += light
             with self._cond:
                 self._current["prepare"] = None
                 if prepared is not None:

@@ -77,6 +77,34 @@ def test_while_held_frames_are_prepared_light_and_none_is_dropped():
     assert light == [0, 1, 2, 3, 4] and full == [5, 6, 7] and dropped == [] and p.light == 5
 
 
+def test_a_frame_asked_light_that_comes_with_depth_counts_in_full():
+    """``prepare_light`` may still prepare a frame in full (the service: while the last frame with
+    depth was not answered tracked); its result's ``light`` says so, and it counts in full: in
+    ``light`` and in the frames in flight that ``hold`` reads."""
+    from types import SimpleNamespace
+
+    gate, seen = threading.Event(), []
+
+    def light(item):
+        gate.wait(5)
+        return SimpleNamespace(light=item.index != 0)  # frame 0 came with depth after all
+
+    p = FramePipeline(
+        lambda item: SimpleNamespace(light=False),
+        lambda item, x: time.sleep(0.2),  # frame 0 stays in flight while frame 1 is considered
+        lambda item: None,
+        hold=lambda in_flight: seen.append(in_flight) or True,
+        prepare_light=light,
+    )
+    p.submit(0, b"")
+    time.sleep(0.05)
+    p.submit(1, b"")
+    gate.set()
+    assert p.drain(10)
+    p.close()
+    assert p.light == 1 and 1 in seen  # frame 1 alone counted light; frame 0 was in flight in full
+
+
 def test_a_long_queue_waits_in_full_instead_of_going_light():
     p, full, light, dropped, behind = held_pipeline(queue_frames=8)
     for i in range(10):
