@@ -60,6 +60,9 @@ class Prepared:
     """Why the frame carries no geometry (the quality check), or empty."""
     light: bool = False
     """PoseNet's motion without depth (``FramePreparer.prepare(light=True)``): answered, never refined."""
+    direct: bool = False
+    """No PoseNet: the motion is found when the frame is answered, from the last frame with depth
+    (``ReconConfig.light_motion``, ``fusion.direct``)."""
 
 
 REJECTED = "rejected"
@@ -173,10 +176,11 @@ class FramePreparer:
         self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet
         self._exposure: float | None = None  # steady_exposure: the running log brightness
 
-    def prepare(self, frame: Frame, light: bool = False) -> Prepared:
+    def prepare(self, frame: Frame, light: bool = False, motion: bool = True) -> Prepared:
         """The per-frame work that needs no map: undistort, depth (and normals), PoseNet's
         relative motion. It may run for frame i + 1 while ``fuse`` runs for frame i. ``light``:
-        no depth, PoseNet's motion alone (the live service's frames while its map is behind)."""
+        no depth, the motion alone (the live service's frames while its map is behind). ``motion``
+        False: no PoseNet, the motion is found when the frame is answered (``Prepared.direct``)."""
         timer = StageTimer()
         try:
             with timer("undistort"):
@@ -193,12 +197,14 @@ class FramePreparer:
                     depth = self.depth(frame, rgb, timer.ms)
                     if verdict.unusable is not None:  # water, bubbles, red: no wall shows there
                         depth = np.where(verdict.unusable, np.float32(0.0), depth)
-            with timer("pose"):
-                T_cur_prev = self.relative_motion(frame, rgb)
+            T_cur_prev = None  # without ``motion``, found when the frame is answered (LiveAnswers)
+            if motion:
+                with timer("pose"):
+                    T_cur_prev = self.relative_motion(frame, rgb)
         except FrameError as e:
             return Prepared(frame, None, None, None, None, str(e), timer.ms)
         prev, self._last_rgb = self._last_rgb, rgb
-        return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms, light=light)
+        return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms, light=light, direct=not motion)
 
     @property
     def has_posenet(self) -> bool:

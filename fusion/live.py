@@ -1,7 +1,9 @@
 """Live answers (``ReconConfig.deferred``): every frame is answered at once with PoseNet's motion on
 the newest refined pose, and tracked and fused behind the answer on ``fusion.refiner``'s thread.
-A light frame (prepared while the refiner was behind: no depth) is answered the same way; only its
-motion's plausibility is checked, and the refiner chains its motion into the next frame it refines.
+A light frame (prepared while the refiner was behind: no depth) is answered the same way, its motion
+found by aligning the last frame with depth onto its image (``fusion.direct``; PoseNet's with
+``light_motion`` "posenet"); only that motion's plausibility and photometric agreement are checked,
+and the refiner chains it into the next frame it refines.
 
 ``LiveAnswers`` keeps what the answers need and what they said: the quick checks, the log of
 answered frames and the refined poses that ``Reconstruction.trajectory`` and the snapshots read.
@@ -16,12 +18,13 @@ from dataclasses import replace
 import numpy as np
 
 from colde_core.geometry import invert_pose, orthonormalize
+from fusion.direct import align
 from fusion.frames import REJECTED, SKIPPED, FrameResult, Prepared, StageTimer, refused
 from fusion.tracking import LOST, TRACKED, GuessTracker, TrackResult
 
 __all__ = ["LIGHT_REASON", "REJECTED", "SKIPPED", "LiveAnswers", "LivePoses"]
 
-LIGHT_REASON = "PoseNet's motion alone: the map was behind, so this frame's depth was not computed"
+LIGHT_REASON = "motion alone: the map was behind, so this frame's depth was not computed"
 """The ``reason`` of a light frame answered tracked (``Prepared.light``)."""
 
 
@@ -73,7 +76,8 @@ class LiveAnswers:
         """Each refined frame's pose (tracked, or the guess where the refiner lost it)."""
         self._last_full: tuple[TrackResult, np.ndarray, np.ndarray] | None = None
         """The last frame with depth: its answer, depth and image (a light frame's check)."""
-        self._since_full: np.ndarray | None = None  # PoseNet's motion from that frame to the newest
+        self._since_full: np.ndarray | None = None  # the motion from that frame to the newest
+        self._step: np.ndarray | None = None  # the newest frame's motion from the one before it
 
     def answer(self, p: Prepared) -> FrameResult:
         """The frame's answer from PoseNet's motion on the newest refined pose and the quick checks
@@ -94,6 +98,8 @@ class LiveAnswers:
                 )
             elif not p.light:
                 recon.depth_scale.settle(p.depth)
+            if p.direct:
+                p.T_cur_prev = self._direct_motion(p)
             T = self.poses.next(p.frame.index, p.T_cur_prev)
             # the motion alone is judged: a refined pose may have just moved the chain
             T_prev = T @ p.T_cur_prev if p.T_cur_prev is not None else None
@@ -104,6 +110,7 @@ class LiveAnswers:
                     p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev
                 )
                 self._last_full, self._since_full = (result, p.depth, p.rgb), np.eye(4)
+            self._step = p.T_cur_prev
         self.log.append((p.frame.index, p.T_cur_prev, result.state == TRACKED))
         recon.refiner.submit(p)
         pose = T if result.state == TRACKED else None
@@ -113,6 +120,17 @@ class LiveAnswers:
     def ready(self) -> bool:
         """The last frame with depth was answered tracked: the next may be light (``Prepared.light``)."""
         return self._last_full is not None and self._last_full[0].state == TRACKED
+
+    def _direct_motion(self, p: Prepared) -> np.ndarray | None:
+        """``light_motion`` "direct": the light frame's motion from the one before it, found by aligning
+        the last frame with depth onto its image (``fusion.direct``) from one more step of the newest
+        motion; None where no frame with depth came before."""
+        if self._last_full is None or self._since_full is None:
+            return None
+        _, depth, rgb = self._last_full
+        step = self._step if self._step is not None else np.eye(4)
+        found = align(depth, rgb, p.rgb, self.recon.camera.intrinsics.K, step @ self._since_full)
+        return found.T_cur_ref @ invert_pose(self._since_full)
 
     def _check_light(self, p: Prepared, T: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
         """A light frame's answer: lost after a lost frame with depth; else its motion must be

@@ -20,6 +20,12 @@ a long queue (``queue_frames`` 64: every frame in full, late) stays as it was. W
 ``prepare_light`` no waiting frame is taken while held: they wait, the oldest dropped, and the
 newest is prepared once it is false.
 
+With ``prepare_light``, the queue stretches to hold the frames that arrive while one frame is
+prepared in full (its measured time over the measured time between frames, ``MAX_STRETCH`` more
+at most): on a CPU where the depth network takes longer than a frame's interval, those frames wait
+and are then prepared light, where a fixed queue dropped one at every frame with depth. On a CPU
+where a full frame fits in an interval, the queue stays at ``queue_frames``.
+
 Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
 item, exc)`` with the frame it held (or None), and the worker's loop starts again. The service
 (``server/session.py``) and the real-time benchmark (``benchmarks/bench.py``) both drive this
@@ -29,6 +35,7 @@ one object.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -38,6 +45,9 @@ from typing import Any, Callable
 
 log = logging.getLogger("colde.pipeline")
 HOLD_POLL_S = 0.002
+MAX_STRETCH = 6
+"""Frames the queue may stretch by beyond ``queue_frames`` (``FramePipeline.limit``)."""
+EMA = 0.2  # the weight of the newest sample in the running full-prepare and frame-interval times
 
 
 @dataclass
@@ -83,6 +93,9 @@ class FramePipeline:
         """Frames prepared light (by ``prepare_light``, and without depth where the result says so)."""
         self._current: dict[str, Item | None] = {"prepare": None, "fuse": None}
         self._fusing_light = False
+        self._full_s: float | None = None  # running time of a full prepare
+        self._interval_s: float | None = None  # running time between submitted frames
+        self._last_submit: float | None = None
         self._closed = False
         self._threads = [
             threading.Thread(target=self._supervise, args=(stage, loop), name=f"{name}-{stage}", daemon=True)
@@ -100,11 +113,23 @@ class FramePipeline:
                 while len(self._waiting) >= self.queue_frames and not self._closed:
                     self._cond.wait(0.001)
             item = Item(index, data, time.perf_counter())  # latency counts from here, after any wait
-            dropped = self._waiting.popleft() if len(self._waiting) >= self.queue_frames else None
+            if self._last_submit is not None:
+                self._interval_s = _ema(self._interval_s, item.received - self._last_submit)
+            self._last_submit = item.received
+            dropped = self._waiting.popleft() if len(self._waiting) >= self.limit else None
             self._waiting.append(item)
             self._cond.notify_all()
         if dropped is not None:
             self._on_drop(dropped)
+
+    @property
+    def limit(self) -> int:
+        """Frames that may wait before the oldest is dropped: ``queue_frames``, stretched (with
+        ``prepare_light``) to the frames that arrive while one is prepared in full, plus one."""
+        if self._prepare_light is None or self._full_s is None or not self._interval_s:
+            return self.queue_frames
+        arriving = math.ceil(self._full_s / max(self._interval_s, 1e-3))
+        return min(self.queue_frames + MAX_STRETCH, max(self.queue_frames, arriving + 1))
 
     def drain(self, timeout: float = 300.0) -> bool:
         """Wait until every submitted frame is prepared and fused; False on time-out."""
@@ -179,8 +204,11 @@ class FramePipeline:
             if item is None:
                 self._on_idle()
                 continue
+            started = time.perf_counter()
             prepared = (self._prepare_light if light else self._prepare)(item)
             light = bool(getattr(prepared, "light", light))  # asked light, it may still come with depth
+            if not light and getattr(prepared, "depth", None) is not None:
+                self._full_s = _ema(self._full_s, time.perf_counter() - started)
             self.light += light
             with self._cond:
                 self._current["prepare"] = None
@@ -207,3 +235,7 @@ class FramePipeline:
                 self._in_flight_full -= not light
                 self._cond.notify_all()
             self._on_idle()
+
+
+def _ema(mean: float | None, sample: float) -> float:
+    return sample if mean is None else mean + EMA * (sample - mean)

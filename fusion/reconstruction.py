@@ -135,9 +135,10 @@ class Reconstruction:
         return self.fuse(self.prepare(frame))
 
     def prepare(self, frame: Frame, light: bool = False) -> Prepared:
-        """``FramePreparer.prepare``; ``light`` where it can be: deferred, PoseNet, a frame with depth answered."""
-        light = light and self.refiner is not None and self.live.ready and self.preparer.has_posenet
-        return self.preparer.prepare(frame, light)
+        """``FramePreparer.prepare``; ``light`` where it can be: deferred, the last depth frame tracked, a motion."""
+        light = light and self.refiner is not None and self.live.ready
+        direct = light and self.cfg.light_motion == "direct" and self.cfg.pose_source != "gt"
+        return self.preparer.prepare(frame, light and (direct or self.preparer.has_posenet), motion=not direct)
 
     def fuse(self, p: Prepared) -> FrameResult:
         """Track and integrate the prepared frame (in order); deferred: answer now, refine behind."""
@@ -155,8 +156,7 @@ class Reconstruction:
     def behind(self, coming: int = 0) -> bool:
         """Deferred (``refiner_hold``): the refiner is busy and a frame waits for it or is on its way
         (``coming``: frames in flight); no frame is then prepared in full (``FramePipeline``'s ``hold``)."""
-        r = self.refiner
-        return bool(self.cfg.refiner_hold and r and r.busy and r.waiting + coming > 0)
+        return bool(self.cfg.refiner_hold and self.refiner and self.refiner.busy and self.refiner.waiting + coming > 0)
 
     def mapping(self, coming: int = 0) -> bool:
         """Deferred: the refiner holds a frame with depth, or one waits or comes (``FramePipeline``'s ``mapping``)."""

@@ -180,3 +180,30 @@ def test_a_worker_that_raises_is_restarted_and_told_which_frame_it_held():
     assert p.alive and p.restarts == 1
     p.close()
     assert errors == [("fuse", 2, "boom")] and fused == [0, 1, 3, 4]
+
+
+@pytest.mark.parametrize("with_light", [True, False])
+def test_the_queue_stretches_to_the_frames_that_arrive_during_a_full_prepare(with_light):
+    """A full prepare takes five frame intervals: with a light path the queue stretches to hold the
+    frames that arrive meanwhile (after the first full prepare is timed, nothing more is dropped);
+    without one it stays at ``queue_frames``."""
+    from types import SimpleNamespace
+
+    dropped = []
+    p = FramePipeline(
+        lambda item: time.sleep(0.2) or SimpleNamespace(depth=1, light=False),
+        lambda item, x: None,
+        lambda item: dropped.append(item.index),
+        queue_frames=2,
+        prepare_light=(lambda item: SimpleNamespace(depth=None, light=True)) if with_light else None,
+    )
+    for i in range(30):
+        p.submit(i, b"")
+        time.sleep(0.04)
+    assert p.drain(10)
+    p.close()
+    if with_light:
+        assert 5 <= p.limit <= 7 and p.light >= 15
+        assert all(i < 8 for i in dropped)  # only while the first full prepare was being timed
+    else:
+        assert p.limit == 2 and len(dropped) >= 15

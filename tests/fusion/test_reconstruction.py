@@ -883,7 +883,7 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
 
     path, _, _ = phantom_seq
     seq = open_sequence(path)
-    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True, light_motion="posenet")
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
         recon.preparer.model = SimpleNamespace(pose_session=object())  # PoseNet's motion comes from the truth below
@@ -911,6 +911,42 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
     for i, P in zip(frames, poses):  # three frames' motion chained into each refined one's guess
         truth = invert_pose(G0) @ seq[i].T_world_cam
         assert np.linalg.norm(P[:3, 3] - truth[:3, 3]) < 0.5  # mm
+
+
+def test_light_frames_take_the_direct_motion_without_posenet(phantom_seq):
+    """``light_motion`` "direct" (the default): a light frame's motion is found by aligning the last
+    frame with depth onto it, PoseNet never runs for it, and the chained answers stay on the truth."""
+    from types import SimpleNamespace
+
+    from colde_core.geometry import invert_pose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
+    posenet = []
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon.preparer.model = SimpleNamespace(pose_session=object())
+        recon.preparer.relative_motion = lambda f, rgb: (
+            posenet.append(f.index)
+            or (None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam)
+        )
+        answers, light = [], []
+        for k in range(15):
+            p = recon.prepare(seq[k], light=k % 3 != 0)
+            light.append(p.light)
+            answers.append(recon.fuse(p))
+            recon.refiner.drain(30)
+        recon.finish()
+        answered = {a.index: a.T_world_cam for a in answers}
+    assert light == [k % 3 != 0 for k in range(15)]
+    assert posenet == [0, 3, 6, 9, 12]  # the frames with depth alone
+    assert [a.status for a in answers] == ["tracked"] * 15
+    G0 = seq[0].T_world_cam
+    for k in (k for k in range(15) if light[k]):  # its direct motion on the frame with depth before it
+        truth, base = (invert_pose(G0) @ seq[i].T_world_cam for i in (k, k - k % 3))
+        since = np.linalg.norm(truth[:3, 3] - base[:3, 3])  # the error of no motion at all
+        assert np.linalg.norm(answered[k][:3, 3] - truth[:3, 3]) < 0.5 * since, k
 
 
 def test_chain_motions_composes_the_passed_over_frames():
