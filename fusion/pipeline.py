@@ -12,7 +12,7 @@ to be prepared, the oldest waiting one is given to ``on_drop`` (the service answ
 ``fuse(item, prepared)`` needs, or None when it already answered the frame itself. While
 ``hold(in_flight)`` is true (a stage after ``fuse`` is behind; ``in_flight``: the frames prepared
 in full and not yet fused), a waiting frame is given to ``prepare_light`` instead (the service:
-PoseNet's motion alone, no depth), and so is one with another frame waiting behind it, once the
+the motion alone, no depth), and so is one with another frame waiting behind it, once the
 queue is within a frame of full (at the default of 2, always), while ``mapping(in_flight)`` is
 true (a frame with depth is on its way to the later stage or in its hands): a frame is dropped
 only when even that cannot keep up, the later stage is never left without a frame with depth, and
@@ -23,8 +23,10 @@ newest is prepared once it is false.
 With ``prepare_light``, the queue stretches to hold the frames that arrive while one frame is
 prepared in full (its measured time over the measured time between frames, ``MAX_STRETCH`` more
 at most): on a CPU where the depth network takes longer than a frame's interval, those frames wait
-and are then prepared light, where a fixed queue dropped one at every frame with depth. On a CPU
-where a full frame fits in an interval, the queue stays at ``queue_frames``.
+and are then prepared light, where a fixed queue dropped one at every frame with depth; and a
+backlog goes light, even with the later stage waiting for a frame with depth, where one more
+frame prepared in full would make the stretched queue overflow. On a CPU where a full frame fits
+in an interval, the queue stays at ``queue_frames`` and neither rule changes anything.
 
 Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
 item, exc)`` with the frame it held (or None), and the worker's loop starts again. The service
@@ -126,10 +128,19 @@ class FramePipeline:
     def limit(self) -> int:
         """Frames that may wait before the oldest is dropped: ``queue_frames``, stretched (with
         ``prepare_light``) to the frames that arrive while one is prepared in full, plus one."""
-        if self._prepare_light is None or self._full_s is None or not self._interval_s:
+        if self._prepare_light is None:
             return self.queue_frames
-        arriving = math.ceil(self._full_s / max(self._interval_s, 1e-3))
-        return min(self.queue_frames + MAX_STRETCH, max(self.queue_frames, arriving + 1))
+        return min(self.queue_frames + MAX_STRETCH, max(self.queue_frames, self._arriving() + 1))
+
+    def _arriving(self) -> int:
+        """Frames that arrive while one is prepared in full (0 until both times are measured)."""
+        if self._full_s is None or not self._interval_s:
+            return 0
+        return math.ceil(self._full_s / max(self._interval_s, 1e-3))
+
+    def _overflows(self, waiting: int) -> bool:
+        """``waiting`` frames left, and one prepared in full now: the queue would drop one."""
+        return self._prepare_light is not None and waiting + self._arriving() > self.limit
 
     def drain(self, timeout: float = 300.0) -> bool:
         """Wait until every submitted frame is prepared and fused; False on time-out."""
@@ -194,7 +205,9 @@ class FramePipeline:
                     item = None
                 else:
                     item = self._waiting.popleft() if self._waiting else None
-                    behind = waiting > 1 and self._mapping(self._in_flight_full)
+                    # a backlog goes light while the later stage has a frame with depth, or when one
+                    # more frame prepared in full now would make the queue overflow
+                    behind = waiting > 1 and (self._mapping(self._in_flight_full) or self._overflows(waiting - 1))
                     light = item is not None and light_ok and (behind or held)
                 self._busy = item is not None
                 self._current["prepare"] = item

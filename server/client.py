@@ -257,12 +257,12 @@ def stream_main(argv: list[str] | None = None) -> int:
 
 
 def sustained(status: dict[str, int], seconds: float, fps: float | None, refiner: dict | None) -> str:
-    """The rate a stream sustained: frames answered (of them light: PoseNet's motion alone while the
+    """The rate a stream sustained: frames answered (of them light: their motion alone while the
     map was behind), refined into the map, and dropped."""
     answered = status["tracked"] + status["lost"]
     sent = sum(status.values())
     rate = f" of {fps:g}" if fps else ""
-    light = f" ({refiner['light']} light: PoseNet alone while the map was behind)" if refiner else ""
+    light = f" ({refiner['light']} light: their motion alone while the map was behind)" if refiner else ""
     mapped = f"; {refiner['refined']} refined into the map" if refiner else ""
     return (
         f"sustained: {answered / max(seconds, 1e-6):.1f}{rate} frames a second answered{light}{mapped}; "

@@ -182,20 +182,23 @@ def test_a_worker_that_raises_is_restarted_and_told_which_frame_it_held():
     assert errors == [("fuse", 2, "boom")] and fused == [0, 1, 3, 4]
 
 
-@pytest.mark.parametrize("with_light", [True, False])
-def test_the_queue_stretches_to_the_frames_that_arrive_during_a_full_prepare(with_light):
+@pytest.mark.parametrize("with_light, mapping", [(True, True), (True, False), (False, True)])
+def test_the_queue_stretches_to_the_frames_that_arrive_during_a_full_prepare(with_light, mapping):
     """A full prepare takes five frame intervals: with a light path the queue stretches to hold the
-    frames that arrive meanwhile (after the first full prepare is timed, nothing more is dropped);
-    without one it stays at ``queue_frames``."""
+    frames that arrive meanwhile, and a backlog goes light where one more full prepare would make it
+    overflow, even with the later stage waiting for a frame with depth (``mapping`` False): after
+    the first full prepare is timed, nothing more is dropped. Without a light path the queue stays
+    at ``queue_frames``."""
     from types import SimpleNamespace
 
-    dropped = []
+    dropped, full = [], []
     p = FramePipeline(
-        lambda item: time.sleep(0.2) or SimpleNamespace(depth=1, light=False),
+        lambda item: full.append(item.index) or time.sleep(0.2) or SimpleNamespace(depth=1, light=False),
         lambda item, x: None,
         lambda item: dropped.append(item.index),
         queue_frames=2,
         prepare_light=(lambda item: SimpleNamespace(depth=None, light=True)) if with_light else None,
+        mapping=lambda in_flight: mapping,
     )
     for i in range(30):
         p.submit(i, b"")
@@ -203,7 +206,7 @@ def test_the_queue_stretches_to_the_frames_that_arrive_during_a_full_prepare(wit
     assert p.drain(10)
     p.close()
     if with_light:
-        assert 5 <= p.limit <= 7 and p.light >= 15
-        assert all(i < 8 for i in dropped)  # only while the first full prepare was being timed
+        assert 5 <= p.limit <= 7 and p.light >= 15 and len(full) >= 3
+        assert all(i < 8 for i in dropped), dropped  # only while the first full prepare was being timed
     else:
         assert p.limit == 2 and len(dropped) >= 15
