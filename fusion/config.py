@@ -288,10 +288,11 @@ class ReconConfig:
     """Deferred: no new frame is prepared (decoded, through the networks) while the refiner is busy and another frame
     waits for it or is on its way (``Reconstruction.behind``); the frames that arrive meanwhile wait, the oldest
     dropped. History: 2026-12-21-settings-history.md."""
-    light_motion: Literal["direct", "posenet"] = "direct"
-    """Deferred: how a light frame's motion is found. ``direct``: the last frame with depth warped onto it by that
-    depth and the motion moved until the images agree (``fusion.direct``, a few milliseconds); ``posenet``: PoseNet
-    against the previous frame (tens of milliseconds on a slow CPU), as for a frame with depth."""
+    live_motion: Literal["direct", "posenet"] = "direct"
+    """Deferred: how a frame's motion is found while the last frame with depth was answered tracked. ``direct``: that
+    frame warped onto it by its depth and the motion moved until the images agree (``fusion.direct``, a few
+    milliseconds, no PoseNet); ``posenet``: PoseNet against the previous frame (tens of milliseconds on a slow CPU),
+    as the first frame and every frame after a lost one are either way."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)

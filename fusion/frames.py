@@ -51,7 +51,7 @@ class Prepared:
     rgb: np.ndarray | None
     depth: np.ndarray | None
     T_cur_prev: np.ndarray | None
-    """PoseNet's motion from the previous usable frame (None without PoseNet)."""
+    """The motion from the previous usable frame: PoseNet's, or found when answered (``direct``); None without either."""
     prev_rgb: np.ndarray | None = None
     """That previous usable frame (for the photometric check)."""
     error: str = ""
@@ -59,10 +59,10 @@ class Prepared:
     skip: str = ""
     """Why the frame carries no geometry (the quality check), or empty."""
     light: bool = False
-    """PoseNet's motion without depth (``FramePreparer.prepare(light=True)``): answered, never refined."""
+    """A motion without depth (``FramePreparer.prepare(light=True)``): answered, never refined."""
     direct: bool = False
     """No PoseNet: the motion is found when the frame is answered, from the last frame with depth
-    (``ReconConfig.light_motion``, ``fusion.direct``)."""
+    (``ReconConfig.live_motion``, ``fusion.direct``)."""
 
 
 REJECTED = "rejected"

@@ -1,9 +1,10 @@
-"""Live answers (``ReconConfig.deferred``): every frame is answered at once with PoseNet's motion on
-the newest refined pose, and tracked and fused behind the answer on ``fusion.refiner``'s thread.
-A light frame (prepared while the refiner was behind: no depth) is answered the same way, its motion
-found by aligning the last frame with depth onto its image (``fusion.direct``; PoseNet's with
-``light_motion`` "posenet"); only that motion's plausibility and photometric agreement are checked,
-and the refiner chains it into the next frame it refines.
+"""Live answers (``ReconConfig.deferred``): every frame is answered at once with its motion on the
+newest refined pose, and tracked and fused behind the answer on ``fusion.refiner``'s thread. The
+motion is found by aligning the last frame with depth onto the frame's image (``fusion.direct``)
+while that frame was answered tracked, by PoseNet otherwise (and always with ``live_motion``
+"posenet"). A light frame (prepared while the refiner was behind: no depth) is answered the same
+way; only its motion's plausibility and photometric agreement are checked, and the refiner chains
+it into the next frame it refines.
 
 ``LiveAnswers`` keeps what the answers need and what they said: the quick checks, the log of
 answered frames and the refined poses that ``Reconstruction.trajectory`` and the snapshots read.
@@ -29,7 +30,7 @@ LIGHT_REASON = "motion alone: the map was behind, so this frame's depth was not 
 
 
 class LivePoses:
-    """The poses of live answers (``ReconConfig.deferred``): PoseNet's motion chained on the
+    """The poses of live answers (``ReconConfig.deferred``): each frame's motion chained on the
     newest refined pose. When the refiner reports frame r's pose, every pose answered since r
     moves by the same correction, so the chain starts again from the refined one."""
 
@@ -46,7 +47,7 @@ class LivePoses:
             self._anchor = (index, T_world_cam)
 
     def next(self, index: int, T_cur_prev: np.ndarray | None) -> np.ndarray:
-        """The answer's pose for frame ``index`` (PoseNet's motion from the previous answered frame)."""
+        """The answer's pose for frame ``index`` (its motion from the previous answered frame)."""
         with self._lock:
             anchor, self._anchor = self._anchor, None
         if anchor is not None and anchor[0] in self._answered and self.pose is not None:
@@ -71,16 +72,15 @@ class LiveAnswers:
         self.poses = LivePoses()
         self.quick: GuessTracker | None = None  # the answers' checks
         self.log: list[tuple[int, np.ndarray | None, bool]] = []
-        """Every answered frame with geometry: (index, PoseNet's T_cur_prev, answered tracked)."""
+        """Every answered frame with geometry: (index, its T_cur_prev, answered tracked)."""
         self.refined_poses: dict[int, np.ndarray] = {}
         """Each refined frame's pose (tracked, or the guess where the refiner lost it)."""
         self._last_full: tuple[TrackResult, np.ndarray, np.ndarray] | None = None
         """The last frame with depth: its answer, depth and image (a light frame's check)."""
         self._since_full: np.ndarray | None = None  # the motion from that frame to the newest
-        self._step: np.ndarray | None = None  # the newest frame's motion from the one before it
 
     def answer(self, p: Prepared) -> FrameResult:
-        """The frame's answer from PoseNet's motion on the newest refined pose and the quick checks
+        """The frame's answer from its motion on the newest refined pose and the quick checks
         of tracker ``none`` (plausible motion, an image the motion explains); the frame then waits
         for the refiner."""
         recon = self.recon
@@ -110,7 +110,6 @@ class LiveAnswers:
                     p.depth, p.rgb, T, None, T_prev=T_prev, prev_rgb=p.prev_rgb, T_cur_prev=p.T_cur_prev
                 )
                 self._last_full, self._since_full = (result, p.depth, p.rgb), np.eye(4)
-            self._step = p.T_cur_prev
         self.log.append((p.frame.index, p.T_cur_prev, result.state == TRACKED))
         recon.refiner.submit(p)
         pose = T if result.state == TRACKED else None
@@ -122,14 +121,13 @@ class LiveAnswers:
         return self._last_full is not None and self._last_full[0].state == TRACKED
 
     def _direct_motion(self, p: Prepared) -> np.ndarray | None:
-        """``light_motion`` "direct": the light frame's motion from the one before it, found by aligning
-        the last frame with depth onto its image (``fusion.direct``) from one more step of the newest
-        motion; None where no frame with depth came before."""
+        """``live_motion`` "direct": the frame's motion from the one before it, found by aligning the
+        last frame with depth onto its image (``fusion.direct``), from where the frame before it was;
+        None where no frame with depth came before."""
         if self._last_full is None or self._since_full is None:
             return None
         _, depth, rgb = self._last_full
-        step = self._step if self._step is not None else np.eye(4)
-        found = align(depth, rgb, p.rgb, self.recon.camera.intrinsics.K, step @ self._since_full)
+        found = align(depth, rgb, p.rgb, self.recon.camera.intrinsics.K, self._since_full)
         return found.T_cur_ref @ invert_pose(self._since_full)
 
     def _check_light(self, p: Prepared, T: np.ndarray, T_prev: np.ndarray | None) -> TrackResult:
@@ -147,7 +145,7 @@ class LiveAnswers:
             return result
         residual = self.quick.photometric_residual(depth, rgb, p.rgb, invert_pose(since))
         if residual > self.quick.cfg.max_photometric:
-            why = f"the motion does not explain the image (photometric error {residual:.3f}, PoseNet alone)"
+            why = f"the motion does not explain the image (photometric error {residual:.3f}, motion alone)"
             return TrackResult(T, LOST, False, 0.0, residual, why)
         return TrackResult(T, TRACKED, False, 1.0, residual, LIGHT_REASON)
 
@@ -158,7 +156,7 @@ class LiveAnswers:
 
     def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
         """Every frame answered tracked, at its refined pose, or (passed over by the refiner)
-        PoseNet's motion chained on the refined pose before it. The caller holds the map lock."""
+        its motion chained on the refined pose before it. The caller holds the map lock."""
         refined = dict(self.refined_poses)
         frames, poses, pose = [], [], None
         for index, motion, tracked in list(self.log):

@@ -135,10 +135,10 @@ class Reconstruction:
         return self.fuse(self.prepare(frame))
 
     def prepare(self, frame: Frame, light: bool = False) -> Prepared:
-        """``FramePreparer.prepare``; ``light`` where it can be: deferred, the last depth frame tracked, a motion."""
-        light = light and self.refiner is not None and self.live.ready
-        direct = light and self.cfg.light_motion == "direct" and self.cfg.pose_source != "gt"
-        return self.preparer.prepare(frame, light and (direct or self.preparer.has_posenet), motion=not direct)
+        """``FramePreparer.prepare``; ``light`` where it can be (deferred, the last depth frame tracked, a motion)."""
+        live = self.refiner is not None and self.live.ready
+        direct = live and self.cfg.live_motion == "direct" and self.cfg.pose_source != "gt"
+        return self.preparer.prepare(frame, light and live and (direct or self.preparer.has_posenet), motion=not direct)
 
     def fuse(self, p: Prepared) -> FrameResult:
         """Track and integrate the prepared frame (in order); deferred: answer now, refine behind."""

@@ -5,16 +5,16 @@
     refiner.drain()              # every submitted frame refined or passed over
     refiner.close()
 
-The live service answers a frame as soon as its networks ran (PoseNet's motion chained on the
+The live service answers a frame as soon as its networks ran (its motion chained on the
 newest refined pose, ``fusion.reconstruction.LivePoses``) and hands it here. One thread takes
 the *newest* waiting frame, refines its pose against the previous refined frame (the ``frame``
 tracker's ICP, as ``colde-reconstruct`` does) and integrates it. When frames arrive faster than
-that, the older waiting ones are passed over: their PoseNet motions are chained into the one
+that, the older waiting ones are passed over: their motions are chained into the one
 that is refined (so the ICP still starts from a good guess) and they are not fused. The map is
 then made of refined frames only, as the offline map is; at worst every second or third frame
 of a 20 fps stream, which still sees every part of the wall many times over.
 
-A light frame (``Prepared.light``: PoseNet's motion without depth, prepared while the refiner
+A light frame (``Prepared.light``: a motion without depth, prepared while the refiner
 was behind) is never refined itself: it waits until a frame with depth comes after it, and its
 motion is chained into that one's.
 """

@@ -513,7 +513,7 @@ def describe_session(session: Session) -> dict:
             "refined": session.recon.refiner.refined,
             "passed_over": session.recon.refiner.passed_over,
             "waiting": session.recon.refiner.waiting,
-            "light": session.pipeline.light,  # frames answered from PoseNet alone while the map was behind
+            "light": session.pipeline.light,  # frames answered from their motion alone while the map was behind
         }
         if session.recon.refiner
         else None,

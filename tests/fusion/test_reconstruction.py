@@ -776,7 +776,8 @@ def test_a_plain_mp4_with_a_border_an_overlay_and_red_outs_runs_and_says_what_it
 def deferred_run(phantom_seq, wait: bool):
     """wobbling_run's 15 frames through a deferred Reconstruction (answers now, the refiner
     behind them); ``wait``: let the refiner finish each frame before the next one arrives; else
-    it is held while three frames arrive (as when it falls behind), then let go."""
+    it is held while three frames arrive (as when it falls behind), then let go. PoseNet's motion
+    (``live_motion`` "posenet") comes from the truth, so that the refiner's guesses are offline's."""
     import threading
 
     from colde_core.geometry import invert_pose
@@ -785,7 +786,7 @@ def deferred_run(phantom_seq, wait: bool):
     seq = open_sequence(path)
     wobble = np.r_[1.0, np.random.default_rng(0).uniform(0.92, 1.08, 14)]
     frames = [replace(seq[i], depth_mm=seq[i].depth_mm * wobble[i]) for i in range(15)]
-    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True, live_motion="posenet")
     # ICP, as wobbling_run's reference: its result repeats bit for bit, the odometry's (parallel
     # reductions in Open3D) only to about 0.01 mm, and on exact depth ICP holds the path better
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
@@ -883,7 +884,7 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
 
     path, _, _ = phantom_seq
     seq = open_sequence(path)
-    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True, light_motion="posenet")
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True, live_motion="posenet")
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
         recon.preparer.model = SimpleNamespace(pose_session=object())  # PoseNet's motion comes from the truth below
@@ -913,9 +914,10 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
         assert np.linalg.norm(P[:3, 3] - truth[:3, 3]) < 0.5  # mm
 
 
-def test_light_frames_take_the_direct_motion_without_posenet(phantom_seq):
-    """``light_motion`` "direct" (the default): a light frame's motion is found by aligning the last
-    frame with depth onto it, PoseNet never runs for it, and the chained answers stay on the truth."""
+def test_frames_take_the_direct_motion_without_posenet(phantom_seq):
+    """``live_motion`` "direct" (the default): once a frame with depth was answered tracked, every
+    frame's motion is found by aligning the last frame with depth onto it, PoseNet runs for the
+    first frame alone, and the chained answers stay on the truth."""
     from types import SimpleNamespace
 
     from colde_core.geometry import invert_pose
@@ -940,11 +942,11 @@ def test_light_frames_take_the_direct_motion_without_posenet(phantom_seq):
         recon.finish()
         answered = {a.index: a.T_world_cam for a in answers}
     assert light == [k % 3 != 0 for k in range(15)]
-    assert posenet == [0, 3, 6, 9, 12]  # the frames with depth alone
+    assert posenet == [0]  # nothing tracked before it
     assert [a.status for a in answers] == ["tracked"] * 15
     G0 = seq[0].T_world_cam
-    for k in (k for k in range(15) if light[k]):  # its direct motion on the frame with depth before it
-        truth, base = (invert_pose(G0) @ seq[i].T_world_cam for i in (k, k - k % 3))
+    for k in range(1, 15):  # its direct motion on the frame with depth before it
+        truth, base = (invert_pose(G0) @ seq[i].T_world_cam for i in (k, k - (k % 3 or 3)))
         since = np.linalg.norm(truth[:3, 3] - base[:3, 3])  # the error of no motion at all
         assert np.linalg.norm(answered[k][:3, 3] - truth[:3, 3]) < 0.5 * since, k
 
