@@ -51,7 +51,7 @@ class Prepared:
     rgb: np.ndarray | None
     depth: np.ndarray | None
     T_cur_prev: np.ndarray | None
-    """The motion from the previous usable frame: PoseNet's, or found when answered (``direct``); None without either."""
+    """The motion from the previous usable frame: PoseNet's, or found when answered (``direct``), or None."""
     prev_rgb: np.ndarray | None = None
     """That previous usable frame (for the photometric check)."""
     error: str = ""
