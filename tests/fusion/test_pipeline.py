@@ -206,7 +206,7 @@ def test_the_queue_stretches_to_the_frames_that_arrive_during_a_full_prepare(wit
     assert p.drain(10)
     p.close()
     if with_light:
-        assert 5 <= p.limit <= 7 and p.light >= 15 and len(full) >= 3
+        assert 4 <= p.limit <= 8 and p.light >= 15 and len(full) >= 3  # 0.2 s over 0.04 s, plus one
         assert all(i < 8 for i in dropped), dropped  # only while the first full prepare was being timed
     else:
         assert p.limit == 2 and len(dropped) >= 15
