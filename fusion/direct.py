@@ -1,12 +1,11 @@
 """Direct image alignment: a frame's motion from the last frame with depth, without PoseNet.
 
-A light frame of the live service (``fusion.live.LiveAnswers``) has no depth of its own. Its
-motion is found by warping the last frame with depth into it: that frame's pixels, placed in 3D
-by its depth, are projected into the new image under a motion, and Gauss-Newton moves the motion
-until the two images agree (brightness brought to the same mean, and a wall point's falling as 1 / its distance^2 from
-the tip, where the light is). A
-coarse-to-fine pass over two decimated images costs a few milliseconds, where PoseNet's network
-takes most of a frame's time on a slow CPU.
+The live service (``fusion.live.LiveAnswers``) finds each frame's motion by warping the last frame
+with depth into it: that frame's pixels, placed in 3D by its depth, are projected into the new
+image under a motion, and Gauss-Newton moves the motion until the two images agree (brightness
+brought to the same mean, and a wall point's taken to fall as 1 / its distance^2 from the tip,
+where the light is). A coarse-to-fine pass over two decimated images costs a few milliseconds,
+where PoseNet's network takes most of a frame's time on a slow CPU.
 """
 
 from __future__ import annotations
@@ -68,7 +67,6 @@ def align(
     levels: tuple[int, ...] = (36, 72),
     iterations: int = 4,
     keep: int = 600,
-    light: bool = True,
 ) -> Alignment:
     """``T_cur_ref`` that warps ``ref_rgb`` (with its depth) onto ``rgb``, from ``T_guess``; ``K``
     of the full-size images. Robust (Huber) Gauss-Newton on the left-multiplied motion, coarse to
@@ -102,7 +100,7 @@ def align(
             Q, val, z = Q[ok], val[ok], z[ok]
             q2 = (Q * Q).sum(1)
             # the light rides on the tip: a wall point's brightness goes with 1 / its distance^2
-            lit = ref_vals[ok] * r2_ref[ok] / q2 if light else ref_vals[ok]
+            lit = ref_vals[ok] * r2_ref[ok] / q2
             gain, gain_ref = 0.5 / max(float(val.mean()), 1e-3), 0.5 / max(float(lit.mean()), 1e-3)
             r = val * gain - lit * gain_ref
             residual = float(np.abs(r).mean())
@@ -113,9 +111,8 @@ def align(
             a = _sample(gx, u[ok], v[ok]) * (gain * fx) / z  # d residual / d Q: the image's slope
             b = _sample(gy, u[ok], v[ok]) * (gain * fy) / z
             c = -(a * Q[:, 0] + b * Q[:, 1]) / z
-            if light:  # the predicted brightness falls as the point moves away
-                f = 2 * gain_ref * lit / q2
-                a, b, c = a + f * Q[:, 0], b + f * Q[:, 1], c + f * Q[:, 2]
+            f = 2 * gain_ref * lit / q2  # the predicted brightness falls as the point moves away
+            a, b, c = a + f * Q[:, 0], b + f * Q[:, 1], c + f * Q[:, 2]
             x, y, zq = Q[:, 0], Q[:, 1], Q[:, 2]
             # d Q / d (t, w) = [I, -[Q]x]: the rotation's columns are Q x (a, b, c)
             J = np.stack([a, b, c, y * c - zq * b, zq * a - x * c, x * b - y * a], 1)

@@ -140,7 +140,7 @@ class FramePipeline:
 
     def _overflows(self, waiting: int) -> bool:
         """``waiting`` frames left, and one prepared in full now: the queue would drop one."""
-        return self._prepare_light is not None and waiting + self._arriving() > self.limit
+        return waiting + self._arriving() > self.limit
 
     def drain(self, timeout: float = 300.0) -> bool:
         """Wait until every submitted frame is prepared and fused; False on time-out."""
