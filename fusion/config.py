@@ -293,6 +293,11 @@ class ReconConfig:
     frame warped onto it by its depth and the motion moved until the images agree (``fusion.direct``, a few
     milliseconds, no PoseNet); ``posenet``: PoseNet against the previous frame (tens of milliseconds on a slow CPU),
     as the first frame and every frame after a lost one are either way."""
+    live_depth: Literal["behind", "inline"] = "behind"
+    """Deferred, with ``live_motion`` "direct": when a frame's depth is computed while the frame before it was answered
+    tracked. ``behind``: after its answer, on a thread of its own, for the newest answered frame whenever that thread
+    is free (``fusion.live.DepthBehind``): no answer waits for the depth network; ``inline``: before its answer, on
+    the frame path, as every frame's is either way after a lost one."""
     depth_window: int = 1
     """RNNSLAM-style windowed depth averaging over this many frames (7 in the paper's comparison); 1 = off."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)

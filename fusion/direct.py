@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from colde_core.geometry import axis_angle_to_matrix
+from colde_core.geometry import axis_angle_to_matrix, orthonormalize
 
 MAX_TURN_RAD = np.radians(3.0)
 MAX_MOVE_REL = 0.1
@@ -132,4 +132,4 @@ def align(
             T = step @ T
             if np.linalg.norm(delta[3:]) < 1e-5 and np.linalg.norm(delta[:3]) < 1e-5 * float(z.mean()):
                 break
-    return Alignment(T, residual, share)
+    return Alignment(orthonormalize(T), residual, share)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -63,6 +63,11 @@ class Prepared:
     direct: bool = False
     """No PoseNet: the motion is found when the frame is answered, from the last frame with depth
     (``ReconConfig.live_motion``, ``fusion.direct``)."""
+    behind: bool = False
+    """Prepared light to be answered before its depth, which may then be computed behind the answer
+    (``ReconConfig.live_depth`` "behind", ``FramePreparer.complete``)."""
+    unusable: np.ndarray | None = field(default=None, repr=False)
+    """A light frame's pixels where no wall shows (``colde_core.quality``), for ``complete``."""
 
 
 REJECTED = "rejected"
@@ -176,11 +181,13 @@ class FramePreparer:
         self._last_rgb: np.ndarray | None = None  # the previous usable frame, for PoseNet
         self._exposure: float | None = None  # steady_exposure: the running log brightness
 
-    def prepare(self, frame: Frame, light: bool = False, motion: bool = True) -> Prepared:
+    def prepare(self, frame: Frame, light: bool = False, motion: bool = True, behind: bool = False) -> Prepared:
         """The per-frame work that needs no map: undistort, depth (and normals), PoseNet's
         relative motion. It may run for frame i + 1 while ``fuse`` runs for frame i. ``light``:
         no depth, the motion alone (the live service's frames while its map is behind). ``motion``
-        False: no PoseNet, the motion is found when the frame is answered (``Prepared.direct``)."""
+        False: no PoseNet, the motion is found when the frame is answered (``Prepared.direct``).
+        ``behind``: light, answered first, its depth perhaps computed later (``complete``)."""
+        light = light or behind
         timer = StageTimer()
         try:
             with timer("undistort"):
@@ -204,7 +211,29 @@ class FramePreparer:
         except FrameError as e:
             return Prepared(frame, None, None, None, None, str(e), timer.ms)
         prev, self._last_rgb = self._last_rgb, rgb
-        return Prepared(frame, rgb, depth, T_cur_prev, prev, "", timer.ms, light=light, direct=not motion)
+        unusable = verdict.unusable if light else None
+        return Prepared(
+            frame,
+            rgb,
+            depth,
+            T_cur_prev,
+            prev,
+            "",
+            timer.ms,
+            light=light,
+            direct=not motion,
+            behind=behind,
+            unusable=unusable,
+        )
+
+    def complete(self, p: Prepared) -> Prepared:
+        """A light frame with its depth now (``Prepared.behind``: on ``fusion.live.DepthBehind``'s
+        thread, after the frame was answered); raises ``FrameError`` where the depth is unusable."""
+        timings: dict[str, float] = {}
+        depth = self.depth(p.frame, p.rgb, timings)
+        if p.unusable is not None:
+            depth = np.where(p.unusable, np.float32(0.0), depth)
+        return replace(p, depth=depth, light=False, unusable=None, timings_ms={**p.timings_ms, **timings})
 
     @property
     def has_posenet(self) -> bool:

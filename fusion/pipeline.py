@@ -28,6 +28,9 @@ backlog goes light, even with the later stage waiting for a frame with depth, wh
 frame prepared in full would make the stretched queue overflow. On a CPU where a full frame fits
 in an interval, the queue stays at ``queue_frames`` and neither rule changes anything.
 
+Each prepared frame's ``timings_ms`` (where it has one) gains the two waits: ``queue``, from its
+arrival until its prepare began, and ``handoff``, from its prepare's end until its fuse began.
+
 Neither worker can die: an exception that escapes a callback is handed to ``on_error(stage,
 item, exc)`` with the frame it held (or None), and the worker's loop starts again. The service
 (``server/session.py``) and the real-time benchmark (``benchmarks/bench.py``) both drive this
@@ -219,17 +222,20 @@ class FramePipeline:
                 continue
             started = time.perf_counter()
             prepared = (self._prepare_light if light else self._prepare)(item)
+            timings = getattr(prepared, "timings_ms", None)  # the waits, beside the stages' own times
+            if timings is not None:
+                timings["queue"] = 1000 * (started - item.received)
             light = bool(getattr(prepared, "light", light))  # asked light, it may still come with depth
             if not light and getattr(prepared, "depth", None) is not None:
                 self._full_s = _ema(self._full_s, time.perf_counter() - started)
-            self.light += light
+            self.light += light and not getattr(prepared, "behind", False)  # behind: light by design
             with self._cond:
                 self._current["prepare"] = None
                 if prepared is not None:
                     self._in_flight += 1
                     self._in_flight_full += not light
             if prepared is not None:
-                self._handoff.put((item, prepared, light))
+                self._handoff.put((item, prepared, light, time.perf_counter()))
             with self._cond:
                 self._busy = False
                 self._cond.notify_all()
@@ -239,8 +245,11 @@ class FramePipeline:
             job = self._handoff.get()
             if job is None:
                 return
-            item, prepared, light = job
+            item, prepared, light, handed = job
             self._current["fuse"], self._fusing_light = item, light
+            timings = getattr(prepared, "timings_ms", None)
+            if timings is not None:
+                timings["handoff"] = 1000 * (time.perf_counter() - handed)
             self._fuse(item, prepared)
             with self._cond:
                 self._current["fuse"] = None

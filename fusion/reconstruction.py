@@ -37,7 +37,7 @@ from fusion.frames import (
     model_fov_deg,
     refused,
 )
-from fusion.live import LiveAnswers, LivePoses
+from fusion.live import DepthBehind, LiveAnswers, LivePoses
 from fusion.mesher import Handover, Mesher, MeshUpdate, Outgoing
 from fusion.refiner import Refiner
 from fusion.tracking import LOST, TRACKED, Tracker, TrackResult, guess_pose, make_tracker
@@ -121,6 +121,8 @@ class Reconstruction:
         self._early: EarlyVolume | None = None
         if self.cfg.deferred and self.cfg.pose_source != "gt":
             self.refiner = Refiner(self._refine, name="colde", nice=self.cfg.refiner_nice)
+            if self.cfg.live_motion == "direct" and self.cfg.live_depth == "behind":
+                self.live.behind = DepthBehind(self.live.complete, name="colde")
             if self.cfg.volume.preallocate and self.scale is not None:
                 # a live session allocates its first segment now, at the depth scale it expects
                 self._early = EarlyVolume(self.cfg.volume, self.scale, self.units()[0])
@@ -138,7 +140,8 @@ class Reconstruction:
         """``FramePreparer.prepare``; ``light`` where it can be (deferred, the last depth frame tracked, a motion)."""
         live = self.refiner is not None and self.live.ready
         direct = live and self.cfg.live_motion == "direct" and self.cfg.pose_source != "gt"
-        return self.preparer.prepare(frame, light and live and (direct or self.preparer.has_posenet), motion=not direct)
+        light = light and live and (direct or self.preparer.has_posenet)
+        return self.preparer.prepare(frame, light, motion=not direct, behind=direct and self.live.early)
 
     def fuse(self, p: Prepared) -> FrameResult:
         """Track and integrate the prepared frame (in order); deferred: answer now, refine behind."""
@@ -264,7 +267,7 @@ class Reconstruction:
             # to fuse ride along negated (fusion.freespace.FreeSpace.carve), for the coverage figure
             volume = self.volumes[-1]
             view = np.where(volume.last_fused > 0, volume.last_fused, -volume.last_looked)
-            self.views.append((T_world_cam, np.ascontiguousarray(view[::n, ::n]).astype(np.float16)))
+            self.outgoing.views.append((T_world_cam, np.ascontiguousarray(view[::n, ::n]).astype(np.float16)))
         self._segment_frames += 1
         self.poses.append(T_world_cam)
         self.frames.append(index)
@@ -284,15 +287,6 @@ class Reconstruction:
         with self._map_lock:
             return self.outgoing.full(self.volumes, latest, self.units())
 
-    @property
-    def views(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(T_world_cam, decimated depth) of every fused frame (``Outgoing.views``)."""
-        return self.outgoing.views
-
-    @views.setter
-    def views(self, views: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        self.outgoing.views = views
-
     def units(self) -> tuple[float | None, str]:
         """The map's metric scale and its source (``fusion.config.map_units``)."""
         return map_units(self.cfg)
@@ -309,13 +303,18 @@ class Reconstruction:
 
     def refresh(self) -> bool:
         """Send an update when one is due, none is in flight and the map holds wall or views not sent
-        yet: a paused stream's last frames reach the mesh and holes. Whether one was sent."""
-        with self._map_lock:
-            pending = any(v.touched for v in self.volumes) or self.outgoing.pending
-            if not pending or not self._update_due(time.monotonic()):
-                return False
-            self._maybe_update()
-            return True
+        yet: a paused stream's last frames reach the mesh and holes. Whether one was sent. It never
+        waits for the map: while the refiner holds it (deferred), its own frame sends the update, and
+        the frame path calling this between frames goes on."""
+        if not self._map_lock.acquire(blocking=False):
+            return False
+        try:
+            due = (any(v.touched for v in self.volumes) or self.outgoing.pending) and self._update_due(time.monotonic())
+            if due:
+                self._maybe_update()
+            return due
+        finally:
+            self._map_lock.release()
 
     @property
     def latest(self) -> MeshUpdate:
@@ -324,7 +323,7 @@ class Reconstruction:
     def finish(self, timeout: float = 120.0) -> MeshUpdate:
         """Wait for the update in flight, then make one with everything integrated so far."""
         if self.refiner is not None:
-            self.refiner.drain(timeout)
+            self.live.drain(timeout)
         if not self.volumes:
             return MeshUpdate.empty()
         self.mesher.wait(timeout)
@@ -360,14 +359,14 @@ class Reconstruction:
     def close(self) -> None:
         """Stop the mesher and let the map's memory (hundreds of MB) go now, not at garbage collection."""
         if self.refiner is not None:
-            self.refiner.close()
+            self.live.close()
         if self._early is not None:
             self._early.cancel()
             self._early = None
         self.mesher.close()
         self.volumes, self.tracker = [], None
         self.window.history = []
-        self.views = []
+        self.outgoing.views = []
         self.preparer.close()
 
     def __enter__(self) -> Reconstruction:

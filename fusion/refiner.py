@@ -77,6 +77,17 @@ class Refiner:
             self._waiting.append(prepared)
             self._cond.notify_all()
 
+    def fill(self, full: Any) -> bool:
+        """A waiting light frame now with its depth (``fusion.live.DepthBehind``): it replaces the one
+        of the same index; False where that was already chained into a later frame."""
+        with self._cond:
+            for k, p in enumerate(self._waiting):
+                if p.frame.index == full.frame.index:
+                    self._waiting[k] = full
+                    self._cond.notify_all()
+                    return True
+        return False
+
     @property
     def waiting(self) -> int:
         """Frames with depth waiting to be refined."""

@@ -19,9 +19,9 @@ def snapshot(recon) -> dict[str, np.ndarray]:
             [recon.counts["tracked"], recon.counts["lost"], recon.counts["rejected"], recon.counts["skipped"]], np.int64
         ),
         "segments": np.array(len(recon.volumes)),
-        "view_poses": np.array([T for T, _ in recon.views]).reshape(-1, 4, 4),
-        "view_depths": np.array([d for _, d in recon.views], np.float16)
-        if recon.views
+        "view_poses": np.array([T for T, _ in recon.outgoing.views]).reshape(-1, 4, 4),
+        "view_depths": np.array([d for _, d in recon.outgoing.views], np.float16)
+        if recon.outgoing.views
         else np.zeros((0, 1, 1), np.float16),
     }
     if recon.refiner is not None:  # the answers' poses (``trajectory``)
@@ -52,7 +52,7 @@ def restore(recon, state: dict[str, np.ndarray]) -> bool:
     recon.frames = [int(i) for i in state["frames"]]
     recon.counts.update(zip(("tracked", "lost", "rejected", "skipped"), (int(c) for c in state["counts"])))
     if "view_poses" in state:  # snapshots from before the free-space grid have none
-        recon.views = list(zip(np.asarray(state["view_poses"]), np.asarray(state["view_depths"])))
+        recon.outgoing.views = list(zip(np.asarray(state["view_poses"]), np.asarray(state["view_depths"])))
     count = int(state["segments"])
     used = sum(len(state[f"seg{k}_keys"]) for k in range(count))
     for k in range(count):

@@ -248,7 +248,7 @@ def _speed_limit(value: float | None, settings: Settings) -> float:
 
 @sessions_routes.get("/{sid}/trajectory")
 async def session_trajectory(sid: str, _: Auth, reg: Reg):
-    frames, poses = reg.get(sid).trajectory()
+    frames, poses = reg.get(sid).recon.trajectory()
     return PlainTextResponse(tum.text(frames, poses))
 
 

@@ -24,7 +24,7 @@ def session_report(session, speed_limit_mm_s: float, page: bool = False) -> dict
     ``page`` the self-contained HTML page with the map's picture. The mesh, holes and
     trajectory are read once, so that the page's picture is of the map the content describes."""
     update = session.recon.latest
-    frames, poses = session.trajectory()
+    frames, poses = session.recon.trajectory()
     counts = dict(session.counts)  # a copy in one step: the workers only add to it
     content = withdrawal_report(
         session.id,

@@ -290,8 +290,11 @@ class Session:
         self._dirty = True
         if result.status != REJECTED:
             self.state = result.status
-            if result.depth is not None:  # a light frame has none: the viewer keeps the last with depth
-                self.latest_images = (item.index, prepared.rgb, result.depth)
+            # a frame without depth shows the last with depth, or one computed behind its answer (fusion/live.py)
+            shown = (
+                (item.index, prepared.rgb, result.depth) if result.depth is not None else self.recon.live.depth_images
+            )
+            self.latest_images = shown or self.latest_images
             self.timeline.picture(item.index, prepared.rgb)
         if result.status == SKIPPED:
             self.skip_reason = result.error
@@ -338,10 +341,6 @@ class Session:
         self._holes_signature = signature
         self.timeline.covered(self.timeline.time_of(report.frame) or time.time(), report.coverage)
         self.outbox.other({"type": "holes", **report.to_json()})
-
-    # -- queries -----------------------------------------------------------------------------
-    def trajectory(self) -> tuple[list[int], list[np.ndarray]]:
-        return self.recon.trajectory()
 
     # -- persistence -------------------------------------------------------------------------
     def _idle(self) -> None:

@@ -41,3 +41,19 @@ def test_an_image_the_depth_does_not_explain_leaves_a_large_residual(phantom_seq
     good = align(ref.depth_mm, ref.rgb, cur.rgb, K, np.eye(4))
     bad = align(ref.depth_mm, ref.rgb, np.ascontiguousarray(cur.rgb[::-1]), K, np.eye(4))
     assert bad.residual > 2 * good.residual
+
+
+def test_the_motion_found_from_a_guess_that_is_not_quite_rigid_is_rigid(phantom_seq):
+    """The live answers feed each motion back into the next frame's guess: a guess with rounding in
+    its rotation must come back rigid, or the error doubles a frame (``fusion.live.compose``)."""
+    from fusion.live import compose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    ref, cur = seq[10], seq[12]
+    guess = np.eye(4)
+    guess[:3, :3] *= 1 + 1e-6  # a rotation block off SO(3), as long chains of float products drift
+    found = align(ref.depth_mm, ref.rgb, cur.rgb, seq.intrinsics.K, guess).T_cur_ref
+    assert np.abs(found[:3, :3] @ found[:3, :3].T - np.eye(3)).max() < 1e-9
+    chained = compose(found, guess)
+    assert np.abs(chained[:3, :3] @ chained[:3, :3].T - np.eye(3)).max() < 1e-9

@@ -915,16 +915,17 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
 
 
 def test_frames_take_the_direct_motion_without_posenet(phantom_seq):
-    """``live_motion`` "direct" (the default): once a frame with depth was answered tracked, every
-    frame's motion is found by aligning the last frame with depth onto it, PoseNet runs for the
-    first frame alone, and the chained answers stay on the truth."""
+    """``live_motion`` "direct" (the default), the depth before the answer (``live_depth`` "inline"):
+    once a frame with depth was answered tracked, every frame's motion is found by aligning the last
+    frame with depth onto it, PoseNet runs for the first frame alone, and the chained answers stay on
+    the truth."""
     from types import SimpleNamespace
 
     from colde_core.geometry import invert_pose
 
     path, _, _ = phantom_seq
     seq = open_sequence(path)
-    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True, live_depth="inline")
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     posenet = []
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
@@ -949,6 +950,52 @@ def test_frames_take_the_direct_motion_without_posenet(phantom_seq):
         truth, base = (invert_pose(G0) @ seq[i].T_world_cam for i in (k, k - (k % 3 or 3)))
         since = np.linalg.norm(truth[:3, 3] - base[:3, 3])  # the error of no motion at all
         assert np.linalg.norm(answered[k][:3, 3] - truth[:3, 3]) < 0.5 * since, k
+
+
+def test_frames_are_answered_before_their_depth_and_mapped_from_the_depth_behind(phantom_seq):
+    """``live_depth`` "behind" (the default): after the first frame, every frame is answered from its
+    direct motion before any depth of its own; its depth is then computed on the depth thread, and it
+    is refined and fused from that depth and is the next answer's reference."""
+    import threading
+    from types import SimpleNamespace
+
+    from colde_core.geometry import invert_pose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
+    posenet, depth_threads = [], []
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon.preparer.model = SimpleNamespace(pose_session=object())
+        recon.preparer.relative_motion = lambda f, rgb: (
+            posenet.append(f.index)
+            or (None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam)
+        )
+        depth = recon.preparer.depth
+        recon.preparer.depth = lambda *a: depth_threads.append(threading.current_thread().name) or depth(*a)
+        answers, behind = [], []
+        for k in range(15):
+            p = recon.prepare(seq[k])
+            behind.append(p.behind)
+            answers.append(recon.fuse(p))
+            recon.live.behind.drain(30)  # each frame's depth in before the next frame: the order is fixed
+            recon.refiner.drain(30)
+        recon.finish()
+        frames, computed, refined = list(recon.frames), recon.live.behind.computed, recon.refiner.refined
+    assert behind == [False] + [True] * 14 and posenet == [0]
+    assert depth_threads == ["MainThread"] + ["colde-depth"] * 14
+    assert [a.status for a in answers] == ["tracked"] * 15 and all(a.depth is None for a in answers[1:])
+    assert computed == 14 and refined == 15 and frames == list(range(15))  # every frame mapped from its depth
+    G0 = seq[0].T_world_cam
+    for k in range(1, 15):  # its direct motion on the frame before it, whose depth came behind
+        truth, base = (invert_pose(G0) @ seq[i].T_world_cam for i in (k, k - 1))
+        since = np.linalg.norm(truth[:3, 3] - base[:3, 3])  # the error of no motion at all
+        assert np.linalg.norm(answered_pose(answers, k)[:3, 3] - truth[:3, 3]) < 0.75 * since, k  # 0.2-0.65 seen
+
+
+def answered_pose(answers, index: int) -> np.ndarray:
+    return next(a.T_world_cam for a in answers if a.index == index)
 
 
 def test_chain_motions_composes_the_passed_over_frames():
