@@ -389,8 +389,9 @@ class Session:
     def _snapshot(self) -> None:
         folder = self.data_dir / "sessions" / self.id
         folder.mkdir(parents=True, exist_ok=True)
+        # the map first, under its own lock alone: the frame path waits for neither the refiner nor the copy
+        state = self.recon.state()
         with self._lock:
-            state = self.recon.state()
             meta = {
                 "session_id": self.id,
                 "camera": camera_to_json(self.camera, self.mask),
