@@ -248,7 +248,8 @@ def _speed_limit(value: float | None, settings: Settings) -> float:
 
 @sessions_routes.get("/{sid}/trajectory")
 async def session_trajectory(sid: str, _: Auth, reg: Reg):
-    frames, poses = reg.get(sid).recon.trajectory()
+    # off the event loop: the trajectory waits for the map's lock, which the refiner holds for a frame
+    frames, poses = await asyncio.to_thread(reg.get(sid).recon.trajectory)
     return PlainTextResponse(tum.text(frames, poses))
 
 
