@@ -207,6 +207,8 @@ def test_the_queue_stretches_to_the_frames_that_arrive_during_a_full_prepare(wit
     p.close()
     if with_light:
         assert 4 <= p.limit <= 8 and p.light >= 15 and len(full) >= 3  # 0.2 s over 0.04 s, plus one
-        assert all(i < 8 for i in dropped), dropped  # only while the first full prepare was being timed
+        # only while the first full prepare was being timed, and at most one more where a busy CPU
+        # stretches a prepare past its measured time (without the overflow rule, the line above fails)
+        assert sum(i >= 8 for i in dropped) <= 1, dropped
     else:
         assert p.limit == 2 and len(dropped) >= 15

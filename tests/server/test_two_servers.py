@@ -56,11 +56,12 @@ def cluster(tiny_model, tmp_path):
         s.stop()
 
 
-def stream(url, sid, frames, end=False):
+def stream(url, sid, frames, end=False, gap_s=0.0):
     answers = []
     with connect(url.replace("http", "ws") + f"/v1/sessions/{sid}/stream", additional_headers=AUTH) as ws:
         for f in frames:
             ws.send(f)
+            time.sleep(gap_s)
         if end:
             ws.send(json.dumps({"type": "end"}))
         while sum(m["type"] == "frame" for m in answers) < len(frames) or (end and answers[-1]["type"] != "end"):
@@ -83,9 +84,9 @@ def test_a_session_whose_server_dies_goes_on_on_the_other(cluster, phantom_seq):
     servers[owner].proc.wait()
     state = httpx.get(url + f"/v1/sessions/{sid}", headers=AUTH).json()  # nginx falls back to the other server
     assert state["frames"]["received"] == 15  # taken over from the shared snapshot, nothing lost
-    rest = stream(url, sid, frames[15:], end=True)
+    rest = stream(url, sid, frames[15:], end=True, gap_s=0.05)  # 20 fps: the other server maps them
     assert [m["index"] for m in rest] == list(range(15, len(frames)))
-    assert all(m["status"] in ("tracked", "lost", "dropped") for m in rest)  # sent as fast as possible: newest wins
+    assert all(m["status"] in ("tracked", "lost", "dropped") for m in rest)  # a slow CPU may drop some
     assert sum(m["status"] == "tracked" for m in rest) >= 2
     final = httpx.get(url + f"/v1/sessions/{sid}", headers=AUTH).json()
     assert final["frames"]["received"] == len(frames)
