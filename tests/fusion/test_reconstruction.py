@@ -1214,6 +1214,7 @@ def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
         cfg = gt_config()
         cfg.volume.max_blocks = 8000
         cfg.holes.hole_points = how
+        cfg.holes.interval_s = 1e9  # one mesh, at the end: the holes then do not depend on the mesher's pace
         out = tmp_path / how
         summary = reconstruct_sequence(open_sequence(seq), out, cfg, progress=False)
         assert summary["resolved"]["hole_points"] == how

@@ -156,8 +156,13 @@ def test_a_failed_snapshot_is_counted_shown_and_the_end_still_answered(tiny_mode
         with stream(s, sid) as ws:
             ws.send(jpeg(frame(5)))
             next_message(ws)
-            shutil.rmtree(folder)
-            folder.write_text("not a folder")  # every write under it now fails, as on a full disk
+            for _ in range(100):  # a snapshot due meanwhile may make the folder again: until it sticks
+                shutil.rmtree(folder, ignore_errors=True)
+                try:
+                    folder.write_text("not a folder")  # every write under it now fails, as on a full disk
+                    break
+                except IsADirectoryError:
+                    continue
             ws.send(json.dumps({"type": "end"}))
             end = next_message(ws, "end", timeout=60)
             assert end["frames"] == 1
