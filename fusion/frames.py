@@ -201,9 +201,7 @@ class FramePreparer:
             depth = None
             if not light:
                 with timer("depth"):
-                    depth = self.depth(frame, rgb, timer.ms)
-                    if verdict.unusable is not None:  # water, bubbles, red: no wall shows there
-                        depth = np.where(verdict.unusable, np.float32(0.0), depth)
+                    depth = self.wall_depth(frame, rgb, verdict.unusable, timer.ms)
             T_cur_prev = None  # without ``motion``, found when the frame is answered (LiveAnswers)
             if motion:
                 with timer("pose"):
@@ -230,9 +228,7 @@ class FramePreparer:
         """A light frame with its depth now (``Prepared.behind``: on ``fusion.live.DepthBehind``'s
         thread, after the frame was answered); raises ``FrameError`` where the depth is unusable."""
         timings: dict[str, float] = {}
-        depth = self.depth(p.frame, p.rgb, timings)
-        if p.unusable is not None:
-            depth = np.where(p.unusable, np.float32(0.0), depth)
+        depth = self.wall_depth(p.frame, p.rgb, p.unusable, timings)
         return replace(p, depth=depth, light=False, unusable=None, timings_ms={**p.timings_ms, **timings})
 
     @property
@@ -252,6 +248,13 @@ class FramePreparer:
         if abs(gain - 1.0) < 0.01:
             return rgb
         return np.clip(rgb.astype(np.float32) * np.float32(gain), 0, 255).astype(np.uint8)
+
+    def wall_depth(
+        self, frame: Frame, rgb: np.ndarray, unusable: np.ndarray | None, timings: dict[str, float]
+    ) -> np.ndarray:
+        """The frame's depth, 0 where ``unusable`` (water, bubbles, red: no wall shows there)."""
+        depth = self.depth(frame, rgb, timings)
+        return depth if unusable is None else np.where(unusable, np.float32(0.0), depth)
 
     def depth(self, frame: Frame, rgb: np.ndarray, timings: dict[str, float] | None = None) -> np.ndarray:
         if self.cfg.depth_source == "gt":

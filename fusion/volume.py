@@ -72,6 +72,7 @@ class TSDFVolume:
             self.voxel, cfg.block_resolution, max(1, self.budget if preallocate else min(4096, self.budget))
         )
         self._touched: list[o3c.Tensor] = []
+        self._blocks = 0  # the hash map's size after the last change (``blocks``)
         self._warm = False
         self.full = False
         """True once the block budget is spent: new wall is no longer added (the map is kept)."""
@@ -122,10 +123,14 @@ class TSDFVolume:
             _, found = self.grid.hashmap().find(blocks)
             blocks = blocks[found]
             if blocks.shape[0] == 0:
-                return size
+                return self._count()
         self.grid.integrate(blocks, d, c, K64, K64, T_cam_world, 1.0, self.depth_max, self.cfg.trunc_voxels)
         self._touched.append(blocks)
-        return self.grid.hashmap().size()
+        return self._count()
+
+    def _count(self) -> int:
+        self._blocks = self.grid.hashmap().size()
+        return self._blocks
 
     def _warm_up(self, K: np.ndarray, width: int, height: int) -> None:
         """Open3D's ray caster sizes its range-map buffer on demand, and the call that finds it
@@ -179,7 +184,8 @@ class TSDFVolume:
 
     @property
     def blocks(self) -> int:
-        return self.grid.hashmap().size()
+        """Blocks held, as counted after the last change: safe to read without the map's lock."""
+        return self._blocks
 
     # -- hand-over to the mesher ---------------------------------------------------------------
     @property
@@ -216,6 +222,7 @@ class TSDFVolume:
         if len(keys):
             insert_blocks(self.grid, keys, values)
             self._touched.append(_tensor(keys.astype(np.int32)))
+            self._count()
 
 
 def _facing(depth: np.ndarray, K: np.ndarray, s: int) -> np.ndarray:
