@@ -281,9 +281,11 @@ class ReconConfig:
     """Answer each frame as soon as its networks ran (PoseNet's motion chained on the newest refined pose, its quick
     checks) and refine and fuse it behind the answer, on a thread of its own, the newest waiting frame first
     (``fusion.refiner``). History: 2026-12-21-settings-history.md."""
-    refiner_nice: int = 5
-    """Deferred: the refiner thread's niceness above the frame path's (Linux), so that the answers keep their pace and
-    the refinement takes what the cores have left. History: 2026-12-21-settings-history.md."""
+    refiner_nice: int = 0
+    """Deferred: the refiner thread's niceness above the frame path's (Linux). 0: the map's refinement has the same
+    share of a core as the frame path, so that another program busy on the machine does not starve the map (the frame
+    path's own work is a few milliseconds a frame with ``live_depth`` "behind"); a higher value lets the answers come
+    first and leaves the refiner what the other programs leave. History: 2026-12-21-settings-history.md."""
     refiner_hold: bool = True
     """Deferred: no new frame is prepared (decoded, through the networks) while the refiner is busy and another frame
     waits for it or is on its way (``Reconstruction.behind``); the frames that arrive meanwhile wait, the oldest

@@ -75,12 +75,14 @@ def test_stream_load_answers_a_short_stream_through_a_real_server(colons):
     assert sent > 0 and answered == sent  # every frame sent was answered
 
 
-def test_live_map_under_load_answers_every_frame_and_scores_both_maps(colons, tmp_path):
+def test_live_map_under_load_answers_every_frame_and_keeps_most_of_the_offline_map(colons, tmp_path):
     """One core taken by a busy process beside the server (``--load 1``): every frame of the clip is
-    still answered, and both the live and the offline map are scored. How far the live map falls
-    behind under load depends on the CPU, and on a CPU whose networks cannot keep 20 fps the live
-    map can hold no wall at all (its accuracy reads nan): on a 2-core AMD EPYC of family 23 the
-    networks alone take 75 + 45 ms a frame. That is issue 42's to fix, not this test's to hide."""
+    still answered, and the live map keeps at least 0.4x the offline map's completeness at no more
+    than 2x its accuracy in mm. The factors are loose on purpose: the clip is 30 frames (1.5 s of
+    stream, a few refined frames more or less move its completeness by points) and the CI's CPU is
+    not known; a full clip is held to 0.7x and 1.3x (``benchmarks/live_map.py``). With the refiner
+    niced below the busy process (``refiner_nice`` 5, the old default) this clip's live map fell past
+    2x the offline map's error; at 0 it kept 0.9x its completeness at 0.95-1.28x its error."""
     args = ["--root", str(colons), "--out", str(tmp_path), "--no-viewer", "--model", MODEL, "--load", "1"]
     out = run("live_map.py", *args, timeout=600)
     assert "load: 1 busy processes" in out and "live against offline: accuracy" in out
@@ -89,10 +91,13 @@ def test_live_map_under_load_answers_every_frame_and_scores_both_maps(colons, tm
         kind: next(x for x in out.splitlines() if x.startswith(f"| **all 1** | {kind} |")).split("|")
         for kind in ("live", "offline")
     }
-    assert float(cells["offline"][5]) > 0 and re.fullmatch(r" 30/30 ", cells["offline"][3])  # offline: every frame
-    assert re.fullmatch(r" \d+/30 ", cells["live"][3]), out  # the live map's tracked frames
-    float(cells["live"][5])  # its accuracy, a figure (nan where the live map holds no wall)
-    assert number(r"live stream: ([\d.]+) fps", out) > 0
+    assert re.fullmatch(r" 30/30 ", cells["offline"][3])  # offline: every frame
+    accuracy = {kind: float(c[5]) for kind, c in cells.items()}
+    completeness = {kind: float(c[6].strip().rstrip("%")) for kind, c in cells.items()}
+    assert completeness["offline"] > 20, out
+    assert completeness["live"] >= 0.4 * completeness["offline"], out
+    assert accuracy["live"] <= 2.0 * accuracy["offline"], out
+    assert number(r"live stream: ([\d.]+) fps", out) > 15
 
 
 def test_withdrawal_report_checks_each_clips_report_and_times_a_longer_session(colons, tmp_path):
