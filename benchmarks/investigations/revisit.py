@@ -1,13 +1,14 @@
 """Going back over wall already seen: forward, back over about 3 cm, forward again.
 
     .venv/bin/python benchmarks/investigations/revisit.py [--clip data/phantom/test/seed-3000] [--back-mm 30] [--out
-        out/revisit]
+        out/revisit] [--load N]
 
 A phantom clip is replayed as a withdrawal that turns back: frames 0 .. a, then back to b (the
 camera path between them ``--back-mm`` long), then forward to the end; written as its own
 phantom sequence (the same colon, mesh and surveyed wall; the frames symlinked). Both that clip
 and the plain one go through the live service (``benchmarks/live_map.py``: a real server, 20 fps,
-a viewer poller) and ``colde-reconstruct``. Printed for each: the map's accuracy, completeness,
+a viewer poller; ``--load N``: N busy processes beside the server while it streams) and
+``colde-reconstruct``. Printed for each: the map's accuracy, completeness,
 hole recall and precision at 1 cm^2, the coverage shown, and the **layering**: the map's wall
 area within 2 mm of the true wall over the true wall area within 2 mm of the map (1: one layer;
 a wall mapped twice, offset by drift, reads up to 2).
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the user benchmarks it builds on
-from live_map import offline, scores, stream_live
+from live_map import busy_processes, offline, scores, stream_live
 from stream_load import free_port
 
 from colde_core import tum
@@ -101,6 +102,7 @@ def main() -> None:
     p.add_argument("--back-mm", type=float, default=30.0)
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--out", default="out/revisit")
+    p.add_argument("--load", type=int, default=0, help="busy processes beside the server while it streams")
     args = p.parse_args()
     src, out = Path(args.clip), Path(args.out)
     _, poses = tum.read(src / "poses.txt")
@@ -119,10 +121,13 @@ def main() -> None:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    rows = []
+    rows, load = [], []
     try:
         client = ColdeClient(url)
         client.wait_until_up()
+        load = busy_processes(args.load, seconds=120)
+        if args.load:
+            print(f"load: {args.load} busy processes beside the server", flush=True)
         from colde_core.readers import open_sequence
 
         for clip in (src, back):
@@ -130,6 +135,8 @@ def main() -> None:
             s = stream_live(client, url, open_sequence(clip), args.fps, True, live_out)
             rows.append((clip, "live", live_out, s))
     finally:
+        for busy in load:
+            busy.kill()
         proc.terminate()
         proc.wait(timeout=60)
     for clip in (src, back):
