@@ -270,7 +270,16 @@ class LiveAnswers:
         return TrackResult(T, TRACKED, False, 1.0, residual, "" if p.behind else LIGHT_REASON)
 
     def drain(self, timeout: float) -> None:
-        """Every frame's depth computed behind its answer, and every frame with depth refined."""
+        """Every frame's depth computed behind its answer, and every frame with depth refined. The
+        newest frame has its depth computed too where it has none: the frames answered from their
+        motion alone after the last frame with depth are then chained into it and reach the map,
+        where they would wait for ever (the last 7 frames of a 30-frame clip streamed at 20 fps to a
+        server sharing one core with two busy programs)."""
+        if self.behind is not None:
+            self.behind.drain(timeout)
+        tail = self.recon.refiner.tail()
+        if tail is not None and not (self.behind is not None and self.behind.offer(tail)):
+            self.complete(tail)  # no depth thread (``live_depth`` "inline") or it is taken: here
         if self.behind is not None:
             self.behind.drain(timeout)
         self.recon.refiner.drain(timeout)

@@ -88,6 +88,12 @@ class Refiner:
                     return True
         return False
 
+    def tail(self) -> Any:
+        """The newest waiting frame where it has no depth (a stream's last frames, answered from their
+        motion alone, wait for a frame with depth that will not come), else None."""
+        with self._cond:
+            return self._waiting[-1] if self._waiting and not has_depth(self._waiting[-1]) else None
+
     @property
     def waiting(self) -> int:
         """Frames with depth waiting to be refined."""

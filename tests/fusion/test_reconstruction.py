@@ -907,7 +907,9 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
     assert "does not explain the image" in answers[13].error
     light_answers = [(a.error == LIGHT_REASON) == light[k] for k, a in enumerate(answers) if k != 13]
     assert all(light_answers) and all((a.depth is None) == light[k] for k, a in enumerate(answers))
-    assert frames == [0, 3, 6, 9, 12] and refined == 5  # the light frames were never fused
+    # the light frames were never fused, but the last: at the end its depth is computed, so the
+    # frames after the last one with depth (13 and 14) reach the map, chained into it
+    assert frames == [0, 3, 6, 9, 12, 14] and refined == 6
     G0 = seq[0].T_world_cam
     for i, P in zip(frames, poses):  # three frames' motion chained into each refined one's guess
         truth = invert_pose(G0) @ seq[i].T_world_cam
@@ -992,6 +994,44 @@ def test_frames_are_answered_before_their_depth_and_mapped_from_the_depth_behind
         truth, base = (invert_pose(G0) @ seq[i].T_world_cam for i in (k, k - 1))
         since = np.linalg.norm(truth[:3, 3] - base[:3, 3])  # the error of no motion at all
         assert np.linalg.norm(answered_pose(answers, k)[:3, 3] - truth[:3, 3]) < 0.75 * since, k  # 0.2-0.65 seen
+
+
+def test_the_frames_after_the_last_depth_reach_the_map_when_the_stream_ends(phantom_seq):
+    """``live_depth`` "behind": while the depth thread is held on frame 10, frames 11-14 are answered
+    from their motion alone and none has depth. When the stream ends, the newest of them has its
+    depth computed and is refined, the others' motions chained into it: the map reaches the last
+    frame, on the true path."""
+    import threading
+    from types import SimpleNamespace
+
+    from colde_core.geometry import invert_pose
+
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
+    gate = threading.Event()
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon.preparer.model = SimpleNamespace(pose_session=object())
+        recon.preparer.relative_motion = lambda f, rgb: (
+            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        )
+        depth = recon.preparer.depth
+        recon.preparer.depth = lambda frame, *a: (frame.index != 10 or gate.wait(30)) and depth(frame, *a)
+        for k in range(15):
+            recon.fuse(recon.prepare(seq[k]))
+            if k < 10:
+                recon.live.behind.drain(30)
+                recon.refiner.drain(30)
+        assert recon.refiner.tail().frame.index == 14 and recon.live.behind.computed == 9
+        gate.set()
+        recon.finish()
+        frames, poses = list(recon.frames), list(recon.poses)
+        computed, passed_over = recon.live.behind.computed, recon.refiner.passed_over
+    assert frames == list(range(11)) + [14] and computed == 11 and passed_over == 3
+    G0 = seq[0].T_world_cam
+    truth = invert_pose(G0) @ seq[14].T_world_cam
+    assert np.linalg.norm(poses[-1][:3, 3] - truth[:3, 3]) < 0.5  # mm
 
 
 def answered_pose(answers, index: int) -> np.ndarray:
