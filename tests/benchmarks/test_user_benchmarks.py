@@ -75,27 +75,36 @@ def test_stream_load_answers_a_short_stream_through_a_real_server(colons):
     assert sent > 0 and answered == sent  # every frame sent was answered
 
 
-def test_live_map_under_load_answers_every_frame_and_keeps_most_of_the_offline_map(colons, tmp_path):
+@pytest.fixture(scope="module")
+def long_colon(tmp_path_factory):
+    """A folder with one 80-frame phantom clip at 160 x 128 (4 s at 20 fps): long enough that the
+    live map is judged on its steady state, not on its first second."""
+    from colde_core.phantom import PhantomConfig, simulate
+
+    root = tmp_path_factory.mktemp("long")
+    simulate(PhantomConfig(seed=3, frames=80, width=160, height=128), root / "seed-3", progress=False)
+    return root
+
+
+def test_live_map_under_load_answers_every_frame_and_keeps_most_of_the_offline_map(long_colon, tmp_path):
     """One core taken by a busy process beside the server (``--load 1``): every frame of the clip is
-    still answered, and the live map keeps at least 0.4x the offline map's completeness at no more
-    than 2x its accuracy in mm. The factors are loose on purpose: the clip is 30 frames (1.5 s of
-    stream, a few refined frames more or less move its completeness by points) and the CI's CPU is
-    not known; a full clip is held to 0.7x and 1.3x (``benchmarks/live_map.py``). With the refiner
-    niced below the busy process (``refiner_nice`` 5, the old default) this clip's live map fell past
-    2x the offline map's error; at 0 it kept 0.9x its completeness at 0.95-1.28x its error."""
-    args = ["--root", str(colons), "--out", str(tmp_path), "--no-viewer", "--model", MODEL, "--load", "1"]
+    still answered, and the live map keeps at least 0.5x the offline map's completeness at no more
+    than 2x its accuracy in mm. The factors are loose on purpose, for a CPU this test has not seen;
+    a full clip is held to 0.7x and 1.3x (``benchmarks/live_map.py``). On a 2-core Zen 5 the live map
+    made 0.8x and 1.5-1.6x with its server, the client and two busy processes all on one core."""
+    args = ["--root", str(long_colon), "--out", str(tmp_path), "--no-viewer", "--model", MODEL, "--load", "1"]
     out = run("live_map.py", *args, timeout=600)
     assert "load: 1 busy processes" in out and "live against offline: accuracy" in out
-    assert re.search(r"dropped \d+/30, lost \d+/30;", out), out  # an answer for each of the clip's 30 frames
+    assert re.search(r"dropped \d+/80, lost \d+/80;", out), out  # an answer for each of the clip's 80 frames
     cells = {
         kind: next(x for x in out.splitlines() if x.startswith(f"| **all 1** | {kind} |")).split("|")
         for kind in ("live", "offline")
     }
-    assert re.fullmatch(r" 30/30 ", cells["offline"][3])  # offline: every frame
+    assert re.fullmatch(r" 80/80 ", cells["offline"][3])  # offline: every frame
     accuracy = {kind: float(c[5]) for kind, c in cells.items()}
     completeness = {kind: float(c[6].strip().rstrip("%")) for kind, c in cells.items()}
-    assert completeness["offline"] > 20, out
-    assert completeness["live"] >= 0.4 * completeness["offline"], out
+    assert completeness["offline"] > 30, out
+    assert completeness["live"] >= 0.5 * completeness["offline"], out
     assert accuracy["live"] <= 2.0 * accuracy["offline"], out
     assert number(r"live stream: ([\d.]+) fps", out) > 15
 
