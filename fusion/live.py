@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import replace
 
@@ -36,6 +37,11 @@ log = logging.getLogger("colde.live")
 
 LIGHT_REASON = "motion alone: the map was behind, so this frame's depth was not computed"
 """The ``reason`` of a light frame answered tracked (``Prepared.light``)."""
+
+
+PAUSE_S = 0.5
+"""A stream that sent no frame for this long has paused: its newest frame has its depth computed, so
+that the frames after the last one with depth reach the map, the mesh and the holes (``LiveAnswers.paused``)."""
 
 
 def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -155,6 +161,7 @@ class LiveAnswers:
         self._arrived: Prepared | None = None  # that frame with its depth, from ``behind``'s thread
         self._arrived_lock = threading.Lock()
         self._tracked = False  # the newest answer was tracked
+        self._answered_at = time.monotonic()  # when the newest frame was answered
         self.depth_images: tuple[int, np.ndarray, np.ndarray] | None = None
         """The newest frame whose depth was computed behind its answer: (index, image, depth), for viewers."""
 
@@ -194,6 +201,7 @@ class LiveAnswers:
                 since = self._pending[2]
                 self._pending[2] = None if since is None or p.T_cur_prev is None else compose(p.T_cur_prev, since)
         self._tracked = result.state == TRACKED
+        self._answered_at = time.monotonic()
         self.log.append((p.frame.index, p.T_cur_prev, self._tracked))
         recon.refiner.submit(p)
         # a depth the refiner would take next: none while it is busy with another waiting (``refiner_hold``)
@@ -277,12 +285,34 @@ class LiveAnswers:
         server sharing one core with two busy programs)."""
         if self.behind is not None:
             self.behind.drain(timeout)
-        tail = self.recon.refiner.tail()
-        if tail is not None and not (self.behind is not None and self.behind.offer(tail)):
-            self.complete(tail)  # no depth thread (``live_depth`` "inline") or it is taken: here
+        self._depth_for_tail(wait=True)
         if self.behind is not None:
             self.behind.drain(timeout)
         self.recon.refiner.drain(timeout)
+
+    def paused(self) -> bool:
+        """Between frames (``Reconstruction.refresh``): where no frame came for ``PAUSE_S`` and the
+        depth thread and the refiner are both free, the newest frame's depth, as at the end of the
+        stream (``drain``). Whether it was handed on."""
+        if time.monotonic() - self._answered_at < PAUSE_S or (self.behind is not None and not self.behind.idle):
+            return False
+        if self.recon.refiner.busy or self.recon.refiner.waiting:
+            return False
+        return self._depth_for_tail(wait=False)
+
+    def _depth_for_tail(self, wait: bool) -> bool:
+        """The newest waiting frame's depth where it has none: on the depth thread, or here where there
+        is none (``live_depth`` "inline") or, with ``wait``, where it has taken another frame meanwhile."""
+        tail = self.recon.refiner.tail()
+        if tail is None:
+            return False
+        if self.behind is not None:
+            if self.behind.offer(tail):
+                return True
+            if not wait:
+                return False
+        self.complete(tail)
+        return True
 
     def close(self) -> None:
         if self.behind is not None:

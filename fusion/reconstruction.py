@@ -305,7 +305,10 @@ class Reconstruction:
         """Send an update when one is due, none is in flight and the map holds wall or views not sent
         yet: a paused stream's last frames reach the mesh and holes. Whether one was sent. It never
         waits for the map: while the refiner holds it (deferred), its own frame sends the update, and
-        the frame path calling this between frames goes on."""
+        the frame path calling this between frames goes on. Deferred, a stream paused for
+        ``fusion.live.PAUSE_S`` has its newest frame's depth computed (``LiveAnswers.paused``)."""
+        if self.refiner is not None:
+            self.live.paused()
         if not self._map_lock.acquire(blocking=False):
             return False
         try:

@@ -1034,6 +1034,54 @@ def test_the_frames_after_the_last_depth_reach_the_map_when_the_stream_ends(phan
     assert np.linalg.norm(poses[-1][:3, 3] - truth[:3, 3]) < 0.5  # mm
 
 
+def test_a_paused_stream_maps_its_last_frames_without_waiting_for_the_next(phantom_seq, monkeypatch):
+    """``live_depth`` "behind": frames 11-14 come while the depth thread is held, so none has depth.
+    The stream then pauses: no frame for ``PAUSE_S``. Between frames (``refresh``, as the service
+    calls it while no frame comes) the newest has its depth computed and is refined, before any
+    frame follows and before the stream ends; not sooner than the pause."""
+    import threading
+    from types import SimpleNamespace
+
+    import fusion.live
+    from colde_core.geometry import invert_pose
+
+    monkeypatch.setattr(fusion.live, "PAUSE_S", 60.0)
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
+    gate = threading.Event()
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon.preparer.model = SimpleNamespace(pose_session=object())
+        recon.preparer.relative_motion = lambda f, rgb: (
+            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        )
+        depth = recon.preparer.depth
+        recon.preparer.depth = lambda frame, *a: (frame.index != 10 or gate.wait(30)) and depth(frame, *a)
+        for k in range(15):
+            recon.fuse(recon.prepare(seq[k]))
+            if k < 10:
+                recon.live.behind.drain(30)
+                recon.refiner.drain(30)
+        gate.set()
+        recon.live.behind.drain(30)
+        recon.refiner.drain(30)
+        recon.refresh()  # no pause yet
+        before = list(recon.frames)
+        monkeypatch.setattr(fusion.live, "PAUSE_S", 0.2)
+        time.sleep(0.25)
+        recon.refresh()
+        recon.live.behind.drain(30)
+        recon.refiner.drain(30)
+        paused = list(recon.frames)
+        recon.refresh()  # nothing left to map: nothing more happens
+        computed, refined = recon.live.behind.computed, recon.refiner.refined
+        G0 = seq[0].T_world_cam
+        error = np.linalg.norm(recon.poses[-1][:3, 3] - (invert_pose(G0) @ seq[14].T_world_cam)[:3, 3])
+    assert before == list(range(11)) and paused == list(range(11)) + [14]
+    assert computed == 11 and refined == 12 and error < 0.5  # mm
+
+
 def answered_pose(answers, index: int) -> np.ndarray:
     return next(a.T_world_cam for a in answers if a.index == index)
 
