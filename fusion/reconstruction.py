@@ -302,11 +302,9 @@ class Reconstruction:
         return not self.mesher.busy and now - self._last_update >= self.cfg.holes.interval_s * self.mesh_interval_factor
 
     def refresh(self) -> bool:
-        """Send an update when one is due, none is in flight and the map holds wall or views not sent
-        yet: a paused stream's last frames reach the mesh and holes. Whether one was sent. It never
-        waits for the map: while the refiner holds it (deferred), its own frame sends the update, and
-        the frame path calling this between frames goes on. Deferred, a stream paused for
-        ``fusion.live.PAUSE_S`` has its newest frame's depth computed (``LiveAnswers.paused``)."""
+        """Send an update when one is due, none is in flight and the map holds wall or views not sent yet
+        (deferred: ``LiveAnswers.paused`` first), so a paused stream's last frames reach the mesh and holes.
+        Whether one was sent. It never waits for the map: while the refiner holds it, its frame sends one."""
         if self.refiner is not None:
             self.live.paused()
         if not self._map_lock.acquire(blocking=False):
