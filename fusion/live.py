@@ -162,6 +162,7 @@ class LiveAnswers:
         self._arrived_lock = threading.Lock()
         self._tracked = False  # the newest answer was tracked
         self._answered_at = time.monotonic()  # when the newest frame was answered
+        self._tail_tried: int | None = None  # the last frame ``paused`` or ``drain`` asked the depth of
         self.depth_images: tuple[int, np.ndarray, np.ndarray] | None = None
         """The newest frame whose depth was computed behind its answer: (index, image, depth), for viewers."""
 
@@ -304,8 +305,9 @@ class LiveAnswers:
         """The newest waiting frame's depth where it has none: on the depth thread, or here where there
         is none (``live_depth`` "inline") or, with ``wait``, where it has taken another frame meanwhile."""
         tail = self.recon.refiner.tail()
-        if tail is None:
-            return False
+        if tail is None or (not wait and tail.frame.index == self._tail_tried):
+            return False  # none, or its depth was unusable (``complete``) and it is still the newest
+        self._tail_tried = tail.frame.index
         if self.behind is not None:
             if self.behind.offer(tail):
                 return True

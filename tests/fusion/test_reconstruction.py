@@ -1082,6 +1082,45 @@ def test_a_paused_stream_maps_its_last_frames_without_waiting_for_the_next(phant
     assert computed == 11 and refined == 12 and error < 0.5  # mm
 
 
+def test_a_paused_streams_last_frame_whose_depth_is_unusable_is_asked_once(phantom_seq, monkeypatch):
+    """The newest frame's depth is refused (``FrameError``: no wall shows) while the stream pauses:
+    it stays unmapped, and the pause asks for it once, not at every refresh."""
+    from types import SimpleNamespace
+
+    import fusion.live
+    from colde_core.geometry import invert_pose
+    from fusion.frames import FrameError
+
+    monkeypatch.setattr(fusion.live, "PAUSE_S", 0.0)
+    path, _, _ = phantom_seq
+    seq = open_sequence(path)
+    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
+    asked = []
+    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
+        recon.preparer.model = SimpleNamespace(pose_session=object())
+        recon.preparer.relative_motion = lambda f, rgb: (
+            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
+        )
+        depth = recon.preparer.depth
+
+        def refused_for_3(frame, *a):
+            if frame.index == 3:
+                asked.append(frame.index)
+                raise FrameError("no wall shows")
+            return depth(frame, *a)
+
+        recon.preparer.depth = refused_for_3
+        for k in range(4):
+            recon.fuse(recon.prepare(seq[k]))
+            recon.live.behind.drain(30)
+            recon.refiner.drain(30)
+        for _ in range(3):
+            recon.refresh()
+            recon.live.behind.drain(30)
+        frames = list(recon.frames)
+    assert asked == [3, 3] and frames == [0, 1, 2]  # behind its answer, then once at the pause
+
+
 def answered_pose(answers, index: int) -> np.ndarray:
     return next(a.T_world_cam for a in answers if a.index == index)
 
