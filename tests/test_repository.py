@@ -1,4 +1,4 @@
-"""The repository stands on its own: no file points at material outside it."""
+"""The repository stands on its own (no file points at material outside it) and stays readable (sizes, dated pages)."""
 
 import subprocess
 from pathlib import Path
@@ -62,3 +62,58 @@ def test_the_underscore_check_catches_a_reach(tmp_path, monkeypatch):
     bad = tmp_path / "bad.py"
     bad.write_text("from m import _hidden\nx = obj._state\ny = self._fine\n")
     assert underscore_reaches([bad]) == ["bad.py:1: import _hidden", "bad.py:2: ._state"]
+
+
+LONGEST = {"function": 80, "class": 300, "module": 900}
+"""Lines at most: a function that reads in one screen, a class with one job, a module a newcomer can read."""
+
+
+def oversized(paths) -> list[str]:
+    """Functions, classes and modules over ``LONGEST``, as ``path:line: kind name (lines)``."""
+    import ast
+
+    found = []
+    for path in paths:
+        text = path.read_text()
+        rel = path.relative_to(ROOT)
+        if len(text.splitlines()) > LONGEST["module"]:
+            found.append(f"{rel}:1: module ({len(text.splitlines())})")
+        for node in ast.walk(ast.parse(text)):
+            kind = (
+                "class"
+                if isinstance(node, ast.ClassDef)
+                else "function"
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+                else None
+            )
+            if kind and node.end_lineno - node.lineno + 1 > LONGEST[kind]:
+                found.append(f"{rel}:{node.lineno}: {kind} {node.name} ({node.end_lineno - node.lineno + 1})")
+    return found
+
+
+def test_no_function_class_or_module_outgrows_its_size():
+    paths = [
+        p
+        for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts")
+        for p in (ROOT / d).rglob("*.py")
+    ]
+    assert oversized(paths) == []
+
+
+def test_the_size_check_catches_a_long_function(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    long = tmp_path / "long.py"
+    long.write_text("def f():\n" + "    x = 1\n" * 80 + "\n\ndef g():\n    pass\n")
+    assert oversized([long]) == ["long.py:1: function f (81)"]
+
+
+def test_the_reference_docs_say_how_things_are_not_when_they_were_measured():
+    """Dated runs and investigations go to ``docs/experiments/``; a reference page or the README
+    may name a date or two (a release, a format's version), not carry a lab notebook."""
+    import re
+
+    pages = [*sorted((ROOT / "docs").glob("*.md")), ROOT / "README.md"]
+    dated = {p.name: len(re.findall(r"20\d\d-\d\d-\d\d", p.read_text())) for p in pages}
+    assert {name: n for name, n in dated.items() if n > 2} == {}
