@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import time
+from pathlib import Path
 
 import cv2
 import httpx
@@ -233,3 +234,35 @@ def test_sessions_track_behind_the_answers_unless_the_recon_config_says_otherwis
         seen.append((state["tracker"], state["deferred"]))
         server.stop()
     assert seen == [("frame", True), ("none", False)]
+
+
+def test_a_paused_stream_has_every_answered_frame_refined_or_passed_over_before_it_ends(tmp_path, phantom_seq):
+    """The shipped model, a stream sent as fast as the socket takes it: the depth thread falls
+    behind and the last frames are answered from their motion alone. The client then holds the
+    stream still for 2 s without ending it: by then every frame answered has been refined or passed
+    over (the newest had its depth computed at the pause), so the map reaches the last frame."""
+    root = Path(__file__).resolve().parents[2]
+    seq = open_sequence(phantom_seq[0])
+    frames = [jpeg(seq[i].rgb) for i in range(len(seq))]
+    (tmp_path / "data").mkdir()
+    server = Server(root / "models" / "colde-phantom", tmp_path / "data", queue_frames=64)
+    try:
+        body = {"camera": camera_to_json(seq.intrinsics)}
+        sid = httpx.post(server.url + "/v1/sessions", json=body, headers=AUTH).json()["session_id"]
+        messages: list[dict] = []
+        with connect(ws_url(server, sid)) as ws:
+            for data in frames:
+                ws.send(data)
+            collect(ws, len(frames), messages)
+            time.sleep(2.0)
+            state = httpx.get(server.url + f"/v1/sessions/{sid}", headers=AUTH).json()
+            ws.send(json.dumps({"type": "end"}))
+            while messages[-1]["type"] != "end":
+                messages.append(json.loads(ws.recv(timeout=120)))
+    finally:
+        server.stop()
+    answered = [m for m in messages if m["type"] == "frame" and m["status"] == "tracked"]
+    refiner = state["refiner"]
+    assert len(answered) >= 20, [m["status"] for m in messages if m["type"] == "frame"]
+    n = len(frames)
+    assert refiner["refined"] + refiner["passed_over"] == n, refiner  # 27 of 30 without the pause's depth
