@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -996,11 +997,12 @@ def test_frames_are_answered_before_their_depth_and_mapped_from_the_depth_behind
         assert np.linalg.norm(answered_pose(answers, k)[:3, 3] - truth[:3, 3]) < 0.75 * since, k  # 0.2-0.65 seen
 
 
-def test_the_frames_after_the_last_depth_reach_the_map_when_the_stream_ends(phantom_seq):
-    """``live_depth`` "behind": while the depth thread is held on frame 10, frames 11-14 are answered
-    from their motion alone and none has depth. When the stream ends, the newest of them has its
-    depth computed and is refined, the others' motions chained into it: the map reaches the last
-    frame, on the true path."""
+@contextmanager
+def depth_held_on_frame_10(phantom_seq):
+    """A live session (``live_depth`` "behind", the true depth, PoseNet's motion from the truth, the
+    frame tracker) with frames 0-14 sent: 0-9 each mapped before the next, then the depth thread held
+    on frame 10 (until ``gate`` is set), so 11-14 are answered from their motion alone. Yields
+    ``(recon, seq, gate)``."""
     import threading
     from types import SimpleNamespace
 
@@ -1023,6 +1025,20 @@ def test_the_frames_after_the_last_depth_reach_the_map_when_the_stream_ends(phan
             if k < 10:
                 recon.live.behind.drain(30)
                 recon.refiner.drain(30)
+        try:
+            yield recon, seq, gate
+        finally:
+            gate.set()  # a failed assertion must not leave the depth thread held
+
+
+def test_the_frames_after_the_last_depth_reach_the_map_when_the_stream_ends(phantom_seq):
+    """``live_depth`` "behind": while the depth thread is held on frame 10, frames 11-14 are answered
+    from their motion alone and none has depth. When the stream ends, the newest of them has its
+    depth computed and is refined, the others' motions chained into it: the map reaches the last
+    frame, on the true path."""
+    from colde_core.geometry import invert_pose
+
+    with depth_held_on_frame_10(phantom_seq) as (recon, seq, gate):
         assert recon.refiner.tail().frame.index == 14 and recon.live.behind.computed == 9
         gate.set()
         recon.finish()
@@ -1039,30 +1055,11 @@ def test_a_paused_stream_maps_its_last_frames_without_waiting_for_the_next(phant
     The stream then pauses: no frame for ``PAUSE_S``. Between frames (``refresh``, as the service
     calls it while no frame comes) the newest has its depth computed and is refined, before any
     frame follows and before the stream ends; not sooner than the pause."""
-    import threading
-    from types import SimpleNamespace
-
     import fusion.live
     from colde_core.geometry import invert_pose
 
     monkeypatch.setattr(fusion.live, "PAUSE_S", 60.0)
-    path, _, _ = phantom_seq
-    seq = open_sequence(path)
-    cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
-    cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
-    gate = threading.Event()
-    with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon.preparer.model = SimpleNamespace(pose_session=object())
-        recon.preparer.relative_motion = lambda f, rgb: (
-            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
-        )
-        depth = recon.preparer.depth
-        recon.preparer.depth = lambda frame, *a: (frame.index != 10 or gate.wait(30)) and depth(frame, *a)
-        for k in range(15):
-            recon.fuse(recon.prepare(seq[k]))
-            if k < 10:
-                recon.live.behind.drain(30)
-                recon.refiner.drain(30)
+    with depth_held_on_frame_10(phantom_seq) as (recon, seq, gate):
         gate.set()
         recon.live.behind.drain(30)
         recon.refiner.drain(30)
