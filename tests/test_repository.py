@@ -25,6 +25,15 @@ def test_no_file_refers_to_the_shared_contracts_file():
     assert found == []
 
 
+def source_files() -> list[Path]:
+    """The project's Python outside the tests."""
+    return [
+        p
+        for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts")
+        for p in (ROOT / d).rglob("*.py")
+    ]
+
+
 def underscore_reaches(paths) -> list[str]:
     """``x._name`` where x is not self or cls, and ``from m import _name``: reaching into another
     object's or module's private state."""
@@ -47,12 +56,7 @@ def underscore_reaches(paths) -> list[str]:
 
 
 def test_no_module_reaches_into_another_modules_underscore_names():
-    paths = [
-        p
-        for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts")
-        for p in (ROOT / d).rglob("*.py")
-    ]
-    assert underscore_reaches(paths) == []
+    assert underscore_reaches(source_files()) == []
 
 
 def test_the_underscore_check_catches_a_reach(tmp_path, monkeypatch):
@@ -92,12 +96,7 @@ def oversized(paths) -> list[str]:
 
 
 def test_no_function_class_or_module_outgrows_its_size():
-    paths = [
-        p
-        for d in ("colde_core", "fusion", "server", "exporters", "benchmarks", "scripts")
-        for p in (ROOT / d).rglob("*.py")
-    ]
-    assert oversized(paths) == []
+    assert oversized(source_files()) == []
 
 
 def test_the_size_check_catches_a_long_function(tmp_path, monkeypatch):
