@@ -7,7 +7,8 @@ A phantom clip is replayed as a withdrawal that turns back: frames 0 .. a, then 
 camera path between them ``--back-mm`` long), then forward to the end; written as its own
 phantom sequence (the same colon, mesh and surveyed wall; the frames symlinked). Both that clip
 and the plain one go through the live service (``benchmarks/live_map.py``: a real server, 20 fps,
-a viewer poller; ``--load N``: N busy processes beside the server while it streams) and
+a viewer poller; ``--load N``: N busy processes beside the server while it streams; ``--repeat N``: the
+turned-back clip streamed N times, each into a session of its own, for the run-to-run spread) and
 ``colde-reconstruct``. Printed for each: the map's accuracy, completeness,
 hole recall and precision at 1 cm^2, the coverage shown, and the **layering**: the map's wall
 area within 2 mm of the true wall over the true wall area within 2 mm of the map (1: one layer;
@@ -103,6 +104,9 @@ def main() -> None:
     p.add_argument("--fps", type=float, default=20.0)
     p.add_argument("--out", default="out/revisit")
     p.add_argument("--load", type=int, default=0, help="busy processes beside the server while it streams")
+    p.add_argument(
+        "--repeat", type=int, default=1, help="stream the turned-back clip this many times (run-to-run spread)"
+    )
     args = p.parse_args()
     src, out = Path(args.clip), Path(args.out)
     _, poses = tum.read(src / "poses.txt")
@@ -130,8 +134,8 @@ def main() -> None:
             print(f"load: {args.load} busy processes beside the server", flush=True)
         from colde_core.readers import open_sequence
 
-        for clip in (src, back):
-            live_out = out / "live" / clip.name
+        for clip, run in [(src, 0)] + [(back, k) for k in range(args.repeat)]:
+            live_out = out / "live" / (clip.name + (f"-run{run}" if run else ""))
             s = stream_live(client, url, open_sequence(clip), args.fps, True, live_out)
             rows.append((clip, "live", live_out, s))
     finally:
@@ -144,25 +148,25 @@ def main() -> None:
         offline(clip, off_out, None, [])
         rows.append((clip, "offline", off_out, None))
     print(
-        "\n| clip | map | accuracy mm | completeness | 1 cm^2 recall "
+        "\n| clip | map | run | accuracy mm | completeness | 1 cm^2 recall "
         "/ precision | coverage shown / true | layering | live p95 ms, "
         "dropped |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     result = []
-    for clip, kind, o, s in sorted(rows, key=lambda r: (r[1], str(r[0]))):
+    for clip, kind, o, s in sorted(rows, key=lambda r: (r[1], str(r[0]), str(r[2]))):
         sc = scores(evaluate_reconstruction(o, clip))
         lay = layering(o, clip)
         h = sc["holes_1cm2"]
         cov = sc["coverage"]
         speed = f"{s['latency_ms']['p95']:.1f}, {s['dropped']}/{s['frames']}" if s else "-"
         print(
-            f"| {clip.name} | {kind} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% "
+            f"| {clip.name} | {kind} | {o.name} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% "
             f"| {h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | "
             f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}% | {lay:.2f} | {speed} |",
             flush=True,
         )
-        result.append({"clip": str(clip), "map": kind, **sc, "layering": lay})
+        result.append({"clip": str(clip), "map": kind, "out": str(o), **sc, "layering": lay})
     (out / "revisit.json").write_text(json.dumps(result, indent=2, default=str))
 
 

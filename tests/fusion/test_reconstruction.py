@@ -875,10 +875,27 @@ def test_a_refiner_that_falls_behind_passes_frames_over_and_keeps_their_motion(p
     assert [a.status for a in answers] == ["tracked"] * 15
 
 
+def posenet_from_truth(recon, seq, asked: list | None = None) -> None:
+    """``recon``'s PoseNet replaced by the true relative motion of ``seq`` (None for frame 0); the
+    frame indices it is asked for are appended to ``asked`` when given."""
+    from types import SimpleNamespace
+
+    from colde_core.geometry import invert_pose
+
+    def motion(frame, rgb):
+        if asked is not None:
+            asked.append(frame.index)
+        return (
+            None if frame.index == 0 else invert_pose(seq[frame.index].T_world_cam) @ seq[frame.index - 1].T_world_cam
+        )
+
+    recon.preparer.model = SimpleNamespace(pose_session=object())
+    recon.preparer.relative_motion = motion
+
+
 def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_ones(phantom_seq):
     """The live service's frames prepared while the refiner was behind carry PoseNet's motion and no
     depth: answered tracked at once, never fused, their motion chained into the next refined frame."""
-    from types import SimpleNamespace
 
     from colde_core.geometry import invert_pose
     from fusion.live import LIGHT_REASON
@@ -888,10 +905,7 @@ def test_light_frames_are_answered_from_posenet_and_chained_into_the_refined_one
     cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True, live_motion="posenet")
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon.preparer.model = SimpleNamespace(pose_session=object())  # PoseNet's motion comes from the truth below
-        recon.preparer.relative_motion = lambda f, rgb: (
-            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
-        )
+        posenet_from_truth(recon, seq)  # PoseNet's motion comes from the truth
         answers, light = [], []
         for k in range(15):
             frame = seq[k] if k != 13 else replace(seq[k], rgb=np.ascontiguousarray(seq[k].rgb[::-1]))  # a jump
@@ -922,7 +936,6 @@ def test_frames_take_the_direct_motion_without_posenet(phantom_seq):
     once a frame with depth was answered tracked, every frame's motion is found by aligning the last
     frame with depth onto it, PoseNet runs for the first frame alone, and the chained answers stay on
     the truth."""
-    from types import SimpleNamespace
 
     from colde_core.geometry import invert_pose
 
@@ -932,11 +945,7 @@ def test_frames_take_the_direct_motion_without_posenet(phantom_seq):
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     posenet = []
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon.preparer.model = SimpleNamespace(pose_session=object())
-        recon.preparer.relative_motion = lambda f, rgb: (
-            posenet.append(f.index)
-            or (None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam)
-        )
+        posenet_from_truth(recon, seq, asked=posenet)
         answers, light = [], []
         for k in range(15):
             p = recon.prepare(seq[k], light=k % 3 != 0)
@@ -960,7 +969,6 @@ def test_frames_are_answered_before_their_depth_and_mapped_from_the_depth_behind
     direct motion before any depth of its own; its depth is then computed on the depth thread, and it
     is refined and fused from that depth and is the next answer's reference."""
     import threading
-    from types import SimpleNamespace
 
     from colde_core.geometry import invert_pose
 
@@ -970,11 +978,7 @@ def test_frames_are_answered_before_their_depth_and_mapped_from_the_depth_behind
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     posenet, depth_threads = [], []
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon.preparer.model = SimpleNamespace(pose_session=object())
-        recon.preparer.relative_motion = lambda f, rgb: (
-            posenet.append(f.index)
-            or (None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam)
-        )
+        posenet_from_truth(recon, seq, asked=posenet)
         depth = recon.preparer.depth
         recon.preparer.depth = lambda *a: depth_threads.append(threading.current_thread().name) or depth(*a)
         answers, behind = [], []
@@ -1004,9 +1008,6 @@ def depth_held_on_frame_10(phantom_seq):
     on frame 10 (until ``gate`` is set), so 11-14 are answered from their motion alone. Yields
     ``(recon, seq, gate)``."""
     import threading
-    from types import SimpleNamespace
-
-    from colde_core.geometry import invert_pose
 
     path, _, _ = phantom_seq
     seq = open_sequence(path)
@@ -1014,10 +1015,7 @@ def depth_held_on_frame_10(phantom_seq):
     cfg.tracker = replace(cfg.tracker, method="frame", stride=2, scale_anchor=0.0, aligner="icp")
     gate = threading.Event()
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon.preparer.model = SimpleNamespace(pose_session=object())
-        recon.preparer.relative_motion = lambda f, rgb: (
-            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
-        )
+        posenet_from_truth(recon, seq)  # PoseNet's motion comes from the truth
         depth = recon.preparer.depth
         recon.preparer.depth = lambda frame, *a: (frame.index != 10 or gate.wait(30)) and depth(frame, *a)
         for k in range(15):
@@ -1082,10 +1080,8 @@ def test_a_paused_stream_maps_its_last_frames_without_waiting_for_the_next(phant
 def test_a_paused_streams_last_frame_whose_depth_is_unusable_is_asked_once(phantom_seq, monkeypatch):
     """The newest frame's depth is refused (``FrameError``: no wall shows) while the stream pauses:
     it stays unmapped, and the pause asks for it once, not at every refresh."""
-    from types import SimpleNamespace
 
     import fusion.live
-    from colde_core.geometry import invert_pose
     from fusion.frames import FrameError
 
     monkeypatch.setattr(fusion.live, "PAUSE_S", 0.0)
@@ -1094,10 +1090,7 @@ def test_a_paused_streams_last_frame_whose_depth_is_unusable_is_asked_once(phant
     cfg = ReconConfig(depth_source="gt", pose_source="track", deferred=True)
     asked = []
     with Reconstruction(seq.intrinsics, cfg, background=False) as recon:
-        recon.preparer.model = SimpleNamespace(pose_session=object())
-        recon.preparer.relative_motion = lambda f, rgb: (
-            None if f.index == 0 else invert_pose(seq[f.index].T_world_cam) @ seq[f.index - 1].T_world_cam
-        )
+        posenet_from_truth(recon, seq)  # PoseNet's motion comes from the truth
         depth = recon.preparer.depth
 
         def refused_for_3(frame, *a):
