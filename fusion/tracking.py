@@ -30,7 +30,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from colde_core.geometry import backproject, invert_pose, project
+from colde_core.geometry import backproject, interpolate_pose, invert_pose, project
 from colde_core.types import Intrinsics
 from fusion.config import TrackerConfig
 from fusion.volume import TSDFVolume
@@ -543,6 +543,10 @@ class FrameTracker(Tracker):
             )
             if photometric > self.cfg.max_photometric:
                 continue
+            if not lost and self.cfg.revisit_blend < 1:  # part of the way: one anchor's error is not taken whole
+                w = self.cfg.revisit_blend
+                placed.T_world_cam = interpolate_pose(T, placed.T_world_cam, w)
+                gain = result.depth_gain ** (1 - w) * gain**w
             placed.depth_gain, placed.reason = (
                 gain,
                 "relocalised against the map" if lost else "revisit: aligned to the map",

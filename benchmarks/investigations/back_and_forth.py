@@ -1,7 +1,7 @@
 """Withdrawals that go back over wall already seen, offline: the map, and what it costs over time.
 
     .venv/bin/python benchmarks/investigations/back_and_forth.py [--seeds tune/seed-2002 tune/seed-2003 ...]
-        [--set KEY=VALUE ...] [--out out/back-and-forth]
+        [--set KEY=VALUE ...] [--drop K ...] [--out out/back-and-forth]
     .venv/bin/python benchmarks/investigations/back_and_forth.py --long tune/seed-2002 [--passes 6] [--set ...]
 
 Each phantom clip is replayed two ways, each written as its own phantom sequence (the same colon,
@@ -10,10 +10,12 @@ mesh and surveyed wall; frames symlinked, ``benchmarks/investigations/revisit.py
 - ``back``: forward to 3/4 of the clip, back to 0.45, forward to the end;
 - ``soak``: forward to 0.8, then back to 0.2 and forward to 0.8 twice more, then to the end.
 
-``colde-reconstruct`` (the shipped model, the offline frame tracker) maps each, and the table gives
-the map's accuracy, completeness, 1 cm^2 holes, the trajectory error, the layering (the map's wall
-near the true wall over the true wall near the map, ``revisit.layering``) and the frames the
-tracker placed against an anchor of the map (``tracker.revisit``).
+``--drop K``: each replay also with its K-th frame left out, a one-frame change that shows how far
+the map moves with it. ``colde-reconstruct`` (the shipped model, the offline frame tracker) maps
+each, and the table gives the map's accuracy, completeness, 1 cm^2 holes, the trajectory error,
+the layering (the map's wall near the true wall over the true wall near the map,
+``revisit.layering``) and the frames the tracker placed against an anchor of the map
+(``tracker.revisit``).
 
 ``--long``: one clip played back and forth ``--passes`` times over 0.2-0.8 of it, in process; every
 120 frames the voxel blocks of the map, the tracker's anchors and revisits, and the process's
@@ -53,12 +55,16 @@ def order(n: int, kind: str, passes: int = 3) -> list[int]:
     return o + list(range(a + 1, n))
 
 
-def replay(seq: str, kind: str, out: Path, passes: int = 3) -> Path:
+def replay(seq: str, kind: str, out: Path, passes: int = 3, drop: int | None = None) -> Path:
+    """The replay written as a phantom sequence; ``drop``: with that frame of the replay left out."""
     src = DATA / seq
     n = len(tum.read(src / "poses.txt")[0])
-    clip = out / "clips" / f"{src.name}-{kind}{passes if kind == 'soak' else ''}"
+    clip = (
+        out / "clips" / f"{src.name}-{kind}{passes if kind == 'soak' else ''}{'' if drop is None else f'-drop{drop}'}"
+    )
     if not clip.exists():
-        write_reordered(src, clip, order(n, kind, passes))
+        frames = order(n, kind, passes)
+        write_reordered(src, clip, frames if drop is None else frames[:drop] + frames[drop + 1 :])
     return clip
 
 
@@ -71,8 +77,8 @@ def table(args) -> None:
     print("|---|---|---|---|---|---|---|---|")
     acc = []
     for seq in args.seeds:
-        for kind in ("back", "soak"):
-            clip = replay(seq, kind, out)
+        for kind, drop in [(k, d) for k in args.kind or ("back", "soak") for d in [None, *args.drop]]:
+            clip = replay(seq, kind, out, drop=drop)
             o = out / "maps" / clip.name
             offline(clip, o, args.model, args.set)
             sc = scores(evaluate_reconstruction(o, clip))
@@ -88,7 +94,7 @@ def table(args) -> None:
                 flush=True,
             )
     print(
-        f"mean accuracy over the {len(acc)} clips: {np.mean(acc):.3f} mm"
+        f"mean accuracy over the {len(acc)} clips: {np.mean(acc):.3f} mm, worst {np.max(acc):.3f}"
         + (f" (set {' '.join(args.set)})" if args.set else "")
     )
 
@@ -136,6 +142,14 @@ def main() -> None:
     p.add_argument("--model")
     p.add_argument("--set", action="append", default=[], help="KEY=VALUE config override (repeatable)")
     p.add_argument("--out", default="out/back-and-forth")
+    p.add_argument("--kind", choices=["back", "soak"], action="append", help="only these replays (default: both)")
+    p.add_argument(
+        "--drop",
+        type=int,
+        action="append",
+        default=[],
+        help="each replay also with this frame of it left out (repeatable): how much one frame moves the map",
+    )
     args = p.parse_args()
     long_run(args) if args.long else table(args)
 
