@@ -59,23 +59,6 @@ def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
 
 
-def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
-    """The axis-angle vector (3,) in radians of a rotation matrix (3, 3): the inverse of
-    ``axis_angle_to_matrix``."""
-    q = matrix_to_quat(R)  # x, y, z, w with w >= 0: the angle is in [0, pi]
-    s = np.linalg.norm(q[:3])
-    if s < 1e-12:
-        return np.zeros(3)
-    return q[:3] / s * 2.0 * np.arctan2(s, q[3])
-
-
-def interpolate_pose(A: np.ndarray, B: np.ndarray, w: float) -> np.ndarray:
-    """The rigid transform ``w`` of the way from ``A`` (w = 0) to ``B`` (w = 1): the translation
-    linearly, the rotation along the shortest arc."""
-    R = A[:3, :3] @ axis_angle_to_matrix(w * matrix_to_axis_angle(A[:3, :3].T @ B[:3, :3]))
-    return make_pose(R, (1 - w) * A[:3, 3] + w * B[:3, 3])
-
-
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4x4 rigid transform from a rotation (3, 3) and a translation (3,)."""
     T = np.eye(4)

@@ -115,9 +115,6 @@ class TrackerConfig:
     """Revisit: ... and looking within this angle of its view direction."""
     revisit_every: int = 4
     """Revisit: at most every n-th tracked frame tries an anchor (one ICP each)."""
-    revisit_blend: float = 1.0
-    """Revisit: the share of the way from the tracked pose (and depth scale) to the anchor's placement
-    that the frame takes (1: the placement itself)."""
     stride: int | None = None
     """Alignment uses every n-th pixel of the frame, and the model is rendered at that size. History:
     2026-12-21-settings-history.md."""
@@ -337,8 +334,6 @@ class ReconConfig:
             its = getattr(self.tracker, name)
             if not its or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 1 for i in its):
                 raise ValueError(f"tracker.{name} must be a list of iteration counts of at least 1, got {its!r}")
-        if not 0 < self.tracker.revisit_blend <= 1:
-            raise ValueError(f"tracker.revisit_blend must be in (0, 1], got {self.tracker.revisit_blend}")
         if self.tracker.icp_every < 1:
             raise ValueError(f"tracker.icp_every must be at least 1, got {self.tracker.icp_every}")
         if not isinstance(self.tracker.keyframe_every, int) or self.tracker.keyframe_every < 1:

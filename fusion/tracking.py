@@ -30,7 +30,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from colde_core.geometry import backproject, interpolate_pose, invert_pose, project
+from colde_core.geometry import backproject, invert_pose, project
 from colde_core.types import Intrinsics
 from fusion.config import TrackerConfig
 from fusion.volume import TSDFVolume
@@ -61,6 +61,9 @@ class TrackResult:
     depth_gain: float = 1.0
     """``frame`` method: the factor the frame's depth was multiplied by to match the previous
     frame's; the caller integrates the depth times this."""
+    anchored: bool = False
+    """``frame`` method: placed against an anchor of the map (a revisit or a relocalisation): the
+    frames after it align to it, so that the pose and depth scale it took carry on."""
 
 
 @dataclass
@@ -543,10 +546,7 @@ class FrameTracker(Tracker):
             )
             if photometric > self.cfg.max_photometric:
                 continue
-            if not lost and self.cfg.revisit_blend < 1:  # part of the way: one anchor's error is not taken whole
-                w = self.cfg.revisit_blend
-                placed.T_world_cam = interpolate_pose(T, placed.T_world_cam, w)
-                gain = result.depth_gain ** (1 - w) * gain**w
+            placed.anchored = True
             placed.depth_gain, placed.reason = (
                 gain,
                 "relocalised against the map" if lost else "revisit: aligned to the map",
@@ -645,7 +645,7 @@ class FrameTracker(Tracker):
             _, valid = self.points(depth, volume)
             if valid.sum() < self.cfg.keyframe_min_points * len(self.keyframe.points):
                 return  # much of it hidden (water, bubbles): the next frame aligns to the fuller view
-        if self.keyframe is not None and self._since_key < self.cfg.keyframe_every:
+        if self.keyframe is not None and self._since_key < self.cfg.keyframe_every and not result.anchored:
             self._latest = (depth, rgb, T_world_cam, volume)  # the keyframe to be, should a gap come next
             return
         self._latest = None

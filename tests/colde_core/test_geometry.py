@@ -5,10 +5,8 @@ from colde_core import tum
 from colde_core.geometry import (
     axis_angle_to_matrix,
     backproject,
-    interpolate_pose,
     invert_pose,
     make_pose,
-    matrix_to_axis_angle,
     matrix_to_quat,
     orthonormalize,
     project,
@@ -75,24 +73,6 @@ def test_pose_chain_and_inverse():
     p_b = rng.normal(size=(4, 3))
     assert np.allclose(transform_points(T_world_b, p_b), transform_points(T_world_a, transform_points(T_a_b, p_b)))
     assert np.allclose(invert_pose(T_world_b) @ T_world_b, np.eye(4))
-
-
-def test_axis_angle_round_trip_and_pose_interpolation_along_the_shortest_arc():
-    rng = np.random.default_rng(3)
-    for _ in range(50):
-        v = rng.normal(size=3)
-        v *= rng.uniform(0.01, np.pi - 0.01) / np.linalg.norm(v)
-        assert np.allclose(matrix_to_axis_angle(axis_angle_to_matrix(v)), v, atol=1e-9)
-    assert np.allclose(matrix_to_axis_angle(np.eye(3)), 0.0)
-    A, B = random_pose(rng), random_pose(rng)
-    assert np.allclose(interpolate_pose(A, B, 0.0), A) and np.allclose(interpolate_pose(A, B, 1.0), B)
-    half = interpolate_pose(A, B, 0.5)
-    # halfway: the same rotation from A to it as from it to B, the translation at the midpoint
-    assert np.allclose(invert_pose(A)[:3, :3] @ half[:3, :3], invert_pose(half)[:3, :3] @ B[:3, :3], atol=1e-9)
-    assert np.allclose(half[:3, 3], (A[:3, 3] + B[:3, 3]) / 2)
-    angle = np.linalg.norm(matrix_to_axis_angle(A[:3, :3].T @ B[:3, :3]))
-    quarter = np.linalg.norm(matrix_to_axis_angle(A[:3, :3].T @ interpolate_pose(A, B, 0.25)[:3, :3]))
-    assert quarter == pytest.approx(0.25 * angle, abs=1e-9)
 
 
 def test_orthonormalize_keeps_a_chain_of_tracked_poses_rigid():

@@ -525,14 +525,6 @@ def test_frame_tracker_can_run_icp_on_every_nth_frame_only(phantom_seq):
         config_from_dict({"tracker": {"icp_every": 0}})
 
 
-def test_a_revisit_blend_outside_zero_to_one_is_refused():
-    from fusion.config import config_from_dict
-
-    for blend in (0.0, 1.5):
-        with pytest.raises(ValueError, match=f"tracker.revisit_blend must be in \\(0, 1\\], got {blend}"):
-            config_from_dict({"tracker": {"revisit_blend": blend}})
-
-
 def test_the_frame_tracker_takes_a_new_keyframe_every_nth_aligned_frame(phantom_seq):
     """``keyframe_every`` 2 (the default): frames 1 and 2 both align to frame 0, frame 2 becomes
     the keyframe, frames 3 and 4 align to it; the poses stay on the true path. After a gap the
@@ -1355,14 +1347,14 @@ def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
     assert gaps["space"] < gaps["footprint"]
 
 
-@pytest.mark.parametrize("revisit, blend", [(False, 1.0), (True, 1.0), (True, 0.5)])
-def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phantom_seq, revisit, blend):
+@pytest.mark.parametrize("revisit", [False, True])
+def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phantom_seq, revisit):
     """Forward along the clip and back over half of it on exact depth, with the chain of frames
     knocked 0.06 x scale sideways at the turn (drift). Frame to frame, the way back keeps the
     offset; with revisits, frames back near an anchor left long ago are aligned to it and the
-    offset goes (down to the anchors' own error, about 0.015 x scale on this clip). With
-    ``revisit_blend`` 0.5 each revisit takes half the way to the anchor's placement: the first one
-    halves the offset, and the ones after it take the rest."""
+    offset goes (down to the anchors' own error, about 0.015 x scale on this clip). Every frame
+    placed by an anchor becomes the keyframe, so that the frames after it carry its pose and scale
+    on."""
     from colde_core.geometry import invert_pose
     from fusion.config import TrackerConfig, VolumeConfig
     from fusion.tracking import TRACKED, make_tracker
@@ -1375,19 +1367,13 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
     G0 = invert_pose(seq[0].T_world_cam)
     truth = {i: G0 @ seq[i].T_world_cam for i in range(len(seq))}
     cfg = TrackerConfig(
-        method="frame",
-        revisit=revisit,
-        revisit_path_rel=0.5,
-        revisit_every=1,
-        revisit_blend=blend,
-        anchor_spacing_rel=0.1,
-        aligner="icp",
+        method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1, aligner="icp"
     )  # exact depth: ICP
     tracker = make_tracker(cfg, seq.intrinsics, scale)
     n = len(seq)
     order = list(range(n)) + list(range(n - 2, n // 2, -1))
     drift = np.eye(4)
-    errors, first_revisit = [], None
+    errors, first_revisit, rekeyed = [], None, 0
     for step, i in enumerate(order):
         if step == n:  # the turn: everything chained from here on is off by the drift
             drift[:3, 3] = [0.06 * scale, 0.0, 0.0]
@@ -1397,6 +1383,8 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
         assert r.state == TRACKED, (step, r.reason)
         tracker.accept(seq[i].depth_mm, seq[i].rgb, r.T_world_cam, r, volume)
         if r.reason.startswith("revisit"):
+            assert r.anchored
+            rekeyed += np.allclose(tracker.keyframe.T_world_cam, r.T_world_cam)  # the next frame aligns to it
             if first_revisit is None:  # the offset the chain had, and what is left of it
                 first_revisit = (np.linalg.norm(drift[:3, 3]), np.linalg.norm(r.T_world_cam[:3, 3] - truth[i][:3, 3]))
             drift = r.T_world_cam @ invert_pose(truth[i])  # what the chain carries on from
@@ -1404,11 +1392,9 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
     back = np.mean(errors[-5:])  # the last five frames of the way back
     if revisit:
         before, after = first_revisit
-        if blend < 1:
-            assert after == pytest.approx(blend * before, rel=0.35)  # part of the way, not all of it
-        else:
-            assert after < 0.35 * before
+        assert after < 0.35 * before  # the anchor's placement, not the chain's
         assert tracker.revisits >= 5
+        assert rekeyed == tracker.revisits  # every one, whatever the keyframe_every count was (2 here)
         assert len(tracker.anchors) < n / 2  # spaced out: not every keyframe
         assert back < 0.03 * scale
     else:
