@@ -512,6 +512,8 @@ def describe_session(session: Session) -> dict:
         "refiner": {
             "refined": session.recon.refiner.refined,
             "passed_over": session.recon.refiner.passed_over,
+            # refined frames the tracker placed against an anchor of the map (revisits, relocalisations)
+            "placed_by_map": getattr(session.recon.tracker, "revisits", 0),
             "waiting": session.recon.refiner.waiting,
             "light": session.pipeline.light,  # frames answered from their motion alone while the map was behind
         }

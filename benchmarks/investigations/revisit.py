@@ -150,9 +150,9 @@ def main() -> None:
     print(
         "\n| clip | map | run | accuracy mm | completeness | 1 cm^2 recall "
         "/ precision | coverage shown / true | layering | live p95 ms, "
-        "dropped |"
+        "dropped | placed by the map |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     result = []
     for clip, kind, o, s in sorted(rows, key=lambda r: (r[1], str(r[0]), str(r[2]))):
         sc = scores(evaluate_reconstruction(o, clip))
@@ -160,10 +160,11 @@ def main() -> None:
         h = sc["holes_1cm2"]
         cov = sc["coverage"]
         speed = f"{s['latency_ms']['p95']:.1f}, {s['dropped']}/{s['frames']}" if s else "-"
+        placed = (s.get("refiner") or {}).get("placed_by_map", "-") if s else "-"
         print(
             f"| {clip.name} | {kind} | {o.name} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% "
             f"| {h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | "
-            f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}% | {lay:.2f} | {speed} |",
+            f"{100 * cov[0]:.1f}% / {100 * cov[1]:.1f}% | {lay:.2f} | {speed} | {placed} |",
             flush=True,
         )
         result.append({"clip": str(clip), "map": kind, "out": str(o), **sc, "layering": lay})

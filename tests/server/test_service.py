@@ -266,3 +266,4 @@ def test_a_paused_stream_has_every_answered_frame_refined_or_passed_over_before_
     assert len(answered) >= 20, [m["status"] for m in messages if m["type"] == "frame"]
     n = len(frames)
     assert refiner["refined"] + refiner["passed_over"] == n, refiner  # 27 of 30 without the pause's depth
+    assert refiner["placed_by_map"] == 0  # a forward withdrawal never comes back over its wall
