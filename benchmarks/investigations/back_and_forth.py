@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the user benchmarks it builds on
 from live_map import offline, scores
-from revisit import layering, write_reordered
+from revisit import layering, leave_out, write_reordered
 
 from colde_core import tum
 from fusion.evaluate import evaluate_reconstruction
@@ -63,8 +63,7 @@ def replay(seq: str, kind: str, out: Path, passes: int = 3, drop: int | None = N
         out / "clips" / f"{src.name}-{kind}{passes if kind == 'soak' else ''}{'' if drop is None else f'-drop{drop}'}"
     )
     if not clip.exists():
-        frames = order(n, kind, passes)
-        write_reordered(src, clip, frames if drop is None else frames[:drop] + frames[drop + 1 :])
+        write_reordered(src, clip, leave_out(order(n, kind, passes), drop))
     return clip
 
 

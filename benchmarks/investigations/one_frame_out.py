@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the user benchmarks it builds on
 from live_map import offline, scores
-from revisit import turn_back_order, write_reordered
+from revisit import leave_out, turn_back_order, write_reordered
 
 from colde_core import tum
 from fusion.evaluate import evaluate_reconstruction
@@ -43,7 +43,7 @@ def main() -> None:
         if not -1 <= k < len(order):
             raise SystemExit(f"--drop {k}: the replay has frames 0-{len(order) - 1} (-1: none left out)")
         clip = out / "clips" / f"{src.name}-drop{k}"
-        write_reordered(src, clip, order if k < 0 else order[:k] + order[k + 1 :])
+        write_reordered(src, clip, leave_out(order, k))
         o = out / "maps" / clip.name
         offline(clip, o, None, args.set)
         sc = scores(evaluate_reconstruction(o, clip))

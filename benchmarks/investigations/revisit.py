@@ -50,6 +50,11 @@ def turn_back_order(positions: np.ndarray, back_mm: float) -> tuple[list[int], i
     return order, a, b
 
 
+def leave_out(order: list[int], k: int | None) -> list[int]:
+    """``order`` without its k-th frame (None or negative: all of it): a one-frame change to a replay."""
+    return order if k is None or k < 0 else order[:k] + order[k + 1 :]
+
+
 def write_reordered(src: Path, dst: Path, order: list[int]) -> None:
     if dst.exists():
         shutil.rmtree(dst)
