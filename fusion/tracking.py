@@ -420,6 +420,8 @@ class Anchor:
 
     key: Keyframe
     travelled: float
+    cloud: o3d.geometry.PointCloud | None = None
+    """The key's view at ICP's width (``TRACKING_WIDTH``), built on the first revisit: what a revisit aligns to."""
 
 
 class FrameTracker(Tracker):
@@ -531,13 +533,16 @@ class FrameTracker(Tracker):
         if not found:
             return result
         self._since_revisit = 0
-        colors = self.small_image(rgb)[valid].astype(np.float32) / 255 if self.cfg.photometric else None
+        # ICP at its own width: at the odometry's it costs about 200 ms a try on two cores, 10 times an alignment
+        k = self._icp_step
+        points, valid = points[::k, ::k], valid[::k, ::k]
+        colors = self.small_image(rgb)[::k, ::k][valid].astype(np.float32) / 255 if self.cfg.photometric else None
         for _, a in sorted(found, key=lambda f: f[0])[: 2 if lost else 1]:
             T_a_cam = invert_pose(a.key.T_world_cam) @ T
             gain = depth_gain(a.key.points, invert_pose(T_a_cam), self.small_image(depth), self.small.K) ** (
                 1 - self.cfg.scale_anchor
             )
-            T_a_cam, overlap, residual = self._icp(gain * points[valid], self.cloud(a.key), T_a_cam, colors)
+            T_a_cam, overlap, residual = self._icp(gain * points[valid], self._anchor_cloud(a), T_a_cam, colors)
             placed = self._judge(a.key.T_world_cam @ T_a_cam, T, overlap, residual)
             if placed.state != TRACKED or overlap < self.cfg.keyframe_overlap:
                 continue
@@ -554,6 +559,29 @@ class FrameTracker(Tracker):
             self.revisits += 1
             return placed
         return result
+
+    @property
+    def _icp_step(self) -> int:
+        """Every how many points of the decimated image a revisit's ICP takes (``TRACKING_WIDTH``)."""
+        return max(1, self.small.width // TRACKING_WIDTH)
+
+    def _anchor_cloud(self, a: Anchor) -> o3d.geometry.PointCloud:
+        """``a.cloud``: the anchor's decimated depth taken every ``_icp_step``-th pixel, with its normals (and
+        colours), built on first use."""
+        if a.cloud is None:
+            k = self._icp_step
+            depth = a.key.depth[::k, ::k]
+            K = self.small.K.copy()
+            K[:2] /= k  # pixel (u, v) here is pixel (k u, k v) of the decimated image
+            points = backproject(depth, K).astype(np.float32)
+            ok, normals = depth > 0, None
+            if not self.cfg.pca_normals:
+                normals = depth_normals(points)
+                ok &= np.abs(normals).sum(-1) > 0
+                normals = normals[ok]
+            colors = self.small_image(a.key.rgb)[::k, ::k][ok] if self.cfg.photometric else None
+            a.cloud = self.cloud(Keyframe(a.key.T_world_cam, None, points[ok], normals=normals, colors=colors))
+        return a.cloud
 
     def _align(self, gain, depth, rgb, points, valid, T_key_cam, colors):
         """This frame (its depth times ``gain``) aligned to the keyframe from ``T_key_cam``: ICP

@@ -1347,17 +1347,18 @@ def test_holes_on_true_depth_are_drawn_in_the_unseen_space(tmp_path):
     assert gaps["space"] < gaps["footprint"]
 
 
-@pytest.mark.parametrize("revisit", [False, True])
-def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phantom_seq, revisit):
+@pytest.mark.parametrize(("revisit", "aligner"), [(False, "icp"), (True, "icp"), (True, "odometry")])
+def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phantom_seq, revisit, aligner):
     """Forward along the clip and back over half of it on exact depth, with the chain of frames
     knocked 0.06 x scale sideways at the turn (drift). Frame to frame, the way back keeps the
     offset; with revisits, frames back near an anchor left long ago are aligned to it and the
     offset goes (down to the anchors' own error, about 0.015 x scale on this clip). Every frame
     placed by an anchor becomes the keyframe, so that the frames after it carry its pose and scale
-    on."""
+    on. Behind the odometry (which aligns twice as many points across) a revisit's ICP still takes
+    ICP's own width."""
     from colde_core.geometry import invert_pose
     from fusion.config import TrackerConfig, VolumeConfig
-    from fusion.tracking import TRACKED, make_tracker
+    from fusion.tracking import TRACKED, TRACKING_WIDTH, make_tracker
     from fusion.volume import TSDFVolume
 
     path, _, _ = phantom_seq
@@ -1367,8 +1368,8 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
     G0 = invert_pose(seq[0].T_world_cam)
     truth = {i: G0 @ seq[i].T_world_cam for i in range(len(seq))}
     cfg = TrackerConfig(
-        method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1, aligner="icp"
-    )  # exact depth: ICP
+        method="frame", revisit=revisit, revisit_path_rel=0.5, revisit_every=1, anchor_spacing_rel=0.1, aligner=aligner
+    )
     tracker = make_tracker(cfg, seq.intrinsics, scale)
     n = len(seq)
     order = list(range(n)) + list(range(n - 2, n // 2, -1))
@@ -1397,6 +1398,9 @@ def test_a_revisit_is_placed_by_the_wall_seen_before_not_by_the_drift_since(phan
         assert rekeyed == tracker.revisits  # every one, whatever the keyframe_every count was (2 here)
         assert len(tracker.anchors) < n / 2  # spaced out: not every keyframe
         assert back < 0.03 * scale
+        step = max(1, tracker.small.width // TRACKING_WIDTH)
+        aligned_to = [a for a in tracker.anchors if a.cloud is not None]
+        assert aligned_to and all(len(a.cloud.points) <= 1.2 * len(a.key.points) / step**2 for a in aligned_to)
     else:
         assert tracker.revisits == 0
         assert back > 0.05 * scale
