@@ -12,7 +12,8 @@ turned-back clip streamed N times, each into a session of its own, for the run-t
 ``colde-reconstruct``. Printed for each: the map's accuracy, completeness,
 hole recall and precision at 1 cm^2, the coverage shown, and the **layering**: the map's wall
 area within 2 mm of the true wall over the true wall area within 2 mm of the map (1: one layer;
-a wall mapped twice, offset by drift, reads up to 2).
+a wall mapped twice, offset by drift, reads up to 2); and for a live map, the frames its refiner
+placed against the map and those it passed over.
 """
 
 from __future__ import annotations
@@ -155,7 +156,7 @@ def main() -> None:
     print(
         "\n| clip | map | run | accuracy mm | completeness | 1 cm^2 recall "
         "/ precision | coverage shown / true | layering | live p95 ms, "
-        "dropped | placed by the map |"
+        "dropped | placed by the map, passed over |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
     result = []
@@ -165,7 +166,8 @@ def main() -> None:
         h = sc["holes_1cm2"]
         cov = sc["coverage"]
         speed = f"{s['latency_ms']['p95']:.1f}, {s['dropped']}/{s['frames']}" if s else "-"
-        placed = (s.get("refiner") or {}).get("placed_by_map", "-") if s else "-"
+        refiner = (s.get("refiner") or {}) if s else {}
+        placed = f"{refiner.get('placed_by_map', '-')}, {refiner.get('passed_over', '-')}" if s else "-"
         print(
             f"| {clip.name} | {kind} | {o.name} | {sc['accuracy_mm']:.3f} | {100 * sc['completeness']:.1f}% "
             f"| {h[0]:.2f} ({h[2]}/{h[3]}) / {h[1]:.2f} ({h[4]}/{h[5]}) | "
