@@ -7,11 +7,13 @@
     budget.describe()                # rates, level, what is shed, "mapping 12 of 20 frames a second"
 
 Over the last ``WINDOW_S`` seconds the session counts the frames it received, answered and
-mapped (the refiner's). When more than ``1 - LOW`` of them are dropped it sheds the next step
-of ``SHED_ORDER``, least harm to the map first; when no more than ``1 - HIGH`` are, for
-``HOLD_S`` seconds, it takes the last step back. Nothing is set by hand. The steps touch neither
-the networks nor the refined frames: only how often the mesh and the holes are rebuilt (the
-mesher's process took a quarter of the CPU on a 2-core machine: ``docs/performance.md``).
+mapped (the refiner's). When more than ``1 - LOW`` of them are dropped, or more than
+``1 - MAP_LOW`` were not mapped (the refiner passed them over), it sheds the next step of
+``SHED_ORDER``, least harm to the map first; when no more than ``1 - HIGH`` are dropped and no
+more than ``1 - MAP_HIGH`` passed over, for ``HOLD_S`` seconds, it takes the last step back.
+Nothing is set by hand. The steps touch neither the networks nor the refined frames: only how
+often the mesh and the holes are rebuilt (the mesher's process took a quarter of the CPU on a
+2-core machine: ``docs/performance.md``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ from collections import deque
 WINDOW_S = 4.0
 LOW, HIGH = 0.92, 0.99
 """Shed a step when fewer than LOW of the window's frames were answered; step back above HIGH."""
+MAP_LOW, MAP_HIGH = 0.8, 0.95
+"""... or fewer than MAP_LOW of them were mapped; a step back also needs more than MAP_HIGH mapped. A frame passed
+over leaves a gap that the next refined frame's tracking must bridge: the live map is made of the refined frames."""
 HOLD_S = 8.0
 """A step is kept at least this long, and a step back waits this long after the last change."""
 MIN_FRAMES = 20
@@ -63,10 +68,11 @@ class Budget:
             if n < MIN_FRAMES:
                 return self.level
             share = sum(kind == "answered" for _, kind in self._events) / n
+            mapped = min(1.0, (self._refined[-1][1] - self._refined[0][1]) / (n - 1))  # n frames, n - 1 steps
             since = now - self._changed
-            if share < LOW and self.level < len(SHED_ORDER) and since >= HOLD_S / 4:
+            if (share < LOW or mapped < MAP_LOW) and self.level < len(SHED_ORDER) and since >= HOLD_S / 4:
                 self.level, self._changed = self.level + 1, now
-            elif share > HIGH and self.level > 0 and since >= HOLD_S:
+            elif share > HIGH and mapped > MAP_HIGH and self.level > 0 and since >= HOLD_S:
                 self.level, self._changed = self.level - 1, now
             return self.level
 
