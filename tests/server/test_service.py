@@ -267,3 +267,31 @@ def test_a_paused_stream_has_every_answered_frame_refined_or_passed_over_before_
     n = len(frames)
     assert refiner["refined"] + refiner["passed_over"] == n, refiner  # 27 of 30 without the pause's depth
     assert refiner["placed_by_map"] == 0  # a forward withdrawal never comes back over its wall
+
+
+def test_a_withdrawal_that_turns_back_is_placed_by_the_wall_mapped_before_through_the_server(tmp_path):
+    """A phantom colon streamed at 20 fps forward to three quarters of the way, back over about
+    20 mm of path and forward again, with the shipped model: the live refiner aligns frames of the
+    way back to anchors of the map (``colde-reconstruct`` of the same frames places 9), and the
+    session state counts them."""
+    import asyncio
+
+    from colde_core.phantom import PhantomConfig, simulate
+    from server.client import ColdeClient
+
+    root = Path(__file__).resolve().parents[2]
+    clip = tmp_path / "colon"
+    simulate(PhantomConfig(seed=3000, frames=100, width=160, height=128), clip, progress=False)
+    seq = open_sequence(clip)
+    order = list(range(0, 76)) + list(range(74, 35, -1)) + list(range(37, 100))
+    (tmp_path / "data").mkdir()
+    server = Server(root / "models" / "colde-phantom", tmp_path / "data")
+    try:
+        client = ColdeClient(server.url, TOKEN)
+        sid = client.create_session(camera_to_json(seq.intrinsics))["session_id"]
+        asyncio.run(client.stream(sid, (jpeg(seq[i].rgb) for i in order), fps=20.0))
+        state = client.state(sid)
+    finally:
+        server.stop()
+    assert state["frames"]["received"] == len(order), state["frames"]
+    assert state["refiner"]["placed_by_map"] >= 3, state["refiner"]
