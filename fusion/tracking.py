@@ -533,7 +533,7 @@ class FrameTracker(Tracker):
         if not found:
             return result
         self._since_revisit = 0
-        # ICP at its own width: at the odometry's it costs about 200 ms a try on two cores, 10 times an alignment
+        # ICP at its own width: at the odometry's it cost about 200 ms a try on two cores, 20 times an alignment
         k = self._icp_step
         points, valid = points[::k, ::k], valid[::k, ::k]
         colors = self.small_image(rgb)[::k, ::k][valid].astype(np.float32) / 255 if self.cfg.photometric else None
