@@ -190,7 +190,7 @@ def recv_handover(conn) -> Handover | None:
 
 
 def _child(conn, cfg: ReconConfig) -> None:
-    if cfg.holes.mesher_nice:
+    if cfg.holes.mesher_nice and not hasattr(os, "setpriority"):  # elsewhere the parent set it (Mesher)
         os.nice(cfg.holes.mesher_nice)
     state = MeshState(cfg)
     while True:
@@ -240,6 +240,10 @@ class Mesher:
                 os.environ["OMP_NUM_THREADS"] = str(cfg.holes.mesher_threads)
                 try:
                     self._proc.start()
+                    if cfg.holes.mesher_nice and hasattr(os, "setpriority"):
+                        # from here, not in the child: a spawned child imports its modules before its
+                        # own code runs, and those imports would take the cores beside a session's first frames
+                        self._lower_priority(cfg.holes.mesher_nice)
                 finally:
                     if saved is None:
                         os.environ.pop("OMP_NUM_THREADS")
@@ -303,6 +307,13 @@ class Mesher:
             if self.on_update is not None:
                 self.on_update(result)
         self._idle.set()
+
+    def _lower_priority(self, nice: int) -> None:
+        pid = self._proc.pid
+        try:
+            os.setpriority(os.PRIO_PROCESS, pid, min(19, os.getpriority(os.PRIO_PROCESS, pid) + nice))
+        except OSError:  # it exited already: the reader reports that
+            pass
 
     def _read(self) -> None:
         while True:
