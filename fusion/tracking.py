@@ -247,16 +247,22 @@ class Tracker:
             reason = f"implausible correction ({moved / self.scale:.2f} x scale, {turned:.1f} deg)"
         return TrackResult(T if not reason else T_guess, LOST if reason else TRACKED, True, overlap, residual, reason)
 
-    def _make_keyframe(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, volume: TSDFVolume) -> None:
-        points, valid = self.points(depth, volume)
+    def _surface(self, points: np.ndarray, valid: np.ndarray, small_rgb: np.ndarray):
+        """(points (n, 3), their normals or None with ``pca_normals``, their colours or None) of an
+        organised point map where ``valid``, leaving out the points without image-neighbour normals."""
         ok, normals = valid, None
         if not self.cfg.pca_normals:
             normals = depth_normals(points)
             ok = valid & (np.abs(normals).sum(-1) > 0)
             normals = normals[ok]
+        colors = small_rgb[ok] if self.cfg.photometric else None
+        return np.ascontiguousarray(points[ok]), normals, colors
+
+    def _make_keyframe(self, depth: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray, volume: TSDFVolume) -> None:
+        points, valid = self.points(depth, volume)
+        points, normals, colors = self._surface(points, valid, self.small_image(rgb))
         small_depth = np.where(valid, self.small_image(depth), 0).astype(np.float32)
-        colors = self.small_image(rgb)[ok] if self.cfg.photometric else None
-        self.keyframe = Keyframe(T_world_cam, None, np.ascontiguousarray(points[ok]), rgb, small_depth, normals, colors)
+        self.keyframe = Keyframe(T_world_cam, None, points, rgb, small_depth, normals, colors)
         if not (self.method == "frame" and self.cfg.aligner == "odometry"):
             self.cloud(self.keyframe)  # ICP aligns to it every frame: built now
 
@@ -573,14 +579,10 @@ class FrameTracker(Tracker):
             depth = a.key.depth[::k, ::k]
             K = self.small.K.copy()
             K[:2] /= k  # pixel (u, v) here is pixel (k u, k v) of the decimated image
-            points = backproject(depth, K).astype(np.float32)
-            ok, normals = depth > 0, None
-            if not self.cfg.pca_normals:
-                normals = depth_normals(points)
-                ok &= np.abs(normals).sum(-1) > 0
-                normals = normals[ok]
-            colors = self.small_image(a.key.rgb)[::k, ::k][ok] if self.cfg.photometric else None
-            a.cloud = self.cloud(Keyframe(a.key.T_world_cam, None, points[ok], normals=normals, colors=colors))
+            points, normals, colors = self._surface(
+                backproject(depth, K).astype(np.float32), depth > 0, self.small_image(a.key.rgb)[::k, ::k]
+            )
+            a.cloud = self.cloud(Keyframe(a.key.T_world_cam, None, points, normals=normals, colors=colors))
         return a.cloud
 
     def _align(self, gain, depth, rgb, points, valid, T_key_cam, colors):
